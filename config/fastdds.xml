@@ -1,0 +1,31 @@
+<?xml version="1.0" encoding="UTF-8"?>
+<!-- Fast DDS profile of the overlay graph: raw 1080p frames cross processes through a
+     64 MiB shared-memory segment, and UDP (discovery) stays on the loopback interface.
+     Loaded through FASTRTPS_DEFAULT_PROFILES_FILE with
+     ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT (LOCALHOST would replace these transports). -->
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>overlay_shm</transport_id>
+      <type>SHM</type>
+      <segment_size>67108864</segment_size>
+      <maxMessageSize>67108864</maxMessageSize>
+    </transport_descriptor>
+    <transport_descriptor>
+      <transport_id>overlay_udp_localhost</transport_id>
+      <type>UDPv4</type>
+      <interfaceWhiteList>
+        <address>127.0.0.1</address>
+      </interfaceWhiteList>
+    </transport_descriptor>
+  </transport_descriptors>
+  <participant profile_name="overlay_participant" is_default_profile="true">
+    <rtps>
+      <userTransports>
+        <transport_id>overlay_shm</transport_id>
+        <transport_id>overlay_udp_localhost</transport_id>
+      </userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
+    </rtps>
+  </participant>
+</profiles>

@@ -1,0 +1,63 @@
+# Parameters of every node of the overlay graph (one section per node name).
+# overlay-launch passes this file to each node, then a user's --params file, then the
+# per-run values (bag, case, method, output, key-frame stamp).
+ingest:
+  ros__parameters:
+    rate: 1.0
+    loop: false
+    start_offset_s: 0.0
+    publish_clock: false
+    decode_compressed: true
+    frame_id: endoscope_optical_frame
+
+tracker:
+  ros__parameters:
+    win_size: 21
+    max_level: 3
+    fb_threshold_px: 0.8
+    max_residual_px: 8.0
+    min_ncc: 0.75
+    recover_radius_px: 10.0
+    patch_px: 21
+    roi_margin_px: 96
+    highpass_sigma_px: 3.0
+    min_points: 4
+
+registration:
+  ros__parameters:
+    method: pnp
+    frame_id: endoscope_optical_frame
+    degraded_rms_px: 1.5
+    pnp:
+      ransac_threshold_px: 3.0
+      ransac_iterations: 300
+      ransac_confidence: 0.999
+      min_inliers: 4
+      max_rms_px: 3.0
+      ambiguity_ratio: 2.0
+      ambiguity_slack_px: 0.5
+      continuity_radius_m: 0.03
+      distinct_m: 0.002
+
+compositor:
+  ros__parameters:
+    jpeg_quality: 85
+    result_timeout_s: 0.5
+    style:
+      render_scale: 0.5
+      fill_alpha_visible: 0.40
+      fill_alpha_hidden: 0.22
+      outline_px: 2
+      dim_alpha: 1.0
+
+recorder:
+  ros__parameters:
+    # The input image topic is added by the launcher (raw or compressed, as in the bag).
+    topics:
+      - /endoscope/camera_info
+      - /ground_truth/pose
+      - /tracking/keypoints
+      - /registration/pose
+      - /registration/status
+      - /overlay/image/compressed
+    stop_topic: /overlay/image/compressed

@@ -1,0 +1,1 @@
+"""AR overlay for navigated prostatectomy."""

@@ -1,0 +1,227 @@
+"""Case files (the patient model and the key-frame initialisation) and cue ray casting.
+
+Convention: everything returned is in metres, whatever the file's ``units``; meshes are in
+the model frame; ``keyframe_T_cam_model`` is the manual alignment of the key frame.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import trimesh
+import yaml
+
+from .errors import CaseError, OverlayError
+from .geometry import CameraModel, check_rigid, invert_pose
+
+__all__ = ['Structure', 'Cue', 'Case', 'load_case', 'write_case', 'cast_cue_points',
+           'MIN_PNP_POINTS']
+
+MIN_PNP_POINTS = 4
+_UNITS = {'m': 1.0, 'mm': 1e-3}
+
+
+@dataclass(frozen=True)
+class Structure:
+    """One anatomical structure of the patient model."""
+
+    name: str
+    mesh: trimesh.Trimesh            # model frame, metres
+    color: tuple[float, float, float]  # RGB 0..1
+    registration_target: bool = False
+    mesh_file: str = ''
+
+
+@dataclass(frozen=True)
+class Cue:
+    """A visual cue drawn on the key frame: its key points in pixels."""
+
+    name: str
+    points_px: np.ndarray  # (N, 2)
+    closed: bool = False
+    width_px: float = 10.0
+
+
+@dataclass(frozen=True)
+class Case:
+    """One surgery: the model and the key-frame initialisation."""
+
+    path: Path
+    structures: tuple[Structure, ...]
+    keyframe_index: int
+    keyframe_T_cam_model: np.ndarray  # (4, 4), metres
+    cues: tuple[Cue, ...]
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def targets(self) -> tuple[Structure, ...]:
+        """Structures that cues are drawn on."""
+        return tuple(s for s in self.structures if s.registration_target)
+
+    def target_mesh(self) -> trimesh.Trimesh:
+        """All registration targets as one mesh."""
+        return trimesh.util.concatenate([s.mesh for s in self.targets])
+
+    @property
+    def num_points(self) -> int:
+        return sum(len(c.points_px) for c in self.cues)
+
+
+def _require(mapping, key, where):
+    if not isinstance(mapping, dict) or key not in mapping:
+        raise CaseError(f'{where}: missing "{key}"')
+    return mapping[key]
+
+
+def _load_mesh(path: Path, scale: float, where: str) -> trimesh.Trimesh:
+    if not path.is_file():
+        raise CaseError(f'{where}: mesh file {path} does not exist')
+    try:
+        mesh = trimesh.load_mesh(path, process=True)
+    except Exception as exc:  # trimesh raises many kinds on malformed files
+        raise CaseError(f'{where}: mesh {path} cannot be read ({exc})') from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise CaseError(f'{where}: mesh {path} has no triangles')
+    if not np.all(np.isfinite(mesh.vertices)):
+        raise CaseError(f'{where}: mesh {path} has non-finite vertices')
+    mesh.apply_scale(scale)
+    return mesh
+
+
+def _parse_cue(raw, i: int) -> Cue:
+    where = f'cues[{i}]'
+    try:
+        pts = np.asarray(_require(raw, 'points_px', where), dtype=np.float64)
+    except (TypeError, ValueError):
+        raise CaseError(f'{where}.points_px must be a list of [u, v] numbers') from None
+    if pts.ndim != 2 or pts.shape[1] != 2 or len(pts) == 0:
+        raise CaseError(f'{where}.points_px must be a non-empty list of [u, v] pairs')
+    if not np.all(np.isfinite(pts)):
+        raise CaseError(f'{where}.points_px holds NaN or inf')
+    width = float(raw.get('width_px', 10))
+    if not np.isfinite(width) or width <= 0:
+        raise CaseError(f'{where}.width_px must be a positive number, got {width}')
+    return Cue(str(raw.get('name', f'cue{i}')), pts, bool(raw.get('closed', False)), width)
+
+
+def load_case(path) -> Case:
+    """Load and validate a case file (``case_format: 1``).
+
+    Args:
+        path: the YAML file; mesh paths in it are relative to its folder.
+
+    Returns:
+        The case, in metres.
+
+    Raises:
+        CaseError: naming the first problem found.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CaseError(f'case file {path} does not exist')
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise CaseError(f'case file {path} is not valid YAML ({exc})') from None
+    if not isinstance(raw, dict):
+        raise CaseError(f'case file {path} is not a YAML mapping')
+    if raw.get('case_format') != 1:
+        raise CaseError(f'case file {path}: case_format must be 1, got {raw.get("case_format")!r}')
+    units = raw.get('units', 'm')
+    if units not in _UNITS:
+        raise CaseError(f'case file {path}: units must be "m" or "mm", got {units!r}')
+    scale = _UNITS[units]
+
+    model = _require(raw, 'model', str(path))
+    if not isinstance(model, list) or not model:
+        raise CaseError(f'case file {path}: model must be a non-empty list of structures')
+    structures = []
+    for i, entry in enumerate(model):
+        where = f'{path.name}: model[{i}]'
+        mesh_file = str(_require(entry, 'mesh', where))
+        color = entry.get('color', [0.9, 0.6, 0.3])
+        if len(color) != 3 or not all(0 <= float(c) <= 1 for c in color):
+            raise CaseError(f'{where}.color must be three numbers in 0..1')
+        structures.append(Structure(
+            name=str(entry.get('name', f'structure{i}')),
+            mesh=_load_mesh(path.parent / mesh_file, scale, where),
+            color=tuple(float(c) for c in color),
+            registration_target=bool(entry.get('registration_target', False)),
+            mesh_file=mesh_file))
+    if not any(s.registration_target for s in structures):
+        raise CaseError(f'case file {path}: no structure has registration_target: true')
+
+    keyframe = _require(raw, 'keyframe', str(path))
+    index = _require(keyframe, 'index', 'keyframe')
+    if not isinstance(index, int) or index < 0:
+        raise CaseError(f'keyframe.index must be a non-negative integer, got {index!r}')
+    try:
+        T = check_rigid(_require(keyframe, 'T_cam_model', 'keyframe'), 'keyframe.T_cam_model')
+    except OverlayError as exc:
+        raise CaseError(str(exc)) from None
+    T = T.copy()
+    T[:3, 3] *= scale
+
+    cues_raw = _require(raw, 'cues', str(path))
+    if not isinstance(cues_raw, list) or not cues_raw:
+        raise CaseError(f'case file {path}: cues must be a non-empty list')
+    cues = tuple(_parse_cue(c, i) for i, c in enumerate(cues_raw))
+    known = {'case_format', 'units', 'model', 'keyframe', 'cues'}
+    return Case(path, tuple(structures), index, T, cues,
+                {k: v for k, v in raw.items() if k not in known})
+
+
+def write_case(path, *, structures: list[dict], keyframe_index: int, T_cam_model: np.ndarray,
+               cues: list[Cue], extra: dict | None = None) -> None:
+    """Write a case file in metres; ``structures`` entries are the YAML model entries."""
+    doc = {
+        'case_format': 1,
+        'units': 'm',
+        'model': structures,
+        'keyframe': {'index': int(keyframe_index),
+                     'T_cam_model': np.asarray(T_cam_model, dtype=float).round(9).tolist()},
+        'cues': [{'name': c.name, 'points_px': np.round(c.points_px, 3).tolist(),
+                  'closed': c.closed, 'width_px': c.width_px} for c in cues],
+    }
+    doc.update(extra or {})
+    Path(path).write_text(yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
+
+
+def cast_cue_points(case: Case, camera: CameraModel) -> list[np.ndarray]:
+    """3D key points of every cue: nearest hits of the pixel rays on the targets.
+
+    Args:
+        case: the case; rays leave the camera at ``keyframe_T_cam_model``.
+        camera: intrinsics of the key frame.
+
+    Returns:
+        One (N_i, 3) array per cue, model frame, metres.
+
+    Raises:
+        CaseError: when a ray misses every registration target (names the point).
+    """
+    T_model_cam = invert_pose(case.keyframe_T_cam_model)
+    mesh = case.target_mesh()
+    intersector = trimesh.ray.ray_triangle.RayMeshIntersector(mesh)
+    result = []
+    for ci, cue in enumerate(case.cues):
+        dirs_cam = camera.pixel_rays(cue.points_px)
+        dirs = dirs_cam @ T_model_cam[:3, :3].T
+        origins = np.repeat(T_model_cam[None, :3, 3], len(dirs), axis=0)
+        locations, ray_ids, _ = intersector.intersects_location(origins, dirs,
+                                                                multiple_hits=True)
+        points = np.full((len(dirs), 3), np.nan)
+        best = np.full(len(dirs), np.inf)
+        dist = np.einsum('ij,ij->i', locations - origins[ray_ids], dirs[ray_ids])
+        for loc, rid, d in zip(locations, ray_ids, dist):
+            if 0 < d < best[rid]:
+                best[rid], points[rid] = d, loc
+        missed = np.flatnonzero(~np.isfinite(best))
+        if missed.size:
+            j = int(missed[0])
+            u, v = cue.points_px[j]
+            raise CaseError(f'cue "{cue.name}" point {j} at ({u:.1f}, {v:.1f}) px: its ray '
+                            'misses every registration target at the key-frame pose')
+        result.append(points)
+    return result

@@ -1,0 +1,1 @@
+"""Accuracy and latency evaluation of registration results."""

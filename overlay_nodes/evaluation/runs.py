@@ -1,0 +1,72 @@
+"""Reads a recorded graph run back: per-frame stamps, log times, poses and status."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .. import bagio
+from ..geometry import pose_from_quaternion
+
+__all__ = ['FrameRecord', 'RecordedRun', 'read_run', 'INPUT_TOPICS']
+
+INPUT_TOPICS = (bagio.IMAGE_TOPIC, bagio.COMPRESSED_TOPIC)
+OVERLAY_TOPICS = ('/overlay/image', '/overlay/image/compressed')
+
+
+@dataclass
+class FrameRecord:
+    """What the recorder saw of one source image (log times in wall-clock ns)."""
+
+    stamp_ns: int
+    log_ns: dict = field(default_factory=dict)   # topic -> log time of its message
+    T_est: np.ndarray | None = None
+    T_true: np.ndarray | None = None
+    status: object | None = None                 # rosbags RegistrationStatus
+    keypoints: object | None = None              # rosbags TrackedKeypoints
+
+
+@dataclass
+class RecordedRun:
+    path: Path
+    frames: list[FrameRecord]                    # in stamp order, one per input image
+    topics: dict                                 # topic -> message count
+
+    def log_times(self, topic: str) -> np.ndarray:
+        """(N,) log time of ``topic`` per frame, NaN where it is missing."""
+        return np.array([f.log_ns.get(topic, np.nan) for f in self.frames], dtype=np.float64)
+
+
+def _pose(msg) -> np.ndarray:
+    p, q = msg.position, msg.orientation
+    return pose_from_quaternion([p.x, p.y, p.z], [q.x, q.y, q.z, q.w])
+
+
+def read_run(path) -> RecordedRun:
+    """Group a recorded bag by image stamp. The last pose of a stamp counts (contract)."""
+    path = Path(path)
+    info = bagio.inspect_bag(path, require_camera=False)
+    by_stamp: dict[int, FrameRecord] = {}
+    images: list[int] = []
+    for topic, msgtype, log_ns, raw in bagio.iter_messages(path):
+        if topic == bagio.CAMERA_INFO_TOPIC:
+            continue
+        msg = bagio.deserialize(raw, msgtype)
+        stamp = bagio.stamp_ns(msg.header.stamp) if hasattr(msg, 'header') else None
+        if stamp is None:
+            continue
+        rec = by_stamp.setdefault(stamp, FrameRecord(stamp))
+        rec.log_ns.setdefault(topic, log_ns)
+        if topic in INPUT_TOPICS and topic == info.image_topic:
+            images.append(stamp)
+        elif topic == '/registration/pose':
+            rec.T_est = _pose(msg.pose)
+        elif topic == bagio.GROUND_TRUTH_TOPIC:
+            rec.T_true = _pose(msg.pose)
+        elif topic == '/registration/status':
+            rec.status = msg
+        elif topic == '/tracking/keypoints':
+            rec.keypoints = msg
+    frames = [by_stamp[s] for s in sorted(set(images))]
+    return RecordedRun(path, frames, {t: c for t, (_, c) in info.topics.items()})

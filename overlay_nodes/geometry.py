@@ -1,0 +1,172 @@
+"""Rigid poses, pinhole cameras and projection: the project's one place for conventions.
+
+Convention:
+    ``T_cam_model`` is a 4x4 rigid transform mapping model-frame points into the camera
+    optical frame (x right, y down, z forward): ``p_cam = R @ p_model + t``, exactly what
+    ``cv2.solvePnP`` returns as ``rvec``/``tvec``. Lengths are metres. Pixels are
+    ``(u, v)``, u right, v down, pixel centres at integer coordinates. ``K`` is the
+    row-major 3x3 intrinsic matrix; ``dist`` are OpenCV plumb_bob coefficients.
+    Quaternions are ``(x, y, z, w)`` as in ``geometry_msgs/Quaternion``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .errors import OverlayError
+
+__all__ = [
+    'CameraModel', 'make_pose', 'invert_pose', 'transform_points', 'is_rigid', 'check_rigid',
+    'pose_from_rvec_tvec', 'rvec_tvec_from_pose', 'pose_from_quaternion',
+    'quaternion_from_pose', 'rotation_angle_deg', 'pose_distance', 'project_points',
+]
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """A calibrated pinhole camera (``sensor_msgs/CameraInfo`` plumb_bob)."""
+
+    K: np.ndarray          # (3, 3)
+    dist: np.ndarray       # (N,), N in {0, 4, 5, 8, ...}
+    width: int
+    height: int
+
+    @staticmethod
+    def from_fields(k, d, width: int, height: int) -> 'CameraModel':
+        """Build from CameraInfo fields (``k`` row-major 9 values, ``d`` coefficients)."""
+        K = np.asarray(k, dtype=np.float64).reshape(3, 3)
+        if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise OverlayError(f'camera_info has no valid intrinsics: K={K.tolist()}')
+        if int(width) <= 0 or int(height) <= 0:
+            raise OverlayError(f'camera_info has no image size: {width}x{height}')
+        return CameraModel(K, np.asarray(d, dtype=np.float64).ravel(), int(width), int(height))
+
+    def scaled(self, factor: float) -> 'CameraModel':
+        """The same camera for an image resized by ``factor`` (pixel-centre convention)."""
+        K = self.K.copy()
+        K[:2, :2] *= factor
+        K[:2, 2] = (K[:2, 2] + 0.5) * factor - 0.5
+        return CameraModel(K, self.dist, round(self.width * factor), round(self.height * factor))
+
+    def pixel_rays(self, points_px: np.ndarray) -> np.ndarray:
+        """Unit ray directions (N, 3) in the camera frame through pixels (N, 2)."""
+        pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 1, 2)
+        normalized = cv2.undistortPoints(pts, self.K, self.dist).reshape(-1, 2)
+        rays = np.column_stack([normalized, np.ones(len(normalized))])
+        return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+
+def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """4x4 pose from a rotation matrix (3, 3) and a translation (3,)."""
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.asarray(t, dtype=np.float64).ravel()
+    return T
+
+
+def invert_pose(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid 4x4 pose."""
+    R = T[:3, :3]
+    return make_pose(R.T, -R.T @ T[:3, 3])
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 pose to points (N, 3)."""
+    return np.asarray(points, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+
+
+def is_rigid(T, *, tol: float = 1e-6) -> bool:
+    """True when ``T`` is a finite 4x4 matrix with an orthonormal, right-handed rotation."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        return False
+    R = T[:3, :3]
+    return (np.allclose(R.T @ R, np.eye(3), atol=tol) and abs(np.linalg.det(R) - 1) < tol
+            and np.allclose(T[3], [0, 0, 0, 1], atol=tol))
+
+
+def check_rigid(T, what: str, *, tol: float = 1e-4) -> np.ndarray:
+    """Return ``T`` as a 4x4 float array or raise naming ``what`` when it is not rigid."""
+    try:
+        arr = np.asarray(T, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise OverlayError(f'{what} is not a 4x4 matrix of numbers') from None
+    if arr.shape != (4, 4):
+        raise OverlayError(f'{what} must be 4x4, got shape {arr.shape}')
+    if not is_rigid(arr, tol=tol):
+        raise OverlayError(f'{what} is not a rigid transform (rotation not orthonormal, '
+                           'determinant not 1, non-finite, or last row not [0, 0, 0, 1])')
+    return arr
+
+
+def pose_from_rvec_tvec(rvec, tvec) -> np.ndarray:
+    """4x4 pose from OpenCV's Rodrigues vector and translation."""
+    R, _ = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))
+    return make_pose(R, tvec)
+
+
+def rvec_tvec_from_pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV ``(rvec, tvec)``, each (3, 1), of a 4x4 pose."""
+    rvec, _ = cv2.Rodrigues(np.ascontiguousarray(T[:3, :3]))
+    return rvec.reshape(3, 1), T[:3, 3].reshape(3, 1).copy()
+
+
+def pose_from_quaternion(position, quaternion_xyzw) -> np.ndarray:
+    """4x4 pose from a position (3,) and a unit quaternion ``(x, y, z, w)``."""
+    q = np.asarray(quaternion_xyzw, dtype=np.float64)
+    norm = np.linalg.norm(q)
+    if not np.all(np.isfinite(q)) or not np.isfinite(position).all() or abs(norm - 1) > 1e-3:
+        raise OverlayError(f'pose has a non-unit or non-finite quaternion {q.tolist()}')
+    return make_pose(Rotation.from_quat(q / norm).as_matrix(), position)
+
+
+def quaternion_from_pose(T: np.ndarray) -> np.ndarray:
+    """Unit quaternion ``(x, y, z, w)`` of a pose's rotation, with ``w >= 0``."""
+    q = Rotation.from_matrix(T[:3, :3]).as_quat()
+    return -q if q[3] < 0 else q
+
+
+def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """Angle in degrees of the relative rotation ``R_a^T R_b``."""
+    cos = (np.trace(R_a.T @ R_b) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def pose_distance(T_a: np.ndarray, T_b: np.ndarray, *, radius: float) -> float:
+    """Distance between two poses in metres: mean displacement of points on a sphere.
+
+    Approximated as ``sqrt(|dt|^2 + (radius * angle)^2)`` for the relative motion of points
+    at ``radius`` around the model origin; a single number to compare candidate poses.
+    """
+    dt = np.linalg.norm(T_a[:3, 3] - T_b[:3, 3])
+    angle = np.radians(rotation_angle_deg(T_a[:3, :3], T_b[:3, :3]))
+    return float(np.hypot(dt, radius * angle))
+
+
+def project_points(camera: CameraModel, T_cam_model: np.ndarray,
+                   points_model: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Project model points into the image.
+
+    Args:
+        camera: the pinhole camera.
+        T_cam_model: 4x4 pose.
+        points_model: (N, 3) points in the model frame, metres.
+
+    Returns:
+        ``(uv, depth)``: (N, 2) pixels and (N,) camera-frame z in metres. With no
+        distortion this is a plain pinhole projection; otherwise ``cv2.projectPoints``.
+    """
+    p_cam = transform_points(T_cam_model, points_model)
+    depth = p_cam[:, 2]
+    if not np.any(camera.dist):
+        with np.errstate(divide='ignore', invalid='ignore'):
+            xy = p_cam[:, :2] / depth[:, None]
+        uv = xy @ camera.K[:2, :2].T + camera.K[:2, 2]
+        return uv, depth
+    rvec, tvec = rvec_tvec_from_pose(T_cam_model)
+    uv, _ = cv2.projectPoints(np.asarray(points_model, dtype=np.float64).reshape(-1, 1, 3),
+                              rvec, tvec, camera.K, camera.dist)
+    return uv.reshape(-1, 2), depth

@@ -1,0 +1,128 @@
+"""The one boundary between image messages and numpy arrays.
+
+Works on anything shaped like ``sensor_msgs/Image`` or ``sensor_msgs/CompressedImage``
+(rclpy messages and rosbags-deserialised ones alike: duck typing). Honours ``step``
+(padded rows), ``encoding`` and ``is_bigendian``.
+
+Convention: arrays are (H, W, 3) RGB ``uint8`` for colour and (H, W) ``uint8`` for mono.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .errors import ImageError
+
+__all__ = ['ImageFields', 'image_to_rgb', 'image_to_gray', 'rgb_to_image_fields',
+           'mono_to_image_fields', 'decode_compressed', 'encode_jpeg', 'SUPPORTED_ENCODINGS']
+
+# encoding -> (channels, conversion to RGB or None for mono)
+_ENCODINGS = {
+    'rgb8': (3, None),
+    'bgr8': (3, cv2.COLOR_BGR2RGB),
+    'rgba8': (4, cv2.COLOR_RGBA2RGB),
+    'bgra8': (4, cv2.COLOR_BGRA2RGB),
+    'mono8': (1, None),
+    '8uc1': (1, None),
+    '8uc3': (3, cv2.COLOR_BGR2RGB),   # OpenCV's default channel order
+}
+SUPPORTED_ENCODINGS = tuple(_ENCODINGS)
+
+
+@dataclass(frozen=True)
+class ImageFields:
+    """The fields of a ``sensor_msgs/Image`` built from an array (header left to the caller)."""
+
+    height: int
+    width: int
+    encoding: str
+    is_bigendian: int
+    step: int
+    data: bytes
+
+
+def _pixels(msg) -> tuple[np.ndarray, int]:
+    """View the message's pixels as (H, W, C) uint8 without padding; returns (array, C)."""
+    encoding = str(msg.encoding).lower()
+    if encoding not in _ENCODINGS:
+        raise ImageError(f'unsupported image encoding {msg.encoding!r} '
+                         f'(supported: {", ".join(SUPPORTED_ENCODINGS)})')
+    channels = _ENCODINGS[encoding][0]
+    height, width, step = int(msg.height), int(msg.width), int(msg.step)
+    if height <= 0 or width <= 0:
+        raise ImageError(f'image has no pixels ({width}x{height})')
+    if step < width * channels:
+        raise ImageError(f'image step {step} is shorter than a row ({width} px x {channels} B)')
+    buf = np.frombuffer(msg.data, dtype=np.uint8)
+    if buf.size < step * (height - 1) + width * channels:
+        raise ImageError(f'image data holds {buf.size} bytes, {width}x{height} '
+                         f'{encoding} with step {step} needs {step * height}')
+    rows = np.lib.stride_tricks.as_strided(buf, shape=(height, width * channels),
+                                           strides=(step, 1), writeable=False)
+    return rows.reshape(height, width, channels), channels
+
+
+def image_to_rgb(msg) -> np.ndarray:
+    """(H, W, 3) RGB uint8 from an Image message of any supported encoding."""
+    pixels, channels = _pixels(msg)
+    code = _ENCODINGS[str(msg.encoding).lower()][1]
+    if channels == 1:
+        return cv2.cvtColor(np.ascontiguousarray(pixels[:, :, 0]), cv2.COLOR_GRAY2RGB)
+    if code is None:
+        return np.ascontiguousarray(pixels)
+    return cv2.cvtColor(np.ascontiguousarray(pixels), code)
+
+
+def image_to_gray(msg) -> np.ndarray:
+    """(H, W) uint8 grey levels from an Image message of any supported encoding."""
+    pixels, channels = _pixels(msg)
+    encoding = str(msg.encoding).lower()
+    if channels == 1:
+        return np.ascontiguousarray(pixels[:, :, 0])
+    if encoding == 'rgb8':
+        return cv2.cvtColor(np.ascontiguousarray(pixels), cv2.COLOR_RGB2GRAY)
+    if encoding == 'rgba8':
+        return cv2.cvtColor(np.ascontiguousarray(pixels), cv2.COLOR_RGBA2GRAY)
+    if encoding == 'bgra8':
+        return cv2.cvtColor(np.ascontiguousarray(pixels), cv2.COLOR_BGRA2GRAY)
+    return cv2.cvtColor(np.ascontiguousarray(pixels), cv2.COLOR_BGR2GRAY)
+
+
+def rgb_to_image_fields(rgb: np.ndarray) -> ImageFields:
+    """Image fields (``rgb8``, unpadded) of an (H, W, 3) uint8 array."""
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ImageError(f'expected an (H, W, 3) uint8 array, got {rgb.shape} {rgb.dtype}')
+    h, w = rgb.shape[:2]
+    return ImageFields(h, w, 'rgb8', 0, w * 3, np.ascontiguousarray(rgb).tobytes())
+
+
+def mono_to_image_fields(mono: np.ndarray) -> ImageFields:
+    """Image fields (``mono8``, unpadded) of an (H, W) uint8 array."""
+    if mono.dtype != np.uint8 or mono.ndim != 2:
+        raise ImageError(f'expected an (H, W) uint8 array, got {mono.shape} {mono.dtype}')
+    h, w = mono.shape
+    return ImageFields(h, w, 'mono8', 0, w, np.ascontiguousarray(mono).tobytes())
+
+
+def decode_compressed(msg) -> np.ndarray:
+    """(H, W, 3) RGB uint8 from a CompressedImage (``jpeg``/``png``, image_transport style)."""
+    fmt = str(msg.format).lower()
+    if fmt and not any(name in fmt for name in ('jpeg', 'jpg', 'png')):
+        raise ImageError(f'unsupported compressed image format {msg.format!r} (jpeg or png)')
+    data = np.frombuffer(msg.data, dtype=np.uint8)
+    bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    if bgr is None:
+        raise ImageError(f'compressed image ({fmt or "no format"}, {data.size} bytes) '
+                         'cannot be decoded')
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def encode_jpeg(rgb: np.ndarray, quality: int = 85) -> bytes:
+    """JPEG bytes of an (H, W, 3) RGB uint8 array."""
+    ok, buf = cv2.imencode('.jpg', cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                           [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise ImageError('JPEG encoding failed')
+    return buf.tobytes()

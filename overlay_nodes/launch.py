@@ -1,0 +1,299 @@
+"""``overlay-launch``: the whole node graph, headless, on one recorded surgery.
+
+launch_ros is not on PyPI, so this is a small launcher of its own: it checks the inputs,
+starts each node as its own process with its parameters from ``config/``, waits until
+every edge of the graph is connected, starts the replay, waits until the last frame has
+been recorded after the compositor, and stops every node.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+
+import yaml
+
+from . import bagio
+from .case import MIN_PNP_POINTS, cast_cue_points, load_case
+from .errors import BagError, CaseError, ConfigError, OverlayError
+from .geometry import CameraModel
+from .resources import config_dir
+
+__all__ = ['main', 'GraphPlan', 'plan_graph']
+
+METHODS = ('pnp',)
+NODES = ('recorder', 'registration', 'compositor', 'tracker', 'ingest')
+# Subscriptions that must be matched before the replay starts: topic -> nodes.
+EDGES = {
+    '/endoscope/image_raw': ('tracker', 'compositor'),
+    '/endoscope/camera_info': ('registration', 'compositor'),
+    '/tracking/keypoints': ('registration',),
+    '/registration/status': ('compositor',),
+}
+
+
+class LaunchError(OverlayError):
+    """The graph failed while running (a node died, or the replay never finished)."""
+
+
+@dataclass(frozen=True)
+class GraphPlan:
+    """Everything decided before any process starts."""
+
+    bag: Path
+    case: Path
+    method: str
+    record: Path
+    rate: float
+    params_files: tuple[Path, ...]
+    image_topic: str
+    images: int
+    keyframe_stamp_ns: int
+    last_stamp_ns: int
+    duration_s: float
+    record_topics: tuple[str, ...]
+    stop_topic: str
+
+
+def _recorder_params(files) -> dict:
+    merged = {}
+    for f in files:
+        doc = yaml.safe_load(Path(f).read_text()) or {}
+        for key in ('recorder', '/**', '/recorder'):
+            merged.update((doc.get(key) or {}).get('ros__parameters', {}) or {})
+    return merged
+
+
+def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None) -> GraphPlan:
+    """Validate the inputs and decide the run; raises the project's errors on bad input."""
+    if method not in METHODS:
+        raise ConfigError(f'unknown --method {method!r} (available: {", ".join(METHODS)})')
+    if not 0 < rate <= 100:
+        raise ConfigError(f'--rate must be in (0, 100], got {rate}')
+    bag, case = Path(bag), Path(case)
+    info = bagio.inspect_bag(bag)
+    case_obj = load_case(case)
+    if case_obj.num_points < MIN_PNP_POINTS:
+        raise CaseError(f'the cues have {case_obj.num_points} key points; PnP needs '
+                        f'at least {MIN_PNP_POINTS}')
+    stamps, camera = [], None
+    for topic, msgtype, _, raw in bagio.iter_messages(bag, [info.image_topic,
+                                                            bagio.CAMERA_INFO_TOPIC]):
+        msg = bagio.deserialize(raw, msgtype)
+        if topic == bagio.CAMERA_INFO_TOPIC:
+            if camera is None:
+                camera = CameraModel.from_fields(msg.k, msg.d, msg.width, msg.height)
+        else:
+            stamps.append(bagio.stamp_ns(msg.header.stamp))
+    if case_obj.keyframe_index >= len(stamps):
+        raise CaseError(f'keyframe.index {case_obj.keyframe_index} but the bag holds '
+                        f'{len(stamps)} images')
+    cast_cue_points(case_obj, camera)      # every cue ray must hit the model
+    if record is None:
+        record = Path('runs') / datetime.now().strftime('overlay_%Y%m%d_%H%M%S')
+    record = Path(record)
+    if record.exists():
+        raise ConfigError(f'--record {record} exists already; choose a new path')
+    files = (config_dir() / 'graph.yaml',) + ((Path(params),) if params else ())
+    for f in files:
+        if not f.is_file():
+            raise ConfigError(f'parameter file {f} does not exist')
+        try:
+            yaml.safe_load(f.read_text())
+        except yaml.YAMLError as exc:
+            raise ConfigError(f'parameter file {f} is not valid YAML ({exc})') from None
+    rec = _recorder_params(files)
+    topics = [info.image_topic] + [t for t in rec.get('topics', []) if t != info.image_topic]
+    stop_topic = rec.get('stop_topic', '/overlay/image/compressed')
+    if stop_topic not in topics:
+        topics.append(stop_topic)
+    return GraphPlan(bag, case, method, record, float(rate), files, info.image_topic,
+                     len(stamps), stamps[case_obj.keyframe_index], max(stamps),
+                     info.duration_s, tuple(topics), stop_topic)
+
+
+def _node_args(plan: GraphPlan, name: str) -> list[str]:
+    args = ['--ros-args', '-r', f'__node:={name}']
+    for f in plan.params_files:
+        args += ['--params-file', str(f)]
+    values = {
+        'ingest': {'bag': str(plan.bag), 'rate': plan.rate, 'autostart': False},
+        'tracker': {'case': str(plan.case), 'keyframe_stamp_ns': plan.keyframe_stamp_ns},
+        'registration': {'case': str(plan.case), 'method': plan.method},
+        'compositor': {'case': str(plan.case)},
+        'recorder': {'output': str(plan.record), 'stop_topic': plan.stop_topic,
+                     'stop_after_stamp_ns': plan.last_stamp_ns,
+                     'topics': '[' + ','.join(plan.record_topics) + ']'},
+    }[name]
+    for key, value in values.items():
+        if isinstance(value, bool):
+            value = str(value).lower()
+        args += ['-p', f'{key}:={value}']
+    return args
+
+
+def graph_environment(base=None) -> dict:
+    """Environment for the graph's processes: the Fast DDS profile and localhost discovery,
+    unless the caller configured them."""
+    env = dict(os.environ if base is None else base)
+    env.setdefault('FASTRTPS_DEFAULT_PROFILES_FILE', str(config_dir() / 'fastdds.xml'))
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'SYSTEM_DEFAULT')
+    env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+class Graph:
+    """The node processes of one run."""
+
+    def __init__(self, plan: GraphPlan, log_dir: Path, env: dict):
+        self.plan, self.log_dir, self.env = plan, log_dir, env
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self) -> None:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        for name in NODES:
+            log = open(self.log_dir / f'{name}.log', 'w')
+            cmd = [sys.executable, '-m', f'overlay_nodes.nodes.{name}'] + \
+                _node_args(self.plan, name)
+            self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                                env=self.env, start_new_session=True)
+            log.close()
+
+    def check_alive(self, *, except_: tuple[str, ...] = ()) -> None:
+        for name, proc in self.procs.items():
+            if name not in except_ and proc.poll() is not None:
+                raise LaunchError(f'node {name} exited with code {proc.returncode}: '
+                                  f'{_last_line(self.log_dir / f"{name}.log")}')
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + timeout_s
+        for proc in self.procs.values():
+            try:
+                proc.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def _last_line(path: Path) -> str:
+    try:
+        lines = [ln.strip() for ln in path.read_text(errors='replace').splitlines() if ln.strip()]
+    except OSError:
+        return '(no log)'
+    errors = [ln for ln in lines if 'error' in ln.lower()]
+    return (errors or lines or ['(empty log)'])[-1]
+
+
+def _wait_ready(node, graph: Graph, timeout_s: float) -> None:
+    """Until every edge of EDGES and every recorded topic is subscribed by its node."""
+    import rclpy
+    from std_srvs.srv import Trigger
+    deadline = time.monotonic() + timeout_s
+    client = node.create_client(Trigger, '/ingest/start')
+    while True:
+        graph.check_alive()
+        rclpy.spin_once(node, timeout_sec=0.1)
+        missing = []
+        for topic, subscribers in EDGES.items():
+            have = {i.node_name for i in node.get_subscriptions_info_by_topic(topic)}
+            missing += [f'{n} on {topic}' for n in subscribers if n not in have]
+        published = {t for t, _ in node.get_topic_names_and_types()}
+        for topic in graph.plan.record_topics:
+            if topic in published:
+                have = {i.node_name for i in node.get_subscriptions_info_by_topic(topic)}
+                if 'recorder' not in have:
+                    missing.append(f'recorder on {topic}')
+        if not missing and client.service_is_ready():
+            break
+        if time.monotonic() > deadline:
+            raise LaunchError('the graph did not connect in time; still missing: '
+                              + ', '.join(missing or ['the ingest start service']))
+    time.sleep(0.5)   # let the last matches settle on the publisher side
+    future = client.call_async(Trigger.Request())
+    rclpy.spin_until_future_complete(node, future, timeout_sec=5.0)
+    if not future.done() or not future.result().success:
+        raise LaunchError('the ingest node did not start the replay')
+
+
+def run(plan: GraphPlan, *, log_dir: Path, connect_timeout_s: float = 60.0,
+        progress=print) -> int:
+    """Run the graph to the end of the bag; returns the number of recorded images."""
+    env = graph_environment()
+    os.environ.update({k: env[k] for k in ('FASTRTPS_DEFAULT_PROFILES_FILE',
+                                           'ROS_AUTOMATIC_DISCOVERY_RANGE',
+                                           'RMW_IMPLEMENTATION')})
+    import rclpy
+    rclpy.init(args=[])
+    node = rclpy.create_node('overlay_launch')
+    graph = Graph(plan, log_dir, env)
+    try:
+        graph.start()
+        _wait_ready(node, graph, connect_timeout_s)
+        progress(f'replaying {plan.images} images from {plan.bag} (logs: {log_dir})')
+        deadline = time.monotonic() + plan.duration_s / plan.rate + 60.0
+        recorder = graph.procs['recorder']
+        while recorder.poll() is None:
+            graph.check_alive(except_=('recorder', 'ingest'))
+            if time.monotonic() > deadline:
+                raise LaunchError('the last frame did not reach the recorder in time '
+                                  f'(see {log_dir})')
+            time.sleep(0.1)
+        if recorder.returncode != 0:
+            raise LaunchError(f'recorder exited with code {recorder.returncode}: '
+                              f'{_last_line(log_dir / "recorder.log")}')
+    finally:
+        graph.stop()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return plan.images
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog='overlay-launch', description=__doc__.splitlines()[0])
+    p.add_argument('--bag', required=True, help='rosbag2 folder or .mcap file to replay')
+    p.add_argument('--case', required=True, help='case file (YAML)')
+    p.add_argument('--method', default='pnp', help=f'registration method ({", ".join(METHODS)})')
+    p.add_argument('--record', help='output bag (rosbag2 mcap); default runs/overlay_<time>')
+    p.add_argument('--rate', type=float, default=1.0, help='replay rate (1 = recorded speed)')
+    p.add_argument('--params', help='extra ROS parameter file, applied after config/graph.yaml')
+    p.add_argument('--log-dir', help='node logs (default ~/.ros/log/overlay_<time>)')
+    a = p.parse_args(argv)
+    stamp = datetime.now().strftime('overlay_%Y%m%d_%H%M%S')
+    log_dir = Path(a.log_dir) if a.log_dir else \
+        Path(os.environ.get('ROS_LOG_DIR', Path.home() / '.ros' / 'log')) / stamp
+    signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        plan = plan_graph(a.bag, a.case, method=a.method, record=a.record, rate=a.rate,
+                          params=a.params)
+        images = run(plan, log_dir=log_dir, progress=lambda m: print(m, file=sys.stderr))
+    except (BagError, CaseError, ConfigError) as exc:
+        print(f'overlay-launch: {exc}', file=sys.stderr)
+        return 2
+    except OverlayError as exc:
+        print(f'overlay-launch: {exc}', file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print('overlay-launch: interrupted; nodes stopped, the bag holds what was recorded',
+              file=sys.stderr)
+        return 130
+    print(f'overlay-launch: {images} images replayed; recorded to {plan.record}',
+          file=sys.stderr)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,93 @@
+"""Helpers shared by the node shells: settings from parameters, messages, spinning."""
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import typing
+
+import numpy as np
+import rclpy
+from geometry_msgs.msg import Pose
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+
+from .. import bagio
+from ..errors import OverlayError
+from ..geometry import pose_from_quaternion, quaternion_from_pose
+
+__all__ = ['declare_settings', 'spin_node', 'pose_to_msg', 'msg_to_pose', 'stamp_ns',
+           'raw_image', 'msg_class']
+
+
+def declare_settings(node, cls, prefix: str = ''):
+    """Declare one parameter per dataclass field (default = field default) and build ``cls``.
+
+    The dataclass validates itself in ``__post_init__``; its errors name the parameter.
+    """
+    hints = typing.get_type_hints(cls)
+    values = {}
+    for f in dataclasses.fields(cls):
+        name = f'{prefix}{f.name}'
+        default = f.default
+        if isinstance(default, tuple):
+            default = list(default)
+        node.declare_parameter(name, default, ParameterDescriptor(
+            description=f'{cls.__name__}.{f.name} ({hints[f.name]})'))
+        value = node.get_parameter(name).value
+        if hints[f.name] is float and isinstance(value, int):
+            value = float(value)
+        values[f.name] = tuple(value) if isinstance(f.default, tuple) else value
+    return cls(**values)
+
+
+def spin_node(node_cls, args=None, *, executor=None) -> None:
+    """The Jazzy main-loop idiom; a bad start-up configuration is one error line."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = node_cls()
+        if executor is None:
+            rclpy.spin(node)
+        else:
+            executor.add_node(node)
+            executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except OverlayError as exc:
+        name = node.get_name() if node is not None else node_cls.__name__
+        print(f'[{name}] error: {exc}', flush=True)
+        raise SystemExit(2) from None
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def stamp_ns(stamp) -> int:
+    return bagio.stamp_ns(stamp)
+
+
+def pose_to_msg(T: np.ndarray) -> Pose:
+    q = quaternion_from_pose(T)
+    msg = Pose()
+    msg.position.x, msg.position.y, msg.position.z = (float(v) for v in T[:3, 3])
+    (msg.orientation.x, msg.orientation.y, msg.orientation.z,
+     msg.orientation.w) = (float(v) for v in q)
+    return msg
+
+
+def msg_to_pose(msg: Pose) -> np.ndarray:
+    p, q = msg.position, msg.orientation
+    return pose_from_quaternion([p.x, p.y, p.z], [q.x, q.y, q.z, q.w])
+
+
+def raw_image(raw: bytes, msgtype: str = 'sensor_msgs/msg/Image'):
+    """Deserialize image bytes from a raw subscription with rosbags: the pixel data stays
+    a zero-copy numpy view, several milliseconds cheaper per 720p frame than rclpy's."""
+    return bagio.deserialize(raw, msgtype)
+
+
+def msg_class(msgtype: str):
+    """The rclpy message class of a type name such as ``sensor_msgs/msg/Image``."""
+    pkg, kind, name = msgtype.split('/')
+    return getattr(importlib.import_module(f'{pkg}.{kind}'), name)

@@ -1,0 +1,125 @@
+"""Compositor node: the patient model drawn over each endoscope frame for the surgeon.
+
+Subscribes ``/endoscope/image_raw``, ``/endoscope/camera_info`` and ``registration/status``;
+publishes ``/overlay/image`` (rgb8, the source header) and ``/overlay/image/compressed``
+(jpeg). A frame is drawn only with the pose computed from that very frame; a frame
+without one is shown plainly marked as not registered.
+"""
+from __future__ import annotations
+
+import collections
+import time
+
+from overlay_msgs.msg import RegistrationStatus
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+
+from ..case import load_case
+from ..errors import OverlayError
+from ..geometry import CameraModel
+from ..imaging import encode_jpeg, image_to_rgb, rgb_to_image_fields
+from ..overlay import OverlayModel, OverlayStyle, draw_status_bar, render_overlay
+from ..sync import StampMatcher
+from . import qos
+from .common import declare_settings, msg_to_pose, raw_image, spin_node, stamp_ns
+
+STATE_NAMES = {RegistrationStatus.STATE_INITIALISING: 'INITIALISING',
+               RegistrationStatus.STATE_REGISTERED: 'REGISTERED',
+               RegistrationStatus.STATE_DEGRADED: 'DEGRADED',
+               RegistrationStatus.STATE_LOST: 'LOST'}
+
+
+class CompositorNode(Node):
+    def __init__(self):
+        super().__init__('compositor')
+        self.style = declare_settings(self, OverlayStyle, 'style.')
+        self.jpeg_quality = int(self.declare_parameter('jpeg_quality', 85).value)
+        timeout = float(self.declare_parameter('result_timeout_s', 0.5).value)
+        self.model = OverlayModel.from_structures(
+            load_case(self.declare_parameter('case', '').value).structures)
+        self.matcher = StampMatcher(timeout_s=timeout)
+        self.camera: CameraModel | None = None
+        self.published = collections.deque(maxlen=31)   # wall times, for the fps readout
+        self.pub = self.create_publisher(Image, '/overlay/image', qos.IMAGE_PUB)
+        self.jpeg_pub = self.create_publisher(CompressedImage, '/overlay/image/compressed',
+                                              qos.IMAGE_PUB)
+        self.create_subscription(CameraInfo, '/endoscope/camera_info', self._on_info, qos.STATE)
+        self.create_subscription(RegistrationStatus, 'registration/status', self._on_status,
+                                 qos.STATE)
+        self.create_subscription(Image, '/endoscope/image_raw', self._on_image,
+                                 qos.IMAGE_SUB, raw=True)
+        self.create_timer(0.05, lambda: self._emit(self.matcher.expire(time.monotonic())))
+        self.get_logger().info(f'ready: {len(self.model.names)} structures')
+
+    def _on_info(self, msg: CameraInfo) -> None:
+        try:
+            camera = CameraModel.from_fields(msg.k, msg.d, msg.width, msg.height)
+        except OverlayError as exc:
+            self.get_logger().warning(f'camera_info ignored: {exc}', throttle_duration_sec=5.0)
+            return
+        self.camera = camera
+
+    def _on_image(self, raw: bytes) -> None:
+        msg = raw_image(raw)
+        self._emit(self.matcher.add_image(stamp_ns(msg.header.stamp), msg, time.monotonic()))
+
+    def _on_status(self, msg: RegistrationStatus) -> None:
+        self._emit(self.matcher.add_result(stamp_ns(msg.header.stamp), msg, time.monotonic()))
+
+    def _emit(self, ready) -> None:
+        for _, image, status in ready:
+            try:
+                self._compose(image, status)
+            except OverlayError as exc:
+                self.get_logger().warning(f'frame skipped: {exc}', throttle_duration_sec=2.0)
+
+    def _compose(self, image, status: RegistrationStatus | None) -> None:
+        rgb = image_to_rgb(image)
+        camera = self.camera
+        if camera is not None and (camera.width, camera.height) != (rgb.shape[1], rgb.shape[0]):
+            raise OverlayError(f'image is {rgb.shape[1]}x{rgb.shape[0]} but camera_info says '
+                               f'{camera.width}x{camera.height}')
+        registered = status is not None and status.pose_valid and camera is not None
+        if registered:
+            rgb = render_overlay(rgb, camera, self.model, msg_to_pose(status.pose), self.style)
+        else:
+            rgb = rgb.copy()
+        now = time.monotonic()
+        self.published.append(now)
+        fps = ((len(self.published) - 1) / (now - self.published[0])
+               if len(self.published) > 1 and now > self.published[0] else 0.0)
+        draw_status_bar(rgb, self._status_text(status, fps, registered), ok=registered)
+        header = image.header
+        fields = rgb_to_image_fields(rgb)
+        out = Image(height=fields.height, width=fields.width, encoding=fields.encoding,
+                    is_bigendian=fields.is_bigendian, step=fields.step)
+        out.header.stamp.sec, out.header.stamp.nanosec = (int(header.stamp.sec),
+                                                          int(header.stamp.nanosec))
+        out.header.frame_id = str(header.frame_id)
+        out.data = fields.data
+        self.pub.publish(out)
+        if self.jpeg_pub.get_subscription_count() > 0:
+            jpeg = CompressedImage(header=out.header, format='jpeg')
+            jpeg.data = encode_jpeg(rgb, self.jpeg_quality)
+            self.jpeg_pub.publish(jpeg)
+
+    @staticmethod
+    def _status_text(status, fps: float, registered: bool) -> str:
+        if status is None:
+            return f'NOT REGISTERED - no registration result for this frame | {fps:.1f} fps'
+        state = STATE_NAMES.get(status.state, str(status.state))
+        text = f'{status.method.upper()} | {state} | {fps:.1f} fps'
+        if registered:
+            text += (f' | {status.reprojection_error_px:.2f} px | '
+                     f'{status.num_inliers}/{status.num_points} pts')
+        else:
+            text = f'NOT REGISTERED - {status.message or state} | {text}'
+        return text
+
+
+def main(args=None):
+    spin_node(CompositorNode, args)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,121 @@
+"""Ingest node: replays a recorded surgery (bag) or a video file onto the graph's topics.
+
+Publishes with the recorded stamps, like ``ros2 bag play``: every recorded topic, raw
+images decoded from a compressed bag, camera_info stamped like its image, optionally
+``/clock``; and ``ingest/replay_status`` (latched) with its progress.
+"""
+from __future__ import annotations
+
+import queue
+import threading
+import time
+
+import rclpy
+from overlay_msgs.msg import ReplayStatus
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from std_srvs.srv import Trigger
+
+from ..errors import ConfigError, OverlayError
+from ..replay import BagReplay, ReplaySettings, VideoReplay
+from . import qos
+from .common import declare_settings, msg_class, spin_node
+
+_IMAGE_TYPES = {'sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage'}
+
+
+class IngestNode(Node):
+    def __init__(self):
+        super().__init__('ingest')
+        self.settings = declare_settings(self, ReplaySettings)
+        bag = self.declare_parameter('bag', '').value
+        video = self.declare_parameter('video', '').value
+        camera_yaml = self.declare_parameter('camera_info_url', '').value
+        self.autostart = self.declare_parameter('autostart', True).value
+        frame_id = self.declare_parameter('frame_id', 'endoscope_optical_frame').value
+        if bool(bag) == bool(video):
+            raise ConfigError('set exactly one of the parameters "bag" and "video"')
+        if bag:
+            self.source = BagReplay(bag, self.settings)
+        else:
+            self.source = VideoReplay(video, camera_yaml.removeprefix('file://'),
+                                      settings=self.settings, frame_id=frame_id)
+        self.pubs = {topic: self.create_publisher(
+            msg_class(msgtype), topic, qos.IMAGE_PUB if msgtype in _IMAGE_TYPES else qos.STATE)
+            for topic, msgtype in self.source.topics().items()}
+        self.clock_pub = (self.create_publisher(Clock, '/clock', qos.STATE)
+                          if self.settings.publish_clock else None)
+        self.status_pub = self.create_publisher(ReplayStatus, 'ingest/replay_status',
+                                                qos.LATCHED)
+        self._started = threading.Event()
+        self.create_service(Trigger, '~/start', self._on_start)
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+        if self.autostart:
+            self._started.set()
+        self.get_logger().info(f'ready: {self.source.images_total} images from '
+                               f'{bag or video} at rate {self.settings.rate}')
+
+    def _on_start(self, request, response):
+        response.success = not self._started.is_set()
+        response.message = 'started' if response.success else 'already running'
+        self._started.set()
+        return response
+
+    def _publish_status(self, published: int, stamp_ns: int, finished: bool) -> None:
+        msg = ReplayStatus()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+        msg.images_published = published
+        msg.images_total = self.source.images_total
+        msg.finished = finished
+        self.status_pub.publish(msg)
+
+    def _produce(self, out: queue.Queue, start_wall_ns: int) -> None:
+        try:
+            batches = (self.source.batches() if isinstance(self.source, BagReplay)
+                       else self.source.batches(start_wall_ns))
+            for batch in batches:
+                out.put(batch)
+        except OverlayError as exc:
+            out.put(exc)
+        out.put(None)
+
+    def _run(self) -> None:
+        self._started.wait()
+        self._publish_status(0, 0, False)
+        start = time.monotonic()
+        batches: queue.Queue = queue.Queue(maxsize=8)   # decoded ahead of their due time
+        threading.Thread(target=self._produce, args=(batches, time.time_ns()),
+                         daemon=True).start()
+        published, last_stamp = 0, 0
+        while rclpy.ok():
+            batch = batches.get()
+            if batch is None:
+                break
+            if isinstance(batch, OverlayError):
+                self.get_logger().error(f'replay stopped: {batch}')
+                break
+            delay = start + batch.due_s - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            if self.clock_pub is not None:
+                clock = Clock()
+                clock.clock.sec, clock.clock.nanosec = divmod(batch.time_ns, 1_000_000_000)
+                self.clock_pub.publish(clock)
+            for out in batch.messages:
+                self.pubs[out.topic].publish(out.raw)
+            if batch.image_stamp_ns is not None:
+                published += 1
+                last_stamp = batch.image_stamp_ns
+                if published % 30 == 0:
+                    self._publish_status(published, last_stamp, False)
+        self._publish_status(published, last_stamp, True)
+        self.get_logger().info(f'replay finished: {published} images published')
+
+
+def main(args=None):
+    spin_node(IngestNode, args)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,151 @@
+"""PnP-RANSAC with refinement, keeping both solutions of a near-planar cue.
+
+A cue drawn on an organ is nearly planar, and a planar target has two poses that explain
+its image almost equally well (the paper's flips). Both are kept (IPPE on the best-fit
+plane, each refined with Levenberg-Marquardt on the true 3D points) together with the
+refinement of the previous pose; among the candidates whose reprojection error is close to
+the best, the one closest to the previous pose wins.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..errors import RegistrationError
+from ..geometry import CameraModel, pose_distance, pose_from_rvec_tvec, rvec_tvec_from_pose
+
+__all__ = ['PnPSettings', 'PnPResult', 'solve_pnp']
+
+
+@dataclass(frozen=True)
+class PnPSettings:
+    """PnP options."""
+
+    ransac_threshold_px: float = 3.0
+    ransac_iterations: int = 300
+    ransac_confidence: float = 0.999
+    min_inliers: int = 4
+    max_rms_px: float = 3.0          # a pose explaining the points worse than this fails
+    ambiguity_ratio: float = 2.0     # candidates within this factor of the best rms compete
+    ambiguity_slack_px: float = 0.5  # ... or within this many pixels of it
+    continuity_radius_m: float = 0.03  # lever arm turning rotation into metres
+    distinct_m: float = 0.002        # candidates closer than this are the same solution
+
+    def __post_init__(self):
+        if self.min_inliers < 4:
+            raise RegistrationError('min_inliers must be at least 4')
+        if not self.ransac_threshold_px > 0 or not self.max_rms_px > 0:
+            raise RegistrationError('PnP thresholds must be positive')
+
+
+@dataclass(frozen=True)
+class PnPResult:
+    """The chosen pose and how it was chosen."""
+
+    T_cam_model: np.ndarray       # (4, 4)
+    inliers: np.ndarray           # indices into the input points
+    rms_px: float                 # reprojection RMS over the inliers
+    num_candidates: int           # distinct candidate poses compared
+    chosen: int                   # 0 when the winner is also the lowest-error candidate
+    margin: float                 # runner-up distinct candidate's rms over the winner's; nan if none
+
+
+def _rms(obj, img, T, camera) -> float:
+    rvec, tvec = rvec_tvec_from_pose(T)
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, camera.K, camera.dist)
+    return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
+
+
+def _refine(obj, img, T, camera) -> np.ndarray | None:
+    rvec, tvec = rvec_tvec_from_pose(T)
+    rvec, tvec = cv2.solvePnPRefineLM(obj, img, camera.K, camera.dist, rvec, tvec)
+    T = pose_from_rvec_tvec(rvec, tvec)
+    if not np.all(np.isfinite(T)):
+        return None
+    return T
+
+
+def _planar_candidates(obj, img, camera) -> list[np.ndarray]:
+    """Both IPPE solutions for the points flattened onto their best-fit plane."""
+    centroid = obj.mean(0)
+    _, _, vt = np.linalg.svd(obj - centroid)
+    flat = obj - np.outer((obj - centroid) @ vt[2], vt[2])
+    try:
+        n, rvecs, tvecs, _ = cv2.solvePnPGeneric(flat, img, camera.K, camera.dist,
+                                                 flags=cv2.SOLVEPNP_IPPE)
+    except cv2.error:
+        return []
+    return [pose_from_rvec_tvec(r, t) for r, t in zip(rvecs[:n], tvecs[:n])]
+
+
+def solve_pnp(points_3d: np.ndarray, points_2d: np.ndarray, camera: CameraModel, *,
+              previous: np.ndarray | None = None,
+              settings: PnPSettings = PnPSettings()) -> PnPResult:
+    """Estimate ``T_cam_model`` from 2D-3D key-point correspondences.
+
+    Args:
+        points_3d: (N, 3) model-frame points, metres.
+        points_2d: (N, 2) their observed pixels.
+        camera: intrinsics and distortion.
+        previous: the previous frame's pose, for continuity (None on the first frame).
+        settings: options.
+
+    Returns:
+        The chosen pose with its inliers and the candidates' comparison.
+
+    Raises:
+        RegistrationError: too few points or inliers, or no pose explains the points.
+    """
+    obj = np.ascontiguousarray(points_3d, dtype=np.float64).reshape(-1, 3)
+    img = np.ascontiguousarray(points_2d, dtype=np.float64).reshape(-1, 2)
+    if len(obj) != len(img):
+        raise RegistrationError(f'{len(obj)} 3D points but {len(img)} 2D points')
+    finite = np.all(np.isfinite(obj), 1) & np.all(np.isfinite(img), 1)
+    if finite.sum() < settings.min_inliers:
+        raise RegistrationError(f'{int(finite.sum())} usable key points, PnP needs '
+                                f'{settings.min_inliers}')
+    index = np.flatnonzero(finite)
+    obj, img = obj[index], img[index]
+
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(
+        obj, img, camera.K, camera.dist, iterationsCount=settings.ransac_iterations,
+        reprojectionError=settings.ransac_threshold_px, confidence=settings.ransac_confidence,
+        flags=cv2.SOLVEPNP_SQPNP)
+    if not ok or inl is None or len(inl) < settings.min_inliers:
+        raise RegistrationError(f'PnP-RANSAC found {0 if inl is None else len(inl)} inliers, '
+                                f'needs {settings.min_inliers}')
+    inl = inl.ravel()
+    o, p = obj[inl], img[inl]
+
+    seeds = [pose_from_rvec_tvec(rvec, tvec)] + _planar_candidates(o, p, camera)
+    if previous is not None:
+        seeds.append(np.asarray(previous, dtype=np.float64))
+    candidates: list[tuple[np.ndarray, float]] = []
+    r = settings.continuity_radius_m
+    for seed in seeds:
+        T = _refine(o, p, seed, camera)
+        if T is None or np.any((o @ T[:3, :3].T + T[:3, 3])[:, 2] <= 0):
+            continue   # behind the camera
+        if any(pose_distance(T, c, radius=r) < settings.distinct_m for c, _ in candidates):
+            continue
+        candidates.append((T, _rms(o, p, T, camera)))
+    if not candidates:
+        raise RegistrationError('no PnP candidate puts the cue in front of the camera')
+
+    candidates.sort(key=lambda c: c[1])
+    best_rms = candidates[0][1]
+    limit = max(best_rms * settings.ambiguity_ratio, best_rms + settings.ambiguity_slack_px)
+    admissible = [i for i, (_, e) in enumerate(candidates) if e <= limit]
+    chosen = 0
+    if previous is not None and len(admissible) > 1:
+        chosen = min(admissible, key=lambda i: pose_distance(candidates[i][0], previous,
+                                                             radius=r))
+    T, rms = candidates[chosen]
+    if rms > settings.max_rms_px:
+        raise RegistrationError(f'best PnP pose reprojects the cue with {rms:.2f} px RMS '
+                                f'(limit {settings.max_rms_px} px)')
+    others = [e for i, (_, e) in enumerate(candidates) if i != chosen]
+    margin = min(others) / max(rms, 1e-9) if others else float('nan')
+    return PnPResult(T, index[inl], rms, len(candidates), chosen, float(margin))

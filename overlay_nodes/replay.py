@@ -1,0 +1,194 @@
+"""What the ingest node publishes and when: bag replay (as ``ros2 bag play``) and video files.
+
+Produces batches of serialized messages with their due time; the node shell only sleeps
+and publishes. Compressed bag images are also decoded and published raw; camera_info is
+re-published with every image, carrying that image's header (contract).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+
+from . import bagio
+from .calibration import load_camera_yaml
+from .errors import BagError, ConfigError, OverlayError
+from .imaging import decode_compressed
+
+__all__ = ['ReplaySettings', 'Outgoing', 'Batch', 'BagReplay', 'VideoReplay']
+
+CAMERA_INFO = 'sensor_msgs/msg/CameraInfo'
+IMAGE = 'sensor_msgs/msg/Image'
+COMPRESSED = 'sensor_msgs/msg/CompressedImage'
+
+
+@dataclass(frozen=True)
+class ReplaySettings:
+    """Replay options (``ros2 bag play`` names where they exist)."""
+
+    rate: float = 1.0
+    loop: bool = False
+    start_offset_s: float = 0.0
+    publish_clock: bool = False
+    decode_compressed: bool = True
+
+    def __post_init__(self):
+        if not 0 < self.rate <= 100:
+            raise ConfigError(f'rate must be in (0, 100], got {self.rate}')
+        if self.start_offset_s < 0:
+            raise ConfigError(f'start_offset_s must be >= 0, got {self.start_offset_s}')
+
+
+@dataclass(frozen=True)
+class Outgoing:
+    topic: str
+    msgtype: str
+    raw: bytes
+
+
+@dataclass
+class Batch:
+    """Messages due together, ``due_s`` seconds (wall, after the rate) from replay start."""
+
+    due_s: float
+    time_ns: int                       # bag (or acquisition) time of the batch
+    messages: list[Outgoing] = field(default_factory=list)
+    image_stamp_ns: int | None = None  # set when the batch carries an image
+
+
+def _camera_info_for(info, header) -> bytes:
+    info.header = header
+    return bagio.serialize(info, CAMERA_INFO)
+
+
+class BagReplay:
+    """Replays a rosbag2 bag: every topic as recorded, plus decoded images and camera_info."""
+
+    def __init__(self, path, settings: ReplaySettings = ReplaySettings()):
+        self.path = Path(path)
+        self.settings = settings
+        self.info = bagio.inspect_bag(self.path)
+        self._camera_info = self._first_camera_info()
+
+    @property
+    def images_total(self) -> int:
+        return self.info.image_count
+
+    def _first_camera_info(self):
+        for _, msgtype, _, raw in bagio.iter_messages(self.path, [bagio.CAMERA_INFO_TOPIC]):
+            return bagio.deserialize(raw, msgtype)
+        raise BagError(f'bag {self.path} has no {bagio.CAMERA_INFO_TOPIC} message')
+
+    def topics(self) -> dict[str, str]:
+        """Every topic this replay publishes, with its type."""
+        out = {t: m for t, (m, c) in self.info.topics.items() if c}
+        out[bagio.CAMERA_INFO_TOPIC] = CAMERA_INFO
+        if self.info.image_topic == bagio.COMPRESSED_TOPIC and self.settings.decode_compressed:
+            out[bagio.IMAGE_TOPIC] = IMAGE
+        return out
+
+    def batches(self) -> Iterator[Batch]:
+        s = self.settings
+        first = None
+        elapsed = 0.0
+        while True:
+            start_ns = None
+            for topic, msgtype, t_ns, raw in bagio.iter_messages(self.path):
+                if first is None:
+                    first = t_ns + int(s.start_offset_s * 1e9)
+                if start_ns is None:
+                    start_ns = first
+                if t_ns < first:
+                    continue
+                batch = Batch(elapsed + (t_ns - start_ns) / 1e9 / s.rate, t_ns)
+                if topic == bagio.CAMERA_INFO_TOPIC:
+                    self._camera_info = bagio.deserialize(raw, msgtype)
+                    continue
+                batch.messages.append(Outgoing(topic, msgtype, bytes(raw)))
+                if topic == self.info.image_topic:
+                    self._add_image(batch, topic, msgtype, raw)
+                yield batch
+            if not s.loop or start_ns is None:
+                return
+            elapsed = batch.due_s + 1.0 / 30 / s.rate   # next lap after one frame
+
+    def _add_image(self, batch: Batch, topic: str, msgtype: str, raw) -> None:
+        msg = bagio.deserialize(raw, msgtype)
+        batch.image_stamp_ns = bagio.stamp_ns(msg.header.stamp)
+        if topic == bagio.COMPRESSED_TOPIC and self.settings.decode_compressed:
+            try:
+                rgb = decode_compressed(msg)
+            except OverlayError as exc:
+                raise BagError(f'bag {self.path}: image at {batch.image_stamp_ns} ns: {exc}') \
+                    from None
+            image = bagio.typestore().types[IMAGE](
+                header=msg.header, height=rgb.shape[0], width=rgb.shape[1], encoding='rgb8',
+                is_bigendian=0, step=rgb.shape[1] * 3, data=rgb.reshape(-1))
+            batch.messages.append(Outgoing(bagio.IMAGE_TOPIC, IMAGE,
+                                           bagio.serialize(image, IMAGE)))
+        batch.messages.append(Outgoing(bagio.CAMERA_INFO_TOPIC, CAMERA_INFO,
+                                       _camera_info_for(self._camera_info, msg.header)))
+
+
+class VideoReplay:
+    """A video file as a live-like source: frames at the file's rate, stamped on publish."""
+
+    def __init__(self, path, camera_yaml, *, settings: ReplaySettings = ReplaySettings(),
+                 frame_id: str = 'endoscope_optical_frame', fps: float = 0.0):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise OverlayError(f'video file {self.path} does not exist')
+        self.camera = load_camera_yaml(camera_yaml)
+        self.settings = settings
+        self.frame_id = frame_id
+        cap = cv2.VideoCapture(str(self.path))
+        if not cap.isOpened():
+            raise OverlayError(f'video file {self.path} cannot be opened')
+        self.fps = fps or cap.get(cv2.CAP_PROP_FPS) or 30.0
+        self.images_total = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or 0
+        cap.release()
+
+    def topics(self) -> dict[str, str]:
+        return {bagio.IMAGE_TOPIC: IMAGE, bagio.CAMERA_INFO_TOPIC: CAMERA_INFO}
+
+    def batches(self, start_wall_ns: int) -> Iterator[Batch]:
+        types = bagio.typestore().types
+        cam = self.camera
+        info = types[CAMERA_INFO](
+            header=bagio.make_header(0, self.frame_id), height=cam.height, width=cam.width,
+            distortion_model='plumb_bob', d=cam.dist.copy(), k=cam.K.ravel().copy(),
+            r=np.eye(3).ravel(), p=np.column_stack([cam.K, np.zeros(3)]).ravel(),
+            binning_x=0, binning_y=0,
+            roi=types['sensor_msgs/msg/RegionOfInterest'](x_offset=0, y_offset=0, height=0,
+                                                           width=0, do_rectify=False))
+        index, lap_due = 0, 0.0
+        while True:
+            cap = cv2.VideoCapture(str(self.path))
+            frame = 0
+            while True:
+                ok, bgr = cap.read()
+                if not ok:
+                    break
+                if bgr.shape[1] != cam.width or bgr.shape[0] != cam.height:
+                    raise OverlayError(f'video frame {frame} is {bgr.shape[1]}x{bgr.shape[0]}, '
+                                       f'the calibration says {cam.width}x{cam.height}')
+                due = lap_due + frame / self.fps / self.settings.rate
+                t_ns = start_wall_ns + int(due * 1e9)
+                header = bagio.make_header(t_ns, self.frame_id)
+                rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                image = types[IMAGE](header=header, height=cam.height, width=cam.width,
+                                     encoding='rgb8', is_bigendian=0, step=cam.width * 3,
+                                     data=rgb.reshape(-1))
+                yield Batch(due, t_ns, [Outgoing(bagio.IMAGE_TOPIC, IMAGE,
+                                                 bagio.serialize(image, IMAGE)),
+                                        Outgoing(bagio.CAMERA_INFO_TOPIC, CAMERA_INFO,
+                                                 _camera_info_for(info, header))], t_ns)
+                frame += 1
+                index += 1
+            cap.release()
+            if not self.settings.loop or frame == 0:
+                return
+            lap_due += frame / self.fps / self.settings.rate

@@ -1,0 +1,74 @@
+"""Pairs each image with the registration result of the same stamp, in stamp order.
+
+An image whose result never comes (the stage skipped it, or failed to answer in time) is
+released without one after a timeout, so every frame still reaches the display, marked.
+"""
+from __future__ import annotations
+
+from collections import OrderedDict
+from typing import Any
+
+__all__ = ['StampMatcher']
+
+
+class StampMatcher:
+    """Matches items by stamp (int nanoseconds); time is passed in (monotonic seconds)."""
+
+    def __init__(self, *, timeout_s: float = 0.5, max_pending: int = 60):
+        self.timeout_s = timeout_s
+        self.max_pending = max_pending
+        self._images: OrderedDict[int, tuple[Any, float]] = OrderedDict()
+        self._results: dict[int, Any] = {}
+        self._released = -1   # newest stamp released
+
+    def add_image(self, stamp: int, image: Any, now: float) -> list[tuple[int, Any, Any]]:
+        """Add an image; returns what is ready as ``(stamp, image, result or None)``."""
+        if stamp <= self._released:
+            return []
+        self._images[stamp] = (image, now)
+        if stamp in self._results:
+            return self._release_up_to(stamp)
+        out = []
+        while len(self._images) > self.max_pending:
+            s, (img, _) = self._images.popitem(last=False)
+            out.append((s, img, self._results.pop(s, None)))
+            self._released = s
+        return out
+
+    def add_result(self, stamp: int, result: Any, now: float) -> list[tuple[int, Any, Any]]:
+        """Add a result; returns what is ready."""
+        if stamp <= self._released:
+            return []
+        self._results[stamp] = result
+        for s in [s for s in self._results if s < stamp - int(10e9)]:
+            del self._results[s]   # results whose image never came
+        if stamp in self._images:
+            return self._release_up_to(stamp)
+        return []
+
+    def expire(self, now: float) -> list[tuple[int, Any, Any]]:
+        """Release images that waited longer than the timeout, without a result."""
+        out = []
+        while self._images:
+            s, (img, t) = next(iter(self._images.items()))
+            if now - t < self.timeout_s:
+                break
+            self._images.popitem(last=False)
+            out.append((s, img, self._results.pop(s, None)))
+            self._released = s
+        return out
+
+    def _release_up_to(self, stamp: int) -> list[tuple[int, Any, Any]]:
+        out = []
+        while self._images:
+            s = next(iter(self._images))
+            if s > stamp:
+                break
+            img, _ = self._images.pop(s)
+            out.append((s, img, self._results.pop(s, None)))
+        self._released = stamp
+        return out
+
+    @property
+    def pending(self) -> int:
+        return len(self._images)

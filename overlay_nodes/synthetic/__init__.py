@@ -1,0 +1,1 @@
+"""Synthetic surgeries: anatomy, endoscope-like rendering and bag/case generation."""

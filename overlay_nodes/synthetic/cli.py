@@ -1,0 +1,50 @@
+"""``overlay-make-surgery``: write a synthetic recorded surgery (bag + case)."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from ..errors import OverlayError
+from .surgery import SurgerySpec, make_surgery
+
+
+def _progress(done: int, total: int, start: float) -> None:
+    rate = done / max(time.monotonic() - start, 1e-9)
+    eta = (total - done) / max(rate, 1e-9)
+    sys.stderr.write(f'\rrendering frame {done}/{total} ({rate:.1f} fps, {eta:.0f} s left)')
+    if done == total:
+        sys.stderr.write('\n')
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description='Generate a synthetic prostatectomy recording: '
+                                'OUT/bag (rosbag2 mcap) and OUT/case/case.yaml.')
+    p.add_argument('--out', required=True, help='output folder (must not hold a bag yet)')
+    p.add_argument('--width', type=int, default=1280)
+    p.add_argument('--height', type=int, default=720)
+    p.add_argument('--fps', type=float, default=30.0)
+    p.add_argument('--seconds', type=float, default=10.0)
+    p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--raw', action='store_true', help='raw rgb8 images instead of JPEG')
+    p.add_argument('--jpeg-quality', type=int, default=80)
+    p.add_argument('--no-instrument', action='store_true',
+                   help='no instrument sweeping over the organ')
+    a = p.parse_args(argv)
+    if a.width < 64 or a.height < 64 or a.fps <= 0 or a.seconds <= 0:
+        p.error('width/height must be >= 64 and fps/seconds positive')
+    spec = SurgerySpec(width=a.width, height=a.height, fps=a.fps, seconds=a.seconds,
+                       seed=a.seed, compressed=not a.raw, jpeg_quality=a.jpeg_quality,
+                       instrument=not a.no_instrument)
+    start = time.monotonic()
+    try:
+        bag, case = make_surgery(a.out, spec, progress=lambda d, t: _progress(d, t, start))
+    except OverlayError as exc:
+        print(f'overlay-make-surgery: {exc}', file=sys.stderr)
+        return 1
+    print(f'bag: {bag}\ncase: {case}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,188 @@
+"""Synthetic recorded surgeries: a camera path over the anatomy written as a rosbag2 bag
+plus the case file (meshes, key-frame pose, cue) that the graph needs."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .. import bagio
+from ..case import Cue, cast_cue_points, load_case, write_case
+from ..geometry import CameraModel, invert_pose, make_pose, project_points, quaternion_from_pose
+from ..imaging import encode_jpeg
+from .anatomy import make_anatomy, make_instrument
+from .endoscope import SceneObject, render_frame
+from .texture import make_tissues
+
+__all__ = ['SurgerySpec', 'camera_path', 'instrument_pose', 'make_surgery', 'STRUCTURE_COLORS']
+
+STRUCTURE_COLORS = {
+    'prostate': [0.95, 0.55, 0.25],
+    'nvb_left': [1.0, 0.9, 0.1],
+    'nvb_right': [1.0, 0.9, 0.1],
+    'seminal_vesicles': [0.4, 0.8, 1.0],
+    'tumour': [0.9, 0.1, 0.6],
+}
+START_NS = 1_700_000_000 * 1_000_000_000
+
+
+@dataclass(frozen=True)
+class SurgerySpec:
+    """What to generate."""
+
+    width: int = 1280
+    height: int = 720
+    fps: float = 30.0
+    seconds: float = 10.0
+    seed: int = 0
+    focal_px: float | None = None      # default: 0.82 * width
+    distance_m: float = 0.092          # mean endoscope-to-prostate distance
+    motion: float = 1.0                # scales the camera path amplitudes
+    instrument: bool = True            # an instrument sweeps over the organ mid-way
+    compressed: bool = True            # JPEG on .../compressed, else raw rgb8
+    jpeg_quality: int = 80
+    cue_points: int = 8
+    frame_id: str = 'endoscope_optical_frame'
+
+    @property
+    def num_frames(self) -> int:
+        return int(round(self.seconds * self.fps))
+
+    def camera(self) -> CameraModel:
+        f = self.focal_px or 0.82 * self.width
+        K = np.array([[f, 0, (self.width - 1) / 2], [0, f, (self.height - 1) / 2], [0, 0, 1]])
+        return CameraModel(K, np.zeros(5), self.width, self.height)
+
+
+def _look_at(eye: np.ndarray, target: np.ndarray, roll: float) -> np.ndarray:
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.array([1.0, 0.0, 0.0]) - z[0] * z
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    c, s = np.cos(roll), np.sin(roll)
+    x, y = c * x + s * y, -s * x + c * y
+    return invert_pose(make_pose(np.column_stack([x, y, z]), eye))
+
+
+def camera_path(spec: SurgerySpec, t: float) -> np.ndarray:
+    """Ground-truth ``T_cam_model`` at time ``t`` seconds: a smooth tour of the organ."""
+    m = spec.motion
+    yaw = np.radians(14 * m) * np.sin(2 * np.pi * t / 9.0 + 0.3)
+    pitch = np.radians(9 * m) * np.sin(2 * np.pi * t / 6.5 + 1.1)
+    roll = np.radians(6 * m) * np.sin(2 * np.pi * t / 7.3 + 2.0)
+    dist = spec.distance_m * (1 + 0.12 * m * np.sin(2 * np.pi * t / 7.7 + 0.7))
+    target = 0.003 * m * np.array([np.sin(2 * np.pi * t / 5.1), np.cos(2 * np.pi * t / 6.1), 0])
+    u = np.array([np.sin(yaw) * np.cos(pitch), np.sin(pitch), -np.cos(yaw) * np.cos(pitch)])
+    return _look_at(target + dist * u, target, roll)
+
+
+def instrument_pose(spec: SurgerySpec, t: float) -> np.ndarray | None:
+    """``T_cam_instrument`` while the instrument is in view (40 % to 62 % of the clip)."""
+    if not spec.instrument:
+        return None
+    t0, t1 = 0.40 * spec.seconds, 0.62 * spec.seconds
+    if not t0 <= t <= t1:
+        return None
+    phase = np.sin(np.pi * (t - t0) / (t1 - t0))           # 0 -> 1 -> 0
+    depth = 0.6 * spec.distance_m
+    half_width = depth * spec.width / 2 / spec.camera().K[0, 0]
+    tip = np.array([half_width * (1.25 - 1.15 * phase), 0.1 * half_width, depth])
+    axis = np.array([1.0, 0.35, 0.12])
+    axis /= np.linalg.norm(axis)
+    y = np.cross([0.0, 0.0, 1.0], axis)
+    y /= np.linalg.norm(y)
+    return make_pose(np.column_stack([axis, y, np.cross(axis, y)]), tip)
+
+
+def _choose_cue(spec: SurgerySpec, camera: CameraModel, T_key: np.ndarray, prostate,
+                rng: np.random.Generator) -> Cue:
+    """A closed free-shape cue on the prostate's visible face (points on a wobbly loop)."""
+    uv, _ = project_points(camera, T_key, prostate.vertices)
+    center = project_points(camera, T_key, prostate.centroid[None])[0][0]
+    radius = 0.5 * (np.percentile(uv, 95, axis=0) - np.percentile(uv, 5, axis=0)) / 2
+    n = spec.cue_points
+    angles = np.linspace(0, 2 * np.pi, n, endpoint=False) + rng.uniform(0, 2 * np.pi)
+    scale = rng.uniform(0.75, 1.15, n)
+    pts = center + np.column_stack([np.cos(angles), np.sin(angles)]) * radius * scale[:, None]
+    return Cue('loop', pts, closed=True, width_px=max(4.0, round(spec.width / 128)))
+
+
+def make_surgery(out_dir, spec: SurgerySpec = SurgerySpec(),
+                 progress: Callable[[int, int], None] | None = None) -> tuple[Path, Path]:
+    """Write ``OUT/bag`` (rosbag2 mcap) and ``OUT/case/case.yaml`` (+ PLY meshes).
+
+    Returns:
+        ``(bag_path, case_path)``.
+    """
+    out_dir = Path(out_dir)
+    bag_path, case_dir = out_dir / 'bag', out_dir / 'case'
+    case_dir.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(spec.seed)
+    anatomy = make_anatomy(spec.seed)
+    tissues = make_tissues(rng)
+    camera = spec.camera()
+
+    entries = []
+    for name, mesh in anatomy.structures.items():
+        mesh.export(case_dir / f'{name}.ply')
+        entries.append({'name': name, 'mesh': f'{name}.ply', 'color': STRUCTURE_COLORS[name],
+                        'registration_target': name == 'prostate'})
+    T_key = camera_path(spec, 0.0)
+    cue = _choose_cue(spec, camera, T_key, anatomy.structures['prostate'], rng)
+    case_path = case_dir / 'case.yaml'
+    write_case(case_path, structures=entries, keyframe_index=0, T_cam_model=T_key, cues=[cue])
+    cast_cue_points(load_case(case_path), camera)   # every ray must hit the prostate
+
+    s = anatomy.structures
+    objects = [SceneObject(anatomy.bed, tissues['bed']),
+               SceneObject(s['prostate'], tissues['prostate']),
+               SceneObject(s['nvb_left'], tissues['nvb']),
+               SceneObject(s['nvb_right'], tissues['nvb']),
+               SceneObject(s['seminal_vesicles'], tissues['vesicle']),
+               SceneObject(make_instrument(), tissues['instrument'], in_camera_frame=True)]
+    types = bagio.typestore().types
+    info = types['sensor_msgs/msg/CameraInfo'](
+        header=bagio.make_header(START_NS, spec.frame_id), height=spec.height, width=spec.width,
+        distortion_model='plumb_bob', d=camera.dist.copy(), k=camera.K.ravel().copy(),
+        r=np.eye(3).ravel(), p=np.column_stack([camera.K, np.zeros(3)]).ravel(),
+        binning_x=0, binning_y=0,
+        roi=types['sensor_msgs/msg/RegionOfInterest'](x_offset=0, y_offset=0, height=0,
+                                                       width=0, do_rectify=False))
+    with bagio.BagWriter(bag_path) as bag:
+        for i in range(spec.num_frames):
+            t = i / spec.fps
+            t_ns = START_NS + int(round(t * 1e9))
+            T = camera_path(spec, t)
+            rgb = render_frame(camera, T, objects, rng, T_cam_instrument=instrument_pose(spec, t))
+            header = bagio.make_header(t_ns, spec.frame_id)
+            info.header = header
+            bag.write(bagio.CAMERA_INFO_TOPIC, t_ns, info, 'sensor_msgs/msg/CameraInfo')
+            if spec.compressed:
+                msg = types['sensor_msgs/msg/CompressedImage'](
+                    header=header, format='jpeg',
+                    data=np.frombuffer(encode_jpeg(rgb, spec.jpeg_quality), np.uint8))
+                bag.write(bagio.COMPRESSED_TOPIC, t_ns, msg, 'sensor_msgs/msg/CompressedImage')
+            else:
+                msg = types['sensor_msgs/msg/Image'](
+                    header=header, height=spec.height, width=spec.width, encoding='rgb8',
+                    is_bigendian=0, step=spec.width * 3, data=rgb.reshape(-1))
+                bag.write(bagio.IMAGE_TOPIC, t_ns, msg, 'sensor_msgs/msg/Image')
+            bag.write(bagio.GROUND_TRUTH_TOPIC, t_ns, pose_msg(header, T),
+                      'geometry_msgs/msg/PoseStamped')
+            if progress:
+                progress(i + 1, spec.num_frames)
+    return bag_path, case_path
+
+
+def pose_msg(header, T: np.ndarray):
+    """A rosbags ``geometry_msgs/PoseStamped`` of a 4x4 pose."""
+    types = bagio.typestore().types
+    q = quaternion_from_pose(T)
+    pose = types['geometry_msgs/msg/Pose'](
+        position=types['geometry_msgs/msg/Point'](x=T[0, 3], y=T[1, 3], z=T[2, 3]),
+        orientation=types['geometry_msgs/msg/Quaternion'](x=q[0], y=q[1], z=q[2], w=q[3]))
+    return types['geometry_msgs/msg/PoseStamped'](header=header, pose=pose)

@@ -1,0 +1,68 @@
+"""Case files: validation, units, and the cue's 3D key points by ray casting."""
+import numpy as np
+import pytest
+import trimesh
+import yaml
+
+from overlay_nodes.case import Cue, cast_cue_points, load_case, write_case
+from overlay_nodes.errors import CaseError
+from overlay_nodes.geometry import CameraModel, make_pose, project_points
+
+CAM = CameraModel(np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]]), np.zeros(5),
+                  640, 480)
+T_KEY = make_pose(np.eye(3), [0.002, -0.001, 0.1])
+
+
+def _write(tmp_path, points, *, radius=0.02, T=T_KEY, units='m'):
+    trimesh.creation.icosphere(subdivisions=4, radius=radius).export(tmp_path / 'organ.ply')
+    write_case(tmp_path / 'case.yaml',
+               structures=[{'name': 'prostate', 'mesh': 'organ.ply', 'color': [1, 0.5, 0.2],
+                            'registration_target': True}],
+               keyframe_index=0, T_cam_model=T, cues=[Cue('c', np.asarray(points, float))])
+    if units == 'mm':
+        doc = yaml.safe_load((tmp_path / 'case.yaml').read_text())
+        doc['units'] = 'mm'
+        (tmp_path / 'case.yaml').write_text(yaml.safe_dump(doc))
+    return tmp_path / 'case.yaml'
+
+
+def test_cue_points_lie_on_the_model_and_reproject(tmp_path):
+    pts = [[300, 220], [340, 230], [330, 260], [310, 250]]
+    case = load_case(_write(tmp_path, pts))
+    (p3,) = cast_cue_points(case, CAM)
+    # On the sphere's surface, on the near side (facing the camera).
+    assert np.allclose(np.linalg.norm(p3, axis=1), 0.02, atol=2e-4)
+    assert np.all(p3[:, 2] < 0)
+    uv, _ = project_points(CAM, T_KEY, p3)
+    assert np.allclose(uv, pts, atol=1e-6)
+
+
+def test_ray_that_misses_names_the_point(tmp_path):
+    case = load_case(_write(tmp_path, [[320, 240], [630, 10]]))
+    with pytest.raises(CaseError, match=r'point 1 at \(630.0, 10.0\)'):
+        cast_cue_points(case, CAM)
+
+
+def test_units_mm_scale_meshes_and_translation(tmp_path):
+    T = make_pose(np.eye(3), [2.0, -1.0, 100.0])
+    case = load_case(_write(tmp_path, [[320, 240]], radius=20.0, T=T, units='mm'))
+    assert np.allclose(case.keyframe_T_cam_model[:3, 3], [0.002, -0.001, 0.1])
+    assert np.isclose(case.structures[0].mesh.bounding_sphere.primitive.radius, 0.02, rtol=0.01)
+
+
+def test_bad_case_files(tmp_path):
+    path = _write(tmp_path, [[320, 240]])
+    doc = yaml.safe_load(path.read_text())
+    bad = dict(doc, keyframe={'index': 0, 'T_cam_model': (2 * np.eye(4)).tolist()})
+    path.write_text(yaml.safe_dump(bad))
+    with pytest.raises(CaseError, match='not a rigid'):
+        load_case(path)
+    path.write_text(yaml.safe_dump(dict(doc, model=[dict(doc['model'][0], mesh='gone.ply')])))
+    with pytest.raises(CaseError, match='does not exist'):
+        load_case(path)
+    path.write_text(yaml.safe_dump(dict(doc, cues=[{'points_px': [[1, float('nan')]]}])))
+    with pytest.raises(CaseError, match='NaN'):
+        load_case(path)
+    path.write_text('case_format: 1\nmodel: [')
+    with pytest.raises(CaseError, match='not valid YAML'):
+        load_case(path)

@@ -1,0 +1,75 @@
+"""Image message <-> array conversion, including padded rows and rosbags messages."""
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+import pytest
+
+from overlay_nodes import bagio
+from overlay_nodes.errors import ImageError
+from overlay_nodes.imaging import (decode_compressed, encode_jpeg, image_to_gray,
+                                   image_to_rgb, rgb_to_image_fields)
+
+
+def _msg(arr, encoding, pad=0):
+    h, w = arr.shape[:2]
+    c = 1 if arr.ndim == 2 else arr.shape[2]
+    rows = np.zeros((h, w * c + pad), np.uint8)
+    rows[:, :w * c] = arr.reshape(h, w * c)
+    rows[:, w * c:] = 77   # padding garbage must not leak into the image
+    return SimpleNamespace(height=h, width=w, encoding=encoding, step=w * c + pad,
+                           is_bigendian=0, data=rows.tobytes())
+
+
+@pytest.fixture
+def rgb():
+    return np.random.default_rng(0).integers(0, 256, (5, 7, 3), dtype=np.uint8)
+
+
+@pytest.mark.parametrize('pad', [0, 3, 13])
+def test_padded_step_is_honoured(rgb, pad):
+    assert np.array_equal(image_to_rgb(_msg(rgb, 'rgb8', pad)), rgb)
+    assert np.array_equal(image_to_rgb(_msg(rgb[..., ::-1].copy(), 'bgr8', pad)), rgb)
+
+
+def test_mono_and_alpha_encodings(rgb):
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+    assert np.array_equal(image_to_gray(_msg(rgb, 'rgb8', 2)), gray)
+    assert np.array_equal(image_to_gray(_msg(gray, 'mono8', 5)), gray)
+    rgba = np.dstack([rgb, np.full(rgb.shape[:2], 9, np.uint8)])
+    assert np.array_equal(image_to_rgb(_msg(rgba, 'rgba8', 4)), rgb)
+    assert np.array_equal(image_to_rgb(_msg(gray, 'mono8'))[..., 1], gray)
+
+
+def test_bad_images_raise_one_clear_error(rgb):
+    with pytest.raises(ImageError, match='unsupported image encoding'):
+        image_to_rgb(_msg(rgb, 'yuv422'))
+    short = _msg(rgb, 'rgb8')
+    short.data = short.data[:-10]
+    with pytest.raises(ImageError, match='holds'):
+        image_to_rgb(short)
+    with pytest.raises(ImageError, match='step'):
+        image_to_rgb(SimpleNamespace(height=5, width=7, encoding='rgb8', step=10,
+                                     is_bigendian=0, data=bytes(100)))
+
+
+def test_rosbags_message_round_trip(rgb):
+    """The same functions serve rosbags-deserialised messages (duck typing)."""
+    fields = rgb_to_image_fields(rgb)
+    types = bagio.typestore().types
+    msg = types['sensor_msgs/msg/Image'](
+        header=bagio.make_header(5, 'cam'), height=fields.height, width=fields.width,
+        encoding=fields.encoding, is_bigendian=0, step=fields.step,
+        data=np.frombuffer(fields.data, np.uint8))
+    back = bagio.deserialize(bagio.serialize(msg, 'sensor_msgs/msg/Image'),
+                             'sensor_msgs/msg/Image')
+    assert np.array_equal(image_to_rgb(back), rgb)
+
+
+def test_jpeg_round_trip_and_bad_data(rgb):
+    big = cv2.resize(rgb, (64, 48), interpolation=cv2.INTER_NEAREST)
+    decoded = decode_compressed(SimpleNamespace(format='jpeg', data=encode_jpeg(big, 95)))
+    assert decoded.shape == big.shape
+    assert np.abs(decoded.astype(int) - big).mean() < 12
+    with pytest.raises(ImageError, match='cannot be decoded'):
+        decode_compressed(SimpleNamespace(format='jpeg', data=b'not a jpeg'))

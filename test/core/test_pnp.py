@@ -1,0 +1,71 @@
+"""PnP on synthetic correspondences: accuracy, outliers, and the planar ambiguity."""
+import cv2
+import numpy as np
+import pytest
+
+from overlay_nodes.errors import RegistrationError
+from overlay_nodes.geometry import (CameraModel, pose_from_rvec_tvec, project_points,
+                                    rotation_angle_deg)
+from overlay_nodes.registration import PnPRegistrar, solve_pnp
+
+CAM = CameraModel(np.array([[1050.0, 0, 639.5], [0, 1050.0, 359.5], [0, 0, 1]]), np.zeros(5),
+                  1280, 720)
+
+
+def _cue(n=8, radius=0.012, bulge=0.0, seed=0):
+    rng = np.random.default_rng(seed)
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    r = radius * rng.uniform(0.7, 1.2, n)
+    xy = np.column_stack([r * np.cos(a), r * np.sin(a)])
+    z = bulge * (xy ** 2).sum(1) / radius ** 2        # a curved organ surface
+    return np.column_stack([xy, z])
+
+
+def test_recovers_pose_with_noise_and_outliers():
+    rng = np.random.default_rng(3)
+    pts = _cue(10, bulge=0.004)
+    T = pose_from_rvec_tvec([0.3, -0.2, 0.1], [0.005, -0.003, 0.095])
+    uv, _ = project_points(CAM, T, pts)
+    uv += rng.normal(0, 0.3, uv.shape)
+    uv[[2, 7]] += [[40, -25], [-30, 35]]             # two gross outliers
+    res = solve_pnp(pts, uv, CAM)
+    assert sorted(set(range(10)) - set(res.inliers.tolist())) == [2, 7]
+    assert rotation_angle_deg(res.T_cam_model[:3, :3], T[:3, :3]) < 1.0
+    assert np.linalg.norm(res.T_cam_model[:3, 3] - T[:3, 3]) < 1.5e-3
+    assert res.rms_px < 0.6
+
+
+def test_too_few_points_is_an_error():
+    pts = _cue(3)
+    uv, _ = project_points(CAM, pose_from_rvec_tvec([0, 0, 0], [0, 0, 0.1]), pts)
+    with pytest.raises(RegistrationError, match='PnP needs 4'):
+        solve_pnp(pts, uv, CAM)
+    with pytest.raises(RegistrationError, match='usable'):
+        solve_pnp(_cue(5), np.full((5, 2), np.nan), CAM)
+
+
+def _sequence(n=60):
+    """A planar cue seen nearly face-on from a slowly tilting camera (weak perspective)."""
+    for i in range(n):
+        tilt = np.radians(8) * np.sin(i / 7)
+        yield pose_from_rvec_tvec([tilt, 0.5 * tilt, 0.02], [0.002, 0.001, 0.11])
+
+
+def test_planar_ambiguity_does_not_flip():
+    """The lowest-error IPPE solution flips between the two planar poses under noise;
+    keeping both and choosing by continuity stays on the true one."""
+    rng = np.random.default_rng(7)
+    pts = _cue(8, radius=0.012)
+    registrar = PnPRegistrar(pts, next(_sequence()))
+    flips_lowest, errors = 0, []
+    for T in _sequence():
+        uv, _ = project_points(CAM, T, pts)
+        uv += rng.normal(0, 0.4, uv.shape)
+        _, rvecs, tvecs, _ = cv2.solvePnPGeneric(pts, uv, CAM.K, CAM.dist,
+                                                 flags=cv2.SOLVEPNP_IPPE)
+        lowest = pose_from_rvec_tvec(rvecs[0], tvecs[0])
+        flips_lowest += rotation_angle_deg(lowest[:3, :3], T[:3, :3]) > 5
+        r = registrar.register(uv, np.ones(len(pts), bool), CAM)
+        errors.append(rotation_angle_deg(r.T_cam_model[:3, :3], T[:3, :3]))
+    assert flips_lowest >= 3, 'the test sequence must be ambiguous to mean anything'
+    assert max(errors) < 4.0

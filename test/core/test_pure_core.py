@@ -1,0 +1,21 @@
+"""The core modules import no ROS runtime and no message packages (style rule 1)."""
+import json
+import subprocess
+import sys
+
+CORE = ['overlay_nodes.geometry', 'overlay_nodes.imaging', 'overlay_nodes.case',
+        'overlay_nodes.tracking', 'overlay_nodes.registration', 'overlay_nodes.raster',
+        'overlay_nodes.overlay', 'overlay_nodes.bagio', 'overlay_nodes.replay',
+        'overlay_nodes.sync', 'overlay_nodes.calibration', 'overlay_nodes.synthetic.surgery',
+        'overlay_nodes.evaluation.report', 'overlay_nodes.launch']
+
+
+def test_core_imports_no_rclpy_or_messages():
+    code = ('import importlib, json, sys\n'
+            f'for m in {CORE!r}: importlib.import_module(m)\n'
+            'print(json.dumps(sorted(sys.modules)))')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         check=True).stdout
+    loaded = json.loads(out.strip().splitlines()[-1])
+    ros = [m for m in loaded if m.split('.')[0] == 'rclpy' or m.split('.')[0].endswith('_msgs')]
+    assert ros == []

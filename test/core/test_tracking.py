@@ -1,0 +1,96 @@
+"""Key-point tracking on synthetic motion, with occlusion and recovery."""
+import cv2
+import numpy as np
+import pytest
+
+from overlay_nodes.errors import TrackingError
+from overlay_nodes.tracking import KeypointTracker, PointStatus, draw_cue_mask
+
+
+def _texture(size=(360, 480), seed=0):
+    rng = np.random.default_rng(seed)
+    noise = rng.random((size[0] // 4, size[1] // 4)).astype(np.float32)
+    img = cv2.resize(noise, size[::-1], interpolation=cv2.INTER_CUBIC)
+    img = cv2.GaussianBlur(img, (0, 0), 1.2)
+    shading = np.linspace(0.6, 1.0, size[1])[None, :]
+    return np.clip(img * 255 * shading, 0, 255).astype(np.uint8)
+
+
+def _warp(img, H):
+    return cv2.warpPerspective(img, H, img.shape[::-1], flags=cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REFLECT)
+
+
+def _motion(t):
+    """A smooth homography sequence: translation, rotation and scale about the centre."""
+    a, s = np.radians(4 * np.sin(t / 9)), 1 + 0.06 * np.sin(t / 13)
+    c = np.array([240, 180])
+    R = np.array([[s * np.cos(a), -s * np.sin(a)], [s * np.sin(a), s * np.cos(a)]])
+    H = np.eye(3)
+    H[:2, :2] = R
+    H[:2, 2] = c - R @ c + [1.2 * t, 0.5 * t]
+    return H
+
+
+KEY_POINTS = np.array([[200, 150], [260, 140], [300, 190], [270, 240], [210, 230],
+                       [180, 190]], np.float64)
+
+
+def test_tracks_smooth_motion_without_drift():
+    base = _texture()
+    tracker = KeypointTracker()
+    tracker.initialise(base, KEY_POINTS)
+    errors = []
+    for t in range(1, 40):
+        H = _motion(t)
+        res = tracker.track(_warp(base, H))
+        truth = cv2.perspectiveTransform(KEY_POINTS.reshape(-1, 1, 2), H).reshape(-1, 2)
+        assert np.all(res.status != PointStatus.LOST)
+        errors.append(np.linalg.norm(res.points - truth, axis=1).max())
+    assert max(errors) < 0.25
+    assert np.mean(errors[-10:]) < 0.2   # no accumulated drift
+
+
+def test_occluded_points_are_lost_then_recovered():
+    base = _texture(seed=3)
+    tracker = KeypointTracker()
+    tracker.initialise(base, KEY_POINTS)
+    statuses = []
+    for t in range(1, 30):
+        H = _motion(t)
+        frame = _warp(base, H)
+        truth = cv2.perspectiveTransform(KEY_POINTS.reshape(-1, 1, 2), H).reshape(-1, 2)
+        if 10 <= t < 18:   # a grey instrument covers points 1 and 2
+            x0, y0 = truth[1:3].min(0).astype(int) - 12
+            x1, y1 = truth[1:3].max(0).astype(int) + 12
+            frame[y0:y1, x0:x1] = 128
+        res = tracker.track(frame)
+        statuses.append(res.status.copy())
+        visible = res.status != PointStatus.LOST
+        assert np.all(np.linalg.norm(res.points - truth, axis=1)[visible] < 0.5)
+    statuses = np.array(statuses)
+    assert np.all(statuses[12:17, 1:3] == PointStatus.LOST)
+    assert np.all(statuses[12:17, [0, 3, 4, 5]] != PointStatus.LOST)
+    assert np.all(statuses[-5:] != PointStatus.LOST)          # all back
+    assert (statuses[17:, 1:3] == PointStatus.RECOVERED).any()
+
+
+def test_bad_input():
+    tracker = KeypointTracker()
+    with pytest.raises(TrackingError, match='not initialised'):
+        tracker.track(_texture())
+    with pytest.raises(TrackingError, match='outside'):
+        tracker.initialise(_texture(), [[1000, 5]])
+    tracker.initialise(_texture(), KEY_POINTS)
+    with pytest.raises(TrackingError, match='differs'):
+        tracker.track(_texture((100, 100)))
+
+
+def test_cue_mask_is_the_polyline_width_wide():
+    cue = type('Cue', (), {'points_px': np.zeros((3, 2)), 'closed': True, 'width_px': 6})
+    pts = np.array([[20.0, 20.0], [80.0, 20.0], [50.0, 70.0]])
+    mask = draw_cue_mask((100, 100), [cue], pts)
+    assert mask[20, 50] == 255 and mask[45, 35] > 0      # on the edges (closed: 3 edges)
+    assert mask[40, 50] == 0                             # inside the triangle: not the cue
+    col = mask[:, 50]
+    assert 4 <= np.count_nonzero(col[10:30]) <= 9        # about width_px across the stroke
