@@ -88,6 +88,16 @@ class KeypointTracker:
                         criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
         self.reset()
 
+    def warm_up(self) -> None:
+        """Run every OpenCV path once on a dummy image, so that the first real frames are
+        not slowed by lazy initialisation; leaves the tracker reset."""
+        rng = np.random.default_rng(0)
+        img = cv2.GaussianBlur(rng.integers(0, 255, (240, 320), dtype=np.uint8), (0, 0), 2)
+        pts = np.array([[100, 100], [200, 100], [200, 160], [100, 160], [150, 130]], float)
+        self.initialise(img, pts)
+        self.track(np.roll(img, 1, axis=1))
+        self.reset()
+
     def reset(self) -> None:
         """Forget the key frame."""
         self._key_gray = self._key_points = None

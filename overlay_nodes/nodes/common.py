@@ -16,7 +16,7 @@ from ..errors import OverlayError
 from ..geometry import pose_from_quaternion, quaternion_from_pose
 
 __all__ = ['declare_settings', 'spin_node', 'pose_to_msg', 'msg_to_pose', 'stamp_ns',
-           'raw_image', 'msg_class']
+           'raw_image', 'warm_up', 'msg_class']
 
 
 def declare_settings(node, cls, prefix: str = ''):
@@ -85,6 +85,12 @@ def raw_image(raw: bytes, msgtype: str = 'sensor_msgs/msg/Image'):
     """Deserialize image bytes from a raw subscription with rosbags: the pixel data stays
     a zero-copy numpy view, several milliseconds cheaper per 720p frame than rclpy's."""
     return bagio.deserialize(raw, msgtype)
+
+
+def warm_up() -> None:
+    """Build the rosbags typestore now, not on the first frame (it takes a few hundred
+    milliseconds, during which a latest-frame-wins subscription would drop frames)."""
+    bagio.typestore()
 
 
 def msg_class(msgtype: str):

@@ -10,18 +10,19 @@ from __future__ import annotations
 import collections
 import time
 
+import numpy as np
 from overlay_msgs.msg import RegistrationStatus
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from ..case import load_case
 from ..errors import OverlayError
-from ..geometry import CameraModel
+from ..geometry import CameraModel, make_pose
 from ..imaging import encode_jpeg, image_to_rgb, rgb_to_image_fields
 from ..overlay import OverlayModel, OverlayStyle, draw_status_bar, render_overlay
 from ..sync import StampMatcher
 from . import qos
-from .common import declare_settings, msg_to_pose, raw_image, spin_node, stamp_ns
+from .common import declare_settings, msg_to_pose, raw_image, spin_node, stamp_ns, warm_up
 
 STATE_NAMES = {RegistrationStatus.STATE_INITIALISING: 'INITIALISING',
                RegistrationStatus.STATE_REGISTERED: 'REGISTERED',
@@ -30,8 +31,8 @@ STATE_NAMES = {RegistrationStatus.STATE_INITIALISING: 'INITIALISING',
 
 
 class CompositorNode(Node):
-    def __init__(self):
-        super().__init__('compositor')
+    def __init__(self, **kwargs):
+        super().__init__('compositor', **kwargs)
         self.style = declare_settings(self, OverlayStyle, 'style.')
         self.jpeg_quality = int(self.declare_parameter('jpeg_quality', 85).value)
         timeout = float(self.declare_parameter('result_timeout_s', 0.5).value)
@@ -40,6 +41,7 @@ class CompositorNode(Node):
         self.matcher = StampMatcher(timeout_s=timeout)
         self.camera: CameraModel | None = None
         self.published = collections.deque(maxlen=31)   # wall times, for the fps readout
+        self.counts = collections.Counter()
         self.pub = self.create_publisher(Image, '/overlay/image', qos.IMAGE_PUB)
         self.jpeg_pub = self.create_publisher(CompressedImage, '/overlay/image/compressed',
                                               qos.IMAGE_PUB)
@@ -47,9 +49,18 @@ class CompositorNode(Node):
         self.create_subscription(RegistrationStatus, 'registration/status', self._on_status,
                                  qos.STATE)
         self.create_subscription(Image, '/endoscope/image_raw', self._on_image,
-                                 qos.IMAGE_SUB, raw=True)
+                                 qos.IMAGE_SUB_DISPLAY, raw=True)
         self.create_timer(0.05, lambda: self._emit(self.matcher.expire(time.monotonic())))
+        warm_up()
+        self._warm_up_rendering()
         self.get_logger().info(f'ready: {len(self.model.names)} structures')
+
+    def _warm_up_rendering(self) -> None:
+        """Render and encode once so the first frames are not slowed by lazy set-up."""
+        camera = CameraModel(np.array([[64.0, 0, 32], [0, 64, 24], [0, 0, 1]]), np.zeros(5),
+                             64, 48)
+        T = make_pose(np.eye(3), [0, 0, 10 * float(np.ptp(self.model.vertices))])
+        encode_jpeg(render_overlay(np.zeros((48, 64, 3), np.uint8), camera, self.model, T))
 
     def _on_info(self, msg: CameraInfo) -> None:
         try:
@@ -61,6 +72,7 @@ class CompositorNode(Node):
 
     def _on_image(self, raw: bytes) -> None:
         msg = raw_image(raw)
+        self.counts['images in'] += 1
         self._emit(self.matcher.add_image(stamp_ns(msg.header.stamp), msg, time.monotonic()))
 
     def _on_status(self, msg: RegistrationStatus) -> None:
@@ -89,6 +101,7 @@ class CompositorNode(Node):
         fps = ((len(self.published) - 1) / (now - self.published[0])
                if len(self.published) > 1 and now > self.published[0] else 0.0)
         draw_status_bar(rgb, self._status_text(status, fps, registered), ok=registered)
+        self.counts['overlays out' if registered else 'unregistered out'] += 1
         header = image.header
         fields = rgb_to_image_fields(rgb)
         out = Image(height=fields.height, width=fields.width, encoding=fields.encoding,
@@ -102,6 +115,10 @@ class CompositorNode(Node):
             jpeg = CompressedImage(header=out.header, format='jpeg')
             jpeg.data = encode_jpeg(rgb, self.jpeg_quality)
             self.jpeg_pub.publish(jpeg)
+
+    def destroy_node(self):
+        self.get_logger().info(f'frames: {dict(self.counts)}')
+        return super().destroy_node()
 
     @staticmethod
     def _status_text(status, fps: float, registered: bool) -> str:

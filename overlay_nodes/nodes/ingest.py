@@ -25,8 +25,8 @@ _IMAGE_TYPES = {'sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage'}
 
 
 class IngestNode(Node):
-    def __init__(self):
-        super().__init__('ingest')
+    def __init__(self, **kwargs):
+        super().__init__('ingest', **kwargs)
         self.settings = declare_settings(self, ReplaySettings)
         bag = self.declare_parameter('bag', '').value
         video = self.declare_parameter('video', '').value

@@ -5,7 +5,7 @@ slow subscriber keeps only the newest frames, so latest frame wins and nothing q
 """
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
 
-__all__ = ['IMAGE_PUB', 'IMAGE_SUB', 'STATE', 'LATCHED', 'RECORD']
+__all__ = ['IMAGE_PUB', 'IMAGE_SUB', 'IMAGE_SUB_DISPLAY', 'STATE', 'LATCHED', 'RECORD']
 
 # Publishers keep a few frames so a reliable recorder can still catch up.
 IMAGE_PUB = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=8,
@@ -15,6 +15,11 @@ IMAGE_PUB = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=8,
 IMAGE_SUB = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2,
                        reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
+# The compositor must show every frame; it holds images until their registration result
+# arrives anyway, so it may absorb a short burst (about 150 ms at 30 fps), never more.
+IMAGE_SUB_DISPLAY = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
+                               reliability=ReliabilityPolicy.RELIABLE,
+                               durability=DurabilityPolicy.VOLATILE)
 # Small per-frame results (key points, poses, status, camera_info).
 STATE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=30,
                    reliability=ReliabilityPolicy.RELIABLE,

@@ -18,8 +18,8 @@ from .common import msg_class, spin_node
 
 
 class RecorderNode(Node):
-    def __init__(self):
-        super().__init__('recorder')
+    def __init__(self, **kwargs):
+        super().__init__('recorder', **kwargs)
         output = self.declare_parameter('output', '').value
         self.topics = list(self.declare_parameter('topics', ['/registration/pose']).value)
         self.stop_topic = self.declare_parameter('stop_topic', '').value

@@ -26,8 +26,8 @@ METHODS = ('pnp',)
 
 
 class RegistrationNode(Node):
-    def __init__(self):
-        super().__init__('registration')
+    def __init__(self, **kwargs):
+        super().__init__('registration', **kwargs)
         self.pnp_settings = declare_settings(self, PnPSettings, 'pnp.')
         self.method = self.declare_parameter('method', 'pnp').value
         self.frame_id = self.declare_parameter('frame_id', 'endoscope_optical_frame').value

@@ -18,12 +18,12 @@ from ..errors import OverlayError
 from ..imaging import image_to_gray, mono_to_image_fields
 from ..tracking import KeypointTracker, TrackerSettings, draw_cue_mask
 from . import qos
-from .common import declare_settings, raw_image, spin_node, stamp_ns
+from .common import declare_settings, raw_image, spin_node, stamp_ns, warm_up
 
 
 class TrackerNode(Node):
-    def __init__(self):
-        super().__init__('tracker')
+    def __init__(self, **kwargs):
+        super().__init__('tracker', **kwargs)
         self.settings = declare_settings(self, TrackerSettings)
         case_path = self.declare_parameter('case', '').value
         # The launcher resolves the key frame to its stamp; live sources count images.
@@ -32,11 +32,13 @@ class TrackerNode(Node):
         self.case = load_case(case_path)
         self.points_px = np.concatenate([c.points_px for c in self.case.cues])
         self.tracker = KeypointTracker(self.settings)
+        self.tracker.warm_up()
         self.frame_index = -1
         self.pub = self.create_publisher(TrackedKeypoints, 'tracking/keypoints', qos.STATE)
         self.mask_pub = self.create_publisher(Image, 'tracking/cue_mask', qos.IMAGE_PUB)
         self.create_subscription(Image, '/endoscope/image_raw', self._on_image, qos.IMAGE_SUB,
                                  raw=True)
+        warm_up()
         self.get_logger().info(f'ready: {len(self.points_px)} key points in '
                                f'{len(self.case.cues)} cue(s)')
 

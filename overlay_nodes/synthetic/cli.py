@@ -10,11 +10,14 @@ from .surgery import SurgerySpec, make_surgery
 
 
 def _progress(done: int, total: int, start: float) -> None:
+    tty = sys.stderr.isatty()
+    if not tty and done % 30 and done != total:
+        return
     rate = done / max(time.monotonic() - start, 1e-9)
     eta = (total - done) / max(rate, 1e-9)
-    sys.stderr.write(f'\rrendering frame {done}/{total} ({rate:.1f} fps, {eta:.0f} s left)')
-    if done == total:
-        sys.stderr.write('\n')
+    end = '\n' if not tty or done == total else ''
+    sys.stderr.write(f'\rrendering frame {done}/{total} ({rate:.1f} fps, {eta:.0f} s left)'
+                     + end)
 
 
 def main(argv=None) -> int:
@@ -27,7 +30,7 @@ def main(argv=None) -> int:
     p.add_argument('--seconds', type=float, default=10.0)
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--raw', action='store_true', help='raw rgb8 images instead of JPEG')
-    p.add_argument('--jpeg-quality', type=int, default=80)
+    p.add_argument('--jpeg-quality', type=int, default=70)
     p.add_argument('--no-instrument', action='store_true',
                    help='no instrument sweeping over the organ')
     a = p.parse_args(argv)

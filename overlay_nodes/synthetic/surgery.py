@@ -43,7 +43,7 @@ class SurgerySpec:
     motion: float = 1.0                # scales the camera path amplitudes
     instrument: bool = True            # an instrument sweeps over the organ mid-way
     compressed: bool = True            # JPEG on .../compressed, else raw rgb8
-    jpeg_quality: int = 80
+    jpeg_quality: int = 70
     cue_points: int = 8
     frame_id: str = 'endoscope_optical_frame'
 

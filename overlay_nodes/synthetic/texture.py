@@ -35,12 +35,13 @@ class TissueTexture:
     """Albedo (RGB 0..1) of a tissue: base colour, blotches, vessels and fine speckle."""
 
     def __init__(self, rng, base, blotch, vessel, *, vessel_density: float = 0.08,
-                 specular: float = 0.35):
+                 specular: float = 0.35, detail: float = 1.0):
         self.base = np.asarray(base, np.float32)
         self.blotch = np.asarray(blotch, np.float32)
         self.vessel = np.asarray(vessel, np.float32)
         self.vessel_density = vessel_density
         self.specular = specular
+        self.detail = detail          # contrast of the fine mottling (trackable texture)
         self.coarse = SolidNoise(rng, (0.012, 0.005))
         self.vessels = SolidNoise(rng, (0.006,))
         self.fine = SolidNoise(rng, (0.0011, 0.0005))
@@ -56,7 +57,7 @@ class TissueTexture:
         # Fine mottling with strong contrast: what a point tracker locks on to.
         fine = np.clip((self.fine(points) - 0.5) * 3.0 + 0.5, 0, 1)
         mid = np.clip((self.mid(points) - 0.5) * 2.0 + 0.5, 0, 1)
-        speckle = 0.5 + 0.55 * fine + 0.35 * mid
+        speckle = 1.0 + self.detail * (0.55 * fine + 0.35 * mid - 0.5)
         return np.clip(color * speckle[:, None], 0, 1)
 
 
@@ -65,11 +66,13 @@ def make_tissues(rng: np.random.Generator) -> dict[str, TissueTexture]:
     return {
         'prostate': TissueTexture(rng, (0.80, 0.42, 0.36), (0.66, 0.26, 0.24),
                                   (0.45, 0.06, 0.08), vessel_density=0.09, specular=0.2),
-        'nvb': TissueTexture(rng, (0.70, 0.33, 0.35), (0.58, 0.22, 0.28), (0.40, 0.05, 0.10)),
+        'nvb': TissueTexture(rng, (0.70, 0.33, 0.35), (0.58, 0.22, 0.28), (0.40, 0.05, 0.10),
+                             detail=0.5),
         'vesicle': TissueTexture(rng, (0.86, 0.66, 0.55), (0.75, 0.50, 0.42),
-                                 (0.55, 0.15, 0.12)),
+                                 (0.55, 0.15, 0.12), detail=0.5),
         'bed': TissueTexture(rng, (0.90, 0.76, 0.50), (0.80, 0.42, 0.32), (0.55, 0.10, 0.08),
-                             vessel_density=0.06),
+                             vessel_density=0.06, detail=0.25),
         'instrument': TissueTexture(rng, (0.56, 0.58, 0.62), (0.46, 0.48, 0.52),
-                                    (0.35, 0.36, 0.40), vessel_density=0.01, specular=0.9),
+                                    (0.35, 0.36, 0.40), vessel_density=0.01, specular=0.9,
+                                    detail=0.2),
     }

@@ -1,0 +1,34 @@
+"""Bag replay: what ingest publishes, with which stamps and when."""
+import numpy as np
+
+from overlay_nodes import bagio
+from overlay_nodes.imaging import image_to_rgb
+from overlay_nodes.replay import BagReplay, ReplaySettings
+
+
+def test_compressed_bag_is_replayed_raw_with_stamped_camera_info(small_surgery):
+    bag, _, spec = small_surgery
+    replay = BagReplay(bag, ReplaySettings(rate=2.0))
+    assert replay.images_total == spec.num_frames
+    assert bagio.IMAGE_TOPIC in replay.topics()
+    images = [b for b in replay.batches() if b.image_stamp_ns is not None]
+    assert len(images) == spec.num_frames
+    first = images[1]
+    by_topic = {m.topic: m for m in first.messages}
+    raw = bagio.deserialize(by_topic[bagio.IMAGE_TOPIC].raw, 'sensor_msgs/msg/Image')
+    info = bagio.deserialize(by_topic[bagio.CAMERA_INFO_TOPIC].raw,
+                             'sensor_msgs/msg/CameraInfo')
+    assert bagio.stamp_ns(raw.header.stamp) == first.image_stamp_ns
+    assert bagio.stamp_ns(info.header.stamp) == first.image_stamp_ns
+    assert image_to_rgb(raw).shape == (spec.height, spec.width, 3)
+    assert bagio.COMPRESSED_TOPIC in by_topic              # the recorded topic too
+    due = np.array([b.due_s for b in images])
+    assert np.allclose(np.diff(due), 1 / spec.fps / 2.0, atol=1e-6)   # rate 2
+
+
+def test_start_offset_skips_the_beginning(small_surgery):
+    bag, _, spec = small_surgery
+    replay = BagReplay(bag, ReplaySettings(start_offset_s=1.0))
+    images = [b for b in replay.batches() if b.image_stamp_ns is not None]
+    assert abs(len(images) - (spec.num_frames - spec.fps)) <= 1
+    assert images[0].due_s < 1e-6

@@ -1,0 +1,22 @@
+"""Image/result pairing by stamp: order, late results, timeouts."""
+from overlay_nodes.sync import StampMatcher
+
+
+def test_pairs_by_stamp_in_order_and_releases_skipped_frames():
+    m = StampMatcher(timeout_s=0.5)
+    assert m.add_image(1, 'a', 0.0) == []
+    assert m.add_image(2, 'b', 0.01) == []
+    assert m.add_image(3, 'c', 0.02) == []
+    # The result of 3 arrives: 1 and 2 (skipped by the stage) go out unmatched first.
+    assert m.add_result(3, 'r3', 0.03) == [(1, 'a', None), (2, 'b', None), (3, 'c', 'r3')]
+    assert m.add_result(2, 'late', 0.04) == []          # too late, never re-shown
+
+
+def test_result_before_image_and_timeout():
+    m = StampMatcher(timeout_s=0.5)
+    assert m.add_result(5, 'r5', 0.0) == []
+    assert m.add_image(5, 'e', 0.01) == [(5, 'e', 'r5')]
+    m.add_image(6, 'f', 0.02)
+    assert m.expire(0.3) == []
+    assert m.expire(0.6) == [(6, 'f', None)]
+    assert m.pending == 0

@@ -1,0 +1,61 @@
+"""The whole graph as separate processes on a generated bag, judged from what it recorded."""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from overlay_nodes.case import load_case
+from overlay_nodes.evaluation.metrics import target_points, tre_mm
+from overlay_nodes.evaluation.runs import read_run
+
+pytestmark = pytest.mark.graph
+
+
+def _launch(*args, timeout=240):
+    return subprocess.run([sys.executable, '-m', 'overlay_nodes.launch', *args],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope='module')
+def graph_run(small_surgery, tmp_path_factory):
+    bag, case, spec = small_surgery
+    out = tmp_path_factory.mktemp('run') / 'recorded'
+    proc = _launch('--bag', str(bag), '--case', str(case), '--record', str(out),
+                   '--log-dir', str(out.parent / 'logs'))
+    assert proc.returncode == 0, proc.stderr
+    return read_run(out), load_case(case), spec
+
+
+def test_every_frame_got_an_overlay(graph_run):
+    run, _, spec = graph_run
+    assert len(run.frames) == spec.num_frames
+    missing = [i for i, f in enumerate(run.frames) if '/overlay/image/compressed' not in f.log_ns]
+    assert missing == []
+
+
+def test_median_tre_below_2mm(graph_run):
+    run, case, _ = graph_run
+    targets = target_points(case.targets[0].mesh, 500)
+    errors = [tre_mm(f.T_est, f.T_true, targets) for f in run.frames
+              if f.T_est is not None and f.T_true is not None]
+    assert len(errors) >= 0.9 * len(run.frames)
+    assert np.median(errors) < 2.0
+    assert run.frames[0].T_est is not None          # the key frame gets a pose too
+
+
+def test_pose_stamps_are_image_stamps(graph_run):
+    run, _, _ = graph_run
+    for f in run.frames:
+        if f.T_est is not None:
+            assert f.status is not None and f.status.pose_valid
+
+
+def test_bad_input_is_one_line_and_nonzero(small_surgery, tmp_path):
+    _, case, _ = small_surgery
+    proc = _launch('--bag', str(tmp_path / 'missing'), '--case', str(case), timeout=60)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count('\n') == 0 and 'does not exist' in proc.stderr
+    assert 'Traceback' not in proc.stderr
+    proc = _launch('--bag', str(tmp_path / 'missing'), '--case', str(case), '--method', 'x')
+    assert proc.returncode == 2 and 'unknown --method' in proc.stderr

@@ -1,0 +1,91 @@
+"""The registration node in-process: real messages in, real status and pose out."""
+import math
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip('rclpy')
+from geometry_msgs.msg import PoseStamped  # noqa: E402
+from overlay_msgs.msg import Keypoint2D, RegistrationStatus, TrackedKeypoints  # noqa: E402
+from rclpy.parameter import Parameter  # noqa: E402
+from sensor_msgs.msg import CameraInfo  # noqa: E402
+
+from overlay_nodes.case import cast_cue_points, load_case  # noqa: E402
+from overlay_nodes.geometry import project_points, rotation_angle_deg  # noqa: E402
+from overlay_nodes.nodes.common import msg_to_pose  # noqa: E402
+from overlay_nodes.nodes.registration import RegistrationNode  # noqa: E402
+from overlay_nodes.synthetic.surgery import camera_path  # noqa: E402
+
+
+@pytest.fixture
+def ros():
+    rclpy.init()
+    yield
+    rclpy.try_shutdown()
+
+
+def _info(cam):
+    msg = CameraInfo(width=cam.width, height=cam.height, distortion_model='plumb_bob')
+    msg.k = cam.K.ravel().tolist()
+    msg.d = cam.dist.tolist()
+    return msg
+
+
+def _keypoints(uv, stamp_sec):
+    msg = TrackedKeypoints(state=TrackedKeypoints.STATE_TRACKING)
+    msg.header.stamp.sec = stamp_sec
+    msg.header.frame_id = 'endoscope_optical_frame'
+    msg.keypoints = [Keypoint2D(cue=0, index=i, u=float(u), v=float(v),
+                                status=Keypoint2D.STATUS_TRACKED, confidence=1.0)
+                     for i, (u, v) in enumerate(uv)]
+    return msg
+
+
+def test_status_and_pose_for_good_and_bad_frames(ros, small_surgery):
+    _, case_path, spec = small_surgery
+    node = RegistrationNode(parameter_overrides=[Parameter('case', value=str(case_path))])
+    probe = rclpy.create_node('probe')
+    statuses, poses = [], []
+    probe.create_subscription(RegistrationStatus, '/registration/status', statuses.append, 10)
+    probe.create_subscription(PoseStamped, '/registration/pose', poses.append, 10)
+    info_pub = probe.create_publisher(CameraInfo, '/endoscope/camera_info', 10)
+    kp_pub = probe.create_publisher(TrackedKeypoints, '/tracking/keypoints', 10)
+    executor = rclpy.executors.SingleThreadedExecutor()
+    executor.add_node(node)
+    executor.add_node(probe)
+
+    def spin_until(cond, timeout=10.0):
+        end = rclpy.clock.Clock().now().nanoseconds + timeout * 1e9
+        while not cond() and rclpy.clock.Clock().now().nanoseconds < end:
+            executor.spin_once(timeout_sec=0.05)
+        assert cond()
+
+    cam = spec.camera()
+    case = load_case(case_path)
+    points_3d = np.concatenate(cast_cue_points(case, cam))
+    spin_until(lambda: node.count_subscribers('/endoscope/camera_info') > 0 and
+               info_pub.get_subscription_count() > 0 and kp_pub.get_subscription_count() > 0)
+    info_pub.publish(_info(cam))
+    spin_until(lambda: node.registrar is not None)
+
+    T = camera_path(spec, 0.5)
+    uv, _ = project_points(cam, T, points_3d)
+    kp_pub.publish(_keypoints(uv, 7))
+    bad = uv.copy()
+    bad[:] = np.nan                                  # a frame of garbage: skipped, not fatal
+    kp_pub.publish(_keypoints(bad, 8))
+    spin_until(lambda: len(statuses) == 2)
+
+    good, lost = statuses
+    assert good.state == RegistrationStatus.STATE_REGISTERED and good.pose_valid
+    assert good.header.stamp.sec == 7 and good.num_inliers == len(points_3d)
+    T_est = msg_to_pose(good.pose)
+    assert np.linalg.norm(T_est[:3, 3] - T[:3, 3]) < 1e-4
+    assert rotation_angle_deg(T_est[:3, :3], T[:3, :3]) < 0.05
+    assert lost.state == RegistrationStatus.STATE_LOST and not lost.pose_valid
+    assert 'usable key points' in lost.message and math.isnan(lost.reprojection_error_px)
+    spin_until(lambda: len(poses) >= 1)
+    executor.spin_once(timeout_sec=0.2)
+    assert [p.header.stamp.sec for p in poses] == [7]   # no pose for the failed frame
+    node.destroy_node()
+    probe.destroy_node()
