@@ -20,7 +20,9 @@ tracker:
     recover_radius_px: 10.0
     patch_px: 21
     roi_margin_px: 96
-    highpass_sigma_px: 3.0
+    highpass_px: 9
+    support_points: 40
+    support_margin_px: 24
     min_points: 4
 
 registration:
@@ -33,6 +35,7 @@ registration:
       ransac_iterations: 300
       ransac_confidence: 0.999
       min_inliers: 4
+      min_points_with_prior: 3
       max_rms_px: 3.0
       ambiguity_ratio: 2.0
       ambiguity_slack_px: 0.5

@@ -1,9 +1,9 @@
 """Overlay compositing: the patient model drawn translucently over an endoscope frame.
 
-Each structure gets its own z-buffer (so a structure inside another, a tumour in the
-prostate, still shows) and a shared one decides what is in front: surfaces seen directly
-are filled more strongly than surfaces hidden behind another structure. Outlines are the
-silhouettes of each structure.
+Each structure is filled over its whole silhouette (so a structure inside another, a
+tumour in the prostate, still shows) and a z-buffer per structure decides which one is in
+front at each pixel: surfaces seen directly are filled more strongly than surfaces hidden
+behind another structure. Outlines are the silhouettes of each structure.
 """
 from __future__ import annotations
 
@@ -38,19 +38,29 @@ class OverlayModel:
     vertices: np.ndarray   # (V, 3) model frame, metres
     faces: np.ndarray      # (F, 3)
     layers: np.ndarray     # (F,) structure index
+    vertex_start: np.ndarray  # (S + 1,) structure i owns vertices [start[i], start[i + 1])
+
+    def structure_faces(self, i: int) -> np.ndarray:
+        return self.faces[self.layers == i]
 
     @staticmethod
-    def from_structures(structures) -> 'OverlayModel':
+    def from_structures(structures, *, max_faces: int = 1500) -> 'OverlayModel':
+        """Flatten the structures; meshes above ``max_faces`` are decimated for display
+        (quadric simplification; registration and evaluation keep the full meshes)."""
         verts, faces, layers, offset = [], [], [], 0
         for i, s in enumerate(structures):
-            verts.append(np.asarray(s.mesh.vertices, dtype=np.float64))
-            faces.append(np.asarray(s.mesh.faces, dtype=np.int64) + offset)
-            layers.append(np.full(len(s.mesh.faces), i))
-            offset += len(s.mesh.vertices)
+            mesh = s.mesh
+            if max_faces and len(mesh.faces) > max_faces:
+                mesh = mesh.simplify_quadric_decimation(face_count=max_faces)
+            verts.append(np.asarray(mesh.vertices, dtype=np.float64))
+            faces.append(np.asarray(mesh.faces, dtype=np.int64) + offset)
+            layers.append(np.full(len(mesh.faces), i))
+            offset += len(mesh.vertices)
         return OverlayModel(tuple(s.name for s in structures),
                             np.array([s.color for s in structures], dtype=np.float64),
                             np.concatenate(verts), np.concatenate(faces),
-                            np.concatenate(layers))
+                            np.concatenate(layers),
+                            np.cumsum([0] + [len(v) for v in verts]))
 
 
 def _roi(camera: CameraModel, model: OverlayModel, T: np.ndarray, margin: int = 4):
@@ -67,9 +77,30 @@ def _roi(camera: CameraModel, model: OverlayModel, T: np.ndarray, margin: int = 
     return x0, y0, x1, y1
 
 
+def _coverage(shape, px: np.ndarray, depth: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Silhouette mask of the camera-facing triangles, filled by OpenCV in one call.
+
+    ``px`` (V, 2) are projected vertices, ``depth`` (V,) their camera-frame z.
+    """
+    mask = np.zeros(shape, np.uint8)
+    tri = px[faces]                                          # (F, 3, 2)
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    # Outward normals by the right-hand rule face the camera where the image-space winding
+    # is clockwise with v down, i.e. a positive cross product.
+    front = (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] > 0) & np.all(depth[faces] > 1e-3, 1)
+    if front.any():
+        shift = 4
+        polys = np.round((tri[front] + 0.5) * (1 << shift)).astype(np.int32)
+        cv2.fillPoly(mask, polys, 1, cv2.LINE_8, shift)          # (F, 3, 2): F polygons
+    return mask
+
+
 def render_overlay(rgb: np.ndarray, camera: CameraModel, model: OverlayModel,
                    T_cam_model: np.ndarray, style: OverlayStyle = OverlayStyle()) -> np.ndarray:
     """Composite the model at ``T_cam_model`` over an RGB frame.
+
+    Coverage (each structure's silhouette) is filled at ``render_scale``; which structure
+    is in front is decided by a z-buffer per structure at half that scale.
 
     Args:
         rgb: (H, W, 3) uint8 frame; not modified.
@@ -86,43 +117,49 @@ def render_overlay(rgb: np.ndarray, camera: CameraModel, model: OverlayModel,
     if roi is None:
         return out
     x0, y0, x1, y1 = roi
-    s = style.render_scale
     # A camera for the ROI at reduced resolution: shift the principal point, then scale.
     K = camera.K.copy()
     K[0, 2] -= x0
     K[1, 2] -= y0
-    sub = CameraModel(K, camera.dist, x1 - x0, y1 - y0).scaled(s)
+    roi_cam = CameraModel(K, camera.dist, x1 - x0, y1 - y0)
+    sub = roi_cam.scaled(style.render_scale)
+    coarse = roi_cam.scaled(style.render_scale / 2)
     verts_cam = transform_points(T_cam_model, model.vertices)
     n = len(model.names)
-    frags = rasterize(sub, verts_cam, model.faces, layers=model.layers, num_layers=n)
-    covered = frags.face_index >= 0                           # (S, h, w)
-    front = np.argmin(frags.depth, axis=0)                    # structure in front per pixel
-    alpha = np.zeros(covered.shape[1:], np.float32)
-    color = np.zeros(covered.shape[1:] + (3,), np.float32)
-    # Blend far to near (mean depth) so nearer structures tint what lies behind them.
-    order = sorted(range(n), key=lambda i: -float(np.mean(
-        verts_cam[model.faces[model.layers == i]][..., 2])))
-    for i in order:
-        mask = covered[i]
-        if not mask.any():
-            continue
-        a = np.where(front == i, style.fill_alpha_visible, style.fill_alpha_hidden)
-        a = (a * mask * style.dim_alpha).astype(np.float32)
-        color = color * (1 - a[..., None]) + a[..., None] * model.colors[i].astype(np.float32)
-        alpha = alpha + a * (1 - alpha)
+    depth = rasterize(coarse, verts_cam, model.faces, layers=model.layers, num_layers=n).depth
+    front = cv2.resize(np.argmin(depth, axis=0).astype(np.uint8), (sub.width, sub.height),
+                       interpolation=cv2.INTER_NEAREST)
+    z = verts_cam[:, 2]
+    with np.errstate(divide='ignore', invalid='ignore'):
+        px = verts_cam[:, :2] / z[:, None] @ sub.K[:2, :2].T + sub.K[:2, 2]
+    shape = (sub.height, sub.width)
+    masks = np.stack([_coverage(shape, px, z, model.structure_faces(i)) for i in range(n)])
+    # Composite near to far: weight_i = a_i * prod over nearer structures of (1 - a_j), so
+    # each structure tints what lies behind it (order by mean depth).
+    s0 = model.vertex_start
+    order = np.argsort([float(np.mean(z[s0[i]:s0[i + 1]])) for i in range(n)])
+    visible = np.float32(style.fill_alpha_visible * style.dim_alpha)
+    hidden = np.float32(style.fill_alpha_hidden * style.dim_alpha)
+    through = np.ones(shape, np.float32)
+    weights = np.empty((n,) + shape, np.float32)
+    for k, i in enumerate(order):
+        a = np.where(front == i, visible, hidden) * masks[i]
+        weights[k] = a * through
+        through *= 1 - a
+    alpha = 1 - through
+    color = np.tensordot(weights, model.colors[order].astype(np.float32), axes=(0, 0))
+    np.divide(color, alpha[..., None], out=color, where=alpha[..., None] > 0)
     size = (x1 - x0, y1 - y0)
-    alpha_full = cv2.resize(alpha, size, interpolation=cv2.INTER_LINEAR)
-    color_full = cv2.resize(color, size, interpolation=cv2.INTER_LINEAR) * 255.0
-    patch = out[y0:y1, x0:x1].astype(np.float32)
-    patch = patch * (1 - alpha_full[..., None]) + color_full
-    out[y0:y1, x0:x1] = np.clip(patch, 0, 255).astype(np.uint8)
+    w = cv2.resize(alpha, size, interpolation=cv2.INTER_LINEAR)
+    tint = cv2.resize(np.clip(color * 255, 0, 255).astype(np.uint8), size,
+                      interpolation=cv2.INTER_LINEAR)
+    out[y0:y1, x0:x1] = cv2.blendLinear(out[y0:y1, x0:x1], tint, 1 - w, w)
     # Silhouette outlines at full resolution.
     scale = np.array([(x1 - x0) / sub.width, (y1 - y0) / sub.height])
     for i in order:
-        if not covered[i].any():
+        if not masks[i].any():
             continue
-        contours, _ = cv2.findContours(covered[i].astype(np.uint8), cv2.RETR_EXTERNAL,
-                                       cv2.CHAIN_APPROX_SIMPLE)
+        contours, _ = cv2.findContours(masks[i], cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         lines = [np.round((c.reshape(-1, 2) + 0.5) * scale - 0.5 + [x0, y0]).astype(np.int32)
                  for c in contours]
         rgb_color = tuple(int(255 * c * min(1.0, style.dim_alpha + 0.3))

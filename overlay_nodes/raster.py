@@ -86,11 +86,9 @@ def rasterize(camera: CameraModel, vertices_cam: np.ndarray, faces: np.ndarray, 
 
     with np.errstate(divide='ignore', invalid='ignore'):
         inv = 1.0 / area
-    coef = np.stack([
-        np.stack([(y1 - y2) * inv, (x2 - x1) * inv, (x1 * y2 - x2 * y1) * inv], 1),
-        np.stack([(y2 - y0) * inv, (x0 - x2) * inv, (x2 * y0 - x0 * y2) * inv], 1),
-        np.stack([(y0 - y1) * inv, (x1 - x0) * inv, (x0 * y1 - x1 * y0) * inv], 1),
-    ], 1)                                               # (F, 3 weights, 3 coefficients)
+    # Two of the three weights as 1-D coefficient arrays (the third is 1 - w0 - w1).
+    coef = ((y1 - y2) * inv, (x2 - x1) * inv, (x1 * y2 - x2 * y1) * inv,
+            (y2 - y0) * inv, (x0 - x2) * inv, (x2 * y0 - x0 * y2) * inv)
     inv_z = 1.0 / np.where(zf > 0, zf, 1.0)
 
     size = H * W
@@ -119,31 +117,33 @@ def _raster_chunk(fids, counts, xmin, ymin, bw, coef, inv_z, layers, W, size,
     total = int(counts.sum())
     if total == 0:
         return
-    # Every per-face quantity is expanded with np.repeat (candidates of a face are
-    # contiguous), which is far cheaper than fancy indexing per candidate.
+    # Every per-face quantity is expanded with a 1-D np.repeat (the candidates of a face are
+    # contiguous), far cheaper than fancy indexing; pixel indices stay exact in float64.
     def rep(values):
-        return np.repeat(values[fids], counts, axis=0)
+        return np.repeat(values[fids], counts)
 
     offset = np.repeat(np.cumsum(counts) - counts, counts)
-    ly, lx = np.divmod(np.arange(total, dtype=np.int64) - offset, rep(bw))
-    px = rep(xmin).astype(np.int64) + lx
-    py = rep(ymin).astype(np.int64) + ly
-    c = rep(coef)                                       # (N, 3, 3)
-    pxf, pyf = px.astype(np.float64), py.astype(np.float64)
-    w0 = c[:, 0, 0] * pxf + c[:, 0, 1] * pyf + c[:, 0, 2]
-    w1 = c[:, 1, 0] * pxf + c[:, 1, 1] * pyf + c[:, 1, 2]
+    local = np.arange(total, dtype=np.float64) - offset
+    width = rep(bw).astype(np.float64)
+    ly = np.floor(local / width)
+    px = rep(xmin) + (local - ly * width)
+    py = rep(ymin) + ly
+    a0, b0, c0, a1, b1, c1 = (rep(c) for c in coef)
+    w0 = a0 * px + b0 * py + c0
+    w1 = a1 * px + b1 * py + c1
     w2 = 1.0 - w0 - w1
-    inside = (w0 >= -1e-9) & (w1 >= -1e-9) & (w2 >= -1e-9)
-    if not inside.any():
+    inside = np.flatnonzero((w0 >= -1e-9) & (w1 >= -1e-9) & (w2 >= -1e-9))
+    if inside.size == 0:
         return
     face = np.repeat(fids, counts)[inside]
-    w = np.stack([w0[inside], w1[inside], w2[inside]], 1)
-    wz = w * inv_z[face]
-    inv_depth = wz.sum(1)
+    iz = inv_z[face]
+    w0, w1, w2 = w0[inside], w1[inside], w2[inside]
+    inv_depth = w0 * iz[:, 0] + w1 * iz[:, 1] + w2 * iz[:, 2]
     z = 1.0 / inv_depth
-    key = layers[face] * size + py[inside] * W + px[inside]
+    key = layers[face] * size + (py[inside] * W + px[inside]).astype(np.int64)
     np.minimum.at(zbuf, key, z)
     win = z <= zbuf[key]
     fbuf[key[win]] = face[win]
     if bbuf is not None:
-        bbuf[key[win]] = (wz[win] / inv_depth[win, None]).astype(np.float32)
+        wz = np.stack([w0[win] * iz[win, 0], w1[win] * iz[win, 1], w2[win] * iz[win, 2]], 1)
+        bbuf[key[win]] = (wz / inv_depth[win, None]).astype(np.float32)

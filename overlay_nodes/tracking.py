@@ -44,7 +44,9 @@ class TrackerSettings:
     recover_radius_px: float = 10.0  # how far from its prediction a lost point may be found
     patch_px: int = 21              # side of the correlation patch
     roi_margin_px: int = 96         # image margin kept around the points for LK
-    highpass_sigma_px: float = 3.0  # remove shading finer than this before LK (0: off)
+    highpass_px: int = 9            # box size of the shading removed before LK (0: off)
+    support_points: int = 40        # texture corners near the cue that steady the homography
+    support_margin_px: int = 24     # how far outside the cue support corners may lie
 
     def __post_init__(self):
         if self.win_size < 5 or self.win_size % 2 == 0:
@@ -56,6 +58,8 @@ class TrackerSettings:
                 raise TrackingError(f'{name} must be positive')
         if not -1 <= self.min_ncc <= 1:
             raise TrackingError('min_ncc must be in -1..1')
+        if self.support_points < 0 or self.support_margin_px < 0:
+            raise TrackingError('support_points and support_margin_px must be >= 0')
 
 
 @dataclass(frozen=True)
@@ -100,8 +104,9 @@ class KeypointTracker:
 
     def reset(self) -> None:
         """Forget the key frame."""
-        self._key_gray = self._key_points = None
+        self._key_gray = self._key_points = self._last_H = None
         self._prev_gray = self._prev_points = self._prev_visible = None
+        self._num_cue = 0
 
     @property
     def initialised(self) -> bool:
@@ -117,9 +122,12 @@ class KeypointTracker:
         if np.any((points < 0) | (points > [w - 1, h - 1])):
             raise TrackingError(f'key points lie outside the {w}x{h} key frame')
         gray = self._prepare(gray)
-        self._key_gray, self._key_points = gray, points.copy()
-        self._prev_gray, self._prev_points = gray, points.copy()
-        self._prev_visible = np.ones(len(points), bool)
+        self._num_cue = len(points)
+        everything = np.vstack([points, self._support(gray, points)])
+        self._key_gray, self._key_points = gray, everything
+        self._prev_gray, self._prev_points = gray, everything.copy()
+        self._prev_visible = np.ones(len(everything), bool)
+        self._last_H = np.eye(3)
         return TrackResult(points.copy(), np.full(len(points), PointStatus.TRACKED, np.uint8),
                            np.ones(len(points)))
 
@@ -132,7 +140,7 @@ class KeypointTracker:
             raise TrackingError(f'frame size {gray.shape[::-1]} differs from the key frame '
                                 f'{self._key_gray.shape[::-1]}')
         s = self.settings
-        gray = self._prepare(gray)
+        gray = self._prepare(gray, around=self._prev_points)
         n = len(self._key_points)
         estimate = self._prev_points.copy()
         good = np.zeros(n, bool)
@@ -145,42 +153,72 @@ class KeypointTracker:
             good[idx[ok]] = True
 
         H = self._homography(estimate, good)
+        if H is None:   # everything hidden: search where the cue was last seen
+            H = self._last_H
+        self._last_H = H
         status = np.full(n, PointStatus.LOST, np.uint8)
         confidence = np.zeros(n)
-        if H is None:
-            points = estimate
-        else:
-            pred = cv2.perspectiveTransform(self._key_points.reshape(-1, 1, 2), H).reshape(-1, 2)
-            good &= np.linalg.norm(estimate - pred, axis=1) <= s.max_residual_px
-            guess = np.where(good[:, None], estimate, pred)
-            points, fb, ncc = self._anchor(gray, H, pred, guess)
-            accept = (fb < s.fb_threshold_px) & (ncc >= s.min_ncc)
-            accept &= good | (np.linalg.norm(points - pred, axis=1) <= s.recover_radius_px)
-            points = np.where(accept[:, None], points, pred)
-            status[accept] = np.where(self._prev_visible[accept], PointStatus.TRACKED,
-                                      PointStatus.RECOVERED)
-            confidence[accept] = np.clip((ncc[accept] - s.min_ncc) / (1 - s.min_ncc), 0, 1) * \
-                np.clip(1 - fb[accept] / s.fb_threshold_px, 0, 1) * 0.5 + 0.5
+        pred = cv2.perspectiveTransform(self._key_points.reshape(-1, 1, 2), H).reshape(-1, 2)
+        good &= np.linalg.norm(estimate - pred, axis=1) <= s.max_residual_px
+        guess = np.where(good[:, None], estimate, pred)
+        points, fb, ncc = self._anchor(gray, H, pred, guess)
+        accept = (fb < s.fb_threshold_px) & (ncc >= s.min_ncc)
+        accept &= good | (np.linalg.norm(points - pred, axis=1) <= s.recover_radius_px)
+        points = np.where(accept[:, None], points, pred)
+        status[accept] = np.where(self._prev_visible[accept], PointStatus.TRACKED,
+                                  PointStatus.RECOVERED)
+        confidence[accept] = np.clip((ncc[accept] - s.min_ncc) / (1 - s.min_ncc), 0, 1) * \
+            np.clip(1 - fb[accept] / s.fb_threshold_px, 0, 1) * 0.5 + 0.5
         self._prev_gray, self._prev_points = gray, points.copy()
         self._prev_visible = status != PointStatus.LOST
-        return TrackResult(points, status, confidence)
+        k = self._num_cue
+        return TrackResult(points[:k], status[:k], confidence[:k])
 
-    def _prepare(self, gray: np.ndarray) -> np.ndarray:
+    def _prepare(self, gray: np.ndarray, around: np.ndarray | None = None) -> np.ndarray:
         """High-pass the frame: the headlight's shading moves with the camera, not with the
-        tissue, and biases Lucas-Kanade; the texture that remains moves with the tissue."""
-        sigma = self.settings.highpass_sigma_px
-        if sigma <= 0:
-            return gray.copy()
-        blur = cv2.GaussianBlur(gray, (0, 0), sigma)
-        return cv2.addWeighted(gray, 2.0, blur, -2.0, 128.0)
+        tissue, and biases Lucas-Kanade; the texture that remains moves with the tissue.
 
-    def _flow(self, prev, cur, pts, guess, roi):
+        With ``around``, only the region the next searches can reach is processed (twice
+        the ROI margin around those points); the rest is left flat."""
+        k = self.settings.highpass_px
+        if k <= 1:
+            return gray.copy()
+        if around is None:
+            return cv2.addWeighted(gray, 2.0, cv2.boxFilter(gray, -1, (k, k)), -2.0, 128.0)
+        x0, y0, x1, y1 = _roi(around, 2 * self.settings.roi_margin_px, gray.shape)
+        out = np.full_like(gray, 128)
+        region = gray[y0:y1, x0:x1]
+        out[y0:y1, x0:x1] = cv2.addWeighted(region, 2.0, cv2.boxFilter(region, -1, (k, k)),
+                                            -2.0, 128.0)
+        return out
+
+    def _support(self, gray: np.ndarray, cue: np.ndarray) -> np.ndarray:
+        """Texture corners on the tissue inside and just around the cue (M, 2)."""
+        s = self.settings
+        if s.support_points == 0 or len(cue) < 3:
+            return np.zeros((0, 2))
+        mask = np.zeros_like(gray)
+        cv2.fillConvexPoly(mask, cv2.convexHull(np.round(cue).astype(np.int32)), 255)
+        if s.support_margin_px:
+            k = 2 * s.support_margin_px + 1
+            mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
+        corners = cv2.goodFeaturesToTrack(gray, s.support_points, 0.01, s.win_size / 2,
+                                          mask=mask, blockSize=7)
+        if corners is None:
+            return np.zeros((0, 2))
+        corners = corners.reshape(-1, 2).astype(np.float64)
+        far = np.min(np.linalg.norm(corners[:, None] - cue[None], axis=2), axis=1) > 4
+        return corners[far]
+
+    def _flow(self, prev, cur, pts, guess, roi, max_level=None):
         """LK ``prev`` -> ``cur`` inside ``roi`` with a backward check; (new, fb_error)."""
         x0, y0, x1, y1 = roi
         off = np.array([x0, y0], np.float32)
         a, b = prev[y0:y1, x0:x1], cur[y0:y1, x0:x1]
         p0 = (pts - off).astype(np.float32).reshape(-1, 1, 2)
         lk = dict(self._lk)
+        if max_level is not None:
+            lk['maxLevel'] = max_level
         if guess is not None:
             p1 = (guess - off).astype(np.float32).reshape(-1, 1, 2)
             lk['flags'] = cv2.OPTFLOW_USE_INITIAL_FLOW
@@ -226,24 +264,34 @@ class KeypointTracker:
         canvas = gray.copy()
         canvas[y0:y1, x0:x1] = warped
         idx = np.flatnonzero(inside)
-        new, err = self._flow(canvas, gray, pred[idx], guess[idx], (x0, y0, x1, y1))
+        # The guess is within a few pixels: one pyramid level is enough.
+        new, err = self._flow(canvas, gray, pred[idx], guess[idx], (x0, y0, x1, y1),
+                              max_level=2)
         points[idx], fb[idx] = new, err
-        half = s.patch_px // 2
-        for j, i in enumerate(idx):
-            a = _patch(canvas, pred[i], half)
-            b = _patch(gray, new[j], half)
-            if a is not None and b is not None:
-                ncc[i] = float(cv2.matchTemplate(b, a, cv2.TM_CCOEFF_NORMED)[0, 0])
+        ncc[idx] = _ncc(canvas, pred[idx], gray, new, s.patch_px // 2)
         return points, fb, ncc
 
 
-def _patch(gray, center, half):
-    """Sub-pixel patch of side ``2 * half + 1`` around ``center``, or None at the border."""
+def _patches(gray, centers, half):
+    """(N, 2h+1, 2h+1) float32 patches at the rounded centres (clipped to the image)."""
     h, w = gray.shape
-    if not (half <= center[0] < w - half - 1 and half <= center[1] < h - half - 1):
-        return None
-    return cv2.getRectSubPix(gray, (2 * half + 1, 2 * half + 1),
-                             (float(center[0]), float(center[1])))
+    c = np.round(centers).astype(int)
+    c[:, 0] = np.clip(c[:, 0], half, w - half - 1)
+    c[:, 1] = np.clip(c[:, 1], half, h - half - 1)
+    offs = np.arange(-half, half + 1)
+    rows = c[:, 1, None, None] + offs[None, :, None]
+    cols = c[:, 0, None, None] + offs[None, None, :]
+    return gray[rows, cols].astype(np.float32)
+
+
+def _ncc(img_a, centers_a, img_b, centers_b, half) -> np.ndarray:
+    """Normalised cross-correlation of patches around matching centres, (N,) in -1..1."""
+    a = _patches(img_a, centers_a, half).reshape(len(centers_a), -1)
+    b = _patches(img_b, centers_b, half).reshape(len(centers_b), -1)
+    a -= a.mean(1, keepdims=True)
+    b -= b.mean(1, keepdims=True)
+    denom = np.sqrt((a * a).sum(1) * (b * b).sum(1))
+    return np.where(denom > 0, (a * b).sum(1) / np.maximum(denom, 1e-12), -1.0)
 
 
 def _check_gray(gray) -> None:

@@ -27,6 +27,8 @@ class PnPSettings:
     ransac_iterations: int = 300
     ransac_confidence: float = 0.999
     min_inliers: int = 4
+    min_points_with_prior: int = 3   # with fewer than min_inliers points, refine the previous
+                                     # pose on this many (no RANSAC, no outlier check)
     max_rms_px: float = 3.0          # a pose explaining the points worse than this fails
     ambiguity_ratio: float = 2.0     # candidates within this factor of the best rms compete
     ambiguity_slack_px: float = 0.5  # ... or within this many pixels of it
@@ -36,6 +38,8 @@ class PnPSettings:
     def __post_init__(self):
         if self.min_inliers < 4:
             raise RegistrationError('min_inliers must be at least 4')
+        if not 3 <= self.min_points_with_prior <= self.min_inliers:
+            raise RegistrationError('min_points_with_prior must be in 3..min_inliers')
         if not self.ransac_threshold_px > 0 or not self.max_rms_px > 0:
             raise RegistrationError('PnP thresholds must be positive')
 
@@ -80,6 +84,18 @@ def _planar_candidates(obj, img, camera) -> list[np.ndarray]:
     return [pose_from_rvec_tvec(r, t) for r, t in zip(rvecs[:n], tvecs[:n])]
 
 
+def _refine_previous(obj, img, camera, previous, index, settings) -> PnPResult:
+    """Too few points for RANSAC: the pose nearest the previous one that fits them."""
+    T = _refine(obj, img, np.asarray(previous, dtype=np.float64), camera)
+    if T is None or np.any((obj @ T[:3, :3].T + T[:3, 3])[:, 2] <= 0):
+        raise RegistrationError(f'{len(obj)} key points do not fit a pose near the previous')
+    rms = _rms(obj, img, T, camera)
+    if rms > settings.max_rms_px:
+        raise RegistrationError(f'{len(obj)} key points fit the previous pose with '
+                                f'{rms:.2f} px RMS (limit {settings.max_rms_px} px)')
+    return PnPResult(T, index, rms, 1, 0, float('nan'))
+
+
 def solve_pnp(points_3d: np.ndarray, points_2d: np.ndarray, camera: CameraModel, *,
               previous: np.ndarray | None = None,
               settings: PnPSettings = PnPSettings()) -> PnPResult:
@@ -89,7 +105,8 @@ def solve_pnp(points_3d: np.ndarray, points_2d: np.ndarray, camera: CameraModel,
         points_3d: (N, 3) model-frame points, metres.
         points_2d: (N, 2) their observed pixels.
         camera: intrinsics and distortion.
-        previous: the previous frame's pose, for continuity (None on the first frame).
+        previous: the previous frame's pose, for continuity (None on the first frame);
+            with it, ``min_points_with_prior`` points are enough (refined from it).
         settings: options.
 
     Returns:
@@ -103,11 +120,13 @@ def solve_pnp(points_3d: np.ndarray, points_2d: np.ndarray, camera: CameraModel,
     if len(obj) != len(img):
         raise RegistrationError(f'{len(obj)} 3D points but {len(img)} 2D points')
     finite = np.all(np.isfinite(obj), 1) & np.all(np.isfinite(img), 1)
-    if finite.sum() < settings.min_inliers:
-        raise RegistrationError(f'{int(finite.sum())} usable key points, PnP needs '
-                                f'{settings.min_inliers}')
     index = np.flatnonzero(finite)
     obj, img = obj[index], img[index]
+    if len(index) < settings.min_inliers:
+        if previous is None or len(index) < settings.min_points_with_prior:
+            raise RegistrationError(f'{len(index)} usable key points, PnP needs '
+                                    f'{settings.min_inliers}')
+        return _refine_previous(obj, img, camera, previous, index, settings)
 
     ok, rvec, tvec, inl = cv2.solvePnPRansac(
         obj, img, camera.K, camera.dist, iterationsCount=settings.ransac_iterations,

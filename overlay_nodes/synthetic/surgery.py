@@ -2,7 +2,6 @@
 plus the case file (meshes, key-frame pose, cue) that the graph needs."""
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable

@@ -1,0 +1,78 @@
+"""Benchmark of the node graph on a bag: accuracy, coverage, drops and latency, printed.
+
+Runs ``overlay-launch`` with the recorder also taking the raw input and raw overlay
+topics, so that latency is measured between the two raw images as an independent
+process (the recorder) received them: ingest publish -> overlay publish, transport of one
+raw frame included on both ends. Compressed topics are reported too.
+
+    python bench/graph_latency.py --bag bags/default/bag --case bags/default/case/case.yaml
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import yaml
+
+from overlay_nodes.case import load_case
+from overlay_nodes.evaluation.metrics import target_points
+from overlay_nodes.evaluation.report import format_summary, summarise
+from overlay_nodes.evaluation.runs import read_run
+from overlay_nodes.resources import config_dir
+
+TARGETS = {'tre_median_mm': 2.0, 'pose_fraction': 0.98, 'latency_p50_ms': 30.0,
+           'latency_p95_ms': 50.0}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument('--bag', required=True)
+    p.add_argument('--case', required=True)
+    p.add_argument('--out', default='out/bench', help='folder for the run and its summary')
+    p.add_argument('--method', default='pnp')
+    p.add_argument('--compressed-only', action='store_true',
+                   help='do not record the raw topics (latency from compressed topics only)')
+    a = p.parse_args(argv)
+    out = Path(a.out)
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    graph = yaml.safe_load((config_dir() / 'graph.yaml').read_text())
+    topics = list(graph['recorder']['ros__parameters']['topics'])
+    if not a.compressed_only:
+        topics += ['/endoscope/image_raw', '/overlay/image']
+    params = out / 'bench_params.yaml'
+    params.write_text(yaml.safe_dump({'recorder': {'ros__parameters': {'topics': topics}}}))
+    cmd = [sys.executable, '-m', 'overlay_nodes.launch', '--bag', a.bag, '--case', a.case,
+           '--method', a.method, '--record', str(out / 'run'), '--params', str(params),
+           '--log-dir', str(out / 'logs')]
+    print('running:', ' '.join(cmd), flush=True)
+    proc = subprocess.run(cmd)
+    if proc.returncode != 0:
+        return proc.returncode
+    run = read_run(out / 'run')
+    summary = summarise(run, target_points(load_case(a.case).targets[0].mesh, 1000))
+    (out / 'summary.json').write_text(json.dumps(summary, indent=2))
+    print(format_summary(summary))
+    dropped = summary['frames'] - summary['overlays']
+    lat = summary['latency_ms_from_input'].get('/overlay/image') or \
+        summary['latency_ms_from_input']['/overlay/image/compressed']
+    checks = {
+        'tre_median_mm': (summary['tre_mm']['p50'], '<='),
+        'pose_fraction': (summary['pose_fraction'], '>='),
+        'latency_p50_ms': (lat['p50'], '<='),
+        'latency_p95_ms': (lat['p95'], '<='),
+    }
+    print(f'dropped frames (input without overlay): {dropped}')
+    for name, (value, op) in checks.items():
+        ok = value <= TARGETS[name] if op == '<=' else value >= TARGETS[name]
+        print(f'  {name:16s} {value:8.3f}  target {op} {TARGETS[name]:<6}  '
+              f'{"ok" if ok else "MISSED"}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
