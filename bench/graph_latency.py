@@ -1,9 +1,10 @@
 """Benchmark of the node graph on a bag: accuracy, coverage, drops and latency, printed.
 
-Runs ``overlay-launch`` with the recorder also taking the raw input and raw overlay
-topics, so that latency is measured between the two raw images as an independent
-process (the recorder) received them: ingest publish -> overlay publish, transport of one
-raw frame included on both ends. Compressed topics are reported too.
+Runs ``overlay-launch`` as a user would and judges the recorded bag. End-to-end latency is
+the recorder's receive time of ``/overlay/image/compressed`` minus that of the input
+image of the same stamp (ingest publishes the recorded JPEG next to the decoded raw frame):
+it includes the compositor's JPEG encoding, so it bounds the raw overlay's latency from
+above. ``--raw`` also records both raw topics (heavier: two raw 720p streams to disk).
 
     python bench/graph_latency.py --bag bags/default/bag --case bags/default/case/case.yaml
 """
@@ -34,15 +35,15 @@ def main(argv=None) -> int:
     p.add_argument('--case', required=True)
     p.add_argument('--out', default='out/bench', help='folder for the run and its summary')
     p.add_argument('--method', default='pnp')
-    p.add_argument('--compressed-only', action='store_true',
-                   help='do not record the raw topics (latency from compressed topics only)')
+    p.add_argument('--raw', action='store_true',
+                   help='also record /endoscope/image_raw and /overlay/image')
     a = p.parse_args(argv)
     out = Path(a.out)
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
     graph = yaml.safe_load((config_dir() / 'graph.yaml').read_text())
     topics = list(graph['recorder']['ros__parameters']['topics'])
-    if not a.compressed_only:
+    if a.raw:
         topics += ['/endoscope/image_raw', '/overlay/image']
     params = out / 'bench_params.yaml'
     params.write_text(yaml.safe_dump({'recorder': {'ros__parameters': {'topics': topics}}}))
@@ -58,8 +59,7 @@ def main(argv=None) -> int:
     (out / 'summary.json').write_text(json.dumps(summary, indent=2))
     print(format_summary(summary))
     dropped = summary['frames'] - summary['overlays']
-    lat = summary['latency_ms_from_input'].get('/overlay/image') or \
-        summary['latency_ms_from_input']['/overlay/image/compressed']
+    lat = summary['latency_ms_from_input']['/overlay/image/compressed']
     checks = {
         'tre_median_mm': (summary['tre_mm']['p50'], '<='),
         'pose_fraction': (summary['pose_fraction'], '>='),
@@ -67,6 +67,12 @@ def main(argv=None) -> int:
         'latency_p95_ms': (lat['p95'], '<='),
     }
     print(f'dropped frames (input without overlay): {dropped}')
+    cpu = json.loads((out / 'logs' / 'cpu.json').read_text())
+    wall = cpu['replay_wall_s']
+    print(f'CPU per node over the {wall:.1f} s replay (100 % = one core):')
+    for node, seconds in sorted(cpu['cpu_s'].items(), key=lambda kv: -kv[1]):
+        print(f'  {node:13s} {seconds:7.2f} s  {100 * seconds / wall:5.1f} %  '
+              f'{1000 * seconds / max(summary["frames"], 1):6.2f} ms/frame')
     for name, (value, op) in checks.items():
         ok = value <= TARGETS[name] if op == '<=' else value >= TARGETS[name]
         print(f'  {name:16s} {value:8.3f}  target {op} {TARGETS[name]:<6}  '

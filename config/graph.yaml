@@ -17,7 +17,7 @@ tracker:
     fb_threshold_px: 0.8
     max_residual_px: 8.0
     min_ncc: 0.75
-    recover_radius_px: 10.0
+    recover_radius_px: 16.0
     patch_px: 21
     roi_margin_px: 96
     highpass_px: 9
@@ -44,7 +44,7 @@ registration:
 
 compositor:
   ros__parameters:
-    jpeg_quality: 85
+    jpeg_quality: 80
     result_timeout_s: 0.5
     style:
       render_scale: 0.5

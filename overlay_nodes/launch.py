@@ -8,6 +8,7 @@ been recorded after the compositor, and stops every node.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import signal
 import subprocess
@@ -145,6 +146,10 @@ def graph_environment(base=None) -> dict:
     env.setdefault('FASTRTPS_DEFAULT_PROFILES_FILE', str(config_dir() / 'fastdds.xml'))
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'SYSTEM_DEFAULT')
     env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+    # One BLAS/OpenMP thread per node: the nodes already share the cores, and idle BLAS
+    # worker threads spin (measured: a compositor burnt 2x its wall time in CPU).
+    for var in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS'):
+        env.setdefault(var, '1')
     env['PYTHONUNBUFFERED'] = '1'
     return env
 
@@ -155,6 +160,17 @@ class Graph:
     def __init__(self, plan: GraphPlan, log_dir: Path, env: dict):
         self.plan, self.log_dir, self.env = plan, log_dir, env
         self.procs: dict[str, subprocess.Popen] = {}
+        self.cpu_s: dict[str, float] = {}     # last seen CPU time (user + system) per node
+
+    def sample_cpu(self) -> None:
+        """Read each live node's CPU time from /proc (Linux; silently skipped elsewhere)."""
+        tick = os.sysconf('SC_CLK_TCK') if hasattr(os, 'sysconf') else 100
+        for name, proc in self.procs.items():
+            try:
+                fields = Path(f'/proc/{proc.pid}/stat').read_text().rsplit(')', 1)[1].split()
+            except (OSError, IndexError):
+                continue
+            self.cpu_s[name] = (int(fields[11]) + int(fields[12])) / tick
 
     def start(self) -> None:
         self.log_dir.mkdir(parents=True, exist_ok=True)
@@ -173,6 +189,7 @@ class Graph:
                                   f'{_last_line(self.log_dir / f"{name}.log")}')
 
     def stop(self, timeout_s: float = 5.0) -> None:
+        self.sample_cpu()
         for proc in self.procs.values():
             if proc.poll() is None:
                 proc.send_signal(signal.SIGINT)
@@ -227,7 +244,10 @@ def _wait_ready(node, graph: Graph, timeout_s: float) -> None:
 
 def run(plan: GraphPlan, *, log_dir: Path, connect_timeout_s: float = 60.0,
         progress=print) -> int:
-    """Run the graph to the end of the bag; returns the number of recorded images."""
+    """Run the graph to the end of the bag; returns the number of recorded images.
+
+    Writes ``cpu.json`` (CPU seconds per node over the replay) into ``log_dir``.
+    """
     env = graph_environment()
     os.environ.update({k: env[k] for k in ('FASTRTPS_DEFAULT_PROFILES_FILE',
                                            'ROS_AUTOMATIC_DISCOVERY_RANGE',
@@ -236,13 +256,17 @@ def run(plan: GraphPlan, *, log_dir: Path, connect_timeout_s: float = 60.0,
     rclpy.init(args=[])
     node = rclpy.create_node('overlay_launch')
     graph = Graph(plan, log_dir, env)
+    cpu_at_start, started = {}, None
     try:
         graph.start()
         _wait_ready(node, graph, connect_timeout_s)
         progress(f'replaying {plan.images} images from {plan.bag} (logs: {log_dir})')
-        deadline = time.monotonic() + plan.duration_s / plan.rate + 60.0
+        graph.sample_cpu()
+        cpu_at_start, started = dict(graph.cpu_s), time.monotonic()
+        deadline = started + plan.duration_s / plan.rate + 60.0
         recorder = graph.procs['recorder']
         while recorder.poll() is None:
+            graph.sample_cpu()
             graph.check_alive(except_=('recorder', 'ingest'))
             if time.monotonic() > deadline:
                 raise LaunchError('the last frame did not reach the recorder in time '
@@ -255,6 +279,11 @@ def run(plan: GraphPlan, *, log_dir: Path, connect_timeout_s: float = 60.0,
         graph.stop()
         node.destroy_node()
         rclpy.try_shutdown()
+        if started is not None:
+            used = {k: round(v - cpu_at_start.get(k, 0.0), 3) for k, v in graph.cpu_s.items()}
+            (log_dir / 'cpu.json').write_text(json.dumps(
+                {'replay_wall_s': round(time.monotonic() - started, 3), 'cpu_s': used},
+                indent=2))
     return plan.images
 
 

@@ -44,7 +44,7 @@ class OverlayModel:
         return self.faces[self.layers == i]
 
     @staticmethod
-    def from_structures(structures, *, max_faces: int = 1500) -> 'OverlayModel':
+    def from_structures(structures, *, max_faces: int = 1000) -> 'OverlayModel':
         """Flatten the structures; meshes above ``max_faces`` are decimated for display
         (quadric simplification; registration and evaluation keep the full meshes)."""
         verts, faces, layers, offset = [], [], [], 0
@@ -100,7 +100,8 @@ def render_overlay(rgb: np.ndarray, camera: CameraModel, model: OverlayModel,
     """Composite the model at ``T_cam_model`` over an RGB frame.
 
     Coverage (each structure's silhouette) is filled at ``render_scale``; which structure
-    is in front is decided by a z-buffer per structure at half that scale.
+    is in front is decided by a z-buffer per structure at a quarter of that scale (it only
+    chooses between two fill strengths).
 
     Args:
         rgb: (H, W, 3) uint8 frame; not modified.
@@ -123,7 +124,7 @@ def render_overlay(rgb: np.ndarray, camera: CameraModel, model: OverlayModel,
     K[1, 2] -= y0
     roi_cam = CameraModel(K, camera.dist, x1 - x0, y1 - y0)
     sub = roi_cam.scaled(style.render_scale)
-    coarse = roi_cam.scaled(style.render_scale / 2)
+    coarse = roi_cam.scaled(style.render_scale / 4)
     verts_cam = transform_points(T_cam_model, model.vertices)
     n = len(model.names)
     depth = rasterize(coarse, verts_cam, model.faces, layers=model.layers, num_layers=n).depth
@@ -160,8 +161,8 @@ def render_overlay(rgb: np.ndarray, camera: CameraModel, model: OverlayModel,
         if not masks[i].any():
             continue
         contours, _ = cv2.findContours(masks[i], cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-        lines = [np.round((c.reshape(-1, 2) + 0.5) * scale - 0.5 + [x0, y0]).astype(np.int32)
-                 for c in contours]
+        lines = [np.round((cv2.approxPolyDP(c, 0.6, True).reshape(-1, 2) + 0.5) * scale - 0.5
+                          + [x0, y0]).astype(np.int32) for c in contours]
         rgb_color = tuple(int(255 * c * min(1.0, style.dim_alpha + 0.3))
                           for c in model.colors[i])
         cv2.polylines(out, lines, True, rgb_color, style.outline_px, cv2.LINE_AA)
@@ -176,6 +177,6 @@ def draw_status_bar(rgb: np.ndarray, text: str, *, ok: bool) -> None:
     bg = (20, 20, 20) if ok else (150, 0, 0)
     cv2.rectangle(rgb, (0, 0), (w - 1, bar), bg, thickness=-1)
     cv2.putText(rgb, text, (8, int(bar * 0.72)), cv2.FONT_HERSHEY_SIMPLEX, scale,
-                (255, 255, 255), max(1, int(round(scale * 2))), cv2.LINE_AA)
+                (255, 255, 255), max(1, int(round(scale * 2))), cv2.LINE_8)
     if not ok:
         cv2.rectangle(rgb, (0, 0), (w - 1, h - 1), (220, 0, 0), thickness=max(4, h // 120))

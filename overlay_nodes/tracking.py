@@ -41,7 +41,7 @@ class TrackerSettings:
     fb_threshold_px: float = 0.8    # forward-backward error above which a point is lost
     max_residual_px: float = 8.0    # distance from the homography prediction
     min_ncc: float = 0.75           # correlation with the warped key-frame patch
-    recover_radius_px: float = 10.0  # how far from its prediction a lost point may be found
+    recover_radius_px: float = 16.0  # how far from its prediction a lost point may be found
     patch_px: int = 21              # side of the correlation patch
     roi_margin_px: int = 96         # image margin kept around the points for LK
     highpass_px: int = 9            # box size of the shading removed before LK (0: off)
@@ -197,16 +197,18 @@ class KeypointTracker:
         s = self.settings
         if s.support_points == 0 or len(cue) < 3:
             return np.zeros((0, 2))
-        mask = np.zeros_like(gray)
-        cv2.fillConvexPoly(mask, cv2.convexHull(np.round(cue).astype(np.int32)), 255)
+        x0, y0, x1, y1 = _roi(cue, s.support_margin_px + 1, gray.shape)
+        mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+        hull = cv2.convexHull(np.round(cue - [x0, y0]).astype(np.int32))
+        cv2.fillConvexPoly(mask, hull, 255)
         if s.support_margin_px:
             k = 2 * s.support_margin_px + 1
             mask = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
-        corners = cv2.goodFeaturesToTrack(gray, s.support_points, 0.01, s.win_size / 2,
-                                          mask=mask, blockSize=7)
+        corners = cv2.goodFeaturesToTrack(gray[y0:y1, x0:x1], s.support_points, 0.01,
+                                          s.win_size / 2, mask=mask, blockSize=7)
         if corners is None:
             return np.zeros((0, 2))
-        corners = corners.reshape(-1, 2).astype(np.float64)
+        corners = corners.reshape(-1, 2).astype(np.float64) + [x0, y0]
         far = np.min(np.linalg.norm(corners[:, None] - cue[None], axis=2), axis=1) > 4
         return corners[far]
 

@@ -5,6 +5,7 @@ import dataclasses
 import importlib
 import typing
 
+import cv2
 import numpy as np
 import rclpy
 from geometry_msgs.msg import Pose
@@ -41,7 +42,11 @@ def declare_settings(node, cls, prefix: str = ''):
 
 
 def spin_node(node_cls, args=None, *, executor=None) -> None:
-    """The Jazzy main-loop idiom; a bad start-up configuration is one error line."""
+    """The Jazzy main-loop idiom; a bad start-up configuration is one error line.
+
+    OpenCV runs single-threaded in every node: the graph's processes already share the
+    cores, and per-call thread pools only add contention."""
+    cv2.setNumThreads(1)
     rclpy.init(args=args)
     node = None
     try:

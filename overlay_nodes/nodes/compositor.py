@@ -14,6 +14,7 @@ import numpy as np
 from overlay_msgs.msg import RegistrationStatus
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+from std_msgs.msg import Header
 
 from ..case import load_case
 from ..errors import OverlayError
@@ -34,7 +35,7 @@ class CompositorNode(Node):
     def __init__(self, **kwargs):
         super().__init__('compositor', **kwargs)
         self.style = declare_settings(self, OverlayStyle, 'style.')
-        self.jpeg_quality = int(self.declare_parameter('jpeg_quality', 85).value)
+        self.jpeg_quality = int(self.declare_parameter('jpeg_quality', 80).value)
         timeout = float(self.declare_parameter('result_timeout_s', 0.5).value)
         self.model = OverlayModel.from_structures(
             load_case(self.declare_parameter('case', '').value).structures)
@@ -102,17 +103,19 @@ class CompositorNode(Node):
                if len(self.published) > 1 and now > self.published[0] else 0.0)
         draw_status_bar(rgb, self._status_text(status, fps, registered), ok=registered)
         self.counts['overlays out' if registered else 'unregistered out'] += 1
-        header = image.header
-        fields = rgb_to_image_fields(rgb)
-        out = Image(height=fields.height, width=fields.width, encoding=fields.encoding,
-                    is_bigendian=fields.is_bigendian, step=fields.step)
-        out.header.stamp.sec, out.header.stamp.nanosec = (int(header.stamp.sec),
-                                                          int(header.stamp.nanosec))
-        out.header.frame_id = str(header.frame_id)
-        out.data = fields.data
-        self.pub.publish(out)
+        # Like image_transport, each representation is made only when someone listens.
+        header = Header(frame_id=str(image.header.frame_id))
+        header.stamp.sec, header.stamp.nanosec = (int(image.header.stamp.sec),
+                                                  int(image.header.stamp.nanosec))
+        if self.pub.get_subscription_count() > 0:
+            fields = rgb_to_image_fields(rgb)
+            out = Image(header=header, height=fields.height, width=fields.width,
+                        encoding=fields.encoding, is_bigendian=fields.is_bigendian,
+                        step=fields.step)
+            out.data = fields.data
+            self.pub.publish(out)
         if self.jpeg_pub.get_subscription_count() > 0:
-            jpeg = CompressedImage(header=out.header, format='jpeg')
+            jpeg = CompressedImage(header=header, format='jpeg')
             jpeg.data = encode_jpeg(rgb, self.jpeg_quality)
             self.jpeg_pub.publish(jpeg)
 
