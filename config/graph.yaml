@@ -47,7 +47,7 @@ compositor:
     jpeg_quality: 80
     result_timeout_s: 0.5
     style:
-      render_scale: 0.5
+      render_scale: 0.35
       fill_alpha_visible: 0.40
       fill_alpha_hidden: 0.22
       outline_px: 2

@@ -22,7 +22,7 @@ __all__ = ['OverlayModel', 'OverlayStyle', 'render_overlay', 'draw_status_bar']
 class OverlayStyle:
     """How the model is drawn."""
 
-    render_scale: float = 0.5        # rasterize at this fraction of the image size
+    render_scale: float = 0.35       # rasterize at this fraction of the image size
     fill_alpha_visible: float = 0.40  # surfaces in front
     fill_alpha_hidden: float = 0.22   # surfaces behind another structure
     outline_px: int = 2

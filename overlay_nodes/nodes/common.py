@@ -3,11 +3,13 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import os
 import typing
 
 import cv2
 import numpy as np
 import rclpy
+import rclpy.executors
 from geometry_msgs.msg import Pose
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
@@ -41,7 +43,19 @@ def declare_settings(node, cls, prefix: str = ''):
     return cls(**values)
 
 
-def spin_node(node_cls, args=None, *, executor=None) -> None:
+def make_executor(kind: str):
+    """``'events'``: rclpy's C++ events executor (``rclpy.experimental``, in Jazzy's
+    rclpy 7), far less overhead per message, for nodes that must see every message;
+    ``'single'``: the ``SingleThreadedExecutor``, which takes each subscription's newest
+    samples from the middleware, for image stages where the latest frame must win.
+    ``OVERLAY_EXECUTOR=single`` forces the classic executor everywhere."""
+    if kind == 'single' or os.environ.get('OVERLAY_EXECUTOR') == 'single':
+        return rclpy.executors.SingleThreadedExecutor()
+    from rclpy.experimental import EventsExecutor
+    return EventsExecutor()
+
+
+def spin_node(node_cls, args=None, *, executor: str = 'single') -> None:
     """The Jazzy main-loop idiom; a bad start-up configuration is one error line.
 
     OpenCV runs single-threaded in every node: the graph's processes already share the
@@ -51,11 +65,10 @@ def spin_node(node_cls, args=None, *, executor=None) -> None:
     node = None
     try:
         node = node_cls()
-        if executor is None:
-            rclpy.spin(node)
-        else:
-            executor.add_node(node)
-            executor.spin()
+        executor = make_executor(executor)
+        executor.add_node(node)
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except OverlayError as exc:

@@ -138,7 +138,7 @@ class CompositorNode(Node):
 
 
 def main(args=None):
-    spin_node(CompositorNode, args)
+    spin_node(CompositorNode, args, executor='events')
 
 
 if __name__ == '__main__':

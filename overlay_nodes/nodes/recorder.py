@@ -67,7 +67,7 @@ class RecorderNode(Node):
 
 
 def main(args=None):
-    spin_node(RecorderNode, args)
+    spin_node(RecorderNode, args, executor='events')
 
 
 if __name__ == '__main__':

@@ -98,7 +98,7 @@ class RegistrationNode(Node):
 
 
 def main(args=None):
-    spin_node(RegistrationNode, args)
+    spin_node(RegistrationNode, args, executor='events')
 
 
 if __name__ == '__main__':
