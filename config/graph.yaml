@@ -13,7 +13,7 @@ ingest:
 tracker:
   ros__parameters:
     win_size: 21
-    max_level: 3
+    max_level: 2
     fb_threshold_px: 0.8
     max_residual_px: 8.0
     min_ncc: 0.75

@@ -60,6 +60,7 @@ class GraphPlan:
     duration_s: float
     record_topics: tuple[str, ...]
     stop_topic: str
+    sim_time: bool = False
 
 
 def _recorder_params(files) -> dict:
@@ -71,7 +72,8 @@ def _recorder_params(files) -> dict:
     return merged
 
 
-def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None) -> GraphPlan:
+def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
+               sim_time=False) -> GraphPlan:
     """Validate the inputs and decide the run; raises the project's errors on bad input."""
     if method not in METHODS:
         raise ConfigError(f'unknown --method {method!r} (available: {", ".join(METHODS)})')
@@ -116,7 +118,7 @@ def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None) -
         topics.append(stop_topic)
     return GraphPlan(bag, case, method, record, float(rate), files, info.image_topic,
                      len(stamps), stamps[case_obj.keyframe_index], max(stamps),
-                     info.duration_s, tuple(topics), stop_topic)
+                     info.duration_s, tuple(topics), stop_topic, bool(sim_time))
 
 
 def _node_args(plan: GraphPlan, name: str) -> list[str]:
@@ -124,7 +126,8 @@ def _node_args(plan: GraphPlan, name: str) -> list[str]:
     for f in plan.params_files:
         args += ['--params-file', str(f)]
     values = {
-        'ingest': {'bag': str(plan.bag), 'rate': plan.rate, 'autostart': False},
+        'ingest': {'bag': str(plan.bag), 'rate': plan.rate, 'autostart': False,
+                   'publish_clock': plan.sim_time},
         'tracker': {'case': str(plan.case), 'keyframe_stamp_ns': plan.keyframe_stamp_ns},
         'registration': {'case': str(plan.case), 'method': plan.method},
         'compositor': {'case': str(plan.case)},
@@ -132,6 +135,8 @@ def _node_args(plan: GraphPlan, name: str) -> list[str]:
                      'stop_after_stamp_ns': plan.last_stamp_ns,
                      'topics': '[' + ','.join(plan.record_topics) + ']'},
     }[name]
+    if plan.sim_time and name != 'ingest':
+        values['use_sim_time'] = True      # the nodes' clocks follow the bag's /clock
     for key, value in values.items():
         if isinstance(value, bool):
             value = str(value).lower()
@@ -299,6 +304,8 @@ def main(argv=None) -> int:
     p.add_argument('--record', help='output bag (rosbag2 mcap); default runs/overlay_<time>')
     p.add_argument('--rate', type=float, default=1.0, help='replay rate (1 = recorded speed)')
     p.add_argument('--params', help='extra ROS parameter file, applied after config/graph.yaml')
+    p.add_argument('--clock', action='store_true',
+                   help='publish /clock from the bag and run every node with use_sim_time')
     p.add_argument('--log-dir', help='node logs (default ~/.ros/log/overlay_<time>)')
     a = p.parse_args(argv)
     stamp = datetime.now().strftime('overlay_%Y%m%d_%H%M%S')
@@ -307,7 +314,7 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, _interrupt)
     try:
         plan = plan_graph(a.bag, a.case, method=a.method, record=a.record, rate=a.rate,
-                          params=a.params)
+                          params=a.params, sim_time=a.clock)
         images = run(plan, log_dir=log_dir, progress=lambda m: print(m, file=sys.stderr))
     except (BagError, CaseError, ConfigError) as exc:
         print(f'overlay-launch: {exc}', file=sys.stderr)

@@ -37,7 +37,7 @@ class TrackerSettings:
     """Tracking options (defaults tuned on the synthetic surgeries)."""
 
     win_size: int = 21              # LK window, pixels
-    max_level: int = 3              # pyramid levels above the base
+    max_level: int = 2              # pyramid levels above the base
     fb_threshold_px: float = 0.8    # forward-backward error above which a point is lost
     max_residual_px: float = 8.0    # distance from the homography prediction
     min_ncc: float = 0.75           # correlation with the warped key-frame patch
@@ -47,6 +47,8 @@ class TrackerSettings:
     highpass_px: int = 9            # box size of the shading removed before LK (0: off)
     support_points: int = 40        # texture corners near the cue that steady the homography
     support_margin_px: int = 24     # how far outside the cue support corners may lie
+    relocate_px: int = 120          # search radius when the cue is lost (frame gaps, occlusion)
+    relocate_ncc: float = 0.5       # correlation needed to accept a relocation
 
     def __post_init__(self):
         if self.win_size < 5 or self.win_size % 2 == 0:
@@ -140,7 +142,7 @@ class KeypointTracker:
             raise TrackingError(f'frame size {gray.shape[::-1]} differs from the key frame '
                                 f'{self._key_gray.shape[::-1]}')
         s = self.settings
-        gray = self._prepare(gray, around=self._prev_points)
+        raw, gray = gray, self._prepare(gray, around=self._prev_points)
         n = len(self._key_points)
         estimate = self._prev_points.copy()
         good = np.zeros(n, bool)
@@ -153,26 +155,41 @@ class KeypointTracker:
             good[idx[ok]] = True
 
         H = self._homography(estimate, good)
-        if H is None:   # everything hidden: search where the cue was last seen
-            H = self._last_H
-        self._last_H = H
+        if H is None or good.sum() < 4:
+            # Lost, or a gap between frames too wide for Lucas-Kanade: find the cue again
+            # around where it was last seen, by correlation with the warped key frame.
+            H = self._relocate(raw, self._last_H if H is None else H)
+        points, accept, fb, ncc = self._refine_all(gray, H, estimate, good)
+        if accept.sum() < 4:
+            # The frame-to-frame estimates misled the homography (e.g. after a jump).
+            H2 = self._relocate(raw, self._last_H)
+            retry = self._refine_all(gray, H2, estimate, np.zeros(n, bool))
+            if retry[1].sum() > accept.sum():
+                H, (points, accept, fb, ncc) = H2, retry
+        if accept.sum() >= 4:
+            self._last_H = H          # only a homography that the texture confirmed
         status = np.full(n, PointStatus.LOST, np.uint8)
-        confidence = np.zeros(n)
-        pred = cv2.perspectiveTransform(self._key_points.reshape(-1, 1, 2), H).reshape(-1, 2)
-        good &= np.linalg.norm(estimate - pred, axis=1) <= s.max_residual_px
-        guess = np.where(good[:, None], estimate, pred)
-        points, fb, ncc = self._anchor(gray, H, pred, guess)
-        accept = (fb < s.fb_threshold_px) & (ncc >= s.min_ncc)
-        accept &= good | (np.linalg.norm(points - pred, axis=1) <= s.recover_radius_px)
-        points = np.where(accept[:, None], points, pred)
         status[accept] = np.where(self._prev_visible[accept], PointStatus.TRACKED,
                                   PointStatus.RECOVERED)
+        confidence = np.zeros(n)
         confidence[accept] = np.clip((ncc[accept] - s.min_ncc) / (1 - s.min_ncc), 0, 1) * \
             np.clip(1 - fb[accept] / s.fb_threshold_px, 0, 1) * 0.5 + 0.5
         self._prev_gray, self._prev_points = gray, points.copy()
         self._prev_visible = status != PointStatus.LOST
         k = self._num_cue
         return TrackResult(points[:k], status[:k], confidence[:k])
+
+    def _refine_all(self, gray, H, estimate, good):
+        """Predict every point with ``H``, refine against the warped key frame and accept
+        those that pass the checks; (points, accepted, fb error, ncc)."""
+        s = self.settings
+        pred = cv2.perspectiveTransform(self._key_points.reshape(-1, 1, 2), H).reshape(-1, 2)
+        good = good & (np.linalg.norm(estimate - pred, axis=1) <= s.max_residual_px)
+        guess = np.where(good[:, None], estimate, pred)
+        points, fb, ncc = self._anchor(gray, H, pred, guess)
+        accept = (fb < s.fb_threshold_px) & (ncc >= s.min_ncc)
+        accept &= good | (np.linalg.norm(points - pred, axis=1) <= s.recover_radius_px)
+        return np.where(accept[:, None], points, pred), accept, fb, ncc
 
     def _prepare(self, gray: np.ndarray, around: np.ndarray | None = None) -> np.ndarray:
         """High-pass the frame: the headlight's shading moves with the camera, not with the
@@ -191,6 +208,30 @@ class KeypointTracker:
         out[y0:y1, x0:x1] = cv2.addWeighted(region, 2.0, cv2.boxFilter(region, -1, (k, k)),
                                             -2.0, 128.0)
         return out
+
+    def _relocate(self, raw: np.ndarray, H: np.ndarray) -> np.ndarray:
+        """``H`` corrected by the image shift that best aligns the warped key-frame cue
+        region with the (unprepared) frame ``raw``, by correlation at half resolution."""
+        s = self.settings
+        pred = cv2.perspectiveTransform(self._key_points[:self._num_cue].reshape(-1, 1, 2),
+                                        H).reshape(-1, 2)
+        x0, y0, x1, y1 = _roi(pred, s.support_margin_px, raw.shape)
+        r = s.relocate_px
+        sx0, sy0, sx1, sy1 = _roi(np.array([[x0, y0], [x1 - 1, y1 - 1]], float), r, raw.shape)
+        if x1 - x0 < 16 or y1 - y0 < 16 or sx1 - sx0 <= x1 - x0 or sy1 - sy0 <= y1 - y0:
+            return H
+        shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64)
+        template = cv2.warpPerspective(self._key_gray, shift @ H, (x1 - x0, y1 - y0))
+        search = self._prepare(raw[sy0:sy1, sx0:sx1])
+        t_small, s_small = cv2.pyrDown(template), cv2.pyrDown(search)
+        if t_small.shape[0] > s_small.shape[0] or t_small.shape[1] > s_small.shape[1]:
+            return H
+        score = cv2.matchTemplate(s_small, t_small, cv2.TM_CCOEFF_NORMED)
+        _, best, _, (bx, by) = cv2.minMaxLoc(score)
+        if best < s.relocate_ncc:
+            return H
+        dx, dy = sx0 + 2 * bx - x0, sy0 + 2 * by - y0
+        return np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1]], np.float64) @ H
 
     def _support(self, gray: np.ndarray, cue: np.ndarray) -> np.ndarray:
         """Texture corners on the tissue inside and just around the cue (M, 2)."""

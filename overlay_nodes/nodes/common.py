@@ -19,7 +19,7 @@ from ..errors import OverlayError
 from ..geometry import pose_from_quaternion, quaternion_from_pose
 
 __all__ = ['declare_settings', 'spin_node', 'pose_to_msg', 'msg_to_pose', 'stamp_ns',
-           'raw_image', 'warm_up', 'msg_class']
+           'raw_image', 'warm_up', 'msg_class', 'steady_clock']
 
 
 def declare_settings(node, cls, prefix: str = ''):
@@ -115,3 +115,10 @@ def msg_class(msgtype: str):
     """The rclpy message class of a type name such as ``sensor_msgs/msg/Image``."""
     pkg, kind, name = msgtype.split('/')
     return getattr(importlib.import_module(f'{pkg}.{kind}'), name)
+
+
+def steady_clock():
+    """A steady clock for the nodes' own housekeeping timers, which must run whether or not
+    the graph follows a bag's ``/clock`` (``use_sim_time``)."""
+    from rclpy.clock import Clock, ClockType
+    return Clock(clock_type=ClockType.STEADY_TIME)

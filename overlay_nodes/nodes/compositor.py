@@ -23,7 +23,8 @@ from ..imaging import encode_jpeg, image_to_rgb, rgb_to_image_fields
 from ..overlay import OverlayModel, OverlayStyle, draw_status_bar, render_overlay
 from ..sync import StampMatcher
 from . import qos
-from .common import declare_settings, msg_to_pose, raw_image, spin_node, stamp_ns, warm_up
+from .common import (declare_settings, msg_to_pose, raw_image, spin_node, stamp_ns,
+                     steady_clock, warm_up)
 
 STATE_NAMES = {RegistrationStatus.STATE_INITIALISING: 'INITIALISING',
                RegistrationStatus.STATE_REGISTERED: 'REGISTERED',
@@ -51,7 +52,8 @@ class CompositorNode(Node):
                                  qos.STATE)
         self.create_subscription(Image, '/endoscope/image_raw', self._on_image,
                                  qos.IMAGE_SUB_DISPLAY, raw=True)
-        self.create_timer(0.05, lambda: self._emit(self.matcher.expire(time.monotonic())))
+        self.create_timer(0.05, lambda: self._emit(self.matcher.expire(time.monotonic())),
+                          clock=steady_clock())
         warm_up()
         self._warm_up_rendering()
         self.get_logger().info(f'ready: {len(self.model.names)} structures')

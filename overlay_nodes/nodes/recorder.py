@@ -14,7 +14,7 @@ from rclpy.node import Node
 
 from .. import bagio
 from . import qos
-from .common import msg_class, spin_node
+from .common import msg_class, spin_node, steady_clock
 
 
 class RecorderNode(Node):
@@ -31,7 +31,7 @@ class RecorderNode(Node):
         self.subscribed: set[str] = set()
         self.done = False
         self._discover()
-        self.create_timer(0.1, self._discover)
+        self.create_timer(0.1, self._discover, clock=steady_clock())
         self.get_logger().info(f'recording {len(self.topics)} topics to {output}')
 
     def _discover(self) -> None:

@@ -69,3 +69,16 @@ def test_planar_ambiguity_does_not_flip():
         errors.append(rotation_angle_deg(r.T_cam_model[:3, :3], T[:3, :3]))
     assert flips_lowest >= 3, 'the test sequence must be ambiguous to mean anything'
     assert max(errors) < 4.0
+
+
+def test_three_points_refine_the_previous_pose():
+    """With fewer than four visible points, the previous pose is refined on three."""
+    pts = _cue(8, bulge=0.004)
+    T_prev = pose_from_rvec_tvec([0.2, -0.1, 0.05], [0.004, -0.002, 0.1])
+    T = pose_from_rvec_tvec([0.21, -0.1, 0.05], [0.0045, -0.002, 0.1])
+    uv, _ = project_points(CAM, T, pts)
+    res = solve_pnp(pts[:3], uv[:3], CAM, previous=T_prev)
+    assert np.linalg.norm(res.T_cam_model[:3, 3] - T[:3, 3]) < 1e-3
+    assert res.rms_px < 0.05 and len(res.inliers) == 3
+    with pytest.raises(RegistrationError, match='PnP needs 4'):
+        solve_pnp(pts[:3], uv[:3], CAM)                      # no prior: refused

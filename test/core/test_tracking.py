@@ -94,3 +94,20 @@ def test_cue_mask_is_the_polyline_width_wide():
     assert mask[40, 50] == 0                             # inside the triangle: not the cue
     col = mask[:, 50]
     assert 4 <= np.count_nonzero(col[10:30]) <= 9        # about width_px across the stroke
+
+
+def test_relocates_after_a_gap_between_frames():
+    """A stalled stage skips frames: the cue jumps far beyond Lucas-Kanade's reach and is
+    found again by correlation with the warped key frame."""
+    base = _texture(seed=5)
+    tracker = KeypointTracker()
+    tracker.initialise(base, KEY_POINTS)
+    for t in range(1, 5):
+        tracker.track(_warp(base, _motion(t)))
+    H = _motion(4)
+    H[:2, 2] += [70, -45]                 # about 85 px in one step
+    truth = cv2.perspectiveTransform(KEY_POINTS.reshape(-1, 1, 2), H).reshape(-1, 2)
+    res = tracker.track(_warp(base, H))
+    res = tracker.track(_warp(base, H)) if not res.visible.all() else res
+    assert res.visible.sum() >= 5
+    assert np.all(np.linalg.norm(res.points - truth, axis=1)[res.visible] < 0.5)

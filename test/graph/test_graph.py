@@ -59,3 +59,20 @@ def test_bad_input_is_one_line_and_nonzero(small_surgery, tmp_path):
     assert 'Traceback' not in proc.stderr
     proc = _launch('--bag', str(tmp_path / 'missing'), '--case', str(case), '--method', 'x')
     assert proc.returncode == 2 and 'unknown --method' in proc.stderr
+
+
+def test_simulated_time_and_rate(small_surgery, tmp_path):
+    """Under /clock at twice the speed every frame still comes out, and the recorder's log
+    times stay wall-clock (contract)."""
+    import time
+    bag, case, spec = small_surgery
+    start = time.time_ns()
+    proc = _launch('--bag', str(bag), '--case', str(case), '--record', str(tmp_path / 'rec'),
+                   '--rate', '2', '--clock', '--log-dir', str(tmp_path / 'logs'))
+    assert proc.returncode == 0, proc.stderr
+    run = read_run(tmp_path / 'rec')
+    overlay = run.log_times('/overlay/image/compressed')
+    assert np.isfinite(overlay).all() and len(overlay) == spec.num_frames
+    assert start < overlay.min() and overlay.max() < time.time_ns()
+    span_s = (overlay.max() - overlay.min()) / 1e9
+    assert 0.35 * spec.seconds < span_s < 0.75 * spec.seconds     # played at about 2x

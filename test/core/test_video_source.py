@@ -1,0 +1,50 @@
+"""A video file with a calibration YAML as a live-like source."""
+import cv2
+import numpy as np
+import pytest
+
+from overlay_nodes import bagio
+from overlay_nodes.calibration import camera_yaml_text, load_camera_yaml
+from overlay_nodes.errors import OverlayError
+from overlay_nodes.geometry import CameraModel
+from overlay_nodes.imaging import image_to_rgb
+from overlay_nodes.replay import ReplaySettings, VideoReplay
+
+CAM = CameraModel(np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]]),
+                  np.array([-0.1, 0.01, 0, 0, 0]), 320, 240)
+
+
+@pytest.fixture
+def video(tmp_path):
+    path = tmp_path / 'clip.avi'
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*'MJPG'), 25.0, (320, 240))
+    for i in range(10):
+        frame = np.full((240, 320, 3), 20 * i, np.uint8)
+        writer.write(frame)
+    writer.release()
+    (tmp_path / 'camera.yaml').write_text(camera_yaml_text(CAM))
+    return path, tmp_path / 'camera.yaml'
+
+
+def test_frames_come_with_camera_info_at_the_file_rate(video):
+    path, calib = video
+    assert np.allclose(load_camera_yaml(calib).K, CAM.K)
+    replay = VideoReplay(path, calib, settings=ReplaySettings(rate=1.0))
+    batches = list(replay.batches(start_wall_ns=10**18))
+    assert len(batches) == 10
+    assert np.allclose(np.diff([b.due_s for b in batches]), 1 / 25)
+    image, info = (bagio.deserialize(m.raw, m.msgtype) for m in batches[3].messages)
+    assert bagio.stamp_ns(image.header.stamp) == bagio.stamp_ns(info.header.stamp) \
+        == batches[3].image_stamp_ns
+    assert abs(int(image_to_rgb(image).mean()) - 60) <= 3
+    assert np.allclose(np.asarray(info.k).reshape(3, 3), CAM.K)
+
+
+def test_size_mismatch_and_missing_files(video, tmp_path):
+    path, _ = video
+    wrong = tmp_path / 'wrong.yaml'
+    wrong.write_text(camera_yaml_text(CameraModel(CAM.K, CAM.dist, 640, 480)))
+    with pytest.raises(OverlayError, match='the calibration says 640x480'):
+        list(VideoReplay(path, wrong).batches(start_wall_ns=0))
+    with pytest.raises(OverlayError, match='does not exist'):
+        VideoReplay(tmp_path / 'none.avi', wrong)
