@@ -5,6 +5,7 @@ the model frame; ``keyframe_T_cam_model`` is the manual alignment of the key fra
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -62,6 +63,13 @@ class Case:
     def target_mesh(self) -> trimesh.Trimesh:
         """All registration targets as one mesh."""
         return trimesh.util.concatenate([s.mesh for s in self.targets])
+
+    @functools.cached_property
+    def target_intersector(self) -> trimesh.ray.ray_triangle.RayMeshIntersector:
+        """Ray caster on the targets, its search tree built once (about 40 ms)."""
+        intersector = trimesh.ray.ray_triangle.RayMeshIntersector(self.target_mesh())
+        intersector.mesh.triangles_tree  # noqa: B018 (builds the tree now)
+        return intersector
 
     @property
     def num_points(self) -> int:
@@ -202,8 +210,7 @@ def cast_cue_points(case: Case, camera: CameraModel) -> list[np.ndarray]:
         CaseError: when a ray misses every registration target (names the point).
     """
     T_model_cam = invert_pose(case.keyframe_T_cam_model)
-    mesh = case.target_mesh()
-    intersector = trimesh.ray.ray_triangle.RayMeshIntersector(mesh)
+    intersector = case.target_intersector
     result = []
     for ci, cue in enumerate(case.cues):
         dirs_cam = camera.pixel_rays(cue.points_px)

@@ -106,9 +106,18 @@ def raw_image(raw: bytes, msgtype: str = 'sensor_msgs/msg/Image'):
 
 
 def warm_up() -> None:
-    """Build the rosbags typestore now, not on the first frame (it takes a few hundred
-    milliseconds, during which a latest-frame-wins subscription would drop frames)."""
-    bagio.typestore()
+    """Build the rosbags typestore and its generated image (de)serializers now, not on the
+    first frame: that takes about a hundred milliseconds, during which a latest-frame-wins
+    subscription drops frames."""
+    types = bagio.typestore().types
+    header = bagio.make_header(0, '')
+    for msgtype, msg in (
+            ('sensor_msgs/msg/Image', types['sensor_msgs/msg/Image'](
+                header=header, height=1, width=1, encoding='mono8', is_bigendian=0, step=1,
+                data=np.zeros(1, np.uint8))),
+            ('sensor_msgs/msg/CompressedImage', types['sensor_msgs/msg/CompressedImage'](
+                header=header, format='jpeg', data=np.zeros(1, np.uint8)))):
+        bagio.deserialize(bagio.serialize(msg, msgtype), msgtype)
 
 
 def msg_class(msgtype: str):

@@ -58,12 +58,16 @@ class CompositorNode(Node):
         self._warm_up_rendering()
         self.get_logger().info(f'ready: {len(self.model.names)} structures')
 
-    def _warm_up_rendering(self) -> None:
-        """Render and encode once so the first frames are not slowed by lazy set-up."""
-        camera = CameraModel(np.array([[64.0, 0, 32], [0, 64, 24], [0, 0, 1]]), np.zeros(5),
-                             64, 48)
-        T = make_pose(np.eye(3), [0, 0, 10 * float(np.ptp(self.model.vertices))])
-        encode_jpeg(render_overlay(np.zeros((48, 64, 3), np.uint8), camera, self.model, T))
+    def _warm_up_rendering(self, width: int = 1280, height: int = 720) -> None:
+        """Render, annotate and encode one HD frame so that the first real frames are not
+        slowed by lazy set-up (first-touch buffers, encoder initialisation)."""
+        f = 0.8 * width
+        camera = CameraModel(np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1]]),
+                             np.zeros(5), width, height)
+        T = make_pose(np.eye(3), [0, 0, 3 * float(np.ptp(self.model.vertices))])
+        rgb = render_overlay(np.zeros((height, width, 3), np.uint8), camera, self.model, T)
+        draw_status_bar(rgb, 'warm-up', ok=False)
+        encode_jpeg(rgb, self.jpeg_quality)
 
     def _on_info(self, msg: CameraInfo) -> None:
         try:

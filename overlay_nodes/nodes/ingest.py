@@ -84,7 +84,7 @@ class IngestNode(Node):
         self._started.wait()
         self._publish_status(0, 0, False)
         start = time.monotonic()
-        batches: queue.Queue = queue.Queue(maxsize=8)   # decoded ahead of their due time
+        batches: queue.Queue = queue.Queue(maxsize=2)   # decoded just ahead of their due time
         threading.Thread(target=self._produce, args=(batches, time.time_ns()),
                          daemon=True).start()
         published, last_stamp = 0, 0

@@ -14,7 +14,7 @@ from rclpy.node import Node
 
 from .. import bagio
 from . import qos
-from .common import msg_class, spin_node, steady_clock
+from .common import msg_class, spin_node, steady_clock, warm_up
 
 
 class RecorderNode(Node):
@@ -27,6 +27,7 @@ class RecorderNode(Node):
         if not output:
             raise bagio.BagError('parameter "output" (the bag to write) is empty')
         self.writer = bagio.BagWriter(output)
+        warm_up()
         self.counts = {t: 0 for t in self.topics}
         self.subscribed: set[str] = set()
         self.done = False

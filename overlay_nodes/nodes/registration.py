@@ -36,6 +36,7 @@ class RegistrationNode(Node):
             raise ConfigError(f'unknown registration method {self.method!r} '
                               f'(available: {", ".join(METHODS)})')
         self.case = load_case(self.declare_parameter('case', '').value)
+        self.case.target_intersector            # build the ray-casting tree before frames come
         self.camera: CameraModel | None = None
         self.registrar: PnPRegistrar | None = None
         self.pose_pub = self.create_publisher(PoseStamped, '/registration/pose', qos.STATE)
