@@ -149,7 +149,10 @@ class KeypointTracker:
         idx = np.flatnonzero(self._prev_visible)
         if idx.size:
             roi = _roi(self._prev_points[idx], s.roi_margin_px, gray.shape)
-            new, err = self._flow(self._prev_gray, gray, self._prev_points[idx], None, roi)
+            # Estimates only: the RANSAC homography and the anchored refinement check them,
+            # so this pass skips its own backward check.
+            new, err = self._flow(self._prev_gray, gray, self._prev_points[idx], None, roi,
+                                  backward=False)
             ok = err < s.fb_threshold_px
             estimate[idx[ok]] = new[ok]
             good[idx[ok]] = True
@@ -253,8 +256,9 @@ class KeypointTracker:
         far = np.min(np.linalg.norm(corners[:, None] - cue[None], axis=2), axis=1) > 4
         return corners[far]
 
-    def _flow(self, prev, cur, pts, guess, roi, max_level=None):
-        """LK ``prev`` -> ``cur`` inside ``roi`` with a backward check; (new, fb_error)."""
+    def _flow(self, prev, cur, pts, guess, roi, max_level=None, backward=True):
+        """LK ``prev`` -> ``cur`` inside ``roi`` with a backward check; (new, fb_error).
+        Without ``backward`` the error is 0 for every point LK converged on."""
         x0, y0, x1, y1 = roi
         off = np.array([x0, y0], np.float32)
         a, b = prev[y0:y1, x0:x1], cur[y0:y1, x0:x1]
@@ -268,10 +272,13 @@ class KeypointTracker:
         else:
             p1 = None
         p1, st1, _ = cv2.calcOpticalFlowPyrLK(a, b, p0, p1, **lk)
-        p0b, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, p1, p0.copy(),
-                                               **dict(lk, flags=cv2.OPTFLOW_USE_INITIAL_FLOW))
-        err = np.linalg.norm((p0b - p0).reshape(-1, 2), axis=1)
-        err[(st1.ravel() == 0) | (st2.ravel() == 0)] = np.inf
+        if backward:
+            p0b, st2, _ = cv2.calcOpticalFlowPyrLK(
+                b, a, p1, p0.copy(), **dict(lk, flags=cv2.OPTFLOW_USE_INITIAL_FLOW))
+            err = np.linalg.norm((p0b - p0).reshape(-1, 2), axis=1)
+            err[(st1.ravel() == 0) | (st2.ravel() == 0)] = np.inf
+        else:
+            err = np.where(st1.ravel() == 0, np.inf, 0.0)
         new = p1.reshape(-1, 2).astype(np.float64) + off
         inside = np.all((new >= [x0, y0]) & (new <= [x1 - 1, y1 - 1]), axis=1)
         err[~inside] = np.inf
