@@ -43,19 +43,17 @@ def declare_settings(node, cls, prefix: str = ''):
     return cls(**values)
 
 
-def make_executor(kind: str):
+def make_executor(kind: str = 'events'):
     """``'events'``: rclpy's C++ events executor (``rclpy.experimental``, in Jazzy's
-    rclpy 7), far less overhead per message, for nodes that must see every message;
-    ``'single'``: the ``SingleThreadedExecutor``, which takes each subscription's newest
-    samples from the middleware, for image stages where the latest frame must win.
-    ``OVERLAY_EXECUTOR=single`` forces the classic executor everywhere."""
+    rclpy 7), far less overhead per message than the Python executors; ``'single'``: the
+    classic ``SingleThreadedExecutor`` (``OVERLAY_EXECUTOR=single`` forces it everywhere)."""
     if kind == 'single' or os.environ.get('OVERLAY_EXECUTOR') == 'single':
         return rclpy.executors.SingleThreadedExecutor()
     from rclpy.experimental import EventsExecutor
     return EventsExecutor()
 
 
-def spin_node(node_cls, args=None, *, executor: str = 'single') -> None:
+def spin_node(node_cls, args=None, *, executor: str = 'events') -> None:
     """The Jazzy main-loop idiom; a bad start-up configuration is one error line.
 
     OpenCV runs single-threaded in every node: the graph's processes already share the

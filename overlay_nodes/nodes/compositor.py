@@ -144,7 +144,7 @@ class CompositorNode(Node):
 
 
 def main(args=None):
-    spin_node(CompositorNode, args, executor='events')
+    spin_node(CompositorNode, args)
 
 
 if __name__ == '__main__':

@@ -114,7 +114,7 @@ class IngestNode(Node):
 
 
 def main(args=None):
-    spin_node(IngestNode, args, executor='events')
+    spin_node(IngestNode, args)
 
 
 if __name__ == '__main__':

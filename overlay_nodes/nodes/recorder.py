@@ -68,7 +68,7 @@ class RecorderNode(Node):
 
 
 def main(args=None):
-    spin_node(RecorderNode, args, executor='events')
+    spin_node(RecorderNode, args)
 
 
 if __name__ == '__main__':

@@ -99,7 +99,7 @@ class RegistrationNode(Node):
 
 
 def main(args=None):
-    spin_node(RegistrationNode, args, executor='events')
+    spin_node(RegistrationNode, args)
 
 
 if __name__ == '__main__':

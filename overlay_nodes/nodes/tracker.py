@@ -102,7 +102,7 @@ class TrackerNode(Node):
 
 
 def main(args=None):
-    spin_node(TrackerNode, args, executor='events')
+    spin_node(TrackerNode, args)
 
 
 if __name__ == '__main__':

@@ -74,5 +74,6 @@ def test_simulated_time_and_rate(small_surgery, tmp_path):
     overlay = run.log_times('/overlay/image/compressed')
     assert np.isfinite(overlay).all() and len(overlay) == spec.num_frames
     assert start < overlay.min() and overlay.max() < time.time_ns()
-    span_s = (overlay.max() - overlay.min()) / 1e9
-    assert 0.35 * spec.seconds < span_s < 0.75 * spec.seconds     # played at about 2x
+    replayed = run.log_times('/endoscope/image_raw/compressed')
+    span_s = (replayed.max() - replayed.min()) / 1e9
+    assert 0.4 * spec.seconds < span_s < 0.6 * spec.seconds      # played at about 2x
