@@ -33,6 +33,7 @@ np_inc="$("$venv/bin/python" -c 'import numpy; print(numpy.get_include())')"
 
 echo "setup: building the msg_defs interface package (overlay_msgs)"
 build="$root/build/msg_defs"
+mkdir -p "$root/build"
 cmake -S "$root/msg_defs" -B "$build" -DCMAKE_PREFIX_PATH="$venv" \
   -DCMAKE_INSTALL_PREFIX="$venv" -DPython3_EXECUTABLE="$venv/bin/python" \
   -DBUILD_TESTING=OFF -DCMAKE_BUILD_TYPE=Release >"$build.log" 2>&1 \
