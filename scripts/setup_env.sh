@@ -4,7 +4,7 @@
 set -euo pipefail
 
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-venv="${1:-$root/.venv}"
+venv="$(realpath -m "${1:-$root/.venv}")"   # absolute: cmake runs elsewhere
 python_bin="${PYTHON:-}"
 if [[ -z "$python_bin" ]]; then
   for candidate in python3.11 python3; do
@@ -33,6 +33,7 @@ np_inc="$("$venv/bin/python" -c 'import numpy; print(numpy.get_include())')"
 
 echo "setup: building the msg_defs interface package (overlay_msgs)"
 build="$root/build/msg_defs"
+rm -rf "$build"                    # never reuse a cache made for another venv
 mkdir -p "$root/build"
 cmake -S "$root/msg_defs" -B "$build" -DCMAKE_PREFIX_PATH="$venv" \
   -DCMAKE_INSTALL_PREFIX="$venv" -DPython3_EXECUTABLE="$venv/bin/python" \
