@@ -64,3 +64,4 @@ recorder:
       - /registration/status
       - /overlay/image/compressed
     stop_topic: /overlay/image/compressed
+    finish_idle_s: 3.0

@@ -277,6 +277,9 @@ def run(plan: GraphPlan, *, log_dir: Path, connect_timeout_s: float = 60.0,
                 raise LaunchError('the last frame did not reach the recorder in time '
                                   f'(see {log_dir})')
             time.sleep(0.1)
+        if recorder.returncode == 3:
+            raise LaunchError(f'the replay ended but the last frame never reached '
+                              f'{plan.stop_topic} (see {log_dir}); {plan.record} holds the rest')
         if recorder.returncode != 0:
             raise LaunchError(f'recorder exited with code {recorder.returncode}: '
                               f'{_last_line(log_dir / "recorder.log")}')

@@ -53,14 +53,18 @@ def make_executor(kind: str = 'events'):
     return EventsExecutor()
 
 
-def spin_node(node_cls, args=None, *, executor: str = 'events') -> None:
+def spin_node(node_cls, args=None, *, executor: str = 'events') -> int:
     """The Jazzy main-loop idiom; a bad start-up configuration is one error line.
 
-    OpenCV runs single-threaded in every node: the graph's processes already share the
-    cores, and per-call thread pools only add contention."""
+    Spins with ``spin_once`` until shutdown: the events executor's ``spin()`` did not
+    return on SIGINT here. OpenCV runs single-threaded in every node: the graph's
+    processes already share the cores, and per-call thread pools only add contention.
+
+    Returns the node's ``exit_code`` attribute (0 if it has none), for ``sys.exit``."""
     cv2.setNumThreads(1)
     rclpy.init(args=args)
     node = None
+    code = 0
     try:
         node = node_cls()
         executor = make_executor(executor)
@@ -75,8 +79,10 @@ def spin_node(node_cls, args=None, *, executor: str = 'events') -> None:
         raise SystemExit(2) from None
     finally:
         if node is not None:
+            code = int(getattr(node, 'exit_code', 0))
             node.destroy_node()
         rclpy.try_shutdown()
+    return code
 
 
 def stamp_ns(stamp) -> int:

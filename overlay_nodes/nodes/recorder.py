@@ -3,13 +3,17 @@
 Messages are stored as received (serialized, never decoded); a message's log time is the
 wall-clock time at which the recorder received it. With ``stop_topic`` and
 ``stop_after_stamp_ns`` set, the recorder closes the bag and exits once that topic has
-delivered that stamp (the launcher's "the last frame went through every stage").
+delivered that stamp (the launcher's "the last frame went through every stage"), or, should
+that frame never come, once the ingest has finished and ``stop_topic`` stayed silent for
+``finish_idle_s``.
 """
 from __future__ import annotations
 
+import sys
 import time
 
 import rclpy
+from overlay_msgs.msg import ReplayStatus
 from rclpy.node import Node
 
 from .. import bagio
@@ -24,6 +28,7 @@ class RecorderNode(Node):
         self.topics = list(self.declare_parameter('topics', ['/registration/pose']).value)
         self.stop_topic = self.declare_parameter('stop_topic', '').value
         self.stop_stamp = int(self.declare_parameter('stop_after_stamp_ns', 0).value)
+        self.finish_idle_s = float(self.declare_parameter('finish_idle_s', 3.0).value)
         if not output:
             raise bagio.BagError('parameter "output" (the bag to write) is empty')
         self.writer = bagio.BagWriter(output)
@@ -31,9 +36,26 @@ class RecorderNode(Node):
         self.counts = {t: 0 for t in self.topics}
         self.subscribed: set[str] = set()
         self.done = False
+        self.exit_code = 0
+        self.finished_at = None                # when the ingest said the replay is over
+        self.last_stop_msg = time.monotonic()
         self._discover()
-        self.create_timer(0.1, self._discover, clock=steady_clock())
+        self.create_timer(0.1, self._tick, clock=steady_clock())
+        self.create_subscription(ReplayStatus, 'ingest/replay_status', self._on_replay,
+                                 qos.LATCHED)
         self.get_logger().info(f'recording {len(self.topics)} topics to {output}')
+
+    def _on_replay(self, msg: ReplayStatus) -> None:
+        if msg.finished and self.finished_at is None:
+            self.finished_at = time.monotonic()
+
+    def _tick(self) -> None:
+        """Stop when the replay is over and the last frame is not coming; else discover."""
+        if (self.stop_stamp and self.finished_at is not None and not self.done and
+                time.monotonic() - max(self.last_stop_msg, self.finished_at) > self.finish_idle_s):
+            self._finish(f'the last frame never reached {self.stop_topic}')
+        else:
+            self._discover()
 
     def _discover(self) -> None:
         """Subscribe to each wanted topic once a publisher shows its type."""
@@ -52,12 +74,20 @@ class RecorderNode(Node):
         self.writer.write_raw(topic, time.time_ns(), raw)
         self.counts[topic] += 1
         if topic == self.stop_topic and self.stop_stamp:
+            self.last_stop_msg = time.monotonic()
             stamp = bagio.stamp_ns(bagio.deserialize(raw, msgtype).header.stamp)
             if stamp >= self.stop_stamp:
-                self.done = True
-                self.close()
-                self.get_logger().info(f'last frame recorded: {self.counts}')
-                rclpy.try_shutdown()
+                self._finish('')
+
+    def _finish(self, problem: str) -> None:
+        self.done = True
+        self.close()
+        if problem:
+            self.exit_code = 3
+            self.get_logger().error(f'{problem}; stopped after the replay: {self.counts}')
+        else:
+            self.get_logger().info(f'last frame recorded: {self.counts}')
+        rclpy.try_shutdown()
 
     def close(self) -> None:
         self.writer.close()
@@ -68,7 +98,7 @@ class RecorderNode(Node):
 
 
 def main(args=None):
-    spin_node(RecorderNode, args)
+    sys.exit(spin_node(RecorderNode, args))
 
 
 if __name__ == '__main__':
