@@ -91,29 +91,27 @@ class BagReplay:
         return out
 
     def batches(self) -> Iterator[Batch]:
+        """Every message from the start offset on, lap after lap with ``loop``."""
         s = self.settings
-        first = None
-        elapsed = 0.0
+        first, lap_start = None, 0.0
         while True:
-            start_ns = None
+            last_due = None
             for topic, msgtype, t_ns, raw in bagio.iter_messages(self.path):
                 if first is None:
                     first = t_ns + int(s.start_offset_s * 1e9)
-                if start_ns is None:
-                    start_ns = first
                 if t_ns < first:
                     continue
-                batch = Batch(elapsed + (t_ns - start_ns) / 1e9 / s.rate, t_ns)
+                last_due = lap_start + (t_ns - first) / 1e9 / s.rate
                 if topic == bagio.CAMERA_INFO_TOPIC:
                     self._camera_info = bagio.deserialize(raw, msgtype)
-                    continue
-                batch.messages.append(Outgoing(topic, msgtype, bytes(raw)))
+                    continue     # re-published with each image instead
+                batch = Batch(last_due, t_ns, [Outgoing(topic, msgtype, bytes(raw))])
                 if topic == self.info.image_topic:
                     self._add_image(batch, topic, msgtype, raw)
                 yield batch
-            if not s.loop or start_ns is None:
+            if not s.loop or last_due is None:
                 return
-            elapsed = batch.due_s + 1.0 / 30 / s.rate   # next lap after one frame
+            lap_start = last_due + 1.0 / 30 / s.rate   # the next lap one frame later
 
     def _add_image(self, batch: Batch, topic: str, msgtype: str, raw) -> None:
         msg = bagio.deserialize(raw, msgtype)

@@ -32,3 +32,18 @@ def test_start_offset_skips_the_beginning(small_surgery):
     images = [b for b in replay.batches() if b.image_stamp_ns is not None]
     assert abs(len(images) - (spec.num_frames - spec.fps)) <= 1
     assert images[0].due_s < 1e-6
+
+
+def test_loop_replays_the_bag_again_one_frame_later(small_surgery):
+    bag, _, spec = small_surgery
+    replay = BagReplay(bag, ReplaySettings(loop=True, rate=10.0))
+    images = []
+    for batch in replay.batches():
+        if batch.image_stamp_ns is not None:
+            images.append(batch)
+        if len(images) == spec.num_frames + 2:
+            break
+    lap2 = images[spec.num_frames]
+    assert lap2.image_stamp_ns == images[0].image_stamp_ns      # recorded stamps again
+    gap = lap2.due_s - images[spec.num_frames - 1].due_s
+    assert 0 < gap < 2 / spec.fps / 10.0
