@@ -121,13 +121,25 @@ def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
                      info.duration_s, tuple(topics), stop_topic, bool(sim_time))
 
 
+def _ingest_subscribers(plan: GraphPlan) -> dict[str, int]:
+    """How many subscriptions each topic the ingest publishes will have in this graph."""
+    counts = {topic: len(nodes) for topic, nodes in EDGES.items()
+              if topic.startswith('/endoscope/')}
+    for topic in plan.record_topics:
+        if topic.startswith('/endoscope/') or topic == bagio.GROUND_TRUTH_TOPIC:
+            counts[topic] = counts.get(topic, 0) + 1
+    return counts
+
+
 def _node_args(plan: GraphPlan, name: str) -> list[str]:
     args = ['--ros-args', '-r', f'__node:={name}']
     for f in plan.params_files:
         args += ['--params-file', str(f)]
     values = {
         'ingest': {'bag': str(plan.bag), 'rate': plan.rate, 'autostart': False,
-                   'publish_clock': plan.sim_time},
+                   'publish_clock': plan.sim_time,
+                   'expected_subscribers': '[' + ','.join(
+                       f'{t}={n}' for t, n in _ingest_subscribers(plan).items()) + ']'},
         'tracker': {'case': str(plan.case), 'keyframe_stamp_ns': plan.keyframe_stamp_ns},
         'registration': {'case': str(plan.case), 'method': plan.method},
         'compositor': {'case': str(plan.case)},

@@ -32,6 +32,12 @@ class IngestNode(Node):
         video = self.declare_parameter('video', '').value
         camera_yaml = self.declare_parameter('camera_info_url', '').value
         self.autostart = self.declare_parameter('autostart', True).value
+        # 'topic=count' entries: before the first message, wait (up to wait_timeout_s) until
+        # each of these publishers has matched that many subscriptions, so that no
+        # subscriber misses the key frame to discovery still in progress.
+        self.expected = _parse_expected(
+            self.declare_parameter('expected_subscribers', ['']).value)
+        self.wait_timeout_s = float(self.declare_parameter('wait_timeout_s', 10.0).value)
         frame_id = self.declare_parameter('frame_id', 'endoscope_optical_frame').value
         if bool(bag) == bool(video):
             raise ConfigError('set exactly one of the parameters "bag" and "video"')
@@ -43,7 +49,7 @@ class IngestNode(Node):
         self.pubs = {topic: self.create_publisher(
             msg_class(msgtype), topic, qos.IMAGE_PUB if msgtype in _IMAGE_TYPES else qos.STATE)
             for topic, msgtype in self.source.topics().items()}
-        self.clock_pub = (self.create_publisher(Clock, '/clock', qos.STATE)
+        self.clock_pub = (self.create_publisher(Clock, '/clock', qos.CLOCK)
                           if self.settings.publish_clock else None)
         self.status_pub = self.create_publisher(ReplayStatus, 'ingest/replay_status',
                                                 qos.LATCHED)
@@ -80,8 +86,22 @@ class IngestNode(Node):
             out.put(exc)
         out.put(None)
 
+    def _wait_for_subscribers(self) -> None:
+        deadline = time.monotonic() + self.wait_timeout_s
+        while rclpy.ok():
+            missing = {t: n for t, n in self.expected.items()
+                       if t in self.pubs and self.pubs[t].get_subscription_count() < n}
+            if not missing:
+                return
+            if time.monotonic() > deadline:
+                self.get_logger().warning(f'starting although not every subscriber matched: '
+                                          f'{missing}')
+                return
+            time.sleep(0.02)
+
     def _run(self) -> None:
         self._started.wait()
+        self._wait_for_subscribers()
         self._publish_status(0, 0, False)
         start = time.monotonic()
         batches: queue.Queue = queue.Queue(maxsize=2)   # decoded just ahead of their due time
@@ -111,6 +131,18 @@ class IngestNode(Node):
                     self._publish_status(published, last_stamp, False)
         self._publish_status(published, last_stamp, True)
         self.get_logger().info(f'replay finished: {published} images published')
+
+
+def _parse_expected(entries) -> dict[str, int]:
+    out = {}
+    for entry in entries:
+        if not entry:
+            continue
+        topic, sep, count = str(entry).rpartition('=')
+        if not sep or not count.isdigit():
+            raise ConfigError(f'expected_subscribers entry {entry!r} is not "topic=count"')
+        out[topic] = int(count)
+    return out
 
 
 def main(args=None):

@@ -5,7 +5,8 @@ slow subscriber keeps only the newest frames, so latest frame wins and nothing q
 """
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-__all__ = ['IMAGE_PUB', 'IMAGE_SUB', 'IMAGE_SUB_DISPLAY', 'STATE', 'LATCHED', 'RECORD']
+__all__ = ['IMAGE_PUB', 'IMAGE_SUB', 'IMAGE_SUB_DISPLAY', 'STATE', 'CLOCK', 'LATCHED',
+           'record_profile']
 
 
 def _reliable(depth: int, durability=DurabilityPolicy.VOLATILE) -> QoSProfile:
@@ -20,9 +21,20 @@ IMAGE_SUB = _reliable(2)
 # The compositor must show every frame; it holds images until their registration result
 # arrives anyway, so it may absorb a short burst (about 150 ms at 30 fps), never more.
 IMAGE_SUB_DISPLAY = _reliable(5)
-# Small per-frame results (key points, poses, status, camera_info).
-STATE = _reliable(30)
+# Small per-frame results (key points, poses, status, camera_info): a subscription that
+# matches a moment late (discovery at start-up) still gets the last second of them.
+STATE = _reliable(30, DurabilityPolicy.TRANSIENT_LOCAL)
+CLOCK = _reliable(10)
 # Progress that a late joiner must still see.
 LATCHED = _reliable(1, DurabilityPolicy.TRANSIENT_LOCAL)
-# The recorder must not lose anything it can get.
-RECORD = _reliable(200)
+
+
+def record_profile(publisher_durabilities) -> QoSProfile:
+    """The recorder's profile for a topic: deep and reliable, transient local only when
+    every publisher offers it (a transient-local request does not match a volatile
+    publisher), as ``ros2 bag record`` adapts to what is offered."""
+    durabilities = list(publisher_durabilities)
+    latched = bool(durabilities) and all(d == DurabilityPolicy.TRANSIENT_LOCAL
+                                         for d in durabilities)
+    return _reliable(200, DurabilityPolicy.TRANSIENT_LOCAL if latched
+                     else DurabilityPolicy.VOLATILE)
