@@ -19,7 +19,7 @@ from ..errors import OverlayError
 from ..geometry import pose_from_quaternion, quaternion_from_pose
 
 __all__ = ['declare_settings', 'spin_node', 'pose_to_msg', 'msg_to_pose', 'stamp_ns',
-           'raw_image', 'warm_up', 'msg_class', 'steady_clock']
+           'raw_image', 'warm_up', 'msg_class', 'steady_clock', 'when_spinning']
 
 
 def declare_settings(node, cls, prefix: str = ''):
@@ -135,3 +135,16 @@ def steady_clock():
     the graph follows a bag's ``/clock`` (``use_sim_time``)."""
     from rclpy.clock import Clock, ClockType
     return Clock(clock_type=ClockType.STEADY_TIME)
+
+
+def when_spinning(node, start) -> None:
+    """Call ``start()`` from the executor's first turn. Subscriptions created there become
+    visible to the graph only once the node is really spinning, so a replay started on
+    seeing them cannot send frames into a node still busy starting up."""
+    timer = None
+
+    def once():
+        timer.cancel()
+        start()
+
+    timer = node.create_timer(0.0, once, clock=steady_clock())

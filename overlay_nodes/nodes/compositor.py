@@ -24,7 +24,7 @@ from ..overlay import OverlayModel, OverlayStyle, draw_status_bar, render_overla
 from ..sync import StampMatcher
 from . import qos
 from .common import (declare_settings, msg_to_pose, raw_image, spin_node, stamp_ns,
-                     steady_clock, warm_up)
+                     steady_clock, warm_up, when_spinning)
 
 STATE_NAMES = {RegistrationStatus.STATE_INITIALISING: 'INITIALISING',
                RegistrationStatus.STATE_REGISTERED: 'REGISTERED',
@@ -44,18 +44,19 @@ class CompositorNode(Node):
         self.camera: CameraModel | None = None
         self.published = collections.deque(maxlen=31)   # wall times, for the fps readout
         self.counts = collections.Counter()
+        # Warm up before subscribing: once the subscriptions are visible, frames may come.
+        warm_up()
+        self._warm_up_rendering()
         self.pub = self.create_publisher(Image, '/overlay/image', qos.IMAGE_PUB)
         self.jpeg_pub = self.create_publisher(CompressedImage, '/overlay/image/compressed',
                                               qos.IMAGE_PUB)
         self.create_subscription(CameraInfo, '/endoscope/camera_info', self._on_info, qos.STATE)
         self.create_subscription(RegistrationStatus, 'registration/status', self._on_status,
                                  qos.STATE)
-        self.create_subscription(Image, '/endoscope/image_raw', self._on_image,
-                                 qos.IMAGE_SUB_DISPLAY, raw=True)
+        when_spinning(self, lambda: self.create_subscription(
+            Image, '/endoscope/image_raw', self._on_image, qos.IMAGE_SUB_DISPLAY, raw=True))
         self.create_timer(0.05, lambda: self._emit(self.matcher.expire(time.monotonic())),
                           clock=steady_clock())
-        warm_up()
-        self._warm_up_rendering()
         self.get_logger().info(f'ready: {len(self.model.names)} structures')
 
     def _warm_up_rendering(self, width: int = 1280, height: int = 720) -> None:
@@ -144,7 +145,7 @@ class CompositorNode(Node):
 
 
 def main(args=None):
-    spin_node(CompositorNode, args)
+    spin_node(CompositorNode, args, executor='single')
 
 
 if __name__ == '__main__':

@@ -103,11 +103,10 @@ class IngestNode(Node):
         self._started.wait()
         self._wait_for_subscribers()
         self._publish_status(0, 0, False)
-        start = time.monotonic()
         batches: queue.Queue = queue.Queue(maxsize=2)   # decoded just ahead of their due time
         threading.Thread(target=self._produce, args=(batches, time.time_ns()),
                          daemon=True).start()
-        published, last_stamp = 0, 0
+        published, last_stamp, start = 0, 0, None
         while rclpy.ok():
             batch = batches.get()
             if batch is None:
@@ -115,6 +114,8 @@ class IngestNode(Node):
             if isinstance(batch, OverlayError):
                 self.get_logger().error(f'replay stopped: {batch}')
                 break
+            if start is None:   # the clock starts with the first decoded batch: no burst
+                start = time.monotonic() - batch.due_s
             delay = start + batch.due_s - time.monotonic()
             if delay > 0:
                 time.sleep(delay)

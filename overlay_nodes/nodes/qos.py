@@ -21,9 +21,9 @@ IMAGE_SUB = _reliable(2)
 # The compositor must show every frame; it holds images until their registration result
 # arrives anyway, so it may absorb a short burst (about 150 ms at 30 fps), never more.
 IMAGE_SUB_DISPLAY = _reliable(5)
-# Small per-frame results (key points, poses, status, camera_info): a subscription that
-# matches a moment late (discovery at start-up) still gets the last second of them.
-STATE = _reliable(30, DurabilityPolicy.TRANSIENT_LOCAL)
+# Small per-frame results (key points, poses, status, camera_info). Volatile, so that any
+# publisher matches (a transient-local request would refuse volatile camera drivers).
+STATE = _reliable(30)
 CLOCK = _reliable(10)
 # Progress that a late joiner must still see.
 LATCHED = _reliable(1, DurabilityPolicy.TRANSIENT_LOCAL)

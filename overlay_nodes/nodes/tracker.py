@@ -18,7 +18,8 @@ from ..errors import OverlayError
 from ..imaging import image_to_gray, mono_to_image_fields
 from ..tracking import KeypointTracker, TrackerSettings, draw_cue_mask
 from . import qos
-from .common import declare_settings, raw_image, spin_node, stamp_ns, warm_up
+from .common import (declare_settings, raw_image, spin_node, stamp_ns, warm_up,
+                     when_spinning)
 
 
 class TrackerNode(Node):
@@ -32,13 +33,14 @@ class TrackerNode(Node):
         self.case = load_case(case_path)
         self.points_px = np.concatenate([c.points_px for c in self.case.cues])
         self.tracker = KeypointTracker(self.settings)
+        # Warm up before subscribing: once the subscription is visible, frames may come.
         self.tracker.warm_up()
+        warm_up()
         self.frame_index = -1
         self.pub = self.create_publisher(TrackedKeypoints, 'tracking/keypoints', qos.STATE)
         self.mask_pub = self.create_publisher(Image, 'tracking/cue_mask', qos.IMAGE_PUB)
-        self.create_subscription(Image, '/endoscope/image_raw', self._on_image, qos.IMAGE_SUB,
-                                 raw=True)
-        warm_up()
+        when_spinning(self, lambda: self.create_subscription(
+            Image, '/endoscope/image_raw', self._on_image, qos.IMAGE_SUB, raw=True))
         self.get_logger().info(f'ready: {len(self.points_px)} key points in '
                                f'{len(self.case.cues)} cue(s)')
 
@@ -64,6 +66,11 @@ class TrackerNode(Node):
                 result = self.tracker.track(image_to_gray(msg))
             else:
                 result = None
+                if self.keyframe_stamp and stamp > self.keyframe_stamp:
+                    self.get_logger().error(
+                        f'the key frame (stamp {self.keyframe_stamp} ns) never arrived; '
+                        'nothing can be tracked until it is replayed',
+                        throttle_duration_sec=5.0)
         except OverlayError as exc:
             self.get_logger().warning(f'image skipped: {exc}', throttle_duration_sec=2.0)
             return
@@ -102,7 +109,7 @@ class TrackerNode(Node):
 
 
 def main(args=None):
-    spin_node(TrackerNode, args)
+    spin_node(TrackerNode, args, executor='single')
 
 
 if __name__ == '__main__':
