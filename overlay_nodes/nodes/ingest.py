@@ -12,10 +12,12 @@ import time
 
 import rclpy
 from overlay_msgs.msg import ReplayStatus
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import Trigger
 
+from .. import bagio
 from ..errors import ConfigError, OverlayError
 from ..replay import BagReplay, ReplaySettings, VideoReplay
 from . import qos
@@ -99,6 +101,13 @@ class IngestNode(Node):
                 return
             time.sleep(0.02)
 
+    def _wait_acked(self, timeout_s: float = 1.0) -> None:
+        """Until the tracker and compositor have the first raw frame (or a timeout)."""
+        pub = self.pubs.get(bagio.IMAGE_TOPIC)
+        if pub is not None and not pub.wait_for_all_acked(Duration(seconds=timeout_s)):
+            self.get_logger().warning(f'the first frame on {bagio.IMAGE_TOPIC} was not '
+                                      f'acknowledged within {timeout_s} s')
+
     def _run(self) -> None:
         self._started.wait()
         self._wait_for_subscribers()
@@ -125,6 +134,12 @@ class IngestNode(Node):
                 self.clock_pub.publish(clock)
             for out in batch.messages:
                 self.pubs[out.topic].publish(out.raw)
+            if batch.image_stamp_ns is not None and published == 0:
+                # The first frame is often the key frame: make sure every subscriber has it
+                # (a newly matched reader can take a few hundred milliseconds to receive),
+                # then go on at the recorded pace from here.
+                self._wait_acked()
+                start = time.monotonic() - batch.due_s
             if batch.image_stamp_ns is not None:
                 published += 1
                 last_stamp = batch.image_stamp_ns

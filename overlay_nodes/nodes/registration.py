@@ -6,6 +6,7 @@ every frame, with the pose inside when there is one.
 """
 from __future__ import annotations
 
+import collections
 import math
 import time
 
@@ -39,6 +40,9 @@ class RegistrationNode(Node):
         self.case.target_intersector            # build the ray-casting tree before frames come
         self.camera: CameraModel | None = None
         self.registrar: PnPRegistrar | None = None
+        # Key points that came before the first camera_info (the two race at start-up):
+        # registered as soon as the camera is known, so the key frame still gets its pose.
+        self.pending: collections.deque = collections.deque(maxlen=30)
         self.pose_pub = self.create_publisher(PoseStamped, '/registration/pose', qos.STATE)
         self.status_pub = self.create_publisher(RegistrationStatus, 'registration/status',
                                                 qos.STATE)
@@ -62,8 +66,13 @@ class RegistrationNode(Node):
                                       settings=self.pnp_settings,
                                       degraded_rms_px=self.degraded_rms_px)
         self.get_logger().info(f'cue initialised: {len(points_3d)} 3D key points')
+        while self.pending:
+            self._on_keypoints(self.pending.popleft())
 
     def _on_keypoints(self, msg: TrackedKeypoints) -> None:
+        if self.registrar is None and msg.state != TrackedKeypoints.STATE_WAITING_FOR_KEYFRAME:
+            self.pending.append(msg)
+            return
         t0 = time.perf_counter()
         status = RegistrationStatus(header=msg.header, method=self.method)
         if not status.header.frame_id:
