@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-__all__ = ['Anatomy', 'make_anatomy', 'make_tube', 'make_instrument']
+__all__ = ['Anatomy', 'make_anatomy', 'make_blob', 'make_tube', 'make_instrument']
 
 
 class Anatomy:
@@ -36,7 +36,8 @@ def _smooth_noise(points: np.ndarray, rng: np.random.Generator, n_waves: int,
     return np.sin(points @ (dirs * freq[:, None]).T + phase).sum(1) / np.sqrt(n_waves)
 
 
-def _blob(center, radii, rng, *, subdivisions=3, bumpiness=0.08, wavelength=0.02):
+def make_blob(center, radii, rng, *, subdivisions=3, bumpiness=0.08, wavelength=0.02):
+    """A closed, outward-wound ellipsoid with smooth random bumps (an organ-like shape)."""
     mesh = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
     v = mesh.vertices * np.asarray(radii)
     bump = 1.0 + bumpiness * _smooth_noise(mesh.vertices * np.mean(radii), rng, 6, wavelength)
@@ -78,9 +79,9 @@ def make_anatomy(seed: int = 0) -> Anatomy:
     """Prostate, neurovascular bundles, seminal vesicles, a tumour and the tissue bed."""
     rng = np.random.default_rng(seed)
     s = rng.uniform(0.92, 1.08)
-    prostate = _blob([0, 0, 0], np.array([0.022, 0.018, 0.017]) * s, rng,
+    prostate = make_blob([0, 0, 0], np.array([0.022, 0.018, 0.017]) * s, rng,
                      subdivisions=4, bumpiness=0.06, wavelength=0.03)
-    tumour = _blob([0.008 * s, 0.004 * s, 0.004 * s], [0.0045, 0.004, 0.0038], rng,
+    tumour = make_blob([0.008 * s, 0.004 * s, 0.004 * s], [0.0045, 0.004, 0.0038], rng,
                    subdivisions=2, bumpiness=0.1, wavelength=0.008)
     structures = {'prostate': prostate}
     for side, name in ((-1, 'nvb_left'), (1, 'nvb_right')):
@@ -90,7 +91,7 @@ def make_anatomy(seed: int = 0) -> Anatomy:
                                 (0.011 + 0.003 * t) * s])
         structures[name] = make_tube(path, 0.0022)
     vesicles = trimesh.util.concatenate([
-        _blob([side * 0.016 * s, -0.02 * s, 0.012 * s], [0.013, 0.006, 0.005], rng,
+        make_blob([side * 0.016 * s, -0.02 * s, 0.012 * s], [0.013, 0.006, 0.005], rng,
               subdivisions=2, bumpiness=0.12, wavelength=0.01)
         for side in (-1, 1)])
     structures['seminal_vesicles'] = vesicles

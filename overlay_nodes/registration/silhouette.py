@@ -1,0 +1,332 @@
+"""2D-3D registration of a cue by its silhouette: the paper's Adam loop and a faster LM one.
+
+Convention:
+    Poses are ``T_cam_model`` 4x4 (metres, OpenCV optical frame); masks are (H, W) arrays
+    whose nonzero pixels are the cue; key points are pixels ``(u, v)``.
+
+The paper's method (``adam``): the cue's soft silhouette is rendered on a grid around the
+cue, compared with the target mask by mean squared error, and the pose (translation and
+6D rotation) optimised with Adam; the pose of the lowest loss is the result.
+
+The refinement of this project (``lm``): the same renderer, but Levenberg-Marquardt steps
+on the per-pixel residuals (the Jacobian by forward-mode autodiff, six tangents), coarse to
+fine in grid size and blur, so a few tens of renders replace hundreds, the wide blur of the
+first levels reaches a far start and the sharp last level keeps the edges. Tracked key
+points, when given, join the residuals with a robust (Huber) weight: they fix the cue's
+in-plane rotation that a symmetric silhouette cannot.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+from ..errors import RegistrationError
+from ..geometry import is_rigid, make_pose
+from .soft_render import (Grid, SoftSilhouetteRenderer, axis_angle_to_matrix,
+                          grid_intrinsics, matrix_to_rotation_6d, project,
+                          rotation_6d_to_matrix)
+
+__all__ = ['AdamSettings', 'LMSettings', 'SilhouetteProblem', 'SilhouetteResult',
+           'fit_adam', 'fit_lm']
+
+
+@dataclass(frozen=True)
+class AdamSettings:
+    """The paper's optimisation: fixed grid and blur, Adam on translation + 6D rotation."""
+
+    grid_px: int = 256               # long side of the render grid
+    sigma: float = 2.0               # blur, squared grid pixels
+    steps: int = 100
+    lr_translation: float = 5e-4     # metres per step (Adam's step size)
+    lr_rotation: float = 5e-3        # per step, on the 6D entries
+    margin: float = 0.3              # grid margin around the cue, of its size
+
+
+@dataclass(frozen=True)
+class LMSettings:
+    """Coarse-to-fine Levenberg-Marquardt: one (grid_px, sigma, iterations) per level."""
+
+    levels: tuple[tuple[int, float, int], ...] = ((48, 4.0, 4), (96, 1.0, 3))
+    keypoint_weight: float = 1.0     # per key point residual, in grid pixels, vs per pixel
+    prior_weight: float = 1.0        # a deviation of one prior sigma from the start pose costs
+                                     # this squared, per degree of freedom
+    prior_rotation_deg: float = 5.0  # the start pose's uncertainty (the paper's +-5 deg)
+    prior_translation_m: float = 0.005
+    huber_px: float = 2.0            # key point residuals beyond this (grid px) count linearly
+    damping: float = 1e-3            # initial lambda, relative to diag(J^T J)
+    margin: float = 0.3
+    min_step: float = 1e-7           # stop a level when the step is this small (rad or m)
+    align_moments: bool = True       # start by matching the silhouette's centroid and area
+
+
+@dataclass(frozen=True)
+class SilhouetteResult:
+    """The pose of the lowest loss and how it was reached."""
+
+    T_cam_model: np.ndarray
+    loss: float                      # the method's own loss at T_cam_model
+    iou: float                       # hard IoU of the rendered cue and the mask, on the grid
+    renders: int                     # silhouette renders spent
+    history: tuple[float, ...] = field(default=(), repr=False)
+
+
+class SilhouetteProblem:
+    """One frame: a cue mesh, a camera, a target mask and optionally key points.
+
+    Args:
+        vertices, faces: the cue mesh (model frame, metres).
+        K: (3, 3) intrinsics of the image.
+        mask: (H, W) target mask of the image.
+        keypoints_3d, keypoints_2d: optional (N, 3) / (N, 2) correspondences.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, K: np.ndarray,
+                 mask: np.ndarray, *, keypoints_3d: np.ndarray | None = None,
+                 keypoints_2d: np.ndarray | None = None):
+        self.K = np.asarray(K, dtype=np.float64)
+        self.mask = np.asarray(mask) > 0
+        if not self.mask.any():
+            raise RegistrationError('the target mask has no pixels')
+        self.renderer = SoftSilhouetteRenderer(vertices, faces)
+        self.vertices = np.asarray(vertices, dtype=np.float64)
+        self.centroid = self.vertices.mean(0)
+        self.keypoints_3d = self.keypoints_2d = None
+        if keypoints_3d is not None and keypoints_2d is not None and len(keypoints_3d):
+            k3 = np.asarray(keypoints_3d, np.float64).reshape(-1, 3)
+            k2 = np.asarray(keypoints_2d, np.float64).reshape(-1, 2)
+            ok = np.all(np.isfinite(k3), 1) & np.all(np.isfinite(k2), 1)
+            self.keypoints_3d, self.keypoints_2d = k3[ok], k2[ok]
+        v, u = np.nonzero(self.mask)
+        self.mask_box = (u.min(), v.min(), u.max(), v.max())
+
+    def grid(self, T: np.ndarray, long_side: int, margin: float) -> Grid:
+        """The grid around the mask and the cue projected at ``T``."""
+        p = self.vertices @ T[:3, :3].T + T[:3, 3]
+        if np.any(p[:, 2] <= 1e-3):
+            raise RegistrationError('the cue is behind the camera at the start pose')
+        uv = p[:, :2] / p[:, 2:] @ self.K[:2, :2].T + self.K[:2, 2]
+        box = (min(self.mask_box[0], uv[:, 0].min()), min(self.mask_box[1], uv[:, 1].min()),
+               max(self.mask_box[2], uv[:, 0].max()), max(self.mask_box[3], uv[:, 1].max()))
+        return Grid.around(box, long_side, margin=margin)
+
+    def target(self, grid: Grid) -> torch.Tensor:
+        """The mask averaged over each grid pixel's footprint (H, W) in [0, 1]."""
+        k = int(np.clip(np.ceil(1.0 / grid.scale), 1, 6))
+        s = grid.scale * k
+        M = np.array([[s, 0, s * (0.5 - grid.u0) - 0.5],
+                      [0, s, s * (0.5 - grid.v0) - 0.5]])
+        fine = cv2.warpAffine(self.mask.astype(np.float32), M, (grid.width * k, grid.height * k),
+                              flags=cv2.INTER_NEAREST, borderValue=0)
+        coarse = cv2.resize(fine, (grid.width, grid.height), interpolation=cv2.INTER_AREA)
+        return torch.from_numpy(coarse)
+
+
+def _iou(render: torch.Tensor, target: torch.Tensor) -> float:
+    a, b = render.detach() > 0.5, target > 0.5
+    union = int((a | b).sum())
+    return float((a & b).sum()) / union if union else 0.0
+
+
+def _pose(R: torch.Tensor, t: torch.Tensor) -> np.ndarray:
+    return make_pose(R.detach().double().numpy(), t.detach().double().numpy())
+
+
+def fit_adam(problem: SilhouetteProblem, T_init: np.ndarray,
+             settings: AdamSettings = AdamSettings()) -> SilhouetteResult:
+    """The paper's method: MSE of soft silhouettes, Adam on ``t`` and the 6D rotation.
+
+    Returns:
+        The pose of the lowest loss seen (the start pose if no step improved it).
+    """
+    T_init = np.asarray(T_init, dtype=np.float64)
+    grid = problem.grid(T_init, settings.grid_px, settings.margin)
+    K = torch.tensor(grid_intrinsics(problem.K, grid), dtype=torch.float32)
+    target = problem.target(grid)
+    t = torch.nn.Parameter(torch.tensor(T_init[:3, 3], dtype=torch.float32))
+    r6 = torch.nn.Parameter(matrix_to_rotation_6d(torch.tensor(T_init[:3, :3],
+                                                               dtype=torch.float32)))
+    opt = torch.optim.Adam([{'params': [t], 'lr': settings.lr_translation},
+                            {'params': [r6], 'lr': settings.lr_rotation}])
+    best = (np.inf, T_init, 0.0)
+    history = []
+    for _ in range(settings.steps + 1):
+        opt.zero_grad()
+        R = rotation_6d_to_matrix(r6)
+        render = problem.renderer(R, t, K, grid.width, grid.height, settings.sigma)
+        loss = torch.mean((render - target) ** 2)
+        value = float(loss.detach())
+        history.append(value)
+        if value < best[0]:
+            best = (value, _pose(R, t), _iou(render, target))
+        loss.backward()
+        opt.step()
+    return SilhouetteResult(best[1], best[0], best[2], settings.steps + 1, tuple(history))
+
+
+class _Residuals:
+    """Residuals of one LM level as a function of a 6-vector update (rotation about the
+    cue's centroid in the camera frame, then translation)."""
+
+    def __init__(self, problem: SilhouetteProblem, T: np.ndarray, grid: Grid, sigma: float,
+                 settings: LMSettings, T_prior: np.ndarray):
+        self.problem, self.grid, self.sigma = problem, grid, sigma
+        # The start pose as a weak prior: rotation deviation (first order in the update)
+        # and the displacement of the cue's centroid.
+        self.prior = None
+        if settings.prior_weight > 0:
+            dR = T[:3, :3] @ T_prior[:3, :3].T
+            w0 = cv2.Rodrigues(dR)[0].ravel()
+            c_prior = T_prior[:3, :3] @ problem.centroid + T_prior[:3, 3]
+            scale = np.r_[np.full(3, np.radians(settings.prior_rotation_deg)),
+                          np.full(3, settings.prior_translation_m)]
+            self.prior = (torch.tensor(np.r_[w0, -c_prior], dtype=torch.float32),
+                          torch.tensor(settings.prior_weight / scale, dtype=torch.float32))
+        self.R0 = torch.tensor(T[:3, :3], dtype=torch.float32)
+        self.t0 = torch.tensor(T[:3, 3], dtype=torch.float32)
+        self.c = torch.tensor(T[:3, :3] @ problem.centroid + T[:3, 3], dtype=torch.float32)
+        self.K = torch.tensor(grid_intrinsics(problem.K, grid), dtype=torch.float32)
+        self.target = problem.target(grid).reshape(-1)
+        self.kp_weight = None
+        if problem.keypoints_3d is not None and settings.keypoint_weight > 0:
+            self.k3 = torch.tensor(problem.keypoints_3d, dtype=torch.float32)
+            k2 = problem.keypoints_2d
+            self.k2 = torch.tensor(np.column_stack([
+                (k2[:, 0] + 0.5 - grid.u0) * grid.scale - 0.5,
+                (k2[:, 1] + 0.5 - grid.v0) * grid.scale - 0.5]), dtype=torch.float32)
+            self.kp_weight = settings.keypoint_weight
+            self.huber = settings.huber_px
+
+    def pose(self, xi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        dR = axis_angle_to_matrix(xi[:3])
+        return dR @ self.R0, dR @ (self.t0 - self.c) + self.c + xi[3:]
+
+    def __call__(self, xi: torch.Tensor) -> torch.Tensor:
+        R, t = self.pose(xi)
+        render = self.problem.renderer(R, t, self.K, self.grid.width, self.grid.height,
+                                       self.sigma)
+        res = render.reshape(-1) - self.target
+        if self.kp_weight is not None:
+            d = project(self.k3, R, t, self.K)[0] - self.k2
+            # Huber as iteratively reweighted least squares: the weight is held constant.
+            err = d.detach().norm(dim=1, keepdim=True).clamp_min(1e-9)
+            w = self.kp_weight * torch.where(err > self.huber, torch.sqrt(self.huber / err),
+                                             torch.ones_like(err))
+            res = torch.cat([res, (w * d).reshape(-1)])
+        if self.prior is not None:
+            offset, weight = self.prior
+            dev = torch.cat([xi[:3], self.c + xi[3:]]) + offset
+            res = torch.cat([res, weight * dev])
+        return res
+
+    def render(self, xi: torch.Tensor) -> torch.Tensor:
+        R, t = self.pose(xi)
+        return self.problem.renderer(R, t, self.K, self.grid.width, self.grid.height,
+                                     self.sigma)
+
+
+def _lm_level(res: _Residuals, settings: LMSettings, iterations: int
+              ) -> tuple[np.ndarray, float, int]:
+    xi = torch.zeros(6)
+    jac = torch.func.jacfwd(res)
+    r = res(xi)
+    cost = float((r * r).sum())
+    lam, renders = settings.damping, 1
+    for _ in range(iterations):
+        J = jac(xi).double()
+        renders += 6
+        H = J.T @ J
+        g = J.T @ r.double()
+        while True:
+            A = H + lam * torch.diag(torch.diag(H).clamp_min(1e-12))
+            step = -torch.linalg.solve(A, g).float()
+            trial = xi + step
+            r_new = res(trial)
+            renders += 1
+            cost_new = float((r_new * r_new).sum())
+            if cost_new < cost:
+                xi, r, cost, lam = trial, r_new, cost_new, max(lam / 3, 1e-7)
+                break
+            lam *= 8
+            if lam > 1e6:
+                break
+        if lam > 1e6 or float(step.norm()) < settings.min_step:
+            break
+    R, t = res.pose(xi)
+    return _pose(R, t), cost, renders
+
+
+def _moments(image: np.ndarray, grid: Grid) -> tuple[float, np.ndarray, np.ndarray]:
+    """Area (grid px), centroid (image px) and 2x2 covariance (grid px^2) of a coverage."""
+    m = cv2.moments(image.astype(np.float32))
+    if m['m00'] <= 1e-6:
+        raise RegistrationError('the cue projects to no pixel at the start pose')
+    centroid = grid.to_image(np.array([[m['m10'] / m['m00'], m['m01'] / m['m00']]]))[0]
+    cov = np.array([[m['mu20'], m['mu11']], [m['mu11'], m['mu02']]]) / m['m00']
+    return m['m00'], centroid, cov
+
+
+def align_moments(problem: SilhouetteProblem, T: np.ndarray, *, grid_px: int = 96,
+                  sigma: float = 0.5) -> np.ndarray:
+    """Move ``T`` so that the cue's silhouette has the mask's centroid, area and axes.
+
+    The camera turns about its centre until the silhouette's centroid is on the mask's;
+    the cue slides along its viewing ray until the areas agree; if both are elongated,
+    it turns about that ray until the principal axes agree (the smaller of the two turns).
+    """
+    grid = problem.grid(T, grid_px, 0.3)
+    K = torch.tensor(grid_intrinsics(problem.K, grid), dtype=torch.float32)
+    with torch.no_grad():
+        render = problem.renderer(torch.tensor(T[:3, :3], dtype=torch.float32),
+                                  torch.tensor(T[:3, 3], dtype=torch.float32), K,
+                                  grid.width, grid.height, sigma).numpy()
+    a_r, c_r, cov_r = _moments(render, grid)
+    a_t, c_t, cov_t = _moments(problem.target(grid).numpy(), grid)
+    Kinv = np.linalg.inv(problem.K)
+    r_r, r_t = (Kinv @ np.r_[c, 1.0] for c in (c_r, c_t))
+    r_r, r_t = r_r / np.linalg.norm(r_r), r_t / np.linalg.norm(r_t)
+    axis = np.cross(r_r, r_t)
+    angle = np.arctan2(np.linalg.norm(axis), r_r @ r_t)
+    turn = cv2.Rodrigues(axis / max(np.linalg.norm(axis), 1e-12) * angle)[0]
+    T = make_pose(turn @ T[:3, :3], turn @ T[:3, 3])
+    c = T[:3, :3] @ problem.centroid + T[:3, 3]
+    T[:3, 3] += (np.sqrt(a_r / a_t) - 1.0) * c
+    e_r, v_r = np.linalg.eigh(cov_r)
+    e_t, v_t = np.linalg.eigh(cov_t)
+    if e_r[1] > 2.0 * e_r[0] and e_t[1] > 2.0 * e_t[0]:
+        d = np.arctan2(v_t[1, 1], v_t[0, 1]) - np.arctan2(v_r[1, 1], v_r[0, 1])
+        d = (d + np.pi / 2) % np.pi - np.pi / 2        # an axis has no sign
+        ray = c / np.linalg.norm(c)
+        spin = cv2.Rodrigues(ray * d)[0]
+        T = make_pose(spin @ T[:3, :3], spin @ (T[:3, 3] - c) + c)
+    return T
+
+
+def fit_lm(problem: SilhouetteProblem, T_init: np.ndarray,
+           settings: LMSettings = LMSettings()) -> SilhouetteResult:
+    """Coarse-to-fine Levenberg-Marquardt on soft-silhouette (and key point) residuals.
+
+    Returns:
+        The refined pose; ``loss`` is the last level's mean squared silhouette residual.
+    """
+    T = T_prior = np.asarray(T_init, dtype=np.float64)
+    renders, history = 0, []
+    if settings.align_moments:
+        T = align_moments(problem, T)
+        renders += 1
+    grid = None
+    for long_side, sigma, iterations in settings.levels:
+        grid = problem.grid(T, long_side, settings.margin)
+        res = _Residuals(problem, T, grid, sigma, settings, T_prior)
+        T, cost, n = _lm_level(res, settings, iterations)
+        renders += n
+        history.append(cost)
+        if not is_rigid(T, tol=1e-4):
+            raise RegistrationError('the silhouette refinement diverged')
+    res = _Residuals(problem, T, grid, settings.levels[-1][1], settings, T_prior)
+    render = res.render(torch.zeros(6))
+    loss = float(torch.mean((render.reshape(-1) - res.target) ** 2))
+    return SilhouetteResult(T, loss, _iou(render, res.target.reshape(render.shape)),
+                            renders + 1, tuple(history))

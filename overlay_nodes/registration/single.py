@@ -1,0 +1,101 @@
+"""Single-frame 2D-3D registration of a cue: every method behind one function.
+
+Convention: poses are ``T_cam_model`` 4x4 in metres; ``T_init`` is the initial guess (in a
+sequence, the previous frame's pose).
+
+Methods:
+    ``pnp``: PnP-RANSAC on the key points, both planar solutions kept, the one nearest
+        ``T_init`` chosen (:mod:`.pnp`).
+    ``silhouette``: the paper's method, Adam on the soft-silhouette MSE from ``T_init``.
+    ``lm``: this project's silhouette refinement, coarse-to-fine Levenberg-Marquardt from
+        ``T_init``, silhouette only.
+    ``hybrid``: PnP-RANSAC, then the LM refinement on silhouette and key points together.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import RegistrationError
+from ..geometry import CameraModel
+from .pnp import PnPSettings, solve_pnp
+from .silhouette import AdamSettings, LMSettings, SilhouetteProblem, fit_adam, fit_lm
+
+__all__ = ['METHODS', 'FrameInput', 'MethodSettings', 'SingleResult', 'register_frame']
+
+METHODS = ('pnp', 'silhouette', 'lm', 'hybrid')
+
+
+@dataclass(frozen=True)
+class FrameInput:
+    """What one frame offers: the cue, its mask and key points, and a start pose."""
+
+    camera: CameraModel
+    cue_vertices: np.ndarray          # (V, 3) model frame
+    cue_faces: np.ndarray             # (F, 3)
+    mask: np.ndarray | None           # (H, W), nonzero on the cue
+    keypoints_3d: np.ndarray          # (N, 3)
+    keypoints_2d: np.ndarray          # (N, 2)
+    T_init: np.ndarray                # (4, 4)
+
+
+@dataclass(frozen=True)
+class MethodSettings:
+    """Options of every method, frozen together."""
+
+    pnp: PnPSettings = PnPSettings()
+    adam: AdamSettings = AdamSettings()
+    lm: LMSettings = LMSettings()
+
+
+@dataclass(frozen=True)
+class SingleResult:
+    """A frame's pose and the figures of merit the method measured."""
+
+    T_cam_model: np.ndarray
+    method: str
+    loss: float = float('nan')        # silhouette MSE (silhouette methods)
+    iou: float = float('nan')         # silhouette IoU on the render grid
+    rms_px: float = float('nan')      # key point reprojection RMS (PnP)
+    renders: int = 0
+    extra: dict = field(default_factory=dict, repr=False)
+
+
+def _problem(frame: FrameInput, *, keypoints: bool) -> SilhouetteProblem:
+    if frame.mask is None:
+        raise RegistrationError('a silhouette method needs a mask')
+    return SilhouetteProblem(frame.cue_vertices, frame.cue_faces, frame.camera.K, frame.mask,
+                             keypoints_3d=frame.keypoints_3d if keypoints else None,
+                             keypoints_2d=frame.keypoints_2d if keypoints else None)
+
+
+def register_frame(method: str, frame: FrameInput,
+                   settings: MethodSettings = MethodSettings()) -> SingleResult:
+    """Register one frame with ``method`` (one of :data:`METHODS`).
+
+    Raises:
+        RegistrationError: the method found no pose (too few points, an empty mask...).
+    """
+    if method not in METHODS:
+        raise RegistrationError(f'unknown method {method!r}; choose one of {", ".join(METHODS)}')
+    T_init = np.asarray(frame.T_init, dtype=np.float64)
+    if method == 'pnp':
+        res = solve_pnp(frame.keypoints_3d, frame.keypoints_2d, frame.camera,
+                        previous=T_init, settings=settings.pnp)
+        return SingleResult(res.T_cam_model, method, rms_px=res.rms_px)
+    if method == 'silhouette':
+        fit = fit_adam(_problem(frame, keypoints=False), T_init, settings.adam)
+    elif method == 'lm':
+        fit = fit_lm(_problem(frame, keypoints=False), T_init, settings.lm)
+    else:
+        start, rms = T_init, float('nan')
+        try:
+            pnp = solve_pnp(frame.keypoints_3d, frame.keypoints_2d, frame.camera,
+                            previous=T_init, settings=settings.pnp)
+            start, rms = pnp.T_cam_model, pnp.rms_px
+        except RegistrationError:
+            pass    # too few or inconsistent key points: the silhouette starts at T_init
+        fit = fit_lm(_problem(frame, keypoints=True), start, settings.lm)
+        return SingleResult(fit.T_cam_model, method, fit.loss, fit.iou, rms, fit.renders)
+    return SingleResult(fit.T_cam_model, method, fit.loss, fit.iou, renders=fit.renders)
