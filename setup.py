@@ -29,6 +29,10 @@ setup(
             'overlay-recorder = overlay_nodes.nodes.recorder:main',
             'overlay-make-surgery = overlay_nodes.synthetic.cli:main',
             'overlay-report = overlay_nodes.evaluation.report:main',
+            'overlay-make-cases = overlay_nodes.synthetic.cases_cli:main',
+            'overlay-register-cases = overlay_nodes.evaluation.register_cases:main',
+            'overlay-evaluate-cases = overlay_nodes.evaluation.cases_eval:main',
+            'overlay-tune = overlay_nodes.evaluation.tune:main',
         ],
     },
 )

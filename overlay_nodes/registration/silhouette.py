@@ -49,7 +49,7 @@ class AdamSettings:
 class LMSettings:
     """Coarse-to-fine Levenberg-Marquardt: one (grid_px, sigma, iterations) per level."""
 
-    levels: tuple[tuple[int, float, int], ...] = ((48, 4.0, 4), (96, 1.0, 3))
+    levels: tuple[tuple[int, float, int], ...] = ((48, 2.0, 4), (96, 1.0, 3), (192, 0.5, 3))
     keypoint_weight: float = 1.0     # per key point residual, in grid pixels, vs per pixel
     prior_weight: float = 1.0        # a deviation of one prior sigma from the start pose costs
                                      # this squared, per degree of freedom

@@ -47,6 +47,9 @@ class MethodSettings:
     pnp: PnPSettings = PnPSettings()
     adam: AdamSettings = AdamSettings()
     lm: LMSettings = LMSettings()
+    # From a PnP start one sharp level is enough; the key points replace the prior.
+    hybrid: LMSettings = LMSettings(levels=((160, 0.5, 2),), prior_weight=0.0,
+                                    align_moments=False)
 
 
 @dataclass(frozen=True)
@@ -96,6 +99,6 @@ def register_frame(method: str, frame: FrameInput,
             start, rms = pnp.T_cam_model, pnp.rms_px
         except RegistrationError:
             pass    # too few or inconsistent key points: the silhouette starts at T_init
-        fit = fit_lm(_problem(frame, keypoints=True), start, settings.lm)
+        fit = fit_lm(_problem(frame, keypoints=True), start, settings.hybrid)
         return SingleResult(fit.T_cam_model, method, fit.loss, fit.iou, rms, fit.renders)
     return SingleResult(fit.T_cam_model, method, fit.loss, fit.iou, renders=fit.renders)
