@@ -7,7 +7,10 @@ CORE = ['overlay_nodes.geometry', 'overlay_nodes.imaging', 'overlay_nodes.case',
         'overlay_nodes.tracking', 'overlay_nodes.registration', 'overlay_nodes.raster',
         'overlay_nodes.overlay', 'overlay_nodes.bagio', 'overlay_nodes.replay',
         'overlay_nodes.sync', 'overlay_nodes.calibration', 'overlay_nodes.synthetic.surgery',
-        'overlay_nodes.evaluation.report', 'overlay_nodes.launch']
+        'overlay_nodes.evaluation.report', 'overlay_nodes.launch',
+        'overlay_nodes.registration.silhouette', 'overlay_nodes.registration.single',
+        'overlay_nodes.synthetic.cases', 'overlay_nodes.evaluation.register_cases',
+        'overlay_nodes.evaluation.cases_eval']
 
 
 def test_core_imports_no_rclpy_or_messages():

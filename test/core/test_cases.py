@@ -1,0 +1,75 @@
+"""The paper-style dataset, overlay-register-cases and the evaluator."""
+import dataclasses
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from overlay_nodes.evaluation.cases_eval import evaluate, summary
+from overlay_nodes.evaluation.cases_io import read_cases, read_results, read_truth
+from overlay_nodes.synthetic.cases import SPLITS, make_cases
+
+
+@pytest.fixture(scope='module')
+def cases(tmp_path_factory):
+    out = tmp_path_factory.mktemp('cases')
+    return make_cases(out, dataclasses.replace(SPLITS['param'], scenes=1, repeats=2))
+
+
+def test_dataset_is_built_like_the_papers(cases):
+    lines = read_cases(cases)
+    truth, targets = read_truth(cases)
+    assert len(lines) >= 4 and len(lines) % 2 == 0
+    for case in lines:
+        f = case.fields
+        assert len(f['keypoints_3d']) == len(f['keypoints_2d']) >= 4
+        scene, T = truth[case.id]
+        assert targets[scene].shape == (100, 3)
+        # The initial guess is within the perturbation: <= 5*sqrt(3) mm for the camera.
+        from overlay_nodes.evaluation.metrics import camera_errors
+        dt, dr = camera_errors(np.asarray(f['T_init']), T)
+        assert 0 < dt <= 5 * np.sqrt(3) + 1e-6 and 0 < dr <= 9
+
+
+def test_true_pose_has_zero_error_and_init_does_not(cases, tmp_path):
+    truth, _ = read_truth(cases)
+    results = tmp_path / 'truth.jsonl'
+    results.write_text(''.join(json.dumps({'id': i, 'T_est': T.tolist(), 'time_s': 0}) + '\n'
+                               for i, (_, T) in truth.items()))
+    errors = evaluate(cases, read_results(results))
+    for key in ('est_translation_mm', 'est_rotation_deg', 'est_tre_mm'):
+        assert np.max(errors[key]) < 1e-4, key   # arccos near 1 limits the rotation
+    assert np.min(errors['init_tre_mm']) > 0.1
+    assert summary(errors)['failure_rate'] == 0
+
+
+def test_register_cases_writes_a_line_per_case_and_names_bad_ones(cases, tmp_path):
+    lines = cases.read_text().splitlines()
+    broken = json.loads(lines[1])
+    broken['mask'] = 'masks/none.png'
+    src = tmp_path / 'cases.jsonl'
+    for name in ('meshes', 'masks', 'ground_truth.jsonl', 'targets.json'):
+        (tmp_path / name).symlink_to(cases.parent / name)
+    src.write_text('\n'.join([lines[0], json.dumps(broken)] + lines[2:]) + '\n')
+    out = tmp_path / 'out.jsonl'
+    run = subprocess.run([sys.executable, '-m', 'overlay_nodes.evaluation.register_cases',
+                          '--cases', str(src), '--method', 'hybrid', '--out', str(out)],
+                         capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    rows = [json.loads(x) for x in out.read_text().splitlines()]
+    assert [r['id'] for r in rows] == [json.loads(x)['id'] for x in src.read_text().splitlines()]
+    assert rows[1]['T_est'] is None and 'mask' in rows[1]['error']
+    errors = evaluate(src, read_results(out))
+    good = np.isfinite(errors['est_tre_mm'])
+    assert good.sum() == len(rows) - 1
+    assert np.median(errors['est_tre_mm'][good]) < np.median(errors['init_tre_mm'][good]) / 3
+
+
+def test_register_cases_rejects_a_missing_file_in_one_line(tmp_path):
+    run = subprocess.run([sys.executable, '-m', 'overlay_nodes.evaluation.register_cases',
+                          '--cases', str(tmp_path / 'no.jsonl'), '--method', 'pnp',
+                          '--out', str(tmp_path / 'o.jsonl')], capture_output=True, text=True)
+    assert run.returncode == 2
+    assert run.stderr.strip().count('\n') == 0 and 'does not exist' in run.stderr

@@ -1,0 +1,120 @@
+"""The soft silhouette renderer and the silhouette registrations, against ground truth."""
+import cv2
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from overlay_nodes.evaluation.metrics import target_points, tre_mm
+from overlay_nodes.geometry import CameraModel, invert_pose, make_pose, transform_points
+from overlay_nodes.raster import rasterize
+from overlay_nodes.registration.silhouette import (AdamSettings, SilhouetteProblem, fit_adam,
+                                                   fit_lm)
+from overlay_nodes.registration.single import FrameInput, register_frame
+from overlay_nodes.registration.soft_render import (Grid, SoftSilhouetteRenderer,
+                                                    grid_intrinsics, matrix_to_rotation_6d,
+                                                    project, rotation_6d_to_matrix)
+from overlay_nodes.synthetic.cases import SPLITS, _perturbed, make_scene
+
+K = np.array([[1000.0, 0, 639.5], [0, 1000.0, 359.5], [0, 0, 1]])
+CAMERA = CameraModel(K, np.zeros(5), 1280, 720)
+
+
+def _pose(seed, depth=0.08):
+    rng = np.random.default_rng(seed)
+    return make_pose(Rotation.random(random_state=rng).as_matrix(),
+                     np.r_[rng.uniform(-0.01, 0.01, 2), depth])
+
+
+def test_gradients_match_finite_differences_in_float64():
+    verts = np.array([[0, 0, 0], [0.01, 0, 0], [0, 0.01, 0], [0.01, 0.012, 0.002]])
+    faces = np.array([[0, 1, 2], [1, 3, 2]])
+    renderer = SoftSilhouetteRenderer(verts, faces, dtype=torch.float64)
+    grid = Grid.around((600, 330, 760, 480), 14)
+    Kg = torch.tensor(grid_intrinsics(K, grid), dtype=torch.float64)
+    T = make_pose(Rotation.from_euler('xyz', [5, -8, 12], degrees=True).as_matrix(),
+                  [-0.004, -0.004, 0.07])
+    t = torch.tensor(T[:3, 3], dtype=torch.float64, requires_grad=True)
+    r6 = matrix_to_rotation_6d(torch.tensor(T[:3, :3])).clone().requires_grad_(True)
+
+    def render(t, r6):
+        return renderer(rotation_6d_to_matrix(r6), t, Kg, grid.width, grid.height, 3.0)
+
+    assert render(t, r6).sum() > 5       # the triangles are on the grid
+    assert torch.autograd.gradcheck(render, (t, r6), eps=1e-7, atol=1e-5)
+
+
+def test_projection_agrees_with_opencv_and_the_grid_maps_back():
+    pts = np.random.default_rng(0).uniform(-0.02, 0.02, (50, 3))
+    T = _pose(3)
+    uv, _ = project(torch.tensor(pts), torch.tensor(T[:3, :3]), torch.tensor(T[:3, 3]),
+                    torch.tensor(K))
+    ref, _ = cv2.projectPoints(pts, cv2.Rodrigues(T[:3, :3])[0], T[:3, 3], K, None)
+    np.testing.assert_allclose(uv.numpy(), ref.reshape(-1, 2), atol=1e-9)
+    grid = Grid.around((500, 300, 700, 420), 64)
+    g, _ = project(torch.tensor(pts), torch.tensor(T[:3, :3]), torch.tensor(T[:3, 3]),
+                   torch.tensor(grid_intrinsics(K, grid)))
+    np.testing.assert_allclose(grid.to_image(g.numpy()), ref.reshape(-1, 2), atol=1e-9)
+
+
+def test_soft_render_covers_what_the_rasterizer_covers():
+    scene = make_scene(np.random.default_rng(5))
+    T = invert_pose(_look_from(scene, 0.07))
+    hard = rasterize(CAMERA, transform_points(T, scene.cue.vertices), scene.cue.faces,
+                     cull_backfaces=False).face_index[0] >= 0
+    problem = SilhouetteProblem(scene.cue.vertices, scene.cue.faces, K, hard)
+    grid = problem.grid(T, 128, 0.3)
+    soft = problem.renderer(torch.tensor(T[:3, :3], dtype=torch.float32),
+                            torch.tensor(T[:3, 3], dtype=torch.float32),
+                            torch.tensor(grid_intrinsics(K, grid), dtype=torch.float32),
+                            grid.width, grid.height, 0.3)
+    target = problem.target(grid)
+    assert abs(float(soft.sum()) / float(target.sum()) - 1) < 0.03
+    # The plain SoftRas renderer shows the shared edges as seams: less coverage inside.
+    seams = SoftSilhouetteRenderer(scene.cue.vertices, scene.cue.faces, seamless=False)
+    plain = seams(torch.tensor(T[:3, :3], dtype=torch.float32),
+                  torch.tensor(T[:3, 3], dtype=torch.float32),
+                  torch.tensor(grid_intrinsics(K, grid), dtype=torch.float32),
+                  grid.width, grid.height, 0.3)
+    assert float(plain.sum()) < float(soft.sum()) - 10
+
+
+def _look_from(scene, distance):
+    """T_world_cam looking at the cue along its mean normal."""
+    n = scene.cue.face_normals.mean(0)
+    n /= np.linalg.norm(n)
+    centre = scene.cue.vertices.mean(0)
+    eye = centre + n * distance
+    z = -n
+    x = np.cross([0.3, 1.0, 0.2], z)
+    x /= np.linalg.norm(x)
+    return make_pose(np.column_stack([x, np.cross(z, x), z]), eye)
+
+
+@pytest.mark.parametrize('seed', [11, 12, 13])
+def test_round_trip_recovers_the_pose(seed):
+    rng = np.random.default_rng(seed)
+    scene = make_scene(rng)
+    while scene is None:
+        scene = make_scene(rng)
+    T_world_cam = _look_from(scene, rng.uniform(0.06, 0.09))
+    T_true = invert_pose(T_world_cam)
+    mask = rasterize(CAMERA, transform_points(T_true, scene.cue.vertices), scene.cue.faces,
+                     cull_backfaces=False).face_index[0] >= 0
+    T_init = _perturbed(T_world_cam, SPLITS['test'], rng)
+    pts = target_points(scene.organ, 100, seed=seed)
+    problem = SilhouetteProblem(scene.cue.vertices, scene.cue.faces, K, mask)
+    start = tre_mm(T_init, T_true, pts)
+    lm = fit_lm(problem, T_init)
+    assert tre_mm(lm.T_cam_model, T_true, pts) < min(1.0, start / 3)
+    assert lm.iou > 0.9
+    # The key points, exact here, with the silhouette (hybrid) do at least as well.
+    k3 = np.ascontiguousarray(scene.boundary[::3], dtype=np.float64)
+    k2 = cv2.projectPoints(k3, cv2.Rodrigues(T_true[:3, :3])[0], T_true[:3, 3], K, None)[0]
+    frame = FrameInput(CAMERA, scene.cue.vertices, scene.cue.faces, mask, k3,
+                       k2.reshape(-1, 2), T_init)
+    assert tre_mm(register_frame('hybrid', frame).T_cam_model, T_true, pts) < 0.5
+    # The paper's Adam loop lowers its loss from the start pose (its accuracy is measured
+    # by the benchmark, not asserted here).
+    adam = fit_adam(problem, T_init, AdamSettings(grid_px=96, steps=30))
+    assert adam.loss < adam.history[0]
