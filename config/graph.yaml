@@ -30,6 +30,11 @@ registration:
     method: pnp
     frame_id: endoscope_optical_frame
     degraded_rms_px: 1.5
+    silhouette:            # methods silhouette (the paper's Adam), lm and hybrid
+      grid_px: 64          # render grid, long side, around the cue
+      sigma: 0.7           # blur, squared grid pixels
+      iterations: 2        # LM iterations per frame (lm, hybrid)
+      adam_steps: 20       # Adam steps per frame (silhouette)
     pnp:
       ransac_threshold_px: 3.0
       ransac_iterations: 300

@@ -17,7 +17,7 @@ from .errors import CaseError, OverlayError
 from .geometry import CameraModel, check_rigid, invert_pose
 
 __all__ = ['Structure', 'Cue', 'Case', 'load_case', 'write_case', 'cast_cue_points',
-           'MIN_PNP_POINTS']
+           'cue_ribbon', 'MIN_PNP_POINTS']
 
 MIN_PNP_POINTS = 4
 _UNITS = {'m': 1.0, 'mm': 1e-3}
@@ -232,3 +232,66 @@ def cast_cue_points(case: Case, camera: CameraModel) -> list[np.ndarray]:
                             'misses every registration target at the key-frame pose')
         result.append(points)
     return result
+
+
+def _cast(case: Case, camera: CameraModel, pixels: np.ndarray) -> np.ndarray:
+    """Nearest hits (N, 3) of the rays through ``pixels`` on the targets; NaN on a miss."""
+    T_model_cam = invert_pose(case.keyframe_T_cam_model)
+    dirs = camera.pixel_rays(pixels) @ T_model_cam[:3, :3].T
+    origins = np.repeat(T_model_cam[None, :3, 3], len(dirs), axis=0)
+    locations, ray_ids, _ = case.target_intersector.intersects_location(origins, dirs,
+                                                                        multiple_hits=True)
+    points = np.full((len(dirs), 3), np.nan)
+    best = np.full(len(dirs), np.inf)
+    dist = np.einsum('ij,ij->i', locations - origins[ray_ids], dirs[ray_ids])
+    for loc, rid, d in zip(locations, ray_ids, dist):
+        if 0 < d < best[rid]:
+            best[rid], points[rid] = d, loc
+    return points
+
+
+def cue_ribbon(case: Case, camera: CameraModel, *, spacing_px: float = 8.0
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """The drawn cues as a 3D ribbon on the model: the stroke's two edges cast onto the
+    targets at the key frame, joined by triangles (the mesh a silhouette method renders).
+
+    Args:
+        case: the case; rays leave the camera at ``keyframe_T_cam_model``.
+        camera: intrinsics of the key frame.
+        spacing_px: distance between samples along each stroke.
+
+    Returns:
+        ``(vertices (V, 3), faces (F, 3))`` in the model frame, metres.
+
+    Raises:
+        CaseError: when a stroke's edge leaves the targets (names the cue).
+    """
+    verts, faces = [], []
+    for cue in case.cues:
+        pts = np.asarray(cue.points_px, dtype=np.float64)
+        path = np.vstack([pts, pts[:1]]) if cue.closed else pts
+        seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        arc = np.r_[0, np.cumsum(seg)]
+        if arc[-1] < 1:
+            raise CaseError(f'cue "{cue.name}" is too short for a ribbon')
+        s = np.linspace(0, arc[-1], max(2, int(np.ceil(arc[-1] / spacing_px)) + 1))
+        if cue.closed:
+            s = s[:-1]
+        centre = np.column_stack([np.interp(s, arc, path[:, 0]), np.interp(s, arc, path[:, 1])])
+        tangent = np.gradient(centre, axis=0) if len(centre) > 2 else np.diff(path, axis=0)
+        if cue.closed:
+            tangent = np.roll(centre, -1, 0) - np.roll(centre, 1, 0)
+        normal = np.column_stack([-tangent[:, 1], tangent[:, 0]])
+        normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-9)
+        half = cue.width_px / 2
+        edges = _cast(case, camera, np.vstack([centre - half * normal, centre + half * normal]))
+        if not np.all(np.isfinite(edges)):
+            raise CaseError(f'cue "{cue.name}": its stroke leaves the registration targets '
+                            'at the key-frame pose')
+        n, base = len(centre), sum(len(v) for v in verts)
+        i = np.arange(n if cue.closed else n - 1)
+        j = (i + 1) % n
+        faces.append(base + np.vstack([np.column_stack([i, j, n + i]),
+                                       np.column_stack([j, n + j, n + i])]))
+        verts.append(edges)
+    return np.vstack(verts), np.vstack(faces)

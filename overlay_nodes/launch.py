@@ -24,11 +24,11 @@ from . import bagio
 from .case import MIN_PNP_POINTS, cast_cue_points, load_case
 from .errors import BagError, CaseError, ConfigError, OverlayError
 from .geometry import CameraModel
+from .registration.methods import METHODS
 from .resources import config_dir
 
 __all__ = ['main', 'GraphPlan', 'plan_graph']
 
-METHODS = ('pnp',)
 NODES = ('recorder', 'registration', 'compositor', 'tracker', 'ingest')
 # Subscriptions that must be matched before the replay starts: topic -> nodes.
 EDGES = {

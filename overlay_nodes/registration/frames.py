@@ -1,6 +1,7 @@
 """Per-frame registration with memory: the previous pose seeds and disambiguates the next."""
 from __future__ import annotations
 
+import dataclasses
 import enum
 from dataclasses import dataclass
 
@@ -8,9 +9,10 @@ import numpy as np
 
 from ..errors import RegistrationError
 from ..geometry import CameraModel
+from ..tracking import draw_cue_mask
 from .pnp import PnPSettings, solve_pnp
 
-__all__ = ['RegistrationState', 'FrameResult', 'PnPRegistrar']
+__all__ = ['RegistrationState', 'FrameResult', 'PnPRegistrar', 'SilhouetteRegistrar']
 
 
 class RegistrationState(enum.IntEnum):
@@ -30,6 +32,7 @@ class FrameResult:
     T_cam_model: np.ndarray | None
     confidence: float = 0.0
     rms_px: float = float('nan')
+    loss: float = float('nan')
     num_points: int = 0
     num_visible: int = 0
     num_inliers: int = 0
@@ -87,3 +90,74 @@ class PnPRegistrar:
             solution_margin=res.margin,
             message=f'{inliers} of {n} points, {res.rms_px:.2f} px' if degraded else '',
             **counts)
+
+
+class SilhouetteRegistrar:
+    """Registration of a sequence by a silhouette method (``silhouette``, ``lm``, ``hybrid``).
+
+    Each frame's target mask is the polyline through the tracked key points, drawn as wide
+    as on the key frame times the cue's change of size in the image (the drawn width is in
+    pixels, the ribbon's in metres); the previous pose is the start.
+
+    Args:
+        method: one of :data:`.single.METHODS` other than ``pnp``.
+        ribbon: ``(vertices, faces)`` of the cue on the model (:func:`..case.cue_ribbon`).
+        points_3d: (N, 3) the cues' 3D key points.
+        cues: the case's cues (their point counts, ``closed`` and ``width_px``).
+        keyframe_T_cam_model: the first start pose.
+        degraded_iou: below this silhouette IoU a pose is DEGRADED.
+    """
+
+    def __init__(self, method: str, ribbon, points_3d: np.ndarray, cues,
+                 keyframe_T_cam_model: np.ndarray, *, settings=None,
+                 degraded_iou: float = 0.6):
+        from .single import MethodSettings   # torch only where a silhouette method runs
+        self.method = method
+        self.vertices, self.faces = ribbon
+        self.points_3d = np.asarray(points_3d, dtype=np.float64).reshape(-1, 3)
+        self.cues = tuple(cues)
+        self.settings = settings or MethodSettings()
+        self.degraded_iou = degraded_iou
+        self.previous = np.asarray(keyframe_T_cam_model, dtype=np.float64)
+        self.key_length = self._length(np.vstack([c.points_px for c in self.cues]))
+
+    def _length(self, points: np.ndarray) -> float:
+        total, start = 0.0, 0
+        for cue in self.cues:
+            p = points[start:start + len(cue.points_px)]
+            start += len(cue.points_px)
+            p = np.vstack([p, p[:1]]) if cue.closed else p
+            total += float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+        return total
+
+    def register(self, points_2d: np.ndarray, visible: np.ndarray,
+                 camera: CameraModel) -> FrameResult:
+        """Register one frame from its tracked key points (N, 2) and visibility (N,)."""
+        from .single import FrameInput, register_frame
+        n = len(self.points_3d)
+        points_2d = np.asarray(points_2d, dtype=np.float64).reshape(-1, 2)
+        visible = np.asarray(visible, bool).ravel()
+        if len(points_2d) != n or len(visible) != n:
+            return FrameResult(RegistrationState.LOST, None, num_points=len(points_2d),
+                               message=f'{len(points_2d)} key points for a cue of {n}')
+        visible &= np.all(np.isfinite(points_2d), axis=1)
+        counts = dict(num_points=n, num_visible=int(visible.sum()))
+        if not np.all(np.isfinite(points_2d)):
+            return FrameResult(RegistrationState.LOST, None, message='key points hold NaN',
+                               **counts)
+        zoom = self._length(points_2d) / max(self.key_length, 1e-9)
+        cues = [dataclasses.replace(c, width_px=c.width_px * zoom) for c in self.cues]
+        mask = draw_cue_mask((camera.height, camera.width), cues, points_2d)
+        frame = FrameInput(camera, self.vertices, self.faces, mask, self.points_3d[visible],
+                           points_2d[visible], self.previous)
+        try:
+            res = register_frame(self.method, frame, self.settings)
+        except RegistrationError as exc:
+            return FrameResult(RegistrationState.LOST, None, message=str(exc), **counts)
+        self.previous = res.T_cam_model
+        degraded = not res.iou >= self.degraded_iou
+        return FrameResult(
+            RegistrationState.DEGRADED if degraded else RegistrationState.REGISTERED,
+            res.T_cam_model, confidence=float(np.nan_to_num(res.iou)), rms_px=res.rms_px,
+            loss=res.loss, num_inliers=int(visible.sum()),
+            message=f'silhouette IoU {res.iou:.2f}' if degraded else '', **counts)

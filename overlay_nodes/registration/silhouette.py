@@ -9,7 +9,7 @@ cue, compared with the target mask by mean squared error, and the pose (translat
 6D rotation) optimised with Adam; the pose of the lowest loss is the result.
 
 The refinement of this project (``lm``): the same renderer, but Levenberg-Marquardt steps
-on the per-pixel residuals (the Jacobian by forward-mode autodiff, six tangents), coarse to
+on the per-pixel residuals (the Jacobian by finite differences, six renders), coarse to
 fine in grid size and blur, so a few tens of renders replace hundreds, the wide blur of the
 first levels reaches a far start and the sharp last level keeps the edges. Tracked key
 points, when given, join the residuals with a robust (Huber) weight: they fix the cue's
@@ -60,6 +60,7 @@ class LMSettings:
     margin: float = 0.3
     min_step: float = 1e-7           # stop a level when the step is this small (rad or m)
     align_moments: bool = True       # start by matching the silhouette's centroid and area
+    fd_step: float = 2e-5            # finite-difference step of the Jacobian (rad, m)
 
 
 @dataclass(frozen=True)
@@ -227,15 +228,23 @@ class _Residuals:
                                      self.sigma)
 
 
+def _jacobian(res: _Residuals, xi: torch.Tensor, r: torch.Tensor, step: float) -> torch.Tensor:
+    """(P, 6) Jacobian by forward differences: six renders, several times cheaper on the
+    CPU than forward-mode autodiff through the sparse renderer (its gradient is checked
+    separately)."""
+    eye = torch.eye(6) * step
+    return torch.stack([(res(xi + e) - r) / step for e in eye], 1).double()
+
+
+@torch.no_grad()
 def _lm_level(res: _Residuals, settings: LMSettings, iterations: int
               ) -> tuple[np.ndarray, float, int]:
     xi = torch.zeros(6)
-    jac = torch.func.jacfwd(res)
     r = res(xi)
     cost = float((r * r).sum())
     lam, renders = settings.damping, 1
     for _ in range(iterations):
-        J = jac(xi).double()
+        J = _jacobian(res, xi, r, settings.fd_step)
         renders += 6
         H = J.T @ J
         g = J.T @ r.double()

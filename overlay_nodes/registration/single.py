@@ -19,12 +19,11 @@ import numpy as np
 
 from ..errors import RegistrationError
 from ..geometry import CameraModel
+from .methods import METHODS
 from .pnp import PnPSettings, solve_pnp
 from .silhouette import AdamSettings, LMSettings, SilhouetteProblem, fit_adam, fit_lm
 
 __all__ = ['METHODS', 'FrameInput', 'MethodSettings', 'SingleResult', 'register_frame']
-
-METHODS = ('pnp', 'silhouette', 'lm', 'hybrid')
 
 
 @dataclass(frozen=True)

@@ -83,18 +83,12 @@ def matrix_to_rotation_6d(R: torch.Tensor) -> torch.Tensor:
 
 
 def axis_angle_to_matrix(w: torch.Tensor) -> torch.Tensor:
-    """(3,) rotation vector -> (3, 3) by Rodrigues' formula, smooth at zero."""
-    theta2 = (w * w).sum()
-    theta = torch.sqrt(theta2 + 1e-30)
-    small = theta2 < 1e-12
-    a = torch.where(small, 1 - theta2 / 6, torch.sin(theta) / theta)
-    b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(theta)) / (theta2 + 1e-30))
+    """(3,) rotation vector -> (3, 3), the exponential of its skew matrix."""
     zero = torch.zeros((), dtype=w.dtype)
     W = torch.stack([torch.stack([zero, -w[2], w[1]]),
                      torch.stack([w[2], zero, -w[0]]),
                      torch.stack([-w[1], w[0], zero])])
-    eye = torch.eye(3, dtype=w.dtype)
-    return eye + a * W + b * (W @ W)
+    return torch.linalg.matrix_exp(W)
 
 
 def project(vertices: torch.Tensor, R: torch.Tensor, t: torch.Tensor,

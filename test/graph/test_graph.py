@@ -77,3 +77,21 @@ def test_simulated_time_and_rate(small_surgery, tmp_path):
     replayed = run.log_times('/endoscope/image_raw/compressed')
     span_s = (replayed.max() - replayed.min()) / 1e9
     assert 0.4 * spec.seconds < span_s < 0.6 * spec.seconds      # played at about 2x
+
+
+def test_hybrid_silhouette_method_registers_the_run(small_surgery, tmp_path):
+    """``--method hybrid`` (PnP, then the silhouette of the cue ribbon against the mask
+    drawn from the tracked points): nearly every frame posed, TRE within the target."""
+    bag, case, spec = small_surgery
+    proc = _launch('--bag', str(bag), '--case', str(case), '--record', str(tmp_path / 'rec'),
+                   '--method', 'hybrid', '--rate', '0.3', '--log-dir', str(tmp_path / 'logs'))
+    assert proc.returncode == 0, proc.stderr
+    run = read_run(tmp_path / 'rec')
+    assert len(run.frames) == spec.num_frames
+    statuses = [f.status for f in run.frames if f.status is not None]
+    assert statuses and all(s.method == 'hybrid' for s in statuses)
+    targets = target_points(load_case(case).targets[0].mesh, 500)
+    errors = [tre_mm(f.T_est, f.T_true, targets) for f in run.frames
+              if f.T_est is not None and f.T_true is not None]
+    assert len(errors) >= 0.9 * len(run.frames)
+    assert np.median(errors) < 3.0
