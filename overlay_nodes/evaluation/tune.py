@@ -7,6 +7,7 @@ a 128-px grid at sigma 0.5) rather than by the loss of its own settings.
 from __future__ import annotations
 
 import argparse
+import csv
 import dataclasses
 import json
 import sys
@@ -97,7 +98,12 @@ def main(argv=None) -> int:
                                 sampler=optuna.samplers.TPESampler(seed=a.seed))
     study.enqueue_trial({})   # the defaults first, as the reference
     study.optimize(cost, n_trials=a.trials, show_progress_bar=sys.stderr.isatty())
-    study.trials_dataframe().to_csv(out / 'trials.csv', index=False)
+    names = sorted({k for t in study.trials for k in t.params})
+    with open(out / 'trials.csv', 'w', newline='') as f:
+        writer = csv.writer(f)
+        writer.writerow(['trial', 'cost'] + names)
+        for t in study.trials:
+            writer.writerow([t.number, t.value] + [t.params.get(k, '') for k in names])
     best = {'method': a.method, 'cost': study.best_value, 'params': study.best_params,
             'default_cost': study.trials[0].value, 'cases': len(frames)}
     (out / 'best.json').write_text(json.dumps(best, indent=2))

@@ -38,10 +38,12 @@ class AdamSettings:
     """The paper's optimisation: fixed grid and blur, Adam on translation + 6D rotation."""
 
     grid_px: int = 256               # long side of the render grid
-    sigma: float = 2.0               # blur, squared grid pixels
     steps: int = 100
-    lr_translation: float = 5e-4     # metres per step (Adam's step size)
-    lr_rotation: float = 5e-3        # per step, on the 6D entries
+    # Found by ``overlay-tune --method silhouette`` on the param split (10 trials, 12 cases;
+    # the cost fell from 0.0185 at sigma 2, 5e-4 m, 5e-3 to 0.0112), as the paper tuned.
+    sigma: float = 0.38              # blur, squared grid pixels
+    lr_translation: float = 3.4e-4   # metres per step (Adam's step size)
+    lr_rotation: float = 3.1e-2      # per step, on the 6D entries
     margin: float = 0.3              # grid margin around the cue, of its size
 
 
@@ -61,6 +63,7 @@ class LMSettings:
     min_step: float = 1e-7           # stop a level when the step is this small (rad or m)
     align_moments: bool = True       # start by matching the silhouette's centroid and area
     fd_step: float = 2e-5            # finite-difference step of the Jacobian (rad, m)
+    matched_target: bool = True      # compare with the mask given the render's edge profile
 
 
 @dataclass(frozen=True)
@@ -102,6 +105,8 @@ class SilhouetteProblem:
             self.keypoints_3d, self.keypoints_2d = k3[ok], k2[ok]
         v, u = np.nonzero(self.mask)
         self.mask_box = (u.min(), v.min(), u.max(), v.max())
+        self._sdt: np.ndarray | None = None
+        self._sdt_origin = (0, 0)
 
     def grid(self, T: np.ndarray, long_side: int, margin: float) -> Grid:
         """The grid around the mask and the cue projected at ``T``."""
@@ -123,6 +128,38 @@ class SilhouetteProblem:
                               flags=cv2.INTER_NEAREST, borderValue=0)
         coarse = cv2.resize(fine, (grid.width, grid.height), interpolation=cv2.INTER_AREA)
         return torch.from_numpy(coarse)
+
+    def matched_target(self, grid: Grid, sigma: float) -> torch.Tensor:
+        """The mask given the renderer's own edge profile (H, W): ``sigmoid(+-d^2/sigma)``
+        of each grid pixel's signed distance ``d`` (grid px) to the mask's outline.
+
+        A soft render and a box-filtered mask disagree at every corner of the outline (the
+        render's coverage falls off with the distance to the corner, the box filter's does
+        not), which biases the pose by a few tenths of a millimetre; this target has the
+        render's profile everywhere, so the residual vanishes at the true pose.
+        """
+        sdt = self._signed_distance()
+        ij = np.stack(np.meshgrid(np.arange(grid.width), np.arange(grid.height)), -1)
+        uv = grid.to_image(ij.reshape(-1, 2)) - np.array(self._sdt_origin)
+        mx = np.ascontiguousarray(uv[:, 0].reshape(grid.height, grid.width), np.float32)
+        my = np.ascontiguousarray(uv[:, 1].reshape(grid.height, grid.width), np.float32)
+        d = cv2.remap(sdt, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                      borderValue=-1e4) * grid.scale
+        return torch.sigmoid(torch.from_numpy(np.sign(d) * d * d / sigma).float())
+
+    def _signed_distance(self) -> np.ndarray:
+        """Signed distance (image px, positive inside) to the outline, on a crop."""
+        if self._sdt is None:
+            u0, v0, u1, v1 = self.mask_box
+            pad = int(0.6 * max(u1 - u0, v1 - v0)) + 16
+            x0, y0 = max(0, u0 - pad), max(0, v0 - pad)
+            crop = self.mask[y0:v1 + pad + 1, x0:u1 + pad + 1].astype(np.uint8)
+            inside = cv2.distanceTransform(crop, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+            outside = cv2.distanceTransform(1 - crop, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+            # Distances run from pixel centres; the outline lies half a pixel beyond them.
+            self._sdt = np.where(crop > 0, inside - 0.5, 0.5 - outside).astype(np.float32)
+            self._sdt_origin = (x0, y0)
+        return self._sdt
 
 
 def _iou(render: torch.Tensor, target: torch.Tensor) -> float:
@@ -189,7 +226,8 @@ class _Residuals:
         self.t0 = torch.tensor(T[:3, 3], dtype=torch.float32)
         self.c = torch.tensor(T[:3, :3] @ problem.centroid + T[:3, 3], dtype=torch.float32)
         self.K = torch.tensor(grid_intrinsics(problem.K, grid), dtype=torch.float32)
-        self.target = problem.target(grid).reshape(-1)
+        self.target = (problem.matched_target(grid, sigma) if settings.matched_target
+                       else problem.target(grid)).reshape(-1)
         self.kp_weight = None
         if problem.keypoints_3d is not None and settings.keypoint_weight > 0:
             self.k3 = torch.tensor(problem.keypoints_3d, dtype=torch.float32)

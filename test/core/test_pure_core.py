@@ -10,7 +10,8 @@ CORE = ['overlay_nodes.geometry', 'overlay_nodes.imaging', 'overlay_nodes.case',
         'overlay_nodes.evaluation.report', 'overlay_nodes.launch',
         'overlay_nodes.registration.silhouette', 'overlay_nodes.registration.single',
         'overlay_nodes.synthetic.cases', 'overlay_nodes.evaluation.register_cases',
-        'overlay_nodes.evaluation.cases_eval']
+        'overlay_nodes.evaluation.cases_eval', 'overlay_nodes.evaluation.tune',
+        'overlay_nodes.cue_quality']
 
 
 def test_core_imports_no_rclpy_or_messages():
