@@ -27,6 +27,7 @@ setup(
             'overlay-registration = overlay_nodes.nodes.registration:main',
             'overlay-compositor = overlay_nodes.nodes.compositor:main',
             'overlay-recorder = overlay_nodes.nodes.recorder:main',
+            'overlay-console = overlay_nodes.nodes.console:main',
             'overlay-make-surgery = overlay_nodes.synthetic.cli:main',
             'overlay-report = overlay_nodes.evaluation.report:main',
             'overlay-make-cases = overlay_nodes.synthetic.cases_cli:main',

@@ -32,8 +32,6 @@ from . import qos
 from .common import declare_settings, pose_to_msg, spin_node
 
 
-
-
 class RegistrationNode(Node):
     def __init__(self, **kwargs):
         super().__init__('registration', **kwargs)
@@ -65,9 +63,6 @@ class RegistrationNode(Node):
 
     def _silhouette_settings(self):
         """Per-frame silhouette options: one sharp level from the previous pose."""
-        import dataclasses   # torch is imported only where a silhouette method runs
-
-        from ..registration.single import MethodSettings
         grid = int(self.declare_parameter('silhouette.grid_px', 64).value)
         sigma = float(self.declare_parameter('silhouette.sigma', 0.7).value)
         iterations = int(self.declare_parameter('silhouette.iterations', 2).value)
@@ -77,6 +72,9 @@ class RegistrationNode(Node):
                               'adam_steps >= 1 are required')
         if self.method == 'pnp':
             return None
+        import dataclasses   # torch is imported only where a silhouette method runs
+
+        from ..registration.single import MethodSettings
         base = MethodSettings()
         level = ((grid, sigma, iterations),)
         return MethodSettings(
@@ -119,8 +117,8 @@ class RegistrationNode(Node):
                                                  settings=self.silhouette_settings)
             self.worker.start()
         self.get_logger().info(f'cue initialised: {len(points_3d)} 3D key points')
-        while self.pending:
-            self._on_keypoints(self.pending.popleft())
+        while self.pending:   # in order, none skipped: the key frame is among them
+            self._register(self.pending.popleft())
 
     def _on_keypoints(self, msg: TrackedKeypoints) -> None:
         if self.registrar is None and msg.state != TrackedKeypoints.STATE_WAITING_FOR_KEYFRAME:

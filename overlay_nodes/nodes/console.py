@@ -1,0 +1,95 @@
+"""Console node: serves the live overlay, the registration state, fps and latency on a page.
+
+Subscribes ``/overlay/image/compressed`` (newest frame wins), ``registration/status`` and
+``/endoscope/camera_info`` (the moment a frame enters the graph, for the latency); serves
+``http://HOST:PORT/`` with aiohttp. Runs until SIGINT/SIGTERM.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+
+import rclpy
+from aiohttp import web
+from overlay_msgs.msg import RegistrationStatus
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, CompressedImage
+
+from ..console import ConsoleState, make_app
+from . import qos
+from .common import make_executor, stamp_ns
+from .compositor import STATE_NAMES
+
+
+class ConsoleNode(Node):
+    def __init__(self, state: ConsoleState, **kwargs):
+        super().__init__('console', **kwargs)
+        self.state = state
+        self.create_subscription(CompressedImage, '/overlay/image/compressed', self._on_frame,
+                                 qos.IMAGE_SUB)
+        self.create_subscription(RegistrationStatus, 'registration/status', self._on_status,
+                                 qos.STATE)
+        self.create_subscription(CameraInfo, '/endoscope/camera_info', self._on_info,
+                                 qos.STATE)
+
+    def _on_info(self, msg: CameraInfo) -> None:
+        self.state.on_input(stamp_ns(msg.header.stamp), time.time())
+
+    def _on_frame(self, msg: CompressedImage) -> None:
+        self.state.on_frame(stamp_ns(msg.header.stamp), bytes(msg.data), time.time())
+
+    def _on_status(self, msg: RegistrationStatus) -> None:
+        self.state.on_status(stamp_ns(msg.header.stamp),
+                             state=STATE_NAMES.get(msg.state, str(msg.state)),
+                             method=msg.method, message=msg.message,
+                             registered=bool(msg.pose_valid))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog='overlay-console',
+                                description='Serve the live overlay on a local web page.')
+    p.add_argument('--host', default='127.0.0.1')
+    p.add_argument('--port', type=int, default=8080)
+    args, ros_args = p.parse_known_args(sys.argv[1:] if argv is None else argv)
+    if not 0 < args.port < 65536:
+        p.error('--port must be in 1..65535')
+    rclpy.init(args=['overlay-console', *ros_args])
+    state = ConsoleState()
+    node = ConsoleNode(state)
+    executor = make_executor('events')
+    executor.add_node(node)
+
+    stop = threading.Event()
+
+    def spin():
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+
+    spinner = threading.Thread(target=spin, daemon=True)
+    spinner.start()
+
+    async def app():
+        return make_app(state)
+    code = 0
+    try:
+        web.run_app(app(), host=args.host, port=args.port, print=lambda *_: node.get_logger()
+                    .info(f'serving http://{args.host}:{args.port}/'))
+    except OSError as exc:
+        print(f'overlay-console: cannot serve on {args.host}:{args.port} ({exc.strerror})',
+              file=sys.stderr)
+        code = 2
+    except KeyboardInterrupt:
+        pass
+    finally:
+        stop.set()            # the executor stops before the node goes (else it aborts)
+        spinner.join(timeout=5)
+        executor.remove_node(node)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,114 @@
+"""The console display in a real headless Chromium while the graph replays a bag."""
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from overlay_nodes.evaluation.runs import read_run
+
+pytestmark = pytest.mark.graph
+
+CHROMIUM = shutil.which('chromium') or '/usr/bin/chromium'
+CHROMEDRIVER = shutil.which('chromedriver') or '/usr/bin/chromedriver'
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(('127.0.0.1', 0))
+        return s.getsockname()[1]
+
+
+def _browser():
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = CHROMIUM
+    for flag in ('--headless=new', '--no-sandbox', '--disable-gpu', '--disable-quic',
+                 '--no-first-run', '--disable-background-networking',
+                 '--disable-component-update', '--disable-sync', '--window-size=1100,750',
+                 '--disable-dev-shm-usage'):
+        opts.add_argument(flag)
+    return webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+
+
+def _wait(predicate, timeout, what):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.2)
+    raise AssertionError(f'timed out waiting for {what}')
+
+
+@pytest.mark.skipif(not (Path(CHROMIUM).exists() and Path(CHROMEDRIVER).exists()),
+                    reason='Debian chromium and chromium-driver are not installed '
+                           '(.ci/run installs them)')
+def test_console_shows_live_frames_state_and_latency(small_surgery, tmp_path):
+    bag, case, spec = small_surgery
+    port = _free_port()
+    console = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.nodes.console',
+                                '--port', str(port)], stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True)
+    graph = None
+    driver = None
+    url = f'http://127.0.0.1:{port}/'
+    try:
+        def ready():
+            try:
+                return json.load(urllib.request.urlopen(url + 'status.json', timeout=1))
+            except OSError:
+                return None
+        assert _wait(ready, 30, 'the console to serve')['frames'] == 0
+        driver = _browser()
+        driver.get(url)
+        graph = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launch', '--bag',
+                                  str(bag), '--case', str(case), '--rate', '0.5', '--record',
+                                  str(tmp_path / 'rec'), '--log-dir', str(tmp_path / 'logs')],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+        def shown():
+            return int(driver.find_element('id', 'shown').text or 0)
+        _wait(lambda: shown() >= 5, 90, 'frames in the page')
+        view = driver.find_element('id', 'view')
+        shots, indices, states, latencies = [], [], [], []
+        for _ in range(3):
+            shots.append(cv2.imdecode(np.frombuffer(view.screenshot_as_png, np.uint8), 1))
+            indices.append(int(view.get_attribute('data-index')))
+            states.append(driver.find_element('id', 'state').text)
+            latencies.append(driver.find_element('id', 'latency').text)
+            time.sleep(0.7)
+        if os.environ.get('OVERLAY_SCREENSHOTS'):
+            driver.save_screenshot(str(Path(os.environ['OVERLAY_SCREENSHOTS']) / 'console.png'))
+        out, err = graph.communicate(timeout=120)
+        assert graph.returncode == 0, err
+    finally:
+        if driver is not None:
+            driver.quit()
+        if graph is not None and graph.poll() is None:
+            graph.kill()
+        console.terminate()
+        console.wait(timeout=20)
+
+    # Frames arrived and changed: newer indices, different pictures, not blank.
+    assert indices[0] < indices[1] < indices[2]
+    assert all(s.std() > 5 for s in shots)
+    assert np.abs(shots[0].astype(int) - shots[2].astype(int)).mean() > 0.5
+    # The state shown is what the registration published for that run.
+    recorded = {f.status.state for f in read_run(tmp_path / 'rec').frames
+                if f.status is not None}
+    names = {0: 'INITIALISING', 1: 'REGISTERED', 2: 'DEGRADED', 3: 'LOST'}
+    assert set(states) <= {names[s] for s in recorded}, (states, recorded)
+    assert 'REGISTERED' in states
+    # Latency from the image stamps: a number of milliseconds, well under a second.
+    assert all(0 < float(x) < 1000 for x in latencies), latencies
+    assert console.returncode in (0, -15)
