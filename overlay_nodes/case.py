@@ -17,7 +17,7 @@ from .errors import CaseError, OverlayError
 from .geometry import CameraModel, check_rigid, invert_pose
 
 __all__ = ['Structure', 'Cue', 'Case', 'load_case', 'write_case', 'cast_cue_points',
-           'cue_ribbon', 'MIN_PNP_POINTS']
+           'cast_rays', 'cue_ribbon', 'MIN_PNP_POINTS']
 
 MIN_PNP_POINTS = 4
 _UNITS = {'m': 1.0, 'mm': 1e-3}
@@ -209,22 +209,11 @@ def cast_cue_points(case: Case, camera: CameraModel) -> list[np.ndarray]:
     Raises:
         CaseError: when a ray misses every registration target (names the point).
     """
-    T_model_cam = invert_pose(case.keyframe_T_cam_model)
-    intersector = case.target_intersector
     result = []
-    for ci, cue in enumerate(case.cues):
-        dirs_cam = camera.pixel_rays(cue.points_px)
-        dirs = dirs_cam @ T_model_cam[:3, :3].T
-        origins = np.repeat(T_model_cam[None, :3, 3], len(dirs), axis=0)
-        locations, ray_ids, _ = intersector.intersects_location(origins, dirs,
-                                                                multiple_hits=True)
-        points = np.full((len(dirs), 3), np.nan)
-        best = np.full(len(dirs), np.inf)
-        dist = np.einsum('ij,ij->i', locations - origins[ray_ids], dirs[ray_ids])
-        for loc, rid, d in zip(locations, ray_ids, dist):
-            if 0 < d < best[rid]:
-                best[rid], points[rid] = d, loc
-        missed = np.flatnonzero(~np.isfinite(best))
+    for cue in case.cues:
+        points = cast_rays(case.target_intersector, case.keyframe_T_cam_model, camera,
+                           cue.points_px)
+        missed = np.flatnonzero(~np.all(np.isfinite(points), axis=1))
         if missed.size:
             j = int(missed[0])
             u, v = cue.points_px[j]
@@ -234,14 +223,21 @@ def cast_cue_points(case: Case, camera: CameraModel) -> list[np.ndarray]:
     return result
 
 
-def _cast(case: Case, camera: CameraModel, pixels: np.ndarray) -> np.ndarray:
-    """Nearest hits (N, 3) of the rays through ``pixels`` on the targets; NaN on a miss."""
-    T_model_cam = invert_pose(case.keyframe_T_cam_model)
+def cast_rays(intersector, T_cam_model: np.ndarray, camera: CameraModel,
+              pixels: np.ndarray) -> np.ndarray:
+    """Nearest hits (N, 3), model frame, of the rays through ``pixels`` from a camera at
+    ``T_cam_model`` on the intersector's mesh (``Case.target_intersector``); NaN on a miss."""
+    pixels = np.asarray(pixels, dtype=np.float64).reshape(-1, 2)
+    if not len(pixels):
+        return np.zeros((0, 3))
+    T_model_cam = invert_pose(T_cam_model)
     dirs = camera.pixel_rays(pixels) @ T_model_cam[:3, :3].T
     origins = np.repeat(T_model_cam[None, :3, 3], len(dirs), axis=0)
-    locations, ray_ids, _ = case.target_intersector.intersects_location(origins, dirs,
-                                                                        multiple_hits=True)
+    locations, ray_ids, _ = intersector.intersects_location(origins, dirs,
+                                                            multiple_hits=True)
     points = np.full((len(dirs), 3), np.nan)
+    if not len(ray_ids):
+        return points
     best = np.full(len(dirs), np.inf)
     dist = np.einsum('ij,ij->i', locations - origins[ray_ids], dirs[ray_ids])
     for loc, rid, d in zip(locations, ray_ids, dist):
@@ -284,7 +280,8 @@ def cue_ribbon(case: Case, camera: CameraModel, *, spacing_px: float = 8.0
         normal = np.column_stack([-tangent[:, 1], tangent[:, 0]])
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-9)
         half = cue.width_px / 2
-        edges = _cast(case, camera, np.vstack([centre - half * normal, centre + half * normal]))
+        edges = cast_rays(case.target_intersector, case.keyframe_T_cam_model, camera,
+                          np.vstack([centre - half * normal, centre + half * normal]))
         if not np.all(np.isfinite(edges)):
             raise CaseError(f'cue "{cue.name}": its stroke leaves the registration targets '
                             'at the key-frame pose')

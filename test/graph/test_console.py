@@ -1,8 +1,6 @@
 """The console display in a real headless Chromium while the graph replays a bag."""
 import json
 import os
-import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -17,50 +15,15 @@ from overlay_nodes.evaluation.runs import read_run
 
 pytestmark = pytest.mark.graph
 
-CHROMIUM = shutil.which('chromium') or '/usr/bin/chromium'
-CHROMEDRIVER = shutil.which('chromedriver') or '/usr/bin/chromedriver'
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(('127.0.0.1', 0))
-        return s.getsockname()[1]
-
-
-def _browser():
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = CHROMIUM
-    for flag in ('--headless=new', '--no-sandbox', '--disable-gpu', '--disable-quic',
-                 '--no-first-run', '--disable-background-networking',
-                 '--disable-component-update', '--disable-sync', '--window-size=1100,750',
-                 '--disable-dev-shm-usage'):
-        opts.add_argument(flag)
-    return webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
-
-
-def _wait(predicate, timeout, what):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.2)
-    raise AssertionError(f'timed out waiting for {what}')
-
-
-@pytest.mark.skipif(not (Path(CHROMIUM).exists() and Path(CHROMEDRIVER).exists()),
-                    reason='Debian chromium and chromium-driver are not installed '
-                           '(.ci/run installs them)')
-def test_console_shows_live_frames_state_and_latency(small_surgery, tmp_path):
+def test_console_shows_live_frames_state_and_latency(small_surgery, tmp_path, browser,
+                                                     free_port, wait_for):
     bag, case, spec = small_surgery
-    port = _free_port()
+    port = free_port
     console = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.nodes.console',
                                 '--port', str(port)], stdout=subprocess.PIPE,
                                stderr=subprocess.STDOUT, text=True)
     graph = None
-    driver = None
+    driver = browser
     url = f'http://127.0.0.1:{port}/'
     try:
         def ready():
@@ -68,8 +31,7 @@ def test_console_shows_live_frames_state_and_latency(small_surgery, tmp_path):
                 return json.load(urllib.request.urlopen(url + 'status.json', timeout=1))
             except OSError:
                 return None
-        assert _wait(ready, 30, 'the console to serve')['frames'] == 0
-        driver = _browser()
+        assert wait_for(ready, 30, 'the console to serve')['frames'] == 0
         driver.get(url)
         graph = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launch', '--bag',
                                   str(bag), '--case', str(case), '--rate', '0.5', '--record',
@@ -78,7 +40,7 @@ def test_console_shows_live_frames_state_and_latency(small_surgery, tmp_path):
 
         def shown():
             return int(driver.find_element('id', 'shown').text or 0)
-        _wait(lambda: shown() >= 5, 90, 'frames in the page')
+        wait_for(lambda: shown() >= 5, 90, 'frames in the page')
         view = driver.find_element('id', 'view')
         shots, indices, states, latencies = [], [], [], []
         for _ in range(3):
@@ -92,8 +54,6 @@ def test_console_shows_live_frames_state_and_latency(small_surgery, tmp_path):
         out, err = graph.communicate(timeout=120)
         assert graph.returncode == 0, err
     finally:
-        if driver is not None:
-            driver.quit()
         if graph is not None and graph.poll() is None:
             graph.kill()
         console.terminate()

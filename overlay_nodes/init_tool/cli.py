@@ -1,0 +1,50 @@
+"""``overlay-init``: the key-frame initialisation page for a bag and a case."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from aiohttp import web
+
+from ..errors import OverlayError
+from .session import InitSession, load_keyframe
+from .web import make_app
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog='overlay-init', description='Align the model on a key '
+                                'frame by hand, draw cues, and save the case.')
+    p.add_argument('--bag', required=True)
+    p.add_argument('--frame', type=int, default=0, help='index of the key frame (default 0)')
+    p.add_argument('--case', required=True, help='the case to update, or to create with '
+                   '--model')
+    p.add_argument('--model', help='create CASE with the model of this case file')
+    p.add_argument('--host', default='127.0.0.1')
+    p.add_argument('--port', type=int, default=8081)
+    a = p.parse_args(argv)
+    try:
+        if a.model is None and not Path(a.case).is_file():
+            raise OverlayError(f'case file {a.case} does not exist; to create it, give '
+                               '--model CASE_WITH_THE_MODEL')
+        rgb, camera = load_keyframe(a.bag, a.frame)
+        session = InitSession(rgb, camera, a.frame, a.case, model_from=a.model)
+    except OverlayError as exc:
+        print(f'overlay-init: {exc}', file=sys.stderr)
+        return 2
+
+    async def app():
+        return make_app(session)
+    try:
+        web.run_app(app(), host=a.host, port=a.port,
+                    print=lambda *_: print(f'overlay-init: http://{a.host}:{a.port}/',
+                                           file=sys.stderr, flush=True))
+    except OSError as exc:
+        print(f'overlay-init: cannot serve on {a.host}:{a.port} ({exc.strerror})',
+              file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
