@@ -6,6 +6,7 @@ re-published with every image, carrying that image's header (contract).
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -137,17 +138,31 @@ class VideoReplay:
     def __init__(self, path, camera_yaml, *, settings: ReplaySettings = ReplaySettings(),
                  frame_id: str = 'endoscope_optical_frame', fps: float = 0.0):
         self.path = Path(path)
-        if not self.path.is_file():
+        # A V4L2 device (/dev/videoN, or its number) is read live: every frame is
+        # published as it comes, stamped with the time it was read; a file is paced.
+        self.device = str(path).startswith('/dev/video') or str(path).isdigit()
+        if not self.device and not self.path.is_file():
             raise OverlayError(f'video file {self.path} does not exist')
         self.camera = load_camera_yaml(camera_yaml)
         self.settings = settings
         self.frame_id = frame_id
-        cap = cv2.VideoCapture(str(self.path))
-        if not cap.isOpened():
-            raise OverlayError(f'video file {self.path} cannot be opened')
+        cap = self._open()
         self.fps = fps or cap.get(cv2.CAP_PROP_FPS) or 30.0
-        self.images_total = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) or 0
+        self.images_total = 0 if self.device else int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
         cap.release()
+
+    def _open(self) -> cv2.VideoCapture:
+        if self.device:
+            source = int(str(self.path)) if str(self.path).isdigit() else str(self.path)
+            cap = cv2.VideoCapture(source, cv2.CAP_V4L2)
+            cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.camera.width)
+            cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.camera.height)
+        else:
+            cap = cv2.VideoCapture(str(self.path))
+        if not cap.isOpened():
+            raise OverlayError(f'video {"device" if self.device else "file"} {self.path} '
+                               'cannot be opened')
+        return cap
 
     def topics(self) -> dict[str, str]:
         return {bagio.IMAGE_TOPIC: IMAGE, bagio.CAMERA_INFO_TOPIC: CAMERA_INFO}
@@ -163,8 +178,9 @@ class VideoReplay:
             roi=types['sensor_msgs/msg/RegionOfInterest'](x_offset=0, y_offset=0, height=0,
                                                            width=0, do_rectify=False))
         index, lap_due = 0, 0.0
+        start = time.monotonic()
         while True:
-            cap = cv2.VideoCapture(str(self.path))
+            cap = self._open()
             frame = 0
             while True:
                 ok, bgr = cap.read()
@@ -173,7 +189,8 @@ class VideoReplay:
                 if bgr.shape[1] != cam.width or bgr.shape[0] != cam.height:
                     raise OverlayError(f'video frame {frame} is {bgr.shape[1]}x{bgr.shape[0]}, '
                                        f'the calibration says {cam.width}x{cam.height}')
-                due = lap_due + frame / self.fps / self.settings.rate
+                due = (time.monotonic() - start if self.device
+                       else lap_due + frame / self.fps / self.settings.rate)
                 t_ns = start_wall_ns + int(due * 1e9)
                 header = bagio.make_header(t_ns, self.frame_id)
                 rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
@@ -187,6 +204,6 @@ class VideoReplay:
                 frame += 1
                 index += 1
             cap.release()
-            if not self.settings.loop or frame == 0:
+            if self.device or not self.settings.loop or frame == 0:
                 return
             lap_due += frame / self.fps / self.settings.rate

@@ -48,3 +48,11 @@ def test_size_mismatch_and_missing_files(video, tmp_path):
         list(VideoReplay(path, wrong).batches(start_wall_ns=0))
     with pytest.raises(OverlayError, match='does not exist'):
         VideoReplay(tmp_path / 'none.avi', wrong)
+
+
+def test_a_video_device_that_cannot_be_opened_is_named(video):
+    """V4L2 devices go through OpenCV's V4L2 backend; none exists on a CI machine, so only
+    the refusal is testable here."""
+    _, calib = video
+    with pytest.raises(OverlayError, match='video device /dev/video97 cannot be opened'):
+        VideoReplay('/dev/video97', calib)

@@ -95,3 +95,28 @@ def test_hybrid_silhouette_method_registers_the_run(small_surgery, tmp_path):
               if f.T_est is not None and f.T_true is not None]
     assert len(errors) >= 0.9 * len(run.frames)
     assert np.median(errors) < 3.0
+
+
+def test_recorded_bag_passes_mcap_validation_and_reads_in_rosbags(graph_run, tmp_path):
+    """What the recorder wrote is a valid mcap (CRCs checked by the ``mcap`` package's
+    reader, every channel with its ros2msg schema) and rosbags reads the same messages."""
+    from mcap.reader import make_reader
+    from rosbags.highlevel import AnyReader
+
+    from overlay_nodes import bagio
+    run, _, _ = graph_run
+    files = sorted(run.path.glob('*.mcap'))
+    assert files
+    counts = {}
+    for f in files:
+        with open(f, 'rb') as stream:
+            reader = make_reader(stream, validate_crcs=True)
+            summary = reader.get_summary()
+            assert summary is not None and summary.statistics.message_count > 0
+            for schema, channel, _ in reader.iter_messages():
+                assert schema is not None and schema.encoding == 'ros2msg' and schema.data
+                counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    with AnyReader([run.path], default_typestore=bagio.typestore()) as reader:
+        theirs = {c.topic: c.msgcount for c in reader.connections}
+    assert counts == theirs
+    assert counts['/overlay/image/compressed'] == counts['/endoscope/image_raw/compressed']
