@@ -51,6 +51,8 @@ compositor:
   ros__parameters:
     jpeg_quality: 80
     result_timeout_s: 0.5
+    min_confidence: 0.3    # below it (or DEGRADED) the model is faded and marked doubtful
+    doubtful_alpha: 0.35   # fade of a doubtful pose (1: as a confident one)
     style:
       render_scale: 0.35
       fill_alpha_visible: 0.40

@@ -8,6 +8,7 @@ without one is shown plainly marked as not registered.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import time
 
 import numpy as np
@@ -38,6 +39,11 @@ class CompositorNode(Node):
         self.style = declare_settings(self, OverlayStyle, 'style.')
         self.jpeg_quality = int(self.declare_parameter('jpeg_quality', 80).value)
         timeout = float(self.declare_parameter('result_timeout_s', 0.5).value)
+        # A pose the registration doubts (DEGRADED, or confidence below this) is drawn
+        # faded to doubtful_alpha and the status line says why.
+        self.min_confidence = float(self.declare_parameter('min_confidence', 0.3).value)
+        self.doubtful_style = dataclasses.replace(
+            self.style, dim_alpha=float(self.declare_parameter('doubtful_alpha', 0.35).value))
         self.model = OverlayModel.from_structures(
             load_case(self.declare_parameter('case', '').value).structures)
         self.matcher = StampMatcher(timeout_s=timeout)
@@ -100,15 +106,23 @@ class CompositorNode(Node):
             raise OverlayError(f'image is {rgb.shape[1]}x{rgb.shape[0]} but camera_info says '
                                f'{camera.width}x{camera.height}')
         registered = status is not None and status.pose_valid and camera is not None
+        doubtful = registered and (status.state == RegistrationStatus.STATE_DEGRADED
+                                   or not status.confidence >= self.min_confidence)
         if registered:
-            rgb = render_overlay(rgb, camera, self.model, msg_to_pose(status.pose), self.style)
+            rgb = render_overlay(rgb, camera, self.model, msg_to_pose(status.pose),
+                                 self.doubtful_style if doubtful else self.style)
         else:
             rgb = rgb.copy()
         now = time.monotonic()
         self.published.append(now)
         fps = ((len(self.published) - 1) / (now - self.published[0])
                if len(self.published) > 1 and now > self.published[0] else 0.0)
-        draw_status_bar(rgb, self._status_text(status, fps, registered), ok=registered)
+        text = self._status_text(status, fps, registered)
+        if doubtful:
+            text = (f'DOUBTFUL POSE (confidence {status.confidence:.2f}'
+                    f'{", " + status.message if status.message else ""}) - model faded | '
+                    + text)
+        draw_status_bar(rgb, text, ok=registered and not doubtful)
         self.counts['overlays out' if registered else 'unregistered out'] += 1
         # Like image_transport, each representation is made only when someone listens.
         header = Header(frame_id=str(image.header.frame_id))

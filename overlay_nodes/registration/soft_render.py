@@ -191,19 +191,20 @@ def coverage(tri: torch.Tensor, width: int, height: int, sigma: float, *,
                               _REACH_SIGMAS * float(np.sqrt(sigma)))
         ab_d = torch.roll(tri.detach(), -1, dims=1) - tri.detach()
         area = ab_d[:, 0, 0] * (-ab_d[:, 2, 1]) - ab_d[:, 0, 1] * (-ab_d[:, 2, 0])
-    pix = torch.stack([px, py], 1).to(tri.dtype)                        # (Q, 2)
     a = tri[face]                                                       # (Q, 3, 2)
-    ab = torch.roll(a, -1, dims=1) - a
-    ap = pix[:, None, :] - a
-    len2 = (ab * ab).sum(-1).clamp_min(1e-12)
-    s = ((ap * ab).sum(-1) / len2).clamp(0.0, 1.0)
-    diff = ap - s[..., None] * ab
-    d2 = (diff * diff).sum(-1)                                          # (Q, 3)
+    ax, ay = a[..., 0], a[..., 1]                                       # (Q, 3) each
+    abx, aby = torch.roll(ax, -1, dims=1) - ax, torch.roll(ay, -1, dims=1) - ay
+    apx = px.to(tri.dtype)[:, None] - ax
+    apy = py.to(tri.dtype)[:, None] - ay
+    len2 = (abx * abx + aby * aby).clamp_min(1e-12)
+    s = ((apx * abx + apy * aby) / len2).clamp(0.0, 1.0)
+    dx, dy = apx - s * abx, apy - s * aby
+    d2 = dx * dx + dy * dy                                              # (Q, 3)
     if outline is not None:
         d2 = torch.where(outline[face], d2, torch.full_like(d2, _FAR))
     d2 = d2.amin(-1)                                                    # (Q,)
     with torch.no_grad():
-        cross = ab[..., 0] * ap[..., 1] - ab[..., 1] * ap[..., 0]       # (Q, 3)
+        cross = abx * apy - aby * apx                                   # (Q, 3)
         inside = ((cross * area[face, None]) > 0).all(-1)
     x = torch.where(inside, d2, -d2) / sigma
     # log(1 - sigmoid(x)) = -softplus(x): a product of many coverages without underflow.
