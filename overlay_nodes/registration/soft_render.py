@@ -84,7 +84,7 @@ def matrix_to_rotation_6d(R: torch.Tensor) -> torch.Tensor:
 
 def axis_angle_to_matrix(w: torch.Tensor) -> torch.Tensor:
     """(3,) rotation vector -> (3, 3), the exponential of its skew matrix."""
-    zero = torch.zeros((), dtype=w.dtype)
+    zero = torch.zeros((), dtype=w.dtype, device=w.device)
     W = torch.stack([torch.stack([zero, -w[2], w[1]]),
                      torch.stack([w[2], zero, -w[0]]),
                      torch.stack([-w[1], w[0], zero])])
@@ -166,11 +166,12 @@ def _pairs(tri: torch.Tensor, width: int, height: int, reach: float):
     """(face, pixel) pairs within ``reach`` pixels of each triangle's bounding box."""
     lo = torch.floor(tri.amin(1) - reach).clamp_min(0).long()           # (F, 2)
     hi = torch.ceil(tri.amax(1) + reach)
-    hi = torch.minimum(hi, torch.tensor([width - 1, height - 1], dtype=hi.dtype)).long()
+    hi = torch.minimum(hi, torch.tensor([width - 1, height - 1], dtype=hi.dtype,
+                                        device=hi.device)).long()
     size = (hi - lo + 1).clamp_min(0)                                   # (F, 2)
     counts = size[:, 0] * size[:, 1]
-    face = torch.repeat_interleave(torch.arange(len(tri)), counts)
-    local = torch.arange(int(counts.sum())) - torch.repeat_interleave(
+    face = torch.repeat_interleave(torch.arange(len(tri), device=tri.device), counts)
+    local = torch.arange(int(counts.sum()), device=tri.device) - torch.repeat_interleave(
         torch.cumsum(counts, 0) - counts, counts)
     bw = size[face, 0]
     x = lo[face, 0] + local % bw.clamp_min(1)
@@ -208,6 +209,6 @@ def coverage(tri: torch.Tensor, width: int, height: int, sigma: float, *,
         inside = ((cross * area[face, None]) > 0).all(-1)
     x = torch.where(inside, d2, -d2) / sigma
     # log(1 - sigmoid(x)) = -softplus(x): a product of many coverages without underflow.
-    acc = torch.zeros(width * height, dtype=tri.dtype).index_add(
+    acc = torch.zeros(width * height, dtype=tri.dtype, device=tri.device).index_add(
         0, py * width + px, nn.functional.softplus(x))
     return (1.0 - torch.exp(-acc)).reshape(height, width)
