@@ -50,8 +50,9 @@ def main():
         checks = {'tre_p50': s['est_tre_mm']['p50'], 'tre_p90': s['est_tre_mm']['p90'],
                   'rot_p50': s['est_rotation_deg']['p50'], 'fail': s['failure_rate'],
                   'time_s': s['time_s_p50']}
-        ok = all(v is not None and v <= TARGETS[k] for k, v in checks.items())
-        print(f'  {m:<11} {"meets every target" if ok else "misses: " + ", ".join(k for k, v in checks.items() if v is None or v > TARGETS[k])}')
+        missed = [k for k, v in checks.items() if v is None or v > TARGETS[k]]
+        print(f'  {m:<11} ' + ('misses: ' + ', '.join(missed) if missed
+                               else 'meets every target'))
 
 
 if __name__ == '__main__':

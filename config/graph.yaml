@@ -70,5 +70,6 @@ recorder:
       - /registration/pose
       - /registration/status
       - /overlay/image/compressed
+      - /diagnostics
     stop_topic: /overlay/image/compressed
     finish_idle_s: 3.0

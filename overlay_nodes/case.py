@@ -17,7 +17,7 @@ from .errors import CaseError, OverlayError
 from .geometry import CameraModel, check_rigid, invert_pose
 
 __all__ = ['Structure', 'Cue', 'Case', 'load_case', 'write_case', 'cast_cue_points',
-           'cast_rays', 'cue_ribbon', 'MIN_PNP_POINTS']
+           'cast_rays', 'cue_ribbon', 'load_mesh', 'MIN_PNP_POINTS']
 
 MIN_PNP_POINTS = 4
 _UNITS = {'m': 1.0, 'mm': 1e-3}
@@ -82,11 +82,15 @@ def _require(mapping, key, where):
     return mapping[key]
 
 
-def _load_mesh(path: Path, scale: float, where: str) -> trimesh.Trimesh:
+def load_mesh(path: Path, *, scale: float = 1.0, where: str = 'mesh',
+              process: bool = True) -> trimesh.Trimesh:
+    """A triangle mesh from PLY/STL/OBJ, checked (exists, readable, has finite triangles)
+    and scaled; ``CaseError`` names the problem, prefixed by ``where``."""
+    path = Path(path)
     if not path.is_file():
         raise CaseError(f'{where}: mesh file {path} does not exist')
     try:
-        mesh = trimesh.load_mesh(path, process=True)
+        mesh = trimesh.load_mesh(path, process=process)
     except Exception as exc:  # trimesh raises many kinds on malformed files
         raise CaseError(f'{where}: mesh {path} cannot be read ({exc})') from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
@@ -153,7 +157,7 @@ def load_case(path) -> Case:
             raise CaseError(f'{where}.color must be three numbers in 0..1')
         structures.append(Structure(
             name=str(entry.get('name', f'structure{i}')),
-            mesh=_load_mesh(path.parent / mesh_file, scale, where),
+            mesh=load_mesh(path.parent / mesh_file, scale=scale, where=where),
             color=tuple(float(c) for c in color),
             registration_target=bool(entry.get('registration_target', False)),
             mesh_file=mesh_file))

@@ -155,17 +155,20 @@ def render_overlay(rgb: np.ndarray, camera: CameraModel, model: OverlayModel,
     tint = cv2.resize(np.clip(color * 255, 0, 255).astype(np.uint8), size,
                       interpolation=cv2.INTER_LINEAR)
     out[y0:y1, x0:x1] = cv2.blendLinear(out[y0:y1, x0:x1], tint, 1 - w, w)
-    # Silhouette outlines at full resolution.
+    # Silhouette outlines at full resolution; a dimmed model gets translucent outlines.
     scale = np.array([(x1 - x0) / sub.width, (y1 - y0) / sub.height])
+    under = out[y0:y1, x0:x1].copy() if style.dim_alpha < 1 else None
     for i in order:
         if not masks[i].any():
             continue
         contours, _ = cv2.findContours(masks[i], cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         lines = [np.round((cv2.approxPolyDP(c, 0.6, True).reshape(-1, 2) + 0.5) * scale - 0.5
                           + [x0, y0]).astype(np.int32) for c in contours]
-        rgb_color = tuple(int(255 * c * min(1.0, style.dim_alpha + 0.3))
-                          for c in model.colors[i])
+        rgb_color = tuple(int(255 * c) for c in model.colors[i])
         cv2.polylines(out, lines, True, rgb_color, style.outline_px, cv2.LINE_AA)
+    if under is not None:
+        d = float(np.clip(style.dim_alpha, 0.0, 1.0))
+        out[y0:y1, x0:x1] = cv2.addWeighted(out[y0:y1, x0:x1], d, under, 1 - d, 0)
     return out
 
 

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 import trimesh
 
+from ..case import load_mesh
 from ..errors import OverlayError
 from ..geometry import CameraModel, check_rigid
 from ..registration.single import FrameInput
@@ -71,15 +72,7 @@ class _Meshes:
 
     def get(self, path: Path, cid: str) -> trimesh.Trimesh:
         if path not in self.cache:
-            if not path.is_file():
-                raise OverlayError(f'case {cid}: mesh {path} does not exist')
-            try:
-                mesh = trimesh.load_mesh(path, process=False)
-            except Exception as exc:  # trimesh raises many kinds on malformed files
-                raise OverlayError(f'case {cid}: mesh {path} cannot be read ({exc})') from None
-            if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-                raise OverlayError(f'case {cid}: mesh {path} has no triangles')
-            self.cache[path] = mesh
+            self.cache[path] = load_mesh(path, where=f'case {cid}', process=False)
         return self.cache[path]
 
 

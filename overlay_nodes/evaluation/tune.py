@@ -63,6 +63,17 @@ def _settings(method: str, trial: optuna.Trial) -> MethodSettings:
     return dataclasses.replace(base, **{which: lm})
 
 
+def _defaults(method: str) -> dict:
+    """The search parameters' values in the current defaults."""
+    base = MethodSettings()
+    if method == 'silhouette':
+        return {'lr_translation': base.adam.lr_translation,
+                'lr_rotation': base.adam.lr_rotation, 'sigma': base.adam.sigma}
+    if method == 'lm':
+        return {'sigma_scale': 1.0, 'prior_weight': base.lm.prior_weight}
+    return {'sigma_scale': 1.0, 'keypoint_weight': base.hybrid.keypoint_weight}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description='Tune a silhouette method with Optuna on the '
                                 'parameterisation split (cost: mean reference loss).')
@@ -96,7 +107,7 @@ def main(argv=None) -> int:
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = optuna.create_study(direction='minimize',
                                 sampler=optuna.samplers.TPESampler(seed=a.seed))
-    study.enqueue_trial({})   # the defaults first, as the reference
+    study.enqueue_trial(_defaults(a.method))   # the current defaults first: the reference
     study.optimize(cost, n_trials=a.trials, show_progress_bar=sys.stderr.isatty())
     names = sorted({k for t in study.trials for k in t.params})
     with open(out / 'trials.csv', 'w', newline='') as f:

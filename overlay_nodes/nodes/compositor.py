@@ -24,6 +24,7 @@ from ..imaging import encode_jpeg, image_to_rgb, rgb_to_image_fields
 from ..overlay import OverlayModel, OverlayStyle, draw_status_bar, render_overlay
 from ..sync import StampMatcher
 from . import qos
+from .diagnostics import OK, WARN, NodeDiagnostics
 from .common import (declare_settings, msg_to_pose, raw_image, spin_node, stamp_ns,
                      steady_clock, warm_up, when_spinning)
 
@@ -54,6 +55,7 @@ class CompositorNode(Node):
         warm_up()
         self._warm_up_rendering()
         self.pub = self.create_publisher(Image, '/overlay/image', qos.IMAGE_PUB)
+        self.diag = NodeDiagnostics(self)
         self.jpeg_pub = self.create_publisher(CompressedImage, '/overlay/image/compressed',
                                               qos.IMAGE_PUB)
         self.create_subscription(CameraInfo, '/endoscope/camera_info', self._on_info, qos.STATE)
@@ -87,6 +89,7 @@ class CompositorNode(Node):
     def _on_image(self, raw: bytes) -> None:
         msg = raw_image(raw)
         self.counts['images in'] += 1
+        self.diag.count('images in')
         self._emit(self.matcher.add_image(stamp_ns(msg.header.stamp), msg, time.monotonic()))
 
     def _on_status(self, msg: RegistrationStatus) -> None:
@@ -98,6 +101,8 @@ class CompositorNode(Node):
                 self._compose(image, status)
             except OverlayError as exc:
                 self.get_logger().warning(f'frame skipped: {exc}', throttle_duration_sec=2.0)
+                self.diag.count('frames skipped')
+                self.diag.set_state(WARN, f'frame skipped: {exc}')
 
     def _compose(self, image, status: RegistrationStatus | None) -> None:
         rgb = image_to_rgb(image)
@@ -123,7 +128,12 @@ class CompositorNode(Node):
                     f'{", " + status.message if status.message else ""}) - model faded | '
                     + text)
         draw_status_bar(rgb, text, ok=registered and not doubtful)
-        self.counts['overlays out' if registered else 'unregistered out'] += 1
+        kind = 'doubtful out' if doubtful else 'overlays out' if registered else \
+            'unregistered out'
+        self.counts[kind] += 1
+        self.diag.count(kind)
+        self.diag.set_state(OK if registered and not doubtful else WARN, kind.replace(
+            ' out', ' frame'))
         # Like image_transport, each representation is made only when someone listens.
         header = Header(frame_id=str(image.header.frame_id))
         header.stamp.sec, header.stamp.nanosec = (int(image.header.stamp.sec),

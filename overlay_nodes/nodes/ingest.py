@@ -21,6 +21,7 @@ from .. import bagio
 from ..errors import ConfigError, OverlayError
 from ..replay import BagReplay, ReplaySettings, VideoReplay
 from . import qos
+from .diagnostics import ERROR, OK, NodeDiagnostics
 from .common import declare_settings, msg_class, spin_node
 
 _IMAGE_TYPES = {'sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage'}
@@ -55,6 +56,8 @@ class IngestNode(Node):
                           if self.settings.publish_clock else None)
         self.status_pub = self.create_publisher(ReplayStatus, 'ingest/replay_status',
                                                 qos.LATCHED)
+        self.diag = NodeDiagnostics(self)
+        self.diag.set_state(OK, 'waiting for the start')
         self._started = threading.Event()
         self.create_service(Trigger, '~/start', self._on_start)
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -122,6 +125,7 @@ class IngestNode(Node):
                 break
             if isinstance(batch, OverlayError):
                 self.get_logger().error(f'replay stopped: {batch}')
+                self.diag.set_state(ERROR, f'replay stopped: {batch}')
                 break
             if start is None:   # the clock starts with the first decoded batch: no burst
                 start = time.monotonic() - batch.due_s
@@ -142,10 +146,14 @@ class IngestNode(Node):
                 start = time.monotonic() - batch.due_s
             if batch.image_stamp_ns is not None:
                 published += 1
+                self.diag.count('images out')
+                self.diag.set_state(OK, f'replaying: {published} images')
                 last_stamp = batch.image_stamp_ns
                 if published % 30 == 0:
                     self._publish_status(published, last_stamp, False)
         self._publish_status(published, last_stamp, True)
+        if self.diag.level != ERROR:
+            self.diag.set_state(OK, f'finished: {published} images')
         self.get_logger().info(f'replay finished: {published} images published')
 
 

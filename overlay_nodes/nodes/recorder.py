@@ -18,6 +18,7 @@ from rclpy.node import Node
 
 from .. import bagio
 from . import qos
+from .diagnostics import OK, NodeDiagnostics
 from .common import msg_class, spin_node, steady_clock, warm_up
 
 
@@ -34,6 +35,8 @@ class RecorderNode(Node):
         self.writer = bagio.BagWriter(output)
         warm_up()
         self.counts = {t: 0 for t in self.topics}
+        self.diag = NodeDiagnostics(self)
+        self.diag.set_state(OK, f'recording to {output}')
         self.subscribed: set[str] = set()
         self.done = False
         self.exit_code = 0
@@ -75,6 +78,7 @@ class RecorderNode(Node):
             return
         self.writer.write_raw(topic, time.time_ns(), raw)
         self.counts[topic] += 1
+        self.diag.count('messages written')
         if topic == self.stop_topic and self.stop_stamp:
             self.last_stop_msg = time.monotonic()
             stamp = bagio.stamp_ns(bagio.deserialize(raw, msgtype).header.stamp)

@@ -26,9 +26,11 @@ from ..case import cast_cue_points, cue_ribbon, load_case
 from ..cue_quality import cue_warnings
 from ..errors import ConfigError, OverlayError
 from ..geometry import CameraModel
-from ..registration import PnPRegistrar, PnPSettings, SilhouetteRegistrar
+from ..registration import (PnPRegistrar, PnPSettings, RegistrationState,
+                            SilhouetteRegistrar)
 from ..registration.methods import METHODS
 from . import qos
+from .diagnostics import OK, WARN, NodeDiagnostics
 from .common import declare_settings, pose_to_msg, spin_node
 
 
@@ -56,6 +58,7 @@ class RegistrationNode(Node):
         self.pose_pub = self.create_publisher(PoseStamped, '/registration/pose', qos.STATE)
         self.status_pub = self.create_publisher(RegistrationStatus, 'registration/status',
                                                 qos.STATE)
+        self.diag = NodeDiagnostics(self)
         self.create_subscription(CameraInfo, '/endoscope/camera_info', self._on_info, qos.STATE)
         self.create_subscription(TrackedKeypoints, 'tracking/keypoints', self._on_keypoints,
                                  qos.STATE)
@@ -135,6 +138,7 @@ class RegistrationNode(Node):
             status.state = RegistrationStatus.STATE_DEGRADED
             status.message = 'skipped: registration busy with an earlier frame'
             self.status_pub.publish(status)
+            self.diag.count('frames skipped')
 
     def _work(self) -> None:
         while True:
@@ -171,6 +175,13 @@ class RegistrationNode(Node):
         if status.pose_valid:
             self.pose_pub.publish(PoseStamped(header=status.header, pose=status.pose))
         self.status_pub.publish(status)
+        name = RegistrationState(status.state).name
+        self.diag.count(f'frames {name.lower()}')
+        self.diag.stage_time(status.registration_time_ms)
+        self.diag.set_state(OK if status.state in (RegistrationStatus.STATE_REGISTERED,
+                                                   RegistrationStatus.STATE_INITIALISING)
+                            else WARN, f'{self.method}: {name}'
+                            + (f' ({status.message})' if status.message else ''))
 
     @staticmethod
     def _fill(status: RegistrationStatus, r) -> None:

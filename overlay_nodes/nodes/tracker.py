@@ -18,6 +18,7 @@ from ..errors import OverlayError
 from ..imaging import image_to_gray, mono_to_image_fields
 from ..tracking import KeypointTracker, TrackerSettings, draw_cue_mask
 from . import qos
+from .diagnostics import OK, WARN, NodeDiagnostics
 from .common import (declare_settings, raw_image, spin_node, stamp_ns, warm_up,
                      when_spinning)
 
@@ -38,6 +39,7 @@ class TrackerNode(Node):
         warm_up()
         self.frame_index = -1
         self.pub = self.create_publisher(TrackedKeypoints, 'tracking/keypoints', qos.STATE)
+        self.diag = NodeDiagnostics(self)
         self.mask_pub = self.create_publisher(Image, 'tracking/cue_mask', qos.IMAGE_PUB)
         when_spinning(self, lambda: self.create_subscription(
             Image, '/endoscope/image_raw', self._on_image, qos.IMAGE_SUB, raw=True))
@@ -73,6 +75,8 @@ class TrackerNode(Node):
                         throttle_duration_sec=5.0)
         except OverlayError as exc:
             self.get_logger().warning(f'image skipped: {exc}', throttle_duration_sec=2.0)
+            self.diag.count('images skipped')
+            self.diag.set_state(WARN, f'image skipped: {exc}')
             return
         if result is None:
             out.state = TrackedKeypoints.STATE_WAITING_FOR_KEYFRAME
@@ -83,6 +87,14 @@ class TrackerNode(Node):
             out.keypoints = self._keypoints(result)
         out.processing_time_ms = (time.perf_counter() - t0) * 1e3
         self.pub.publish(out)
+        self.diag.count('images')
+        self.diag.stage_time(out.processing_time_ms)
+        if result is None:
+            self.diag.set_state(WARN, 'waiting for the key frame')
+        else:
+            self.diag.set_state(OK if out.state == TrackedKeypoints.STATE_TRACKING else WARN,
+                                f'{int(result.visible.sum())}/{len(result.visible)} points '
+                                'tracked')
         if result is not None and self.mask_pub.get_subscription_count() > 0:
             self._publish_mask(out.header, (int(msg.height), int(msg.width)), result.points)
 

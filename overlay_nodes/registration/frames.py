@@ -42,6 +42,18 @@ class FrameResult:
     message: str = ''
 
 
+def _checked(points_2d, visible, n: int):
+    """``(points (N, 2), usable (N,), counts)`` of a frame's key points, or the LOST result
+    of a frame whose point count does not match the cue's."""
+    points_2d = np.asarray(points_2d, dtype=np.float64).reshape(-1, 2)
+    visible = np.asarray(visible, bool).ravel()
+    if len(points_2d) != n or len(visible) != n:
+        return FrameResult(RegistrationState.LOST, None, num_points=len(points_2d),
+                           message=f'{len(points_2d)} key points for a cue of {n}')
+    visible = visible & np.all(np.isfinite(points_2d), axis=1)
+    return points_2d, visible, dict(num_points=n, num_visible=int(visible.sum()))
+
+
 class PnPRegistrar:
     """PnP registration of a sequence of frames.
 
@@ -66,13 +78,10 @@ class PnPRegistrar:
                  camera: CameraModel) -> FrameResult:
         """Register one frame from its tracked key points (N, 2) and visibility (N,)."""
         n = len(self.points_3d)
-        points_2d = np.asarray(points_2d, dtype=np.float64).reshape(-1, 2)
-        visible = np.asarray(visible, bool).ravel()
-        if len(points_2d) != n or len(visible) != n:
-            return FrameResult(RegistrationState.LOST, None, num_points=len(points_2d),
-                               message=f'{len(points_2d)} key points for a cue of {n}')
-        visible = visible & np.all(np.isfinite(points_2d), axis=1)
-        counts = dict(num_points=n, num_visible=int(visible.sum()))
+        checked = _checked(points_2d, visible, n)
+        if isinstance(checked, FrameResult):
+            return checked
+        points_2d, visible, counts = checked
         try:
             res = solve_pnp(self.points_3d[visible], points_2d[visible], camera,
                             previous=self.previous, settings=self.settings)
@@ -134,14 +143,10 @@ class SilhouetteRegistrar:
                  camera: CameraModel) -> FrameResult:
         """Register one frame from its tracked key points (N, 2) and visibility (N,)."""
         from .single import FrameInput, register_frame
-        n = len(self.points_3d)
-        points_2d = np.asarray(points_2d, dtype=np.float64).reshape(-1, 2)
-        visible = np.asarray(visible, bool).ravel()
-        if len(points_2d) != n or len(visible) != n:
-            return FrameResult(RegistrationState.LOST, None, num_points=len(points_2d),
-                               message=f'{len(points_2d)} key points for a cue of {n}')
-        visible &= np.all(np.isfinite(points_2d), axis=1)
-        counts = dict(num_points=n, num_visible=int(visible.sum()))
+        checked = _checked(points_2d, visible, len(self.points_3d))
+        if isinstance(checked, FrameResult):
+            return checked
+        points_2d, visible, counts = checked
         if not np.all(np.isfinite(points_2d)):
             return FrameResult(RegistrationState.LOST, None, message='key points hold NaN',
                                **counts)

@@ -53,7 +53,7 @@ class PnPResult:
     rms_px: float                 # reprojection RMS over the inliers
     num_candidates: int           # distinct candidate poses compared
     chosen: int                   # 0 when the winner is also the lowest-error candidate
-    margin: float                 # runner-up distinct candidate's rms over the winner's; nan if none
+    margin: float                 # runner-up's rms over the winner's; nan if none
 
 
 def _rms(obj, img, T, camera) -> float:

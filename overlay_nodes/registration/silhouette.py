@@ -4,16 +4,18 @@ Convention:
     Poses are ``T_cam_model`` 4x4 (metres, OpenCV optical frame); masks are (H, W) arrays
     whose nonzero pixels are the cue; key points are pixels ``(u, v)``.
 
-The paper's method (``adam``): the cue's soft silhouette is rendered on a grid around the
-cue, compared with the target mask by mean squared error, and the pose (translation and
-6D rotation) optimised with Adam; the pose of the lowest loss is the result.
+The paper's method (method ``silhouette``, :func:`fit_adam`): the cue's soft silhouette is
+rendered (plain SoftRas) on a grid around the cue, compared with the target mask by mean
+squared error, and the pose (translation and 6D rotation) optimised with Adam; the pose of
+the lowest loss is the result.
 
-The refinement of this project (``lm``): the same renderer, but Levenberg-Marquardt steps
-on the per-pixel residuals (the Jacobian by finite differences, six renders), coarse to
-fine in grid size and blur, so a few tens of renders replace hundreds, the wide blur of the
-first levels reaches a far start and the sharp last level keeps the edges. Tracked key
-points, when given, join the residuals with a robust (Huber) weight: they fix the cue's
-in-plane rotation that a symmetric silhouette cannot.
+The refinement of this project (methods ``lm`` and ``hybrid``, :func:`fit_lm`): the
+renderer without seams and the mask in the render's own edge profile, with
+Levenberg-Marquardt steps on the per-pixel residuals (the Jacobian by finite differences,
+six renders), coarse to fine in grid size and blur, so a few tens of renders replace
+hundreds, the wide blur of the first levels reaches a far start and the sharp last level
+keeps the edges. Tracked key points, when given, join the residuals with a robust (Huber)
+weight: they fix the cue's in-plane rotation that a symmetric silhouette cannot.
 """
 from __future__ import annotations
 
@@ -39,11 +41,9 @@ class AdamSettings:
 
     grid_px: int = 256               # long side of the render grid
     steps: int = 100
-    # Found by ``overlay-tune --method silhouette`` on the param split (10 trials, 12 cases;
-    # the cost fell from 0.0185 at sigma 2, 5e-4 m, 5e-3 to 0.0112), as the paper tuned.
-    sigma: float = 0.38              # blur, squared grid pixels
-    lr_translation: float = 3.4e-4   # metres per step (Adam's step size)
-    lr_rotation: float = 3.1e-2      # per step, on the 6D entries
+    sigma: float = 2.0               # blur, squared grid pixels
+    lr_translation: float = 5e-4     # metres per step (Adam's step size)
+    lr_rotation: float = 5e-3        # per step, on the 6D entries
     margin: float = 0.3              # grid margin around the cue, of its size
 
 
@@ -85,16 +85,18 @@ class SilhouetteProblem:
         K: (3, 3) intrinsics of the image.
         mask: (H, W) target mask of the image.
         keypoints_3d, keypoints_2d: optional (N, 3) / (N, 2) correspondences.
+        seamless: render only outline edges blurred (False: plain SoftRas, as the paper's
+            PyTorch3D shader).
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, K: np.ndarray,
                  mask: np.ndarray, *, keypoints_3d: np.ndarray | None = None,
-                 keypoints_2d: np.ndarray | None = None):
+                 keypoints_2d: np.ndarray | None = None, seamless: bool = True):
         self.K = np.asarray(K, dtype=np.float64)
         self.mask = np.asarray(mask) > 0
         if not self.mask.any():
             raise RegistrationError('the target mask has no pixels')
-        self.renderer = SoftSilhouetteRenderer(vertices, faces)
+        self.renderer = SoftSilhouetteRenderer(vertices, faces, seamless=seamless)
         self.vertices = np.asarray(vertices, dtype=np.float64)
         self.centroid = self.vertices.mean(0)
         self.keypoints_3d = self.keypoints_2d = None

@@ -64,12 +64,14 @@ class SingleResult:
     extra: dict = field(default_factory=dict, repr=False)
 
 
-def _problem(frame: FrameInput, *, keypoints: bool) -> SilhouetteProblem:
+def _problem(frame: FrameInput, *, keypoints: bool, seamless: bool = True
+             ) -> SilhouetteProblem:
     if frame.mask is None:
         raise RegistrationError('a silhouette method needs a mask')
     return SilhouetteProblem(frame.cue_vertices, frame.cue_faces, frame.camera.K, frame.mask,
                              keypoints_3d=frame.keypoints_3d if keypoints else None,
-                             keypoints_2d=frame.keypoints_2d if keypoints else None)
+                             keypoints_2d=frame.keypoints_2d if keypoints else None,
+                             seamless=seamless)
 
 
 def register_frame(method: str, frame: FrameInput,
@@ -87,7 +89,9 @@ def register_frame(method: str, frame: FrameInput,
                         previous=T_init, settings=settings.pnp)
         return SingleResult(res.T_cam_model, method, rms_px=res.rms_px)
     if method == 'silhouette':
-        fit = fit_adam(_problem(frame, keypoints=False), T_init, settings.adam)
+        # The paper's method as published: plain SoftRas edges (seams and all).
+        fit = fit_adam(_problem(frame, keypoints=False, seamless=False), T_init,
+                       settings.adam)
     elif method == 'lm':
         fit = fit_lm(_problem(frame, keypoints=False), T_init, settings.lm)
     else:

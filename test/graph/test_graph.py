@@ -120,3 +120,19 @@ def test_recorded_bag_passes_mcap_validation_and_reads_in_rosbags(graph_run, tmp
         theirs = {c.topic: c.msgcount for c in reader.connections}
     assert counts == theirs
     assert counts['/overlay/image/compressed'] == counts['/endoscope/image_raw/compressed']
+
+
+def test_every_node_reports_on_diagnostics(graph_run):
+    """Each node publishes its counters, stage time and state on /diagnostics."""
+    from overlay_nodes import bagio
+    run, _, spec = graph_run
+    last = {}
+    for _, msgtype, _, raw in bagio.iter_messages(run.path, ['/diagnostics']):
+        for status in bagio.deserialize(raw, msgtype).status:
+            last[status.name] = {kv.key: kv.value for kv in status.values}
+    assert {'overlay/ingest', 'overlay/tracker', 'overlay/registration',
+            'overlay/compositor', 'overlay/recorder'} <= set(last)
+    # Within a second of the end the counters have (nearly) caught up with the run.
+    assert int(last['overlay/ingest']['images out total']) >= spec.num_frames - 31
+    assert int(last['overlay/tracker']['images total']) >= spec.num_frames - 31
+    assert 'stage time p50 ms' in last['overlay/registration']

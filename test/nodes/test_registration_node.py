@@ -17,13 +17,6 @@ from overlay_nodes.nodes.registration import RegistrationNode  # noqa: E402
 from overlay_nodes.synthetic.surgery import camera_path  # noqa: E402
 
 
-@pytest.fixture
-def ros():
-    rclpy.init()
-    yield
-    rclpy.try_shutdown()
-
-
 def _info(cam):
     msg = CameraInfo(width=cam.width, height=cam.height, distortion_model='plumb_bob')
     msg.k = cam.K.ravel().tolist()
