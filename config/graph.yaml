@@ -32,7 +32,7 @@ registration:
     degraded_rms_px: 1.5
     silhouette:            # methods silhouette (the paper's Adam), lm and hybrid
       grid_px: 64          # render grid, long side, around the cue
-      sigma: 0.7           # blur, squared grid pixels
+      sigma: 0.7           # blur, squared grid pixels (every silhouette method)
       iterations: 2        # LM iterations per frame (lm, hybrid)
       adam_steps: 20       # Adam steps per frame (silhouette)
     pnp:

@@ -71,7 +71,9 @@ def summarise(run: RecordedRun, targets: np.ndarray) -> dict:
         'latency_ms_from_input': latency,
         'stage_time_ms': {
             'tracking': _stats([s.tracking_time_ms for s in status]),
-            'registration': _stats([s.registration_time_ms for s in status]),
+            # Frames a busy silhouette method skipped were not registered: no time spent.
+            'registration': _stats([s.registration_time_ms for s in status
+                                    if not s.message.startswith('skipped')]),
         },
         'reprojection_error_px': _stats([s.reprojection_error_px for s in status]),
     }

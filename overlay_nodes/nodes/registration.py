@@ -82,7 +82,7 @@ class RegistrationNode(Node):
         level = ((grid, sigma, iterations),)
         return MethodSettings(
             pnp=self.pnp_settings,
-            adam=dataclasses.replace(base.adam, grid_px=grid, steps=steps),
+            adam=dataclasses.replace(base.adam, grid_px=grid, sigma=sigma, steps=steps),
             lm=dataclasses.replace(base.lm, levels=level, align_moments=False),
             hybrid=dataclasses.replace(base.hybrid, levels=level))
 

@@ -41,9 +41,11 @@ class AdamSettings:
 
     grid_px: int = 256               # long side of the render grid
     steps: int = 100
-    sigma: float = 2.0               # blur, squared grid pixels
-    lr_translation: float = 5e-4     # metres per step (Adam's step size)
-    lr_rotation: float = 5e-3        # per step, on the 6D entries
+    # From ``overlay-tune --method silhouette --trials 10 --limit 12`` on the param split,
+    # as the paper tuned: the cost fell from 0.0105 (sigma 2, 5e-4 m, 5e-3) to 0.0096.
+    sigma: float = 2.5               # blur, squared grid pixels
+    lr_translation: float = 3e-4     # metres per step (Adam's step size)
+    lr_rotation: float = 8.5e-3      # per step, on the 6D entries
     margin: float = 0.3              # grid margin around the cue, of its size
 
 
