@@ -20,6 +20,8 @@ __all__ = ['Structure', 'Cue', 'Case', 'load_case', 'write_case', 'cast_cue_poin
            'cast_rays', 'cue_ribbon', 'load_mesh', 'MIN_PNP_POINTS']
 
 MIN_PNP_POINTS = 4
+MAX_CASE_BYTES = 1 << 20        # a case file is a short YAML document
+MAX_MESH_BYTES = 256 << 20      # a mesh larger than this is refused before parsing
 _UNITS = {'m': 1.0, 'mm': 1e-3}
 
 
@@ -89,6 +91,8 @@ def load_mesh(path: Path, *, scale: float = 1.0, where: str = 'mesh',
     path = Path(path)
     if not path.is_file():
         raise CaseError(f'{where}: mesh file {path} does not exist')
+    if path.stat().st_size > MAX_MESH_BYTES:
+        raise CaseError(f'{where}: mesh {path} is larger than {MAX_MESH_BYTES >> 20} MiB')
     try:
         mesh = trimesh.load_mesh(path, process=process)
     except Exception as exc:  # trimesh raises many kinds on malformed files
@@ -97,6 +101,10 @@ def load_mesh(path: Path, *, scale: float = 1.0, where: str = 'mesh',
         raise CaseError(f'{where}: mesh {path} has no triangles')
     if not np.all(np.isfinite(mesh.vertices)):
         raise CaseError(f'{where}: mesh {path} has non-finite vertices')
+    _, per_edge = np.unique(mesh.edges_sorted, axis=0, return_counts=True)
+    if np.any(per_edge > 2):
+        raise CaseError(f'{where}: mesh {path} is not manifold ({int(np.sum(per_edge > 2))} '
+                        'edges shared by more than two faces)')
     mesh.apply_scale(scale)
     return mesh
 
@@ -132,6 +140,8 @@ def load_case(path) -> Case:
     path = Path(path)
     if not path.is_file():
         raise CaseError(f'case file {path} does not exist')
+    if path.stat().st_size > MAX_CASE_BYTES:
+        raise CaseError(f'case file {path} is larger than {MAX_CASE_BYTES >> 10} KiB')
     try:
         raw = yaml.safe_load(path.read_text())
     except (yaml.YAMLError, UnicodeDecodeError) as exc:

@@ -66,3 +66,24 @@ def test_bad_case_files(tmp_path):
     path.write_text('case_format: 1\nmodel: [')
     with pytest.raises(CaseError, match='not valid YAML'):
         load_case(path)
+
+
+def test_empty_non_manifold_and_oversized_inputs_are_named(tmp_path):
+    import trimesh
+    path = _write(tmp_path, [[320, 240]])
+    doc = yaml.safe_load(path.read_text())
+    mesh_path = path.parent / doc['model'][0]['mesh']
+    good = trimesh.load_mesh(mesh_path)
+    # Three triangles on one edge: not manifold.
+    fin = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1]],
+                          [[0, 1, 2], [0, 1, 3], [0, 1, 4]], process=False)
+    trimesh.util.concatenate([good, fin]).export(mesh_path)
+    with pytest.raises(CaseError, match='not manifold'):
+        load_case(path)
+    mesh_path.write_text('ply\nformat ascii 1.0\nelement vertex 0\nelement face 0\n'
+                         'property list uchar int vertex_indices\nend_header\n')
+    with pytest.raises(CaseError, match='no triangles|cannot be read'):
+        load_case(path)
+    path.write_text('#' * (2 << 20))
+    with pytest.raises(CaseError, match='larger than'):
+        load_case(path)

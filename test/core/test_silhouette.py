@@ -5,9 +5,12 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
+from overlay_nodes.case import Cue
+from overlay_nodes.errors import RegistrationError
 from overlay_nodes.evaluation.metrics import target_points, tre_mm
 from overlay_nodes.geometry import CameraModel, invert_pose, make_pose, transform_points
 from overlay_nodes.raster import rasterize
+from overlay_nodes.registration import RegistrationState, SilhouetteRegistrar
 from overlay_nodes.registration.silhouette import (AdamSettings, SilhouetteProblem, fit_adam,
                                                    fit_lm)
 from overlay_nodes.registration.single import FrameInput, register_frame
@@ -120,3 +123,20 @@ def test_round_trip_recovers_the_pose(seed):
     # by the benchmark, not asserted here).
     adam = fit_adam(problem, T_init, AdamSettings(grid_px=96, steps=30))
     assert adam.loss < adam.history[0]
+
+
+def test_an_empty_mask_and_nan_key_points_are_named_not_fatal():
+    scene = make_scene(np.random.default_rng(5))
+    with pytest.raises(RegistrationError, match='no pixels'):
+        SilhouetteProblem(scene.cue.vertices, scene.cue.faces, K, np.zeros((720, 1280)))
+    T = invert_pose(_look_from(scene, 0.07))
+    k3 = np.ascontiguousarray(scene.boundary[::3], dtype=np.float64)
+    k2 = cv2.projectPoints(k3, cv2.Rodrigues(T[:3, :3])[0], T[:3, 3], K, None)[0]
+    cue = Cue('c', k2.reshape(-1, 2), True, 8.0)
+    reg = SilhouetteRegistrar('hybrid', (scene.cue.vertices, scene.cue.faces), k3, [cue], T)
+    bad = k2.reshape(-1, 2).copy()
+    bad[0] = np.nan
+    result = reg.register(bad, np.ones(len(bad), bool), CAMERA)
+    assert result.state == RegistrationState.LOST and 'NaN' in result.message
+    good = reg.register(k2.reshape(-1, 2), np.ones(len(bad), bool), CAMERA)
+    assert good.T_cam_model is not None             # the bad frame did not break the next
