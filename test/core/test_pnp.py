@@ -6,7 +6,7 @@ import pytest
 from overlay_nodes.errors import RegistrationError
 from overlay_nodes.geometry import (CameraModel, pose_from_rvec_tvec, project_points,
                                     rotation_angle_deg)
-from overlay_nodes.registration import PnPRegistrar, solve_pnp
+from overlay_nodes.registration import PnPRegistrar, RegistrationState, solve_pnp
 
 CAM = CameraModel(np.array([[1050.0, 0, 639.5], [0, 1050.0, 359.5], [0, 0, 1]]), np.zeros(5),
                   1280, 720)
@@ -82,3 +82,20 @@ def test_three_points_refine_the_previous_pose():
     assert res.rms_px < 0.05 and len(res.inliers) == 3
     with pytest.raises(RegistrationError, match='PnP needs 4'):
         solve_pnp(pts[:3], uv[:3], CAM)                      # no prior: refused
+
+
+def test_a_long_loss_of_tracking_does_not_degrade_the_frames_after():
+    """Fifty frames without usable points (instrument over the cue) are LOST; the next
+    frame with points is registered as accurately as if nothing had happened."""
+    pts = _cue(8, bulge=0.003)
+    T0 = pose_from_rvec_tvec([0.2, -0.1, 0.05], [0.004, -0.002, 0.1])
+    registrar = PnPRegistrar(pts, T0)
+    for _ in range(50):
+        lost = registrar.register(np.full((8, 2), np.nan), np.zeros(8, bool), CAM)
+        assert lost.state == RegistrationState.LOST and lost.T_cam_model is None
+    T = pose_from_rvec_tvec([0.25, -0.05, 0.08], [0.006, -0.001, 0.098])   # it moved
+    uv, _ = project_points(CAM, T, pts)
+    back = registrar.register(uv, np.ones(8, bool), CAM)
+    assert back.state == RegistrationState.REGISTERED
+    assert rotation_angle_deg(back.T_cam_model[:3, :3], T[:3, :3]) < 0.05
+    assert np.linalg.norm(back.T_cam_model[:3, 3] - T[:3, 3]) < 1e-5

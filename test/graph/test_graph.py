@@ -136,3 +136,30 @@ def test_every_node_reports_on_diagnostics(graph_run):
     assert int(last['overlay/ingest']['images out total']) >= spec.num_frames - 31
     assert int(last['overlay/tracker']['images total']) >= spec.num_frames - 31
     assert 'stage time p50 ms' in last['overlay/registration']
+
+
+def test_sigint_mid_replay_leaves_a_readable_bag(small_surgery, tmp_path):
+    """Stopping the graph half-way (SIGINT to the launcher) stops every node and leaves a
+    bag that rosbags reads to its last message."""
+    import signal
+    import time
+
+    from overlay_nodes import bagio
+    bag, case, spec = small_surgery
+    out = tmp_path / 'rec'
+    proc = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launch', '--bag', str(bag),
+                             '--case', str(case), '--record', str(out), '--rate', '0.3',
+                             '--log-dir', str(tmp_path / 'logs')],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ingest_log = tmp_path / 'logs' / 'ingest.log'
+    end = time.monotonic() + 60
+    while time.monotonic() < end and not (ingest_log.exists()
+                                          and 'ready' in ingest_log.read_text()):
+        time.sleep(0.3)
+    time.sleep(6.0)                  # into the replay, which takes 10 s at 0.3x
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert 'interrupted' in err
+    count = sum(1 for _ in bagio.iter_messages(out, ['/overlay/image/compressed']))
+    assert 0 < count < spec.num_frames
