@@ -82,6 +82,7 @@ class InitSession:
                 for m in self.raw['model']]
         self.units = 1e-3 if self.raw.get('units') == 'mm' else 1.0
         self.model = OverlayModel.from_structures(self.case.structures)
+        self.model_centre = self.case.target_mesh().centroid
         self.T = np.asarray(self.case.keyframe_T_cam_model, dtype=np.float64).copy()
         self.cues: list[Cue] = [dataclasses.replace(c) for c in self.case.cues]
         self.message = ''
@@ -89,8 +90,8 @@ class InitSession:
 
     # --- the pose -------------------------------------------------------------------
     def _centre(self) -> np.ndarray:
-        c = self.case.target_mesh().centroid
-        return self.T[:3, :3] @ c + self.T[:3, 3]
+        """The registration targets' centroid in the camera frame."""
+        return self.T[:3, :3] @ self.model_centre + self.T[:3, 3]
 
     def _about_centre(self, R: np.ndarray) -> None:
         c = self._centre()

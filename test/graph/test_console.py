@@ -15,13 +15,14 @@ from overlay_nodes.evaluation.runs import read_run
 
 pytestmark = pytest.mark.graph
 
+
 def test_console_shows_live_frames_state_and_latency(small_surgery, tmp_path, browser,
                                                      free_port, wait_for):
     bag, case, spec = small_surgery
     port = free_port
+    log = open(tmp_path / 'console.log', 'w')
     console = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.nodes.console',
-                                '--port', str(port)], stdout=subprocess.PIPE,
-                               stderr=subprocess.STDOUT, text=True)
+                                '--port', str(port)], stdout=log, stderr=subprocess.STDOUT)
     graph = None
     driver = browser
     url = f'http://127.0.0.1:{port}/'
@@ -58,6 +59,7 @@ def test_console_shows_live_frames_state_and_latency(small_surgery, tmp_path, br
             graph.kill()
         console.terminate()
         console.wait(timeout=20)
+        log.close()
 
     # Frames arrived and changed: newer indices, different pictures, not blank.
     assert indices[0] < indices[1] < indices[2]

@@ -24,9 +24,10 @@ def test_align_draw_and_save_make_a_case_the_graph_runs(small_surgery, tmp_path,
     work = tmp_path / 'case' / case.name
     original = load_case(case)
     port = free_port
+    log = open(tmp_path / 'init.log', 'w')
     server = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.init_tool.cli', '--bag',
                                str(bag), '--case', str(work), '--port', str(port)],
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                              stdout=log, stderr=subprocess.STDOUT)
     url = f'http://127.0.0.1:{port}/'
     driver = browser
     try:
@@ -72,6 +73,7 @@ def test_align_draw_and_save_make_a_case_the_graph_runs(small_surgery, tmp_path,
     finally:
         server.terminate()
         server.wait(timeout=20)
+        log.close()
 
     saved = load_case(work)
     np.testing.assert_allclose(saved.keyframe_T_cam_model, original.keyframe_T_cam_model,
