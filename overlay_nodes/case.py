@@ -125,11 +125,15 @@ def _parse_cue(raw, i: int) -> Cue:
     return Cue(str(raw.get('name', f'cue{i}')), pts, bool(raw.get('closed', False)), width)
 
 
-def load_case(path) -> Case:
+def load_case(path, *, allow_outside: bool = False) -> Case:
     """Load and validate a case file (``case_format: 1``).
+
+    Parsing executes nothing (YAML safe loading, meshes through trimesh's readers), sizes
+    are bounded, and mesh paths must stay inside the case's folder.
 
     Args:
         path: the YAML file; mesh paths in it are relative to its folder.
+        allow_outside: accept mesh paths that leave the case's folder.
 
     Returns:
         The case, in metres.
@@ -162,6 +166,10 @@ def load_case(path) -> Case:
     for i, entry in enumerate(model):
         where = f'{path.name}: model[{i}]'
         mesh_file = str(_require(entry, 'mesh', where))
+        folder = path.parent.resolve()
+        if not allow_outside and not (folder / mesh_file).resolve().is_relative_to(folder):
+            raise CaseError(f'{where}: mesh {mesh_file} lies outside the case folder '
+                            f'{path.parent}')
         color = entry.get('color', [0.9, 0.6, 0.3])
         if len(color) != 3 or not all(0 <= float(c) <= 1 for c in color):
             raise CaseError(f'{where}.color must be three numbers in 0..1')

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
 from pathlib import Path
 
 import cv2
@@ -66,7 +67,8 @@ class InitSession:
         frame_index: the key frame's index in the bag (saved as ``keyframe.index``).
         case_path: the case file to update, or to create when ``model_from`` is given.
         model_from: a case whose model (meshes, colours, targets) a new case starts from;
-            its key-frame pose is the starting pose and its mesh paths are rebased.
+            its key-frame pose is the starting pose; its meshes are copied beside the new
+            case when it is saved (a case keeps its meshes in its own folder).
     """
 
     def __init__(self, rgb: np.ndarray, camera: CameraModel, frame_index: int, case_path,
@@ -76,10 +78,18 @@ class InitSession:
         source = self.case_path if model_from is None else Path(model_from)
         self.case: Case = load_case(source)
         self.raw = yaml.safe_load(source.read_text())
+        # Meshes to copy beside a new case on save: (source, name in the case's folder).
+        self.copies: list[tuple[Path, str]] = []
         if model_from is not None:
-            self.raw['model'] = [dict(m, mesh=os.path.relpath(
-                (source.parent / m['mesh']).resolve(), self.case_path.parent.resolve()))
-                for m in self.raw['model']]
+            model = []
+            for m in self.raw['model']:
+                src = source.parent / m['mesh']
+                self.copies.append((src, src.name))
+                model.append(dict(m, mesh=src.name))
+            if len({name for _, name in self.copies}) < len(self.copies):
+                raise CaseError(f'the meshes of {source} share file names; they cannot be '
+                                'copied into one folder')
+            self.raw['model'] = model
         self.units = 1e-3 if self.raw.get('units') == 'mm' else 1.0
         self.model = OverlayModel.from_structures(self.case.structures)
         self.model_centre = self.case.target_mesh().centroid
@@ -222,6 +232,11 @@ class InitSession:
         doc['keyframe'] = {'index': self.frame_index, 'T_cam_model': np.round(T, 9).tolist()}
         doc['cues'] = [{'name': c.name, 'points_px': np.round(c.points_px, 3).tolist(),
                         'closed': c.closed, 'width_px': c.width_px} for c in cues]
+        self.case_path.parent.mkdir(parents=True, exist_ok=True)
+        for src, name in self.copies:
+            dest = self.case_path.parent / name
+            if not dest.exists():
+                shutil.copy2(src, dest)
         tmp = self.case_path.with_name(self.case_path.name + '.tmp')
         tmp.write_text(yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
         os.replace(tmp, self.case_path)          # never a half-written case

@@ -87,3 +87,15 @@ def test_empty_non_manifold_and_oversized_inputs_are_named(tmp_path):
     path.write_text('#' * (2 << 20))
     with pytest.raises(CaseError, match='larger than'):
         load_case(path)
+
+
+def test_mesh_paths_stay_inside_the_case_folder(tmp_path):
+    path = _write(tmp_path, [[320, 240]])
+    doc = yaml.safe_load(path.read_text())
+    outside = tmp_path.parent / f'{tmp_path.name}_outside.ply'
+    (path.parent / doc['model'][0]['mesh']).rename(outside)
+    path.write_text(yaml.safe_dump(dict(doc, model=[dict(doc['model'][0],
+                                                         mesh=f'../{outside.name}')])))
+    with pytest.raises(CaseError, match='outside the case folder'):
+        load_case(path)
+    assert load_case(path, allow_outside=True).structures[0].name == doc['model'][0]['name']

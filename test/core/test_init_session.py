@@ -61,7 +61,8 @@ def test_a_new_case_takes_the_model_of_another(small_surgery, tmp_path):
     s = InitSession(rgb, camera, 0, new, model_from=case)
     for u, v in load_case(case).cues[0].points_px:
         s.add_point(u, v)
-    assert load_case(s.save()).structures[0].mesh_file.startswith('..')
+    saved = load_case(s.save())                # the meshes were copied beside it
+    assert all((new.parent / st.mesh_file).is_file() for st in saved.structures)
 
 
 def test_a_frame_out_of_range_is_named(small_surgery):
