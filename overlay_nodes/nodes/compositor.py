@@ -24,9 +24,9 @@ from ..imaging import encode_jpeg, image_to_rgb, rgb_to_image_fields
 from ..overlay import OverlayModel, OverlayStyle, draw_status_bar, render_overlay
 from ..sync import StampMatcher
 from . import qos
-from .diagnostics import OK, WARN, NodeDiagnostics
 from .common import (declare_settings, msg_to_pose, raw_image, spin_node, stamp_ns,
                      steady_clock, warm_up, when_spinning)
+from .diagnostics import OK, WARN, NodeDiagnostics
 
 STATE_NAMES = {RegistrationStatus.STATE_INITIALISING: 'INITIALISING',
                RegistrationStatus.STATE_REGISTERED: 'REGISTERED',

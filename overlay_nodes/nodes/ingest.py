@@ -21,8 +21,8 @@ from .. import bagio
 from ..errors import ConfigError, OverlayError
 from ..replay import BagReplay, ReplaySettings, VideoReplay
 from . import qos
-from .diagnostics import ERROR, OK, NodeDiagnostics
 from .common import declare_settings, msg_class, spin_node
+from .diagnostics import ERROR, OK, NodeDiagnostics
 
 _IMAGE_TYPES = {'sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage'}
 

@@ -18,8 +18,8 @@ from rclpy.node import Node
 
 from .. import bagio
 from . import qos
-from .diagnostics import OK, NodeDiagnostics
 from .common import msg_class, spin_node, steady_clock, warm_up
+from .diagnostics import OK, NodeDiagnostics
 
 
 class RecorderNode(Node):

@@ -30,8 +30,8 @@ from ..registration import (PnPRegistrar, PnPSettings, RegistrationState,
                             SilhouetteRegistrar)
 from ..registration.methods import METHODS
 from . import qos
-from .diagnostics import OK, WARN, NodeDiagnostics
 from .common import declare_settings, pose_to_msg, spin_node
+from .diagnostics import OK, WARN, NodeDiagnostics
 
 
 class RegistrationNode(Node):

@@ -18,9 +18,9 @@ from ..errors import OverlayError
 from ..imaging import image_to_gray, mono_to_image_fields
 from ..tracking import KeypointTracker, TrackerSettings, draw_cue_mask
 from . import qos
-from .diagnostics import OK, WARN, NodeDiagnostics
 from .common import (declare_settings, raw_image, spin_node, stamp_ns, warm_up,
                      when_spinning)
+from .diagnostics import OK, WARN, NodeDiagnostics
 
 
 class TrackerNode(Node):
