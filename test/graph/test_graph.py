@@ -163,3 +163,50 @@ def test_sigint_mid_replay_leaves_a_readable_bag(small_surgery, tmp_path):
     assert 'interrupted' in err
     count = sum(1 for _ in bagio.iter_messages(out, ['/overlay/image/compressed']))
     assert 0 < count < spec.num_frames
+
+
+@pytest.mark.parametrize('problem, expected', [
+    ('missing mesh', 'does not exist'),
+    ('non-manifold mesh', 'not manifold'),
+    ('pose not rigid', 'not a rigid'),
+    ('ray misses', 'misses every registration target'),
+    ('three points', 'PnP needs at least 4'),
+    ('mesh outside the folder', 'outside the case folder'),
+    ('key frame beyond the bag', 'keyframe.index'),
+])
+def test_bad_case_is_one_line_and_exit_2(small_surgery, tmp_path, problem, expected):
+    """overlay-launch refuses each bad case before starting a node: one line, exit 2."""
+    import shutil
+
+    import trimesh
+    import yaml
+    bag, case, _ = small_surgery
+    folder = tmp_path / 'case'
+    shutil.copytree(case.parent, folder)
+    path = folder / case.name
+    doc = yaml.safe_load(path.read_text())
+    first = doc['model'][0]
+    if problem == 'missing mesh':
+        (folder / first['mesh']).unlink()
+    elif problem == 'non-manifold mesh':
+        mesh = trimesh.load_mesh(folder / first['mesh'])
+        fin = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1]],
+                              [[0, 1, 2], [0, 1, 3], [0, 1, 4]], process=False)
+        trimesh.util.concatenate([mesh, fin]).export(folder / first['mesh'])
+    elif problem == 'pose not rigid':
+        doc['keyframe']['T_cam_model'][0][0] = 2.0
+    elif problem == 'ray misses':
+        doc['cues'][0]['points_px'][0] = [1.0, 1.0]
+    elif problem == 'three points':
+        doc['cues'][0]['points_px'] = doc['cues'][0]['points_px'][:3]
+    elif problem == 'mesh outside the folder':
+        shutil.move(folder / first['mesh'], tmp_path / first['mesh'])
+        first['mesh'] = f'../{first["mesh"]}'
+    elif problem == 'key frame beyond the bag':
+        doc['keyframe']['index'] = 10_000
+    path.write_text(yaml.safe_dump(doc))
+    proc = _launch('--bag', str(bag), '--case', str(path), '--record', str(tmp_path / 'r'),
+                   timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip().count('\n') == 0 and expected in proc.stderr, proc.stderr
+    assert 'Traceback' not in proc.stderr and not (tmp_path / 'r').exists()
