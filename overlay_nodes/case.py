@@ -14,7 +14,7 @@ import trimesh
 import yaml
 
 from .errors import CaseError, OverlayError
-from .geometry import CameraModel, check_rigid, invert_pose
+from .geometry import CameraModel, check_rigid, invert_pose, polyline_arc
 
 __all__ = ['Structure', 'Cue', 'Case', 'load_case', 'write_case', 'cast_cue_points',
            'cast_rays', 'cue_ribbon', 'load_mesh', 'MIN_PNP_POINTS']
@@ -287,9 +287,7 @@ def cue_ribbon(case: Case, camera: CameraModel, *, spacing_px: float = 8.0
     verts, faces = [], []
     for cue in case.cues:
         pts = np.asarray(cue.points_px, dtype=np.float64)
-        path = np.vstack([pts, pts[:1]]) if cue.closed else pts
-        seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
-        arc = np.r_[0, np.cumsum(seg)]
+        path, arc = polyline_arc(pts, cue.closed)
         if arc[-1] < 1:
             raise CaseError(f'cue "{cue.name}" is too short for a ribbon')
         s = np.linspace(0, arc[-1], max(2, int(np.ceil(arc[-1] / spacing_px)) + 1))

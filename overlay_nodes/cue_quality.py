@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .geometry import transform_points
+from .geometry import polyline_arc, transform_points
 
 __all__ = ['symmetry_order', 'cue_warnings']
 
@@ -19,8 +19,7 @@ SYMMETRY_TOL = 0.06      # rotated copy within this fraction of the cue's radius
 
 
 def _resample(points: np.ndarray, closed: bool, n: int = 200) -> np.ndarray:
-    path = np.vstack([points, points[:1]]) if closed else points
-    arc = np.r_[0, np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))]
+    path, arc = polyline_arc(points, closed)
     s = np.linspace(0, arc[-1], n)
     return np.column_stack([np.interp(s, arc, path[:, 0]), np.interp(s, arc, path[:, 1])])
 

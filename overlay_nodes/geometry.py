@@ -22,6 +22,7 @@ __all__ = [
     'CameraModel', 'make_pose', 'invert_pose', 'transform_points', 'is_rigid', 'check_rigid',
     'pose_from_rvec_tvec', 'rvec_tvec_from_pose', 'pose_from_quaternion',
     'quaternion_from_pose', 'rotation_angle_deg', 'pose_distance', 'project_points',
+    'polyline_arc',
 ]
 
 
@@ -170,3 +171,18 @@ def project_points(camera: CameraModel, T_cam_model: np.ndarray,
     uv, _ = cv2.projectPoints(np.asarray(points_model, dtype=np.float64).reshape(-1, 1, 3),
                               rvec, tvec, camera.K, camera.dist)
     return uv.reshape(-1, 2), depth
+
+
+def polyline_arc(points: np.ndarray, closed: bool) -> tuple[np.ndarray, np.ndarray]:
+    """A polyline's path and the arc length at each of its vertices.
+
+    Args:
+        points: (N, D) vertices in order.
+        closed: the last vertex joins the first (the path then ends with a copy of it).
+
+    Returns:
+        ``(path, arc)``: (N or N + 1, D) vertices and their cumulative length from the first.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    path = np.vstack([points, points[:1]]) if closed else points
+    return path, np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))]

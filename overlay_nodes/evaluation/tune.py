@@ -20,7 +20,6 @@ import torch
 from ..errors import OverlayError
 from ..registration.silhouette import SilhouetteProblem
 from ..registration.single import MethodSettings, register_frame
-from ..registration.soft_render import grid_intrinsics
 from .cases_io import load_frame, read_cases
 
 __all__ = ['reference_loss', 'main']
@@ -33,13 +32,7 @@ def reference_loss(frame, T: np.ndarray) -> float:
     problem = SilhouetteProblem(frame.cue_vertices, frame.cue_faces, frame.camera.K,
                                 frame.mask)
     grid = problem.grid(T, 128, 0.3)
-    with torch.no_grad():
-        render = problem.renderer(torch.tensor(T[:3, :3], dtype=torch.float32),
-                                  torch.tensor(T[:3, 3], dtype=torch.float32),
-                                  torch.tensor(grid_intrinsics(problem.K, grid),
-                                               dtype=torch.float32),
-                                  grid.width, grid.height, 0.5)
-    return float(torch.mean((render - problem.target(grid)) ** 2))
+    return float(torch.mean((problem.render_at(T, grid, 0.5) - problem.target(grid)) ** 2))
 
 
 def _settings(method: str, trial: optuna.Trial) -> MethodSettings:

@@ -135,6 +135,11 @@ class InitSession:
     def _changed(self) -> None:
         self.version += 1
 
+    def refuse(self, message: str) -> None:
+        """Show why an operation was refused (the page re-reads the state)."""
+        self.message = message
+        self._changed()
+
     # --- the cues -------------------------------------------------------------------
     def new_cue(self, *, closed: bool = False, width_px: float = 10.0) -> None:
         """Start another cue; points are added to the last one."""
@@ -151,13 +156,12 @@ class InitSession:
         if not self.cues:
             self.new_cue()
         if not (0 <= u < self.camera.width and 0 <= v < self.camera.height):
-            self.message = f'({u:.0f}, {v:.0f}) is outside the image'
+            self.refuse(f'({u:.0f}, {v:.0f}) is outside the image')
             return False
         hit = self._cast(np.array([[u, v]], float))[0]
         if not np.all(np.isfinite(hit)):
-            self.message = (f'the ray through ({u:.0f}, {v:.0f}) misses the organ at this '
-                            'pose: point refused')
-            self._changed()
+            self.refuse(f'the ray through ({u:.0f}, {v:.0f}) misses the organ at this pose: '
+                        'point refused')
             return False
         cue = self.cues[-1]
         self.cues[-1] = dataclasses.replace(cue, points_px=np.vstack([cue.points_px, [u, v]]))

@@ -161,8 +161,7 @@ def make_app(session: InitSession) -> web.Application:
             try:
                 fn(session, body)
             except (OverlayError, KeyError, TypeError, ValueError) as exc:
-                session.message = str(exc)
-                session.version += 1
+                session.refuse(str(exc))
             return web.json_response(session.state())
 
     app.add_routes([web.get('/', page), web.get('/view.jpg', view),

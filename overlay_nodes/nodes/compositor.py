@@ -50,7 +50,6 @@ class CompositorNode(Node):
         self.matcher = StampMatcher(timeout_s=timeout)
         self.camera: CameraModel | None = None
         self.published = collections.deque(maxlen=31)   # wall times, for the fps readout
-        self.counts = collections.Counter()
         # Warm up before subscribing: once the subscriptions are visible, frames may come.
         warm_up()
         self._warm_up_rendering()
@@ -88,7 +87,6 @@ class CompositorNode(Node):
 
     def _on_image(self, raw: bytes) -> None:
         msg = raw_image(raw)
-        self.counts['images in'] += 1
         self.diag.count('images in')
         self._emit(self.matcher.add_image(stamp_ns(msg.header.stamp), msg, time.monotonic()))
 
@@ -130,7 +128,6 @@ class CompositorNode(Node):
         draw_status_bar(rgb, text, ok=registered and not doubtful)
         kind = 'doubtful out' if doubtful else 'overlays out' if registered else \
             'unregistered out'
-        self.counts[kind] += 1
         self.diag.count(kind)
         self.diag.set_state(OK if registered and not doubtful else WARN, kind.replace(
             ' out', ' frame'))
@@ -151,7 +148,7 @@ class CompositorNode(Node):
             self.jpeg_pub.publish(jpeg)
 
     def destroy_node(self):
-        self.get_logger().info(f'frames: {dict(self.counts)}')
+        self.get_logger().info(f'frames: {dict(self.diag.totals)}')
         return super().destroy_node()
 
     @staticmethod

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import RegistrationError
-from ..geometry import CameraModel
+from ..geometry import CameraModel, polyline_arc
 from ..tracking import draw_cue_mask
 from .pnp import PnPSettings, solve_pnp
 
@@ -135,8 +135,7 @@ class SilhouetteRegistrar:
         for cue in self.cues:
             p = points[start:start + len(cue.points_px)]
             start += len(cue.points_px)
-            p = np.vstack([p, p[:1]]) if cue.closed else p
-            total += float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum())
+            total += float(polyline_arc(p, cue.closed)[1][-1])
         return total
 
     def register(self, points_2d: np.ndarray, visible: np.ndarray,

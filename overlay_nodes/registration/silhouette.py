@@ -122,6 +122,14 @@ class SilhouetteProblem:
                max(self.mask_box[2], uv[:, 0].max()), max(self.mask_box[3], uv[:, 1].max()))
         return Grid.around(box, long_side, margin=margin)
 
+    @torch.no_grad()
+    def render_at(self, T: np.ndarray, grid: Grid, sigma: float) -> torch.Tensor:
+        """The cue's soft silhouette (H, W) at pose ``T`` on ``grid``, without gradients."""
+        return self.renderer(torch.tensor(T[:3, :3], dtype=torch.float32),
+                             torch.tensor(T[:3, 3], dtype=torch.float32),
+                             torch.tensor(grid_intrinsics(self.K, grid), dtype=torch.float32),
+                             grid.width, grid.height, sigma)
+
     def target(self, grid: Grid) -> torch.Tensor:
         """The mask averaged over each grid pixel's footprint (H, W) in [0, 1]."""
         k = int(np.clip(np.ceil(1.0 / grid.scale), 1, 6))
@@ -235,10 +243,7 @@ class _Residuals:
         self.kp_weight = None
         if problem.keypoints_3d is not None and settings.keypoint_weight > 0:
             self.k3 = torch.tensor(problem.keypoints_3d, dtype=torch.float32)
-            k2 = problem.keypoints_2d
-            self.k2 = torch.tensor(np.column_stack([
-                (k2[:, 0] + 0.5 - grid.u0) * grid.scale - 0.5,
-                (k2[:, 1] + 0.5 - grid.v0) * grid.scale - 0.5]), dtype=torch.float32)
+            self.k2 = torch.tensor(grid.from_image(problem.keypoints_2d), dtype=torch.float32)
             self.kp_weight = settings.keypoint_weight
             self.huber = settings.huber_px
 
@@ -263,11 +268,6 @@ class _Residuals:
             dev = torch.cat([xi[:3], self.c + xi[3:]]) + offset
             res = torch.cat([res, weight * dev])
         return res
-
-    def render(self, xi: torch.Tensor) -> torch.Tensor:
-        R, t = self.pose(xi)
-        return self.problem.renderer(R, t, self.K, self.grid.width, self.grid.height,
-                                     self.sigma)
 
 
 def _jacobian(res: _Residuals, xi: torch.Tensor, r: torch.Tensor, step: float) -> torch.Tensor:
@@ -328,12 +328,7 @@ def align_moments(problem: SilhouetteProblem, T: np.ndarray, *, grid_px: int = 9
     it turns about that ray until the principal axes agree (the smaller of the two turns).
     """
     grid = problem.grid(T, grid_px, 0.3)
-    K = torch.tensor(grid_intrinsics(problem.K, grid), dtype=torch.float32)
-    with torch.no_grad():
-        render = problem.renderer(torch.tensor(T[:3, :3], dtype=torch.float32),
-                                  torch.tensor(T[:3, 3], dtype=torch.float32), K,
-                                  grid.width, grid.height, sigma).numpy()
-    a_r, c_r, cov_r = _moments(render, grid)
+    a_r, c_r, cov_r = _moments(problem.render_at(T, grid, sigma).numpy(), grid)
     a_t, c_t, cov_t = _moments(problem.target(grid).numpy(), grid)
     Kinv = np.linalg.inv(problem.K)
     r_r, r_t = (Kinv @ np.r_[c, 1.0] for c in (c_r, c_t))
@@ -367,7 +362,7 @@ def fit_lm(problem: SilhouetteProblem, T_init: np.ndarray,
     if settings.align_moments:
         T = align_moments(problem, T)
         renders += 1
-    grid = None
+    grid = res = None
     for long_side, sigma, iterations in settings.levels:
         grid = problem.grid(T, long_side, settings.margin)
         res = _Residuals(problem, T, grid, sigma, settings, T_prior)
@@ -376,8 +371,8 @@ def fit_lm(problem: SilhouetteProblem, T_init: np.ndarray,
         history.append(cost)
         if not is_rigid(T, tol=1e-4):
             raise RegistrationError('the silhouette refinement diverged')
-    res = _Residuals(problem, T, grid, settings.levels[-1][1], settings, T_prior)
-    render = res.render(torch.zeros(6))
+    # The last level's target, at the pose it reached.
+    render = problem.render_at(T, grid, settings.levels[-1][1])
     loss = float(torch.mean((render.reshape(-1) - res.target) ** 2))
     return SilhouetteResult(T, loss, _iou(render, res.target.reshape(render.shape)),
                             renders + 1, tuple(history))

@@ -58,6 +58,10 @@ class Grid:
         """Image pixels (N, 2) of grid pixel coordinates (N, 2)."""
         return np.asarray(ij) / self.scale + np.array([self.u0, self.v0]) - 0.5 + 0.5 / self.scale
 
+    def from_image(self, uv: np.ndarray) -> np.ndarray:
+        """Grid pixel coordinates (N, 2) of image pixels (N, 2): the inverse of to_image."""
+        return (np.asarray(uv) + 0.5 - np.array([self.u0, self.v0])) * self.scale - 0.5
+
 
 def grid_intrinsics(K: np.ndarray, grid: Grid) -> np.ndarray:
     """The 3x3 intrinsics of the grid camera: the image's ``K`` cropped and scaled."""

@@ -26,7 +26,8 @@ from scipy.spatial.transform import Rotation
 
 from ..errors import OverlayError
 from ..evaluation.metrics import target_points
-from ..geometry import CameraModel, invert_pose, make_pose, project_points, transform_points
+from ..geometry import (CameraModel, invert_pose, make_pose, polyline_arc, project_points,
+                        transform_points)
 from ..raster import rasterize
 from .anatomy import make_blob
 
@@ -147,8 +148,7 @@ def _look_at(eye: np.ndarray, target: np.ndarray, rng: np.random.Generator) -> n
 
 def _sample_keypoints(boundary: np.ndarray, count: int) -> np.ndarray:
     """``count`` boundary vertices evenly spread by arc length, in order."""
-    closed = np.vstack([boundary, boundary[:1]])
-    arc = np.r_[0, np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))]
+    _, arc = polyline_arc(boundary, closed=True)
     want = np.linspace(0, arc[-1], count, endpoint=False)
     idx = np.unique(np.searchsorted(arc, want).clip(0, len(boundary) - 1))
     return boundary[idx]

@@ -58,6 +58,7 @@ def test_projection_agrees_with_opencv_and_the_grid_maps_back():
     g, _ = project(torch.tensor(pts), torch.tensor(T[:3, :3]), torch.tensor(T[:3, 3]),
                    torch.tensor(grid_intrinsics(K, grid)))
     np.testing.assert_allclose(grid.to_image(g.numpy()), ref.reshape(-1, 2), atol=1e-9)
+    np.testing.assert_allclose(grid.from_image(ref.reshape(-1, 2)), g.numpy(), atol=1e-9)
 
 
 def test_soft_render_covers_what_the_rasterizer_covers():

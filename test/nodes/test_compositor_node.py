@@ -12,7 +12,7 @@ from overlay_nodes.nodes.common import pose_to_msg  # noqa: E402
 from overlay_nodes.nodes.compositor import CompositorNode  # noqa: E402
 
 
-def test_doubtful_poses_are_faded(ros, small_surgery):
+def test_doubtful_poses_are_faded(ros, small_surgery, spinner):
     _, case_path, spec = small_surgery
     cam = spec.camera()
     case = load_case(case_path)
@@ -28,11 +28,7 @@ def test_doubtful_poses_are_faded(ros, small_surgery):
     executor.add_node(node)
     executor.add_node(probe)
 
-    def spin_until(cond, timeout=15.0):
-        end = rclpy.clock.Clock().now().nanoseconds + timeout * 1e9
-        while not cond() and rclpy.clock.Clock().now().nanoseconds < end:
-            executor.spin_once(timeout_sec=0.05)
-        assert cond()
+    spin_until = spinner(executor, 15.0)
 
     spin_until(lambda: image_pub.get_subscription_count() > 0 and
                status_pub.get_subscription_count() > 0 and

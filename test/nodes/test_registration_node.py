@@ -34,7 +34,7 @@ def _keypoints(uv, stamp_sec):
     return msg
 
 
-def test_status_and_pose_for_good_and_bad_frames(ros, small_surgery):
+def test_status_and_pose_for_good_and_bad_frames(ros, small_surgery, spinner):
     _, case_path, spec = small_surgery
     node = RegistrationNode(parameter_overrides=[Parameter('case', value=str(case_path))])
     probe = rclpy.create_node('probe')
@@ -47,11 +47,7 @@ def test_status_and_pose_for_good_and_bad_frames(ros, small_surgery):
     executor.add_node(node)
     executor.add_node(probe)
 
-    def spin_until(cond, timeout=10.0):
-        end = rclpy.clock.Clock().now().nanoseconds + timeout * 1e9
-        while not cond() and rclpy.clock.Clock().now().nanoseconds < end:
-            executor.spin_once(timeout_sec=0.05)
-        assert cond()
+    spin_until = spinner(executor, 10.0)
 
     cam = spec.camera()
     case = load_case(case_path)
