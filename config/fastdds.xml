@@ -2,7 +2,11 @@
 <!-- Fast DDS profile of the overlay graph: raw 1080p frames cross processes through a
      64 MiB shared-memory segment, and UDP (discovery) stays on the loopback interface.
      Loaded through FASTRTPS_DEFAULT_PROFILES_FILE with
-     ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT (LOCALHOST would replace these transports). -->
+     ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT (LOCALHOST would replace these transports).
+     Participants announce themselves every 250 ms (Fast DDS: 3 s) and are presumed dead
+     5 s after their last announcement (20 s): a restarted node is matched within about
+     half a second (measured: up to 3 s with the defaults), and a killed one is forgotten
+     soon. -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
     <transport_descriptor>
@@ -26,6 +30,12 @@
         <transport_id>overlay_udp_localhost</transport_id>
       </userTransports>
       <useBuiltinTransports>false</useBuiltinTransports>
+      <builtin>
+        <discovery_config>
+          <leaseDuration><sec>5</sec></leaseDuration>
+          <leaseAnnouncement><sec>0</sec><nanosec>250000000</nanosec></leaseAnnouncement>
+        </discovery_config>
+      </builtin>
     </rtps>
   </participant>
 </profiles>

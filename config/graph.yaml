@@ -1,6 +1,11 @@
 # Parameters of every node of the overlay graph (one section per node name).
 # overlay-launch passes this file to each node, then a user's --params file, then the
 # per-run values (bag, case, method, output, key-frame stamp).
+overlay_launch:            # the launcher itself
+  ros__parameters:
+    restart: on-failure    # restart a node that crashes or is killed (or: never)
+    max_restarts: 3        # per node and run; then the run ends with an error
+
 ingest:
   ros__parameters:
     rate: 1.0
@@ -23,6 +28,10 @@ tracker:
     highpass_px: 9
     support_points: 40
     support_margin_px: 24
+    relocate_px: 120
+    relocate_ncc: 0.5
+    resume_radius_px: 80
+    resume_ncc: 0.6
     min_points: 4
 
 registration:

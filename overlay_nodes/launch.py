@@ -2,8 +2,9 @@
 
 launch_ros is not on PyPI, so this is a small launcher of its own: it checks the inputs,
 starts each node as its own process with its parameters from ``config/``, waits until
-every edge of the graph is connected, starts the replay, waits until the last frame has
-been recorded after the compositor, and stops every node.
+every edge of the graph is connected, starts the replay, restarts a node that dies (the
+``overlay_launch`` section of the parameters: ``restart``, ``max_restarts``), waits until
+the last frame has been recorded after the compositor, and stops every node.
 """
 from __future__ import annotations
 
@@ -26,6 +27,7 @@ from .errors import BagError, CaseError, ConfigError, OverlayError
 from .geometry import CameraModel
 from .registration.methods import METHODS
 from .resources import config_dir
+from .restarts import RestartPolicy, describe_exit
 
 __all__ = ['main', 'GraphPlan', 'plan_graph']
 
@@ -61,13 +63,16 @@ class GraphPlan:
     record_topics: tuple[str, ...]
     stop_topic: str
     sim_time: bool = False
+    restart: str = 'on-failure'
+    max_restarts: int = 3
 
 
-def _recorder_params(files) -> dict:
+def _section_params(files, node: str) -> dict:
+    """The parameters a node named ``node`` would get from these files, in order."""
     merged = {}
     for f in files:
         doc = yaml.safe_load(Path(f).read_text()) or {}
-        for key in ('recorder', '/**', '/recorder'):
+        for key in ('/**', node, f'/{node}'):
             merged.update((doc.get(key) or {}).get('ros__parameters', {}) or {})
     return merged
 
@@ -111,14 +116,18 @@ def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
             yaml.safe_load(f.read_text())
         except yaml.YAMLError as exc:
             raise ConfigError(f'parameter file {f} is not valid YAML ({exc})') from None
-    rec = _recorder_params(files)
+    rec = _section_params(files, 'recorder')
+    launcher = _section_params(files, 'overlay_launch')
+    policy = RestartPolicy(launcher.get('restart', 'on-failure'),
+                           launcher.get('max_restarts', 3))
     topics = [info.image_topic] + [t for t in rec.get('topics', []) if t != info.image_topic]
     stop_topic = rec.get('stop_topic', '/overlay/image/compressed')
     if stop_topic not in topics:
         topics.append(stop_topic)
     return GraphPlan(bag, case, method, record, float(rate), files, info.image_topic,
                      len(stamps), stamps[case_obj.keyframe_index], max(stamps),
-                     info.duration_s, tuple(topics), stop_topic, bool(sim_time))
+                     info.duration_s, tuple(topics), stop_topic, bool(sim_time),
+                     policy.mode, policy.max_restarts)
 
 
 def _ingest_subscribers(plan: GraphPlan) -> dict[str, int]:
@@ -131,7 +140,7 @@ def _ingest_subscribers(plan: GraphPlan) -> dict[str, int]:
     return counts
 
 
-def _node_args(plan: GraphPlan, name: str) -> list[str]:
+def _node_args(plan: GraphPlan, name: str, extra: dict | None = None) -> list[str]:
     args = ['--ros-args', '-r', f'__node:={name}']
     for f in plan.params_files:
         args += ['--params-file', str(f)]
@@ -147,6 +156,7 @@ def _node_args(plan: GraphPlan, name: str) -> list[str]:
                      'stop_after_stamp_ns': plan.last_stamp_ns,
                      'topics': '[' + ','.join(plan.record_topics) + ']'},
     }[name]
+    values.update(extra or {})
     if plan.sim_time and name != 'ingest':
         values['use_sim_time'] = True      # the nodes' clocks follow the bag's /clock
     for key, value in values.items():
@@ -174,10 +184,13 @@ def graph_environment(base=None) -> dict:
 class Graph:
     """The node processes of one run."""
 
-    def __init__(self, plan: GraphPlan, log_dir: Path, env: dict):
-        self.plan, self.log_dir, self.env = plan, log_dir, env
+    def __init__(self, plan: GraphPlan, log_dir: Path, env: dict, nodes=NODES):
+        self.plan, self.log_dir, self.env, self.nodes = plan, log_dir, env, tuple(nodes)
         self.procs: dict[str, subprocess.Popen] = {}
         self.cpu_s: dict[str, float] = {}     # last seen CPU time (user + system) per node
+        self.cpu_before: dict[str, float] = {}   # CPU time of the processes replaced
+        # Per-run state a restarted node resumes from.
+        self.extra = {'tracker': {'keyframe_cache': str(log_dir / 'state' / 'keyframe.npz')}}
 
     def sample_cpu(self) -> None:
         """Read each live node's CPU time from /proc (Linux; silently skipped elsewhere)."""
@@ -191,13 +204,28 @@ class Graph:
 
     def start(self) -> None:
         self.log_dir.mkdir(parents=True, exist_ok=True)
-        for name in NODES:
-            log = open(self.log_dir / f'{name}.log', 'w')
-            cmd = [sys.executable, '-m', f'overlay_nodes.nodes.{name}'] + \
-                _node_args(self.plan, name)
-            self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
-                                                env=self.env, start_new_session=True)
-            log.close()
+        for name in self.nodes:
+            self.start_node(name)
+
+    def start_node(self, name: str, extra: dict | None = None) -> None:
+        """Start (or restart) one node; a restart appends to its log."""
+        restart = name in self.procs
+        if restart:
+            self.cpu_before[name] = self.cpu_s.pop(name, 0.0) + self.cpu_before.get(name, 0.0)
+        log = open(self.log_dir / f'{name}.log', 'a' if restart else 'w')
+        if restart:
+            log.write(f'--- restarted by overlay-launch at {time.time_ns()} ns ---\n')
+            log.flush()
+        cmd = [sys.executable, '-m', f'overlay_nodes.nodes.{name}'] + \
+            _node_args(self.plan, name, {**self.extra.get(name, {}), **(extra or {})})
+        self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                            env=self.env, start_new_session=True)
+        log.close()
+
+    def cpu_total(self) -> dict[str, float]:
+        """CPU seconds per node over the run, restarted processes included."""
+        return {k: self.cpu_s.get(k, 0.0) + self.cpu_before.get(k, 0.0)
+                for k in set(self.cpu_s) | set(self.cpu_before)}
 
     def check_alive(self, *, except_: tuple[str, ...] = ()) -> None:
         for name, proc in self.procs.items():
@@ -259,6 +287,66 @@ def _wait_ready(node, graph: Graph, timeout_s: float) -> None:
         raise LaunchError('the ingest node did not start the replay')
 
 
+class Supervisor:
+    """Restarts the nodes that die during the replay, as the plan's policy says.
+
+    Each restart is announced on ``/diagnostics`` (``overlay/launcher``; recorded with the
+    run), on stderr, and in ``restarts.json`` of the log folder. A restarted ingest
+    resumes after the last image its predecessor published (``ingest/replay_status``).
+    """
+
+    def __init__(self, node, graph: Graph, progress):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from overlay_msgs.msg import ReplayStatus
+
+        from .nodes import qos
+        self.node, self.graph, self.progress = node, graph, progress
+        self.policy = RestartPolicy(graph.plan.restart, graph.plan.max_restarts)
+        self.events: list[dict] = []
+        self.last_stamp_ns = 0
+        self.diag_pub = node.create_publisher(DiagnosticArray, '/diagnostics', qos.STATE)
+        node.create_subscription(ReplayStatus, 'ingest/replay_status', self._on_replay,
+                                 qos.LATCHED)
+
+    def _on_replay(self, msg) -> None:
+        self.last_stamp_ns = max(self.last_stamp_ns, bagio.stamp_ns(msg.header.stamp))
+
+    def check(self) -> None:
+        """Restart each node that exited (the recorder's exit is the run's end, not here);
+        raises LaunchError when the policy says the run cannot go on."""
+        for name, proc in list(self.graph.procs.items()):
+            if name == 'recorder' or proc.poll() is None:
+                continue
+            code = proc.returncode
+            why = self.policy.decide(name, code)
+            if why is not None:
+                raise LaunchError(f'{why}: {_last_line(self.graph.log_dir / f"{name}.log")}')
+            extra = {}
+            if name == 'ingest':
+                extra = {'autostart': True, 'resume_after_stamp_ns': self.last_stamp_ns}
+            self.graph.start_node(name, extra)
+            event = {'node': name, 'exit': describe_exit(code), 'exit_code': code,
+                     'restart': self.policy.counts[name], 'time_ns': time.time_ns(),
+                     'pid': self.graph.procs[name].pid}
+            self.events.append(event)
+            self.progress(f'node {name} {event["exit"]}; restarted it '
+                          f'({event["restart"]} of {self.policy.max_restarts})')
+            self._announce(event)
+        if self.events:
+            (self.graph.log_dir / 'restarts.json').write_text(json.dumps(self.events, indent=2))
+
+    def _announce(self, event: dict) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+        status = DiagnosticStatus(
+            level=DiagnosticStatus.WARN, name='overlay/launcher', hardware_id='overlay_nodes',
+            message=f'restarted {event["node"]} ({event["exit"]})',
+            values=[KeyValue(key=k, value=str(event[k])) for k in
+                    ('node', 'exit_code', 'restart', 'time_ns', 'pid')])
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.node.get_clock().now().to_msg()
+        self.diag_pub.publish(msg)
+
+
 def run(plan: GraphPlan, *, log_dir: Path, connect_timeout_s: float = 60.0,
         progress=print) -> int:
     """Run the graph to the end of the bag; returns the number of recorded images.
@@ -273,6 +361,7 @@ def run(plan: GraphPlan, *, log_dir: Path, connect_timeout_s: float = 60.0,
     rclpy.init(args=[])
     node = rclpy.create_node('overlay_launch')
     graph = Graph(plan, log_dir, env)
+    supervisor = Supervisor(node, graph, progress)
     cpu_at_start, started = {}, None
     try:
         graph.start()
@@ -281,26 +370,27 @@ def run(plan: GraphPlan, *, log_dir: Path, connect_timeout_s: float = 60.0,
         graph.sample_cpu()
         cpu_at_start, started = dict(graph.cpu_s), time.monotonic()
         deadline = started + plan.duration_s / plan.rate + 60.0
-        recorder = graph.procs['recorder']
-        while recorder.poll() is None:
+        while graph.procs['recorder'].poll() is None:
             graph.sample_cpu()
-            graph.check_alive(except_=('recorder', 'ingest'))
-            if time.monotonic() > deadline:
+            supervisor.check()
+            if time.monotonic() > deadline + 10.0 * len(supervisor.events):
                 raise LaunchError('the last frame did not reach the recorder in time '
                                   f'(see {log_dir})')
-            time.sleep(0.1)
+            rclpy.spin_once(node, timeout_sec=0.1)
+        recorder = graph.procs['recorder']
         if recorder.returncode == 3:
             raise LaunchError(f'the replay ended but the last frame never reached '
                               f'{plan.stop_topic} (see {log_dir}); {plan.record} holds the rest')
         if recorder.returncode != 0:
-            raise LaunchError(f'recorder exited with code {recorder.returncode}: '
+            raise LaunchError(f'recorder {describe_exit(recorder.returncode)}: '
                               f'{_last_line(log_dir / "recorder.log")}')
     finally:
         graph.stop()
         node.destroy_node()
         rclpy.try_shutdown()
         if started is not None:
-            used = {k: round(v - cpu_at_start.get(k, 0.0), 3) for k, v in graph.cpu_s.items()}
+            used = {k: round(v - cpu_at_start.get(k, 0.0), 3)
+                    for k, v in graph.cpu_total().items()}
             (log_dir / 'cpu.json').write_text(json.dumps(
                 {'replay_wall_s': round(time.monotonic() - started, 3), 'cpu_s': used},
                 indent=2))

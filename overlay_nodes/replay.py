@@ -35,6 +35,9 @@ class ReplaySettings:
     start_offset_s: float = 0.0
     publish_clock: bool = False
     decode_compressed: bool = True
+    # A restarted ingest resumes after the last image its predecessor published: messages
+    # stamped up to this (ns) are skipped, on the first lap (0: from the start).
+    resume_after_stamp_ns: int = 0
 
     def __post_init__(self):
         if not 0 < self.rate <= 100:
@@ -63,6 +66,12 @@ class Batch:
 def _camera_info_for(info, header) -> bytes:
     info.header = header
     return bagio.serialize(info, CAMERA_INFO)
+
+
+def _stamp_or_none(raw, msgtype: str) -> int | None:
+    """The header stamp (ns) of a serialized message, None for one without a header."""
+    header = getattr(bagio.deserialize(raw, msgtype), 'header', None)
+    return None if header is None else bagio.stamp_ns(header.stamp)
 
 
 class BagReplay:
@@ -95,9 +104,16 @@ class BagReplay:
         """Every message from the start offset on, lap after lap with ``loop``."""
         s = self.settings
         first, lap_start = None, 0.0
+        resume = s.resume_after_stamp_ns
         while True:
             last_due = None
             for topic, msgtype, t_ns, raw in bagio.iter_messages(self.path):
+                if resume and first is None:
+                    stamp = _stamp_or_none(raw, msgtype)
+                    if stamp is not None and stamp <= resume:
+                        if topic == bagio.CAMERA_INFO_TOPIC:
+                            self._camera_info = bagio.deserialize(raw, msgtype)
+                        continue
                 if first is None:
                     first = t_ns + int(s.start_offset_s * 1e9)
                 if t_ns < first:

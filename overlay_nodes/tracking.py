@@ -21,7 +21,8 @@ import numpy as np
 
 from .errors import TrackingError
 
-__all__ = ['PointStatus', 'TrackerSettings', 'TrackResult', 'KeypointTracker', 'draw_cue_mask']
+__all__ = ['PointStatus', 'TrackerSettings', 'TrackResult', 'KeypointTracker', 'draw_cue_mask',
+           'homography_between']
 
 
 class PointStatus(enum.IntEnum):
@@ -49,6 +50,8 @@ class TrackerSettings:
     support_margin_px: int = 24     # how far outside the cue support corners may lie
     relocate_px: int = 120          # search radius when the cue is lost (frame gaps, occlusion)
     relocate_ncc: float = 0.5       # correlation needed to accept a relocation
+    resume_radius_px: int = 80      # per-point search radius when resuming after a restart
+    resume_ncc: float = 0.6         # correlation needed for a point found that way
 
     def __post_init__(self):
         if self.win_size < 5 or self.win_size % 2 == 0:
@@ -109,6 +112,7 @@ class KeypointTracker:
         self._key_gray = self._key_points = self._last_H = None
         self._prev_gray = self._prev_points = self._prev_visible = None
         self._num_cue = 0
+        self._resuming = False
 
     @property
     def initialised(self) -> bool:
@@ -132,6 +136,21 @@ class KeypointTracker:
         self._last_H = np.eye(3)
         return TrackResult(points.copy(), np.full(len(points), PointStatus.TRACKED, np.uint8),
                            np.ones(len(points)))
+
+    def resume(self, key_gray: np.ndarray, points: np.ndarray, H: np.ndarray) -> None:
+        """Start again from the key frame after the thread of frames was lost (a restart):
+        ``H`` maps the key frame into the view expected next (e.g. from the last confident
+        pose). Every point is lost until :meth:`track` finds the cue around that prediction
+        by correlation with the warped key frame and refines it, as after an occlusion."""
+        H = np.asarray(H, dtype=np.float64)
+        if H.shape != (3, 3) or not np.all(np.isfinite(H)):
+            raise TrackingError('the resume homography must be a finite 3x3 matrix')
+        self.initialise(key_gray, points)
+        self._last_H = H
+        self._prev_points = cv2.perspectiveTransform(
+            self._key_points.reshape(-1, 1, 2), H).reshape(-1, 2)
+        self._prev_visible[:] = False
+        self._resuming = True
 
     def track(self, gray: np.ndarray) -> TrackResult:
         """Follow the points into the next frame ``gray``."""
@@ -158,7 +177,9 @@ class KeypointTracker:
             good[idx[ok]] = True
 
         H = self._homography(estimate, good)
-        if H is None or good.sum() < 4:
+        if self._resuming:
+            H = self._search_points(raw, self._last_H)
+        elif H is None or good.sum() < 4:
             # Lost, or a gap between frames too wide for Lucas-Kanade: find the cue again
             # around where it was last seen, by correlation with the warped key frame.
             H = self._relocate(raw, self._last_H if H is None else H)
@@ -171,6 +192,7 @@ class KeypointTracker:
                 H, (points, accept, fb, ncc) = H2, retry
         if accept.sum() >= 4:
             self._last_H = H          # only a homography that the texture confirmed
+            self._resuming = False
         status = np.full(n, PointStatus.LOST, np.uint8)
         status[accept] = np.where(self._prev_visible[accept], PointStatus.TRACKED,
                                   PointStatus.RECOVERED)
@@ -235,6 +257,43 @@ class KeypointTracker:
             return H
         dx, dy = sx0 + 2 * bx - x0, sy0 + 2 * by - y0
         return np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1]], np.float64) @ H
+
+    def _search_points(self, raw: np.ndarray, H: np.ndarray) -> np.ndarray:
+        """``H`` re-estimated from each key point found on its own: the point's key-frame
+        patch, warped by ``H`` and tried at a few scales, is searched by correlation within
+        ``resume_radius_px`` of its prediction, and a RANSAC homography is fitted to the
+        matches. Copes with the zoom of a long gap and with an instrument over part of the
+        cue; about 0.1 s per 720p frame, so only a resume uses it."""
+        s = self.settings
+        half, radius = s.patch_px // 2, s.resume_radius_px
+        pred = cv2.perspectiveTransform(self._key_points.reshape(-1, 1, 2), H).reshape(-1, 2)
+        frame = self._prepare(raw)
+        h, w = raw.shape
+        src, dst = [], []
+        for p, q in zip(self._key_points, pred):
+            x0, y0 = (np.round(q) - radius - half).astype(int)
+            x1, y1 = x0 + 2 * (radius + half) + 1, y0 + 2 * (radius + half) + 1
+            x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+            if x1 - x0 <= 2 * half + 1 or y1 - y0 <= 2 * half + 1:
+                continue
+            best, where = -1.0, None
+            for k in (0.8, 1.0, 1.25):
+                crop = np.array([[k, 0, half - k * q[0]], [0, k, half - k * q[1]], [0, 0, 1]])
+                patch = cv2.warpPerspective(self._key_gray, crop @ H, (2 * half + 1,) * 2)
+                score = cv2.matchTemplate(frame[y0:y1, x0:x1], patch, cv2.TM_CCOEFF_NORMED)
+                _, value, _, (bx, by) = cv2.minMaxLoc(score)
+                if value > best:
+                    best, where = value, (x0 + bx + half, y0 + by + half)
+            if best >= s.resume_ncc:
+                src.append(p)
+                dst.append(where)
+        if len(src) < 6:
+            return H
+        found, inliers = cv2.findHomography(np.float64(src), np.float64(dst), cv2.RANSAC,
+                                            s.max_residual_px / 2)
+        if found is None or inliers is None or int(inliers.sum()) < 6:
+            return H
+        return found
 
     def _support(self, gray: np.ndarray, cue: np.ndarray) -> np.ndarray:
         """Texture corners on the tissue inside and just around the cue (M, 2)."""
@@ -320,6 +379,18 @@ class KeypointTracker:
         points[idx], fb[idx] = new, err
         ncc[idx] = _ncc(canvas, pred[idx], gray, new, s.patch_px // 2)
         return points, fb, ncc
+
+
+def homography_between(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """The least-squares homography taking points ``src`` (N >= 4, 2) to ``dst``: for a
+    cue on a near-planar patch, the motion of its whole neighbourhood."""
+    src, dst = (np.asarray(a, dtype=np.float64).reshape(-1, 2) for a in (src, dst))
+    if len(src) < 4 or len(src) != len(dst) or not np.all(np.isfinite(dst)):
+        raise TrackingError('a homography needs at least 4 finite point pairs')
+    H, _ = cv2.findHomography(src, dst, 0)
+    if H is None or not np.all(np.isfinite(H)):
+        raise TrackingError('the points do not determine a homography (collinear?)')
+    return H
 
 
 def _patches(gray, centers, half):

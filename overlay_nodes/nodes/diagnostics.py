@@ -2,11 +2,14 @@
 
 One ``diagnostic_msgs/DiagnosticStatus`` per node (name ``overlay/<node>``), as the ROS
 diagnostics tools expect: counters become ``<name> total`` and ``<name> /s`` values, the
-stage time its p50/p95 over the period, and the level follows :meth:`set_state`.
+stage time its p50/p95 over the period, and the level follows :meth:`set_state`. The
+``pid`` and ``ready time ns`` values (wall clock of the node's first executor turn) tell a
+restarted process from the one it replaced.
 """
 from __future__ import annotations
 
 import collections
+import os
 import threading
 import time
 
@@ -14,7 +17,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
 from . import qos
-from .common import steady_clock
+from .common import steady_clock, when_spinning
 
 __all__ = ['NodeDiagnostics', 'OK', 'WARN', 'ERROR']
 
@@ -36,7 +39,12 @@ class NodeDiagnostics:
         self.times_ms: list[float] = []
         self.level, self.message = OK, 'starting'
         self.last = time.monotonic()
+        self.ready_ns = 0
         node.create_timer(period_s, self.publish, clock=steady_clock())
+        when_spinning(node, self._ready)
+
+    def _ready(self) -> None:
+        self.ready_ns = time.time_ns()
 
     def count(self, key: str, n: int = 1) -> None:
         with self.lock:
@@ -58,7 +66,8 @@ class NodeDiagnostics:
             rates = {k: (v - self.last_totals.get(k, 0)) / dt for k, v in totals.items()}
             self.last_totals, self.times_ms, self.last = collections.Counter(totals), [], now
             level, message = self.level, self.message
-        values = []
+        values = [KeyValue(key='pid', value=str(os.getpid())),
+                  KeyValue(key='ready time ns', value=str(self.ready_ns))]
         for k in sorted(totals):
             values += [KeyValue(key=f'{k} total', value=str(totals[k])),
                        KeyValue(key=f'{k} /s', value=f'{rates[k]:.2f}')]

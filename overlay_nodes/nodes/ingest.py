@@ -149,8 +149,7 @@ class IngestNode(Node):
                 self.diag.count('images out')
                 self.diag.set_state(OK, f'replaying: {published} images')
                 last_stamp = batch.image_stamp_ns
-                if published % 30 == 0:
-                    self._publish_status(published, last_stamp, False)
+                self._publish_status(published, last_stamp, False)   # a restart resumes here
         self._publish_status(published, last_stamp, True)
         if self.diag.level != ERROR:
             self.diag.set_state(OK, f'finished: {published} images')

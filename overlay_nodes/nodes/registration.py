@@ -2,7 +2,9 @@
 
 Subscribes ``/endoscope/camera_info`` and ``tracking/keypoints``; publishes
 ``/registration/pose`` (only for frames it registered) and ``registration/status`` for
-every frame, with the pose inside when there is one.
+every frame, with the pose inside when there is one; and, latched,
+``registration/confident_pose``: the newest pose registered with confidence, from which a
+restarted tracker resumes.
 
 PnP runs in the subscription callback. A silhouette method (tens of milliseconds) runs in
 a worker thread on the newest key points only: a frame that arrives while the worker is
@@ -58,6 +60,8 @@ class RegistrationNode(Node):
         self.pose_pub = self.create_publisher(PoseStamped, '/registration/pose', qos.STATE)
         self.status_pub = self.create_publisher(RegistrationStatus, 'registration/status',
                                                 qos.STATE)
+        self.confident_pub = self.create_publisher(PoseStamped, 'registration/confident_pose',
+                                                   qos.LATCHED)
         self.diag = NodeDiagnostics(self)
         self.create_subscription(CameraInfo, '/endoscope/camera_info', self._on_info, qos.STATE)
         self.create_subscription(TrackedKeypoints, 'tracking/keypoints', self._on_keypoints,
@@ -173,7 +177,10 @@ class RegistrationNode(Node):
             self._fill(status, result)
         status.registration_time_ms = (time.perf_counter() - t0) * 1e3
         if status.pose_valid:
-            self.pose_pub.publish(PoseStamped(header=status.header, pose=status.pose))
+            pose = PoseStamped(header=status.header, pose=status.pose)
+            self.pose_pub.publish(pose)
+            if status.state == RegistrationStatus.STATE_REGISTERED:
+                self.confident_pub.publish(pose)
         self.status_pub.publish(status)
         name = RegistrationState(status.state).name
         self.diag.count(f'frames {name.lower()}')

@@ -3,23 +3,32 @@
 Subscribes ``/endoscope/image_raw``; publishes ``tracking/keypoints``
 (``overlay_msgs/TrackedKeypoints``) for every processed image and ``tracking/cue_mask``
 (mono8, the polyline through the points ``width_px`` wide) when someone listens.
+
+With ``keyframe_cache`` set, the key frame is kept in that file. A tracker restarted
+mid-replay (the key frame long gone) reads it back, waits for the last confident pose
+(``registration/confident_pose``, latched) and for camera_info, predicts the cue's view
+from them and finds the cue around that prediction.
 """
 from __future__ import annotations
 
+import os
 import time
+from pathlib import Path
 
 import numpy as np
+from geometry_msgs.msg import PoseStamped
 from overlay_msgs.msg import Keypoint2D, TrackedKeypoints
 from rclpy.node import Node
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import CameraInfo, Image
 
-from ..case import load_case
+from ..case import cast_cue_points, load_case
 from ..errors import OverlayError
+from ..geometry import CameraModel, project_points
 from ..imaging import image_to_gray, mono_to_image_fields
-from ..tracking import KeypointTracker, TrackerSettings, draw_cue_mask
+from ..tracking import KeypointTracker, TrackerSettings, draw_cue_mask, homography_between
 from . import qos
-from .common import (declare_settings, raw_image, spin_node, stamp_ns, warm_up,
-                     when_spinning)
+from .common import (declare_settings, msg_to_pose, raw_image, spin_node, stamp_ns,
+                     warm_up, when_spinning)
 from .diagnostics import OK, WARN, NodeDiagnostics
 
 
@@ -33,6 +42,10 @@ class TrackerNode(Node):
         self.min_points = int(self.declare_parameter('min_points', 4).value)
         self.case = load_case(case_path)
         self.points_px = np.concatenate([c.points_px for c in self.case.cues])
+        self.cache = Path(self.declare_parameter('keyframe_cache', '').value or os.devnull)
+        self.cached_key = self._read_cache()
+        self.camera: CameraModel | None = None
+        self.confident_T: np.ndarray | None = None
         self.tracker = KeypointTracker(self.settings)
         # Warm up before subscribing: once the subscription is visible, frames may come.
         self.tracker.warm_up()
@@ -41,10 +54,74 @@ class TrackerNode(Node):
         self.pub = self.create_publisher(TrackedKeypoints, 'tracking/keypoints', qos.STATE)
         self.diag = NodeDiagnostics(self)
         self.mask_pub = self.create_publisher(Image, 'tracking/cue_mask', qos.IMAGE_PUB)
+        if self.cached_key is not None:
+            self.create_subscription(CameraInfo, '/endoscope/camera_info', self._on_info,
+                                     qos.STATE)
+            self.create_subscription(PoseStamped, 'registration/confident_pose',
+                                     self._on_confident_pose, qos.LATCHED)
+            self.get_logger().warning(f'restarted: resuming from the key frame in {self.cache} '
+                                      'and the last confident pose')
         when_spinning(self, lambda: self.create_subscription(
             Image, '/endoscope/image_raw', self._on_image, qos.IMAGE_SUB, raw=True))
         self.get_logger().info(f'ready: {len(self.points_px)} key points in '
                                f'{len(self.case.cues)} cue(s)')
+
+    def _read_cache(self) -> np.ndarray | None:
+        """The cached key frame (grey), if the cache holds one drawn for these key points."""
+        if not self.cache.is_file():
+            return None
+        try:
+            with np.load(self.cache, allow_pickle=False) as data:
+                gray, points = data['gray'], data['points_px']
+        except (OSError, ValueError, KeyError) as exc:
+            self.get_logger().warning(f'ignoring the key-frame cache {self.cache}: {exc}')
+            return None
+        if points.shape != self.points_px.shape or not np.allclose(points, self.points_px):
+            self.get_logger().warning(f'ignoring the key-frame cache {self.cache}: it was '
+                                      'made for other key points')
+            return None
+        return gray
+
+    def _write_cache(self, gray: np.ndarray) -> None:
+        if self.cache == Path(os.devnull):
+            return
+        tmp = self.cache.with_name(self.cache.name + '.tmp.npz')
+        try:
+            self.cache.parent.mkdir(parents=True, exist_ok=True)
+            np.savez(tmp, gray=gray, points_px=self.points_px)
+            os.replace(tmp, self.cache)       # a restart never reads half a file
+        except OSError as exc:
+            self.get_logger().warning(f'cannot write the key-frame cache {self.cache}: {exc}')
+
+    def _on_info(self, msg: CameraInfo) -> None:
+        if self.camera is None:
+            try:
+                self.camera = CameraModel.from_fields(msg.k, msg.d, msg.width, msg.height)
+            except OverlayError as exc:
+                self.get_logger().warning(f'camera_info skipped: {exc}',
+                                          throttle_duration_sec=2.0)
+
+    def _on_confident_pose(self, msg: PoseStamped) -> None:
+        T = msg_to_pose(msg.pose)
+        if np.all(np.isfinite(T)):
+            self.confident_T = T
+
+    def _resume(self, gray: np.ndarray):
+        """Start tracking again from the cached key frame, at the view predicted by the
+        last confident pose; None while the pose or the camera is still unknown."""
+        if self.camera is None or self.confident_T is None:
+            self.get_logger().info('resuming: waiting for camera_info and the last '
+                                   'confident pose', throttle_duration_sec=1.0)
+            return None
+        points_3d = np.concatenate(cast_cue_points(self.case, self.camera))
+        predicted, _ = project_points(self.camera, self.confident_T, points_3d)
+        self.tracker.resume(self.cached_key, self.points_px,
+                            homography_between(self.points_px, predicted))
+        self.cached_key = None
+        result = self.tracker.track(gray)
+        self.get_logger().info(f'resumed: {int(result.visible.sum())}/{len(result.visible)} '
+                               'key points found again')
+        return result
 
     def _is_keyframe(self, stamp: int) -> bool:
         if self.keyframe_stamp:
@@ -63,9 +140,14 @@ class TrackerNode(Node):
             out.header.frame_id = str(msg.header.frame_id)
             out.frame_index = self.frame_index
             if self._is_keyframe(stamp):
-                result = self.tracker.initialise(image_to_gray(msg), self.points_px)
+                gray = image_to_gray(msg)
+                result = self.tracker.initialise(gray, self.points_px)
+                self.cached_key = None
+                self._write_cache(gray)
             elif self.tracker.initialised:
                 result = self.tracker.track(image_to_gray(msg))
+            elif self.cached_key is not None:
+                result = self._resume(image_to_gray(msg))
             else:
                 result = None
                 if self.keyframe_stamp and stamp > self.keyframe_stamp:

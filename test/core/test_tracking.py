@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from overlay_nodes.errors import TrackingError
-from overlay_nodes.tracking import KeypointTracker, PointStatus, draw_cue_mask
+from overlay_nodes.tracking import (KeypointTracker, PointStatus, draw_cue_mask,
+                                   homography_between)
 
 
 def _texture(size=(360, 480), seed=0):
@@ -111,3 +112,24 @@ def test_relocates_after_a_gap_between_frames():
     res = tracker.track(_warp(base, H)) if not res.visible.all() else res
     assert res.visible.sum() >= 5
     assert np.all(np.linalg.norm(res.points - truth, axis=1)[res.visible] < 0.5)
+
+
+def test_resumes_from_a_predicted_view_after_a_restart():
+    """A tracker restarted mid-video has the key frame and a prediction of the current view
+    (from the last confident pose, a second or more old): it finds the cue again."""
+    base = _texture(seed=5)
+    truth_H = _motion(45)                     # far from the key frame
+    stale_H = _motion(20)                     # where the cue was when the pose was taken
+    frame = _warp(base, truth_H)
+    tracker = KeypointTracker()
+    predicted = cv2.perspectiveTransform(KEY_POINTS.reshape(-1, 1, 2), stale_H).reshape(-1, 2)
+    tracker.resume(base, KEY_POINTS, homography_between(KEY_POINTS, predicted))
+    res = tracker.track(frame)
+    truth = cv2.perspectiveTransform(KEY_POINTS.reshape(-1, 1, 2), truth_H).reshape(-1, 2)
+    assert np.linalg.norm(predicted - truth, axis=1).min() > 25     # the gap was real
+    assert np.all(res.status == PointStatus.RECOVERED)
+    assert np.linalg.norm(res.points - truth, axis=1).max() < 0.5
+    with pytest.raises(TrackingError, match='4 finite'):
+        homography_between(KEY_POINTS[:3], predicted[:3])
+    with pytest.raises(TrackingError, match='3x3'):
+        tracker.resume(base, KEY_POINTS, np.full((3, 3), np.nan))

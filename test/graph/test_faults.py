@@ -1,0 +1,105 @@
+"""Faults during a replay: a node killed mid-run is restarted and the graph recovers,
+judged from the recorded bag."""
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from overlay_nodes import bagio
+from overlay_nodes.case import load_case
+from overlay_nodes.evaluation.metrics import target_points, tre_mm
+from overlay_nodes.evaluation.runs import read_run
+
+pytestmark = pytest.mark.graph
+
+REGISTERED = 1
+
+
+@pytest.fixture(scope='module')
+def long_surgery(tmp_path_factory):
+    """8 s at 640x360: long enough for a kill, a restart and the recovery inside the run."""
+    from overlay_nodes.synthetic.surgery import SurgerySpec, make_surgery
+    spec = SurgerySpec(width=640, height=360, seconds=8.0, fps=30.0, seed=4)
+    bag, case = make_surgery(tmp_path_factory.mktemp('long'), spec)
+    return bag, case, spec
+
+
+def _pid_of(node: str, marker: str) -> int | None:
+    """The process of the graph's ``node`` whose command line names ``marker``."""
+    for entry in Path('/proc').iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            cmd = (entry / 'cmdline').read_bytes().split(b'\0')
+        except OSError:
+            continue
+        if f'overlay_nodes.nodes.{node}'.encode() in cmd and \
+                any(marker.encode() in part for part in cmd):
+            return int(entry.name)
+    return None
+
+
+def _diagnostics(path):
+    """(log time, status name, {key: value}) of every recorded /diagnostics status."""
+    out = []
+    for _, msgtype, log_ns, raw in bagio.iter_messages(path, ['/diagnostics']):
+        for status in bagio.deserialize(raw, msgtype).status:
+            out.append((log_ns, status.name, {kv.key: kv.value for kv in status.values}))
+    return out
+
+
+@pytest.mark.parametrize('node', ['tracker', 'registration', 'compositor', 'ingest'])
+def test_killed_node_is_restarted_and_the_graph_recovers(long_surgery, tmp_path, node):
+    """SIGKILL one node 2.5 s into the replay. The launcher restarts it; within 1 s of the
+    new process being ready, frames are registered and overlaid again, and the poses after
+    that are as accurate as the graph's target."""
+    bag, case, spec = long_surgery
+    out, logs = tmp_path / 'rec', tmp_path / 'logs'
+    proc = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launch', '--bag', str(bag),
+                             '--case', str(case), '--record', str(out),
+                             '--log-dir', str(logs)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        first = proc.stderr.readline()           # 'replaying ...' once the graph is up
+        assert 'replaying' in first, first + proc.stderr.read()
+        time.sleep(2.5)
+        pid = _pid_of(node, str(case) if node != 'ingest' else str(bag))
+        assert pid is not None, f'no {node} process found'
+        os.kill(pid, signal.SIGKILL)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert f'node {node} killed by SIGKILL; restarted it (1 of 3)' in err
+
+    diagnostics = _diagnostics(out)
+    events = [v for _, name, v in diagnostics if name == 'overlay/launcher']
+    assert [e['node'] for e in events] == [node]
+    new_pid = events[0]['pid']
+    ready = [int(v['ready time ns']) for _, name, v in diagnostics
+             if name == f'overlay/{node}' and v['pid'] == new_pid]
+    assert ready and ready[0] > int(events[0]['time_ns'])
+    ready_ns = ready[0]
+
+    run = read_run(out)
+    overlaid = [f for f in run.frames if '/overlay/image/compressed' in f.log_ns]
+    after = [f for f in overlaid if f.log_ns['/overlay/image/compressed'] > ready_ns]
+    recovered = [f for f in after if f.status is not None and f.status.state == REGISTERED
+                 and f.T_est is not None]
+    assert recovered, 'nothing was registered after the restart'
+    gap_s = (recovered[0].log_ns['/overlay/image/compressed'] - ready_ns) / 1e9
+    print(f'{node}: restart to ready {(ready_ns - int(events[0]["time_ns"])) / 1e9:.2f} s, '
+          f'ready to first registered overlay {gap_s:.2f} s')
+    assert gap_s < 1.0
+    # From the recovery on, nearly every frame is posed, and accurately.
+    targets = target_points(load_case(case).targets[0].mesh, 500)
+    later = [f for f in run.frames if f.stamp_ns >= recovered[0].stamp_ns]
+    errors = [tre_mm(f.T_est, f.T_true, targets) for f in later if f.T_est is not None]
+    assert len(later) >= 30 and len(errors) >= 0.95 * len(later)
+    assert np.median(errors) < 2.0
