@@ -38,7 +38,9 @@ registration:
   ros__parameters:
     method: pnp
     frame_id: endoscope_optical_frame
-    degraded_rms_px: 1.5
+    degraded_rms_px: 1.5   # PnP: above this RMS (or < half the points inliers): DEGRADED
+    degraded_iou: 0.6      # silhouette methods: below this IoU: DEGRADED
+    max_jump_m: 0.01       # a pose that moved more than this from the previous: DEGRADED
     silhouette:            # methods silhouette (the paper's Adam), lm and hybrid
       grid_px: 64          # render grid, long side, around the cue
       sigma: 0.7           # blur, squared grid pixels (every silhouette method)
@@ -62,6 +64,7 @@ compositor:
     result_timeout_s: 0.5
     min_confidence: 0.3    # below it (or DEGRADED) the model is faded and marked doubtful
     doubtful_alpha: 0.35   # fade of a doubtful pose (1: as a confident one)
+    max_lag_s: 0.1         # when behind, a frame older than this is dropped for a newer
     style:
       render_scale: 0.35
       fill_alpha_visible: 0.40

@@ -2,6 +2,8 @@
 
 An image whose result never comes (the stage skipped it, or failed to answer in time) is
 released without one after a timeout, so every frame still reaches the display, marked.
+A stamp more than ``jump_back_s`` older than the newest released one is a jump back in time
+(a looped replay, a restarted source): the matcher starts afresh, as tf does.
 """
 from __future__ import annotations
 
@@ -14,15 +16,27 @@ __all__ = ['StampMatcher']
 class StampMatcher:
     """Matches items by stamp (int nanoseconds); time is passed in (monotonic seconds)."""
 
-    def __init__(self, *, timeout_s: float = 0.5, max_pending: int = 60):
+    def __init__(self, *, timeout_s: float = 0.5, max_pending: int = 60,
+                 jump_back_s: float = 1.0):
         self.timeout_s = timeout_s
         self.max_pending = max_pending
+        self.jump_back_ns = int(jump_back_s * 1e9)
+        self.jumps = 0        # how often time jumped back
+        self._reset()
+
+    def _reset(self) -> None:
         self._images: OrderedDict[int, tuple[Any, float]] = OrderedDict()
         self._results: dict[int, Any] = {}
         self._released = -1   # newest stamp released
 
+    def _check_jump(self, stamp: int) -> None:
+        if self._released >= 0 and stamp < self._released - self.jump_back_ns:
+            self._reset()
+            self.jumps += 1
+
     def add_image(self, stamp: int, image: Any, now: float) -> list[tuple[int, Any, Any]]:
         """Add an image; returns what is ready as ``(stamp, image, result or None)``."""
+        self._check_jump(stamp)
         if stamp <= self._released:
             return []
         self._images[stamp] = (image, now)
@@ -37,6 +51,7 @@ class StampMatcher:
 
     def add_result(self, stamp: int, result: Any, now: float) -> list[tuple[int, Any, Any]]:
         """Add a result; returns what is ready."""
+        self._check_jump(stamp)
         if stamp <= self._released:
             return []
         self._results[stamp] = result

@@ -4,11 +4,17 @@ Subscribes ``/endoscope/image_raw``, ``/endoscope/camera_info`` and ``registrati
 publishes ``/overlay/image`` (rgb8, the source header) and ``/overlay/image/compressed``
 (jpeg). A frame is drawn only with the pose computed from that very frame; a frame
 without one is shown plainly marked as not registered.
+
+Frames are drawn in a worker thread, in order. When drawing falls behind (a stream faster
+than the compositor), a frame that has waited longer than ``max_lag_s`` while a newer one
+is waiting is dropped (counted in ``/diagnostics``): the display stays current instead of
+queueing.
 """
 from __future__ import annotations
 
 import collections
 import dataclasses
+import threading
 import time
 
 import numpy as np
@@ -43,6 +49,7 @@ class CompositorNode(Node):
         # A pose the registration doubts (DEGRADED, or confidence below this) is drawn
         # faded to doubtful_alpha and the status line says why.
         self.min_confidence = float(self.declare_parameter('min_confidence', 0.3).value)
+        self.max_lag_s = float(self.declare_parameter('max_lag_s', 0.1).value)
         self.doubtful_style = dataclasses.replace(
             self.style, dim_alpha=float(self.declare_parameter('doubtful_alpha', 0.35).value))
         self.model = OverlayModel.from_structures(
@@ -50,6 +57,8 @@ class CompositorNode(Node):
         self.matcher = StampMatcher(timeout_s=timeout)
         self.camera: CameraModel | None = None
         self.published = collections.deque(maxlen=31)   # wall times, for the fps readout
+        self.ready: collections.deque = collections.deque()   # (when ready, image, status)
+        self.wake = threading.Condition()
         # Warm up before subscribing: once the subscriptions are visible, frames may come.
         warm_up()
         self._warm_up_rendering()
@@ -64,6 +73,7 @@ class CompositorNode(Node):
             Image, '/endoscope/image_raw', self._on_image, qos.IMAGE_SUB_DISPLAY, raw=True))
         self.create_timer(0.05, lambda: self._emit(self.matcher.expire(time.monotonic())),
                           clock=steady_clock())
+        threading.Thread(target=self._work, daemon=True).start()
         self.get_logger().info(f'ready: {len(self.model.names)} structures')
 
     def _warm_up_rendering(self, width: int = 1280, height: int = 720) -> None:
@@ -94,13 +104,31 @@ class CompositorNode(Node):
         self._emit(self.matcher.add_result(stamp_ns(msg.header.stamp), msg, time.monotonic()))
 
     def _emit(self, ready) -> None:
-        for _, image, status in ready:
+        if ready:
+            now = time.monotonic()
+            with self.wake:
+                self.ready.extend((now, image, status) for _, image, status in ready)
+                self.wake.notify()
+
+    def _work(self) -> None:
+        while True:
+            with self.wake:
+                while not self.ready:
+                    self.wake.wait()
+                since, image, status = self.ready.popleft()
+                late = bool(self.ready) and time.monotonic() - since > self.max_lag_s
+            if late:
+                self.diag.count('frames dropped (late)')
+                continue
             try:
                 self._compose(image, status)
             except OverlayError as exc:
                 self.get_logger().warning(f'frame skipped: {exc}', throttle_duration_sec=2.0)
                 self.diag.count('frames skipped')
                 self.diag.set_state(WARN, f'frame skipped: {exc}')
+            except Exception as exc:  # noqa: BLE001 (a bad frame must not end the worker)
+                self.get_logger().error(f'frame skipped: {exc}', throttle_duration_sec=2.0)
+                self.diag.count('frames skipped')
 
     def _compose(self, image, status: RegistrationStatus | None) -> None:
         rgb = image_to_rgb(image)

@@ -43,6 +43,8 @@ class RegistrationNode(Node):
         self.method = self.declare_parameter('method', 'pnp').value
         self.frame_id = self.declare_parameter('frame_id', 'endoscope_optical_frame').value
         self.degraded_rms_px = float(self.declare_parameter('degraded_rms_px', 1.5).value)
+        self.degraded_iou = float(self.declare_parameter('degraded_iou', 0.6).value)
+        self.max_jump_m = float(self.declare_parameter('max_jump_m', 0.01).value)
         self.silhouette_settings = self._silhouette_settings()
         if self.method not in METHODS:
             raise ConfigError(f'unknown registration method {self.method!r} '
@@ -109,7 +111,8 @@ class RegistrationNode(Node):
         if self.method == 'pnp':
             self.registrar = PnPRegistrar(points_3d, self.case.keyframe_T_cam_model,
                                           settings=self.pnp_settings,
-                                          degraded_rms_px=self.degraded_rms_px)
+                                          degraded_rms_px=self.degraded_rms_px,
+                                          max_jump_m=self.max_jump_m)
         else:
             try:
                 ribbon = cue_ribbon(self.case, self.camera)
@@ -121,7 +124,9 @@ class RegistrationNode(Node):
             self.registrar = SilhouetteRegistrar(self.method, ribbon, points_3d,
                                                  self.case.cues,
                                                  self.case.keyframe_T_cam_model,
-                                                 settings=self.silhouette_settings)
+                                                 settings=self.silhouette_settings,
+                                                 degraded_iou=self.degraded_iou,
+                                                 max_jump_m=self.max_jump_m)
             self.worker.start()
         self.get_logger().info(f'cue initialised: {len(points_3d)} 3D key points')
         while self.pending:   # in order, none skipped: the key frame is among them

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import RegistrationError
-from ..geometry import CameraModel, polyline_arc
+from ..geometry import CameraModel, polyline_arc, pose_distance
 from ..tracking import draw_cue_mask
 from .pnp import PnPSettings, solve_pnp
 
@@ -42,6 +42,18 @@ class FrameResult:
     message: str = ''
 
 
+JUMP_RADIUS_M = 0.03   # lever arm turning a rotation into metres, as in PnP's continuity
+
+
+def _jump(previous: np.ndarray, T: np.ndarray, max_jump_m: float) -> tuple[float, str]:
+    """(confidence factor, message) for the motion from the previous pose: a pose that
+    moved more than ``max_jump_m`` (points 3 cm from the model origin) is doubted."""
+    jump = pose_distance(previous, T, radius=JUMP_RADIUS_M)
+    if jump > max_jump_m:
+        return 0.5, f'jumped {jump * 1e3:.1f} mm from the previous pose'
+    return 1.0, ''
+
+
 def _checked(points_2d, visible, n: int):
     """``(points (N, 2), usable (N,), counts)`` of a frame's key points, or the LOST result
     of a frame whose point count does not match the cue's."""
@@ -63,15 +75,22 @@ class PnPRegistrar:
         settings: PnP options.
         degraded_rms_px: above this RMS (or with fewer than half the points as inliers) a
             pose is reported DEGRADED rather than REGISTERED.
+        max_jump_m: a pose that moved more than this from the previous one is DEGRADED.
+
+    Confidence: the inlier fraction, times ``1 - rms / max_rms_px``, halved when the two
+    planar solutions fit within ``ambiguity_ratio`` of each other (continuity chose) and
+    halved again on a jump.
     """
 
     method = 'pnp'
 
     def __init__(self, points_3d: np.ndarray, keyframe_T_cam_model: np.ndarray, *,
-                 settings: PnPSettings = PnPSettings(), degraded_rms_px: float = 1.5):
+                 settings: PnPSettings = PnPSettings(), degraded_rms_px: float = 1.5,
+                 max_jump_m: float = 0.01):
         self.points_3d = np.asarray(points_3d, dtype=np.float64).reshape(-1, 3)
         self.settings = settings
         self.degraded_rms_px = degraded_rms_px
+        self.max_jump_m = max_jump_m
         self.previous = np.asarray(keyframe_T_cam_model, dtype=np.float64)
 
     def register(self, points_2d: np.ndarray, visible: np.ndarray,
@@ -87,18 +106,23 @@ class PnPRegistrar:
                             previous=self.previous, settings=self.settings)
         except RegistrationError as exc:
             return FrameResult(RegistrationState.LOST, None, message=str(exc), **counts)
+        jump_factor, jump_message = _jump(self.previous, res.T_cam_model, self.max_jump_m)
         self.previous = res.T_cam_model
         inliers = len(res.inliers)
-        degraded = res.rms_px > self.degraded_rms_px or inliers < max(4, n / 2)
+        few = res.rms_px > self.degraded_rms_px or inliers < max(4, n / 2)
+        ambiguous = res.num_candidates > 1 and res.margin < self.settings.ambiguity_ratio
         confidence = (inliers / n) * float(np.clip(1 - res.rms_px / self.settings.max_rms_px,
-                                                   0, 1))
+                                                   0, 1)) * (0.5 if ambiguous else 1.0) \
+            * jump_factor
+        messages = [f'{inliers} of {n} points, {res.rms_px:.2f} px'] if few else []
+        messages += [jump_message] if jump_message else []
+        if ambiguous:
+            messages.append(f'planar solutions {res.margin:.2f}x apart')
         return FrameResult(
-            RegistrationState.DEGRADED if degraded else RegistrationState.REGISTERED,
+            RegistrationState.DEGRADED if few or jump_message else RegistrationState.REGISTERED,
             res.T_cam_model, confidence=confidence, rms_px=res.rms_px, num_inliers=inliers,
             num_solutions=res.num_candidates, solution_index=res.chosen,
-            solution_margin=res.margin,
-            message=f'{inliers} of {n} points, {res.rms_px:.2f} px' if degraded else '',
-            **counts)
+            solution_margin=res.margin, message='; '.join(messages), **counts)
 
 
 class SilhouetteRegistrar:
@@ -115,11 +139,14 @@ class SilhouetteRegistrar:
         cues: the case's cues (their point counts, ``closed`` and ``width_px``).
         keyframe_T_cam_model: the first start pose.
         degraded_iou: below this silhouette IoU a pose is DEGRADED.
+        max_jump_m: a pose that moved more than this from the previous one is DEGRADED.
+
+    Confidence: the silhouette IoU, halved on a jump.
     """
 
     def __init__(self, method: str, ribbon, points_3d: np.ndarray, cues,
                  keyframe_T_cam_model: np.ndarray, *, settings=None,
-                 degraded_iou: float = 0.6):
+                 degraded_iou: float = 0.6, max_jump_m: float = 0.01):
         from .single import MethodSettings   # torch only where a silhouette method runs
         self.method = method
         self.vertices, self.faces = ribbon
@@ -127,6 +154,7 @@ class SilhouetteRegistrar:
         self.cues = tuple(cues)
         self.settings = settings or MethodSettings()
         self.degraded_iou = degraded_iou
+        self.max_jump_m = max_jump_m
         self.previous = np.asarray(keyframe_T_cam_model, dtype=np.float64)
         self.key_length = self._length(np.vstack([c.points_px for c in self.cues]))
 
@@ -158,10 +186,13 @@ class SilhouetteRegistrar:
             res = register_frame(self.method, frame, self.settings)
         except RegistrationError as exc:
             return FrameResult(RegistrationState.LOST, None, message=str(exc), **counts)
+        jump_factor, jump_message = _jump(self.previous, res.T_cam_model, self.max_jump_m)
         self.previous = res.T_cam_model
-        degraded = not res.iou >= self.degraded_iou
+        low = not res.iou >= self.degraded_iou
+        messages = ([f'silhouette IoU {res.iou:.2f}'] if low else []) + \
+            ([jump_message] if jump_message else [])
         return FrameResult(
-            RegistrationState.DEGRADED if degraded else RegistrationState.REGISTERED,
-            res.T_cam_model, confidence=float(np.nan_to_num(res.iou)), rms_px=res.rms_px,
-            loss=res.loss, num_inliers=int(visible.sum()),
-            message=f'silhouette IoU {res.iou:.2f}' if degraded else '', **counts)
+            RegistrationState.DEGRADED if low or jump_message else RegistrationState.REGISTERED,
+            res.T_cam_model, confidence=float(np.nan_to_num(res.iou)) * jump_factor,
+            rms_px=res.rms_px, loss=res.loss, num_inliers=int(visible.sum()),
+            message='; '.join(messages), **counts)

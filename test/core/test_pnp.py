@@ -99,3 +99,31 @@ def test_a_long_loss_of_tracking_does_not_degrade_the_frames_after():
     assert back.state == RegistrationState.REGISTERED
     assert rotation_angle_deg(back.T_cam_model[:3, :3], T[:3, :3]) < 0.05
     assert np.linalg.norm(back.T_cam_model[:3, 3] - T[:3, 3]) < 1e-5
+
+
+def test_a_jump_or_a_close_planar_call_lowers_the_confidence():
+    """A pose that moved 2 cm in one frame is DEGRADED and says so; when the two planar
+    solutions fit almost equally (continuity chose), the confidence is halved."""
+    pts = _cue(8, bulge=0.003)
+    T0 = pose_from_rvec_tvec([0.2, -0.1, 0.05], [0.004, -0.002, 0.1])
+    registrar = PnPRegistrar(pts, T0)
+    uv, _ = project_points(CAM, T0, pts)
+    steady = registrar.register(uv, np.ones(8, bool), CAM)
+    assert steady.state == RegistrationState.REGISTERED and steady.confidence > 0.9
+    T1 = pose_from_rvec_tvec([0.2, -0.1, 0.05], [0.024, -0.002, 0.1])     # 2 cm sideways
+    uv, _ = project_points(CAM, T1, pts)
+    jumped = registrar.register(uv, np.ones(8, bool), CAM)
+    assert jumped.state == RegistrationState.DEGRADED and 'jumped 20.0 mm' in jumped.message
+    assert jumped.confidence <= 0.5 * steady.confidence + 1e-6
+    again = registrar.register(uv, np.ones(8, bool), CAM)                 # it stays there
+    assert again.state == RegistrationState.REGISTERED
+
+    rng = np.random.default_rng(7)
+    flat = _cue(8, radius=0.008)                      # small, flat and noisy: a close call
+    registrar = PnPRegistrar(flat, next(_sequence()))
+    close = [r for r in (registrar.register(project_points(CAM, T, flat)[0]
+                                            + rng.normal(0, 0.8, (8, 2)), np.ones(8, bool), CAM)
+                         for T in _sequence())
+             if r.num_solutions > 1 and r.solution_margin < 2.0]
+    assert close and all(r.confidence <= 0.5 and 'planar solutions' in r.message
+                         for r in close)

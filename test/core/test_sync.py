@@ -1,6 +1,8 @@
 """Image/result pairing by stamp: order, late results, timeouts."""
 from overlay_nodes.sync import StampMatcher
 
+SEC = 1_000_000_000
+
 
 def test_pairs_by_stamp_in_order_and_releases_skipped_frames():
     m = StampMatcher(timeout_s=0.5)
@@ -20,3 +22,16 @@ def test_result_before_image_and_timeout():
     assert m.expire(0.3) == []
     assert m.expire(0.6) == [(6, 'f', None)]
     assert m.pending == 0
+
+
+def test_a_jump_back_in_time_starts_afresh():
+    """A looped replay starts its stamps again: the next lap's frames are matched too."""
+    m = StampMatcher(timeout_s=0.5)
+    for s in range(5):
+        m.add_image(s * SEC // 30 + 10 * SEC, f'a{s}', 0.0)
+        assert m.add_result(s * SEC // 30 + 10 * SEC, f'r{s}', 0.0)
+    assert m.add_image(SEC, 'b0', 1.0) == []           # 9 s back: a new lap
+    assert m.add_result(SEC, 'q0', 1.0) == [(SEC, 'b0', 'q0')]
+    assert m.jumps == 1
+    assert m.add_image(SEC - 1, 'late', 1.0) == []     # a little back: just late
+    assert m.jumps == 1

@@ -1,0 +1,47 @@
+"""Load benchmark: 1920x1080 at 60 fps through the graph for 60 s, per method, printed.
+
+The default bag's frames are rescaled to 1080p and re-timed at 60 fps (120 frames, looped),
+so the stream is the bundled surgery at the console's resolution and twice its rate.
+
+    python bench/load.py --out out/load                  # pnp and silhouette, 60 s each
+    python bench/load.py --seconds 10 --methods pnp      # a quick look
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from overlay_nodes.evaluation.load import format_load, make_load_bag, run_load
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument('--out', default='out/load', help='folder for the bag, logs and results')
+    p.add_argument('--methods', nargs='+', default=['pnp', 'silhouette'])
+    p.add_argument('--seconds', type=float, default=60.0)
+    p.add_argument('--width', type=int, default=1920)
+    p.add_argument('--height', type=int, default=1080)
+    p.add_argument('--fps', type=float, default=60.0)
+    a = p.parse_args(argv)
+    out = Path(a.out)
+    src_bag, src_case = ROOT / 'bags/default/bag', ROOT / 'bags/default/case/case.yaml'
+    bag, case = make_load_bag(src_bag, src_case, out / f'bag_{a.width}x{a.height}_{a.fps:g}',
+                              width=a.width, height=a.height, fps=a.fps)
+    results = []
+    for method in a.methods:
+        result = run_load(bag, case, method=method, seconds=a.seconds,
+                          log_dir=out / f'logs_{method}',
+                          progress=lambda m: print(m, file=sys.stderr))
+        print(format_load(result), flush=True)
+        results.append(result)
+    (out / 'load.json').write_text(json.dumps(results, indent=2))
+    print(f'results: {out / "load.json"}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

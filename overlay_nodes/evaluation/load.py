@@ -1,0 +1,255 @@
+"""Load test of the node graph: a high-resolution, high-rate stream for a fixed time.
+
+:func:`make_load_bag` rescales a recorded surgery (its frames, camera_info and case) to
+another size and rate; :func:`run_load` replays it in a loop through the processing nodes
+(no recorder: nothing is written to disk) and measures, from its own subscriber, what a
+console would see: frames in and out of every stage (from ``/diagnostics``), drops,
+latency from camera_info to compressed overlay of the same stamp, and each node's resident
+memory once a second. Latency figures and "start" memory are taken after the warm-up (the
+first tenth of the run, at least 3 s: the first 1080p frames meet first-touch buffers and
+lazy set-up in every stage); "end" is the last memory sample.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+
+from .. import bagio
+from ..imaging import decode_compressed, encode_jpeg
+
+__all__ = ['make_load_bag', 'run_load', 'format_load']
+
+STAGES = ('ingest', 'tracker', 'registration', 'compositor')
+
+
+def make_load_bag(src_bag, src_case, out_dir, *, width: int = 1920, height: int = 1080,
+                  fps: float = 60.0, frames: int = 120):
+    """The first ``frames`` images of ``src_bag`` resized to ``width`` x ``height`` and
+    re-timed at ``fps``, with camera_info, ground truth and the case scaled to match.
+
+    Returns ``(bag, case)`` paths under ``out_dir`` (reused when they exist already)."""
+    out_dir = Path(out_dir)
+    bag, case = out_dir / 'bag', out_dir / 'case' / Path(src_case).name
+    if bag.exists() and case.exists():
+        return bag, case
+    shutil.rmtree(out_dir, ignore_errors=True)
+    shutil.copytree(Path(src_case).parent, case.parent)
+    period_ns = int(round(1e9 / fps))
+    images, info, truth = [], None, {}
+    for topic, msgtype, _, raw in bagio.iter_messages(src_bag):
+        msg = bagio.deserialize(raw, msgtype)
+        if topic == bagio.CAMERA_INFO_TOPIC and info is None:
+            info = msg
+        elif topic == bagio.GROUND_TRUTH_TOPIC:
+            truth[bagio.stamp_ns(msg.header.stamp)] = msg
+        elif topic in (bagio.COMPRESSED_TOPIC, bagio.IMAGE_TOPIC) and len(images) < frames:
+            images.append(msg)
+    if info is None or not images:
+        raise bagio.BagError(f'{src_bag} has no camera_info or no images')
+    sx, sy = width / info.width, height / info.height
+    scale = np.diag([sx, sy, 1.0])
+    info.k = (scale @ np.asarray(info.k, dtype=np.float64).reshape(3, 3)).ravel()
+    info.p = (scale @ np.asarray(info.p, dtype=np.float64).reshape(3, 4)).ravel()
+    info.width, info.height = width, height
+    types = bagio.typestore().types
+    start = bagio.stamp_ns(images[0].header.stamp)
+    with bagio.BagWriter(bag) as writer:
+        for i, msg in enumerate(images):
+            t_ns = start + i * period_ns
+            header = bagio.make_header(t_ns, msg.header.frame_id)
+            rgb = (decode_compressed(msg) if hasattr(msg, 'format') else
+                   np.asarray(msg.data).reshape(msg.height, msg.width, -1))
+            rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_LINEAR)
+            jpeg = types['sensor_msgs/msg/CompressedImage'](
+                header=header, format='jpeg', data=np.frombuffer(encode_jpeg(rgb, 90), np.uint8))
+            info.header = header
+            writer.write(bagio.CAMERA_INFO_TOPIC, t_ns, info, 'sensor_msgs/msg/CameraInfo')
+            writer.write(bagio.COMPRESSED_TOPIC, t_ns, jpeg, 'sensor_msgs/msg/CompressedImage')
+            gt = truth.get(bagio.stamp_ns(msg.header.stamp))
+            if gt is not None:
+                gt.header = header
+                writer.write(bagio.GROUND_TRUTH_TOPIC, t_ns, gt,
+                             'geometry_msgs/msg/PoseStamped')
+    doc = yaml.safe_load(case.read_text())
+    for cue in doc['cues']:
+        cue['points_px'] = [[u * sx, v * sy] for u, v in cue['points_px']]
+        cue['width_px'] = float(cue.get('width_px', 10)) * (sx + sy) / 2
+    case.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return bag, case
+
+
+def _rss_mb(pid: int) -> float:
+    try:
+        for line in Path(f'/proc/{pid}/status').read_text().splitlines():
+            if line.startswith('VmRSS:'):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return float('nan')
+
+
+class _Probe:
+    """The benchmark's own subscriber: arrival times by stamp and the nodes' counters."""
+
+    def __init__(self, node):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from sensor_msgs.msg import CameraInfo, CompressedImage
+
+        from ..nodes import qos
+        self.info_at: dict[int, int] = {}
+        self.latency_ms: list[tuple[float, float]] = []   # (arrival s, latency ms)
+        self.totals: dict[str, dict[str, float]] = {}
+        node.create_subscription(CameraInfo, '/endoscope/camera_info', self._on_info, qos.STATE)
+        node.create_subscription(CompressedImage, '/overlay/image/compressed', self._on_overlay,
+                                 qos.IMAGE_SUB_DISPLAY, raw=True)
+        node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, qos.STATE)
+
+    def _on_info(self, msg) -> None:
+        self.info_at[bagio.stamp_ns(msg.header.stamp)] = time.monotonic_ns()
+
+    def _on_overlay(self, raw: bytes) -> None:
+        now = time.monotonic_ns()
+        msg = bagio.deserialize(raw, 'sensor_msgs/msg/CompressedImage')
+        sent = self.info_at.get(bagio.stamp_ns(msg.header.stamp))
+        if sent is not None and sent <= now:     # a looped stamp: the newest lap's
+            self.latency_ms.append((now / 1e9, (now - sent) / 1e6))
+
+    def _on_diag(self, msg) -> None:
+        for status in msg.status:
+            values = {}
+            for kv in status.values:
+                if kv.key.endswith(' total'):
+                    values[kv.key[:-6]] = float(kv.value)
+            self.totals[status.name.removeprefix('overlay/')] = values
+
+
+def run_load(bag, case, *, method: str = 'pnp', seconds: float = 60.0, log_dir,
+             progress=print) -> dict:
+    """Replay ``bag`` in a loop through the graph for ``seconds``; the measurements."""
+    import rclpy
+
+    from ..launch import Graph, LaunchError, _wait_ready, graph_environment, plan_graph
+    log_dir = Path(log_dir)
+    plan = plan_graph(bag, case, method=method, record=log_dir / 'not-recorded')
+    plan = dataclasses.replace(plan, record_topics=())
+    env = graph_environment()
+    os.environ.update({k: env[k] for k in ('FASTRTPS_DEFAULT_PROFILES_FILE',
+                                           'ROS_AUTOMATIC_DISCOVERY_RANGE',
+                                           'RMW_IMPLEMENTATION')})
+    rclpy.init(args=[])
+    node = rclpy.create_node('overlay_load')
+    probe = _Probe(node)
+    graph = Graph(plan, log_dir, env, nodes=STAGES)
+    graph.extra['ingest'] = {'loop': True}
+    rss: dict[str, list[float]] = {}
+    try:
+        graph.start()
+        _wait_ready(node, graph, 90.0)
+        progress(f'{method}: streaming {bag} in a loop for {seconds:.0f} s')
+        start = time.monotonic()
+        next_sample = start
+        while time.monotonic() - start < seconds:
+            rclpy.spin_once(node, timeout_sec=0.02)
+            graph.check_alive()
+            if time.monotonic() >= next_sample:
+                for name, proc in graph.procs.items():
+                    rss.setdefault(name, []).append(_rss_mb(proc.pid))
+                next_sample += 1.0
+        graph.procs['ingest'].send_signal(2)         # stop the source, let the rest drain
+        drain = time.monotonic() + 2.5
+        while time.monotonic() < drain:
+            rclpy.spin_once(node, timeout_sec=0.02)
+        if graph.procs['ingest'].poll() is None:
+            raise LaunchError('the ingest did not stop')
+    finally:
+        graph.stop()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return _summarise(method, seconds, probe, rss, start)
+
+
+def _percentiles(values) -> dict:
+    v = np.asarray(values, dtype=np.float64)
+    if v.size == 0:
+        return {'p50': None, 'p95': None, 'p99': None, 'max': None}
+    return {k: round(float(np.percentile(v, q)), 1)
+            for k, q in (('p50', 50), ('p95', 95), ('p99', 99), ('max', 100))}
+
+
+def _summarise(method, seconds, probe: _Probe, rss, start: float) -> dict:
+    t = probe.totals
+    get = lambda node, key: int(t.get(node, {}).get(key, 0))   # noqa: E731
+    registration_keys = [k for k in t.get('registration', {}) if k.startswith('frames ')
+                         and k != 'frames skipped']
+    # in: what reached the stage; out: what it published; dropped: what its upstream
+    # published that it did not (latest frame wins at the subscriber, or skipped).
+    registered = sum(get('registration', k) for k in registration_keys)
+    stages = {
+        'ingest': (get('ingest', 'images out'), get('ingest', 'images out'), None),
+        'tracker': (get('tracker', 'images') + get('tracker', 'images skipped'),
+                    get('tracker', 'images'), 'ingest'),
+        'registration': (registered + get('registration', 'frames skipped'), registered,
+                         'tracker'),
+        'compositor': (get('compositor', 'images in'),
+                       sum(get('compositor', k) for k in
+                           ('overlays out', 'doubtful out', 'unregistered out')), 'ingest'),
+    }
+    stages = {name: {'in': i, 'out': o,
+                     'dropped': max(0, stages[up][1] - o) if up else 0}
+              for name, (i, o, up) in stages.items()}
+    produced = stages['ingest']['out']
+    warm = int(max(3.0, seconds / 10))          # seconds; memory samples are 1 s apart
+    arrivals = np.array([a for a, _ in probe.latency_ms])
+    span = float(arrivals[-1] - arrivals[0]) if arrivals.size > 1 else 0.0
+    overlays = int(arrivals.size)
+    settled = arrivals >= start + warm
+    arrivals = arrivals[settled]
+    latency = np.array([v for _, v in probe.latency_ms])[settled]
+    thirds = []
+    if latency.size >= 3:
+        for part in np.array_split(latency, 3):
+            thirds.append(round(float(np.median(part)), 1))
+    return {
+        'method': method, 'seconds': seconds,
+        'input_fps': round(produced / seconds, 1),
+        'overlay_fps': round(overlays / span, 1) if span else 0.0,
+        'stages': stages,
+        'overlays_received': overlays,
+        'warm_up_s': warm,
+        'latency_ms': _percentiles(latency),
+        'latency_p50_by_third_ms': thirds,
+        'rss_mb': {n: {'start': round(v[min(len(v) - 1, warm)], 1), 'end': round(v[-1], 1),
+                       'max': round(max(v), 1), 'series': [round(x, 1) for x in v]}
+                   for n, v in rss.items() if v},
+    }
+
+
+def format_load(result: dict) -> str:
+    """A short table of one run, for the terminal."""
+    lat = result['latency_ms']
+    lines = [f"method {result['method']}: {result['seconds']:.0f} s, input "
+             f"{result['input_fps']} fps, overlays {result['overlay_fps']} fps "
+             f"({result['overlays_received']} received)",
+             f"  latency camera_info -> compressed overlay ms (after {result['warm_up_s']} s): "
+             f"p50 {lat['p50']}  "
+             f"p95 {lat['p95']}  p99 {lat['p99']}  max {lat['max']}  "
+             f"(p50 by third of the run: {result['latency_p50_by_third_ms']})",
+             f"  {'stage':<13}{'in':>7}{'out':>7}{'dropped':>9}{'RSS start MB':>14}"
+             f"{'RSS end MB':>12}"]
+    for name, s in result['stages'].items():
+        mem = result['rss_mb'].get(name, {})
+        lines.append(f"  {name:<13}{s['in']:>7}{s['out']:>7}{s['dropped']:>9}"
+                     f"{mem.get('start', float('nan')):>14}{mem.get('end', float('nan')):>12}")
+    return '\n'.join(lines)
+
+
+def write_result(result: dict, path) -> None:
+    Path(path).write_text(json.dumps(result, indent=2))

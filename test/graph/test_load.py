@@ -1,0 +1,35 @@
+"""The load benchmark's short version: 1080p at 60 fps through the graph for a few seconds.
+The numbers depend on the machine; what must hold anywhere is that the graph keeps up by
+dropping, not by queueing, and that no node's memory grows with the frames."""
+from pathlib import Path
+
+import pytest
+
+from overlay_nodes.evaluation.load import STAGES, format_load, make_load_bag, run_load
+
+pytestmark = pytest.mark.graph
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture(scope='module')
+def load_bag(tmp_path_factory):
+    return make_load_bag(ROOT / 'bags/default/bag', ROOT / 'bags/default/case/case.yaml',
+                         tmp_path_factory.mktemp('load'), width=1920, height=1080, fps=60.0,
+                         frames=120)
+
+
+@pytest.mark.parametrize('method', ['pnp', 'silhouette'])
+def test_1080p60_stays_current_and_flat(load_bag, tmp_path, method):
+    bag, case = load_bag
+    result = run_load(bag, case, method=method, seconds=10.0, log_dir=tmp_path / 'logs')
+    print(format_load(result))
+    assert result['input_fps'] > 10
+    for stage in STAGES:
+        assert result['stages'][stage]['out'] > 0, stage
+    assert result['overlays_received'] > 30
+    latency = result['latency_ms']
+    assert latency['p99'] < 2500, latency   # a queue would grow ~1 s per second here
+    assert result['latency_p50_by_third_ms'][-1] < 1000
+    for name, mem in result['rss_mb'].items():
+        assert mem['end'] - mem['start'] < 150, (name, mem)   # a 1080p frame is 6 MB
