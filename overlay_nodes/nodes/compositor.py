@@ -49,7 +49,7 @@ class CompositorNode(Node):
         # A pose the registration doubts (DEGRADED, or confidence below this) is drawn
         # faded to doubtful_alpha and the status line says why.
         self.min_confidence = float(self.declare_parameter('min_confidence', 0.3).value)
-        self.max_lag_s = float(self.declare_parameter('max_lag_s', 0.1).value)
+        self.max_lag_s = float(self.declare_parameter('max_lag_s', 0.25).value)
         self.doubtful_style = dataclasses.replace(
             self.style, dim_alpha=float(self.declare_parameter('doubtful_alpha', 0.35).value))
         self.model = OverlayModel.from_structures(
@@ -136,11 +136,18 @@ class CompositorNode(Node):
         if camera is not None and (camera.width, camera.height) != (rgb.shape[1], rgb.shape[0]):
             raise OverlayError(f'image is {rgb.shape[1]}x{rgb.shape[0]} but camera_info says '
                                f'{camera.width}x{camera.height}')
-        registered = status is not None and status.pose_valid and camera is not None
+        T = None
+        if status is not None and status.pose_valid:
+            try:
+                T = msg_to_pose(status.pose)
+            except OverlayError as exc:     # NaN, inf or a non-unit quaternion
+                self.get_logger().warning(f'pose ignored: {exc}', throttle_duration_sec=2.0)
+                self.diag.count('bad poses')
+        registered = T is not None and camera is not None
         doubtful = registered and (status.state == RegistrationStatus.STATE_DEGRADED
                                    or not status.confidence >= self.min_confidence)
         if registered:
-            rgb = render_overlay(rgb, camera, self.model, msg_to_pose(status.pose),
+            rgb = render_overlay(rgb, camera, self.model, T,
                                  self.doubtful_style if doubtful else self.style)
         else:
             rgb = rgb.copy()

@@ -3,8 +3,8 @@
 One ``diagnostic_msgs/DiagnosticStatus`` per node (name ``overlay/<node>``), as the ROS
 diagnostics tools expect: counters become ``<name> total`` and ``<name> /s`` values, the
 stage time its p50/p95 over the period, and the level follows :meth:`set_state`. The
-``pid`` and ``ready time ns`` values (wall clock of the node's first executor turn) tell a
-restarted process from the one it replaced.
+``pid`` and ``ready time ns`` values (wall clock of the node's first executor turn; absent
+before it) tell a restarted process from the one it replaced.
 """
 from __future__ import annotations
 
@@ -66,8 +66,9 @@ class NodeDiagnostics:
             rates = {k: (v - self.last_totals.get(k, 0)) / dt for k, v in totals.items()}
             self.last_totals, self.times_ms, self.last = collections.Counter(totals), [], now
             level, message = self.level, self.message
-        values = [KeyValue(key='pid', value=str(os.getpid())),
-                  KeyValue(key='ready time ns', value=str(self.ready_ns))]
+        values = [KeyValue(key='pid', value=str(os.getpid()))]
+        if self.ready_ns:
+            values.append(KeyValue(key='ready time ns', value=str(self.ready_ns)))
         for k in sorted(totals):
             values += [KeyValue(key=f'{k} total', value=str(totals[k])),
                        KeyValue(key=f'{k} /s', value=f'{rates[k]:.2f}')]

@@ -41,7 +41,11 @@ def test_console_shows_live_frames_state_and_latency(small_surgery, tmp_path, br
 
         def shown():
             return int(driver.find_element('id', 'shown').text or 0)
-        wait_for(lambda: shown() >= 5, 90, 'frames in the page')
+        # Frames and statuses come from two publishers, each matched by discovery in its
+        # own time: wait for both before sampling.
+        wait_for(lambda: shown() >= 5 and
+                 driver.find_element('id', 'state').text != 'NO DATA', 90,
+                 'frames and a registration state in the page')
         view = driver.find_element('id', 'view')
         shots, indices, states, latencies = [], [], [], []
         for _ in range(3):

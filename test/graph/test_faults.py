@@ -83,7 +83,7 @@ def test_killed_node_is_restarted_and_the_graph_recovers(long_surgery, tmp_path,
     assert [e['node'] for e in events] == [node]
     new_pid = events[0]['pid']
     ready = [int(v['ready time ns']) for _, name, v in diagnostics
-             if name == f'overlay/{node}' and v['pid'] == new_pid]
+             if name == f'overlay/{node}' and v['pid'] == new_pid and 'ready time ns' in v]
     assert ready and ready[0] > int(events[0]['time_ns'])
     ready_ns = ready[0]
 

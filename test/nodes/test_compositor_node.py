@@ -1,4 +1,7 @@
-"""The compositor in-process: a doubtful pose is drawn faded, a confident one is not."""
+"""The compositor in-process: a doubtful pose is drawn faded, a confident one is not; a
+frame that disagrees with camera_info or a pose with NaN is handled and the node goes on."""
+import math
+
 import numpy as np
 import pytest
 
@@ -12,7 +15,10 @@ from overlay_nodes.nodes.common import pose_to_msg  # noqa: E402
 from overlay_nodes.nodes.compositor import CompositorNode  # noqa: E402
 
 
-def test_doubtful_poses_are_faded(ros, small_surgery, spinner):
+@pytest.fixture
+def compositor(ros, small_surgery, spinner):
+    """``(send, out, spin_until, node, camera, case)``: ``send(sec, rgb, state, confidence,
+    pose)`` publishes an image and its status; ``out`` collects overlays by stamp second."""
     _, case_path, spec = small_surgery
     cam = spec.camera()
     case = load_case(case_path)
@@ -27,9 +33,7 @@ def test_doubtful_poses_are_faded(ros, small_surgery, spinner):
     executor = rclpy.executors.SingleThreadedExecutor()
     executor.add_node(node)
     executor.add_node(probe)
-
     spin_until = spinner(executor, 15.0)
-
     spin_until(lambda: image_pub.get_subscription_count() > 0 and
                status_pub.get_subscription_count() > 0 and
                info_pub.get_subscription_count() > 0 and
@@ -39,20 +43,31 @@ def test_doubtful_poses_are_faded(ros, small_surgery, spinner):
     info.d = cam.dist.tolist()
     info_pub.publish(info)
     spin_until(lambda: node.camera is not None)
-    plain = np.full((cam.height, cam.width, 3), 90, np.uint8)
-    cases = {1: (RegistrationStatus.STATE_REGISTERED, 0.9),
-             2: (RegistrationStatus.STATE_DEGRADED, 0.9),
-             3: (RegistrationStatus.STATE_REGISTERED, 0.05)}
-    for sec, (state, confidence) in cases.items():
-        img = Image(height=cam.height, width=cam.width, encoding='rgb8', step=cam.width * 3)
+
+    def send(sec, rgb, state=RegistrationStatus.STATE_REGISTERED, confidence=0.9, pose=None):
+        img = Image(height=rgb.shape[0], width=rgb.shape[1], encoding='rgb8',
+                    step=rgb.shape[1] * 3)
         img.header.stamp.sec = sec
-        img.data = plain.tobytes()
+        img.data = rgb.tobytes()
         image_pub.publish(img)
         status = RegistrationStatus(method='pnp', state=state, pose_valid=True,
                                     confidence=confidence)
         status.header.stamp.sec = sec
-        status.pose = pose_to_msg(case.keyframe_T_cam_model)
+        status.pose = pose if pose is not None else pose_to_msg(case.keyframe_T_cam_model)
         status_pub.publish(status)
+
+    yield send, out, spin_until, node, cam, case
+    executor.shutdown()
+    node.destroy_node()
+    probe.destroy_node()
+
+
+def test_doubtful_poses_are_faded(compositor):
+    send, out, spin_until, _, cam, _ = compositor
+    plain = np.full((cam.height, cam.width, 3), 90, np.uint8)
+    send(1, plain)
+    send(2, plain, state=RegistrationStatus.STATE_DEGRADED)
+    send(3, plain, confidence=0.05)
     spin_until(lambda: len(out) == 3)
 
     def drawn(sec):   # how much the overlay changed the frame, below the status line
@@ -60,6 +75,19 @@ def test_doubtful_poses_are_faded(ros, small_surgery, spinner):
         return np.abs(rgb[40:].astype(int) - plain[40:]).mean()
     assert drawn(1) > 1.0
     assert drawn(2) < 0.6 * drawn(1) and drawn(3) < 0.6 * drawn(1)
-    executor.shutdown()
-    node.destroy_node()
-    probe.destroy_node()
+
+
+def test_bad_frames_are_skipped_or_marked_and_the_node_goes_on(compositor):
+    """An image whose size disagrees with camera_info is skipped (counted); a pose with
+    NaN shows the frame as not registered; the next good frame is drawn as usual."""
+    send, out, spin_until, node, cam, case = compositor
+    plain = np.full((cam.height, cam.width, 3), 90, np.uint8)
+    send(4, np.full((cam.height // 2, cam.width // 2, 3), 90, np.uint8))
+    nan_pose = pose_to_msg(case.keyframe_T_cam_model)
+    nan_pose.position.x = math.nan
+    send(5, plain, pose=nan_pose)
+    send(6, plain)
+    spin_until(lambda: 6 in out)
+    assert 4 not in out and node.diag.totals['frames skipped'] == 1
+    assert 5 in out and node.diag.totals['bad poses'] == 1
+    assert node.diag.totals['unregistered out'] == 1 and node.diag.totals['overlays out'] == 1
