@@ -54,7 +54,9 @@ class CompositorNode(Node):
             self.style, dim_alpha=float(self.declare_parameter('doubtful_alpha', 0.35).value))
         self.model = OverlayModel.from_structures(
             load_case(self.declare_parameter('case', '').value).structures)
-        self.matcher = StampMatcher(timeout_s=timeout)
+        # Frames held for their result are bounded in number too (memory: 6 MB each at 1080p).
+        self.matcher = StampMatcher(timeout_s=timeout, max_pending=int(
+            self.declare_parameter('max_pending_frames', 30).value))
         self.camera: CameraModel | None = None
         self.published = collections.deque(maxlen=31)   # wall times, for the fps readout
         self.ready: collections.deque = collections.deque()   # (when ready, image, status)
