@@ -118,9 +118,12 @@ class CompositorNode(Node):
                 while not self.ready:
                     self.wake.wait()
                 since, image, status = self.ready.popleft()
-                late = bool(self.ready) and time.monotonic() - since > self.max_lag_s
+                lag = time.monotonic() - since
+                late = bool(self.ready) and lag > self.max_lag_s
             if late:
                 self.diag.count('frames dropped (late)')
+                self.get_logger().warning(f'{lag:.2f} s behind: a frame dropped for a newer one',
+                                          throttle_duration_sec=2.0)
                 continue
             try:
                 self._compose(image, status)
