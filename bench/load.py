@@ -13,6 +13,7 @@ import json
 import sys
 from pathlib import Path
 
+from overlay_nodes.errors import OverlayError
 from overlay_nodes.evaluation.load import format_load, make_load_bag, run_load
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,15 +30,20 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     out = Path(a.out)
     src_bag, src_case = ROOT / 'bags/default/bag', ROOT / 'bags/default/case/case.yaml'
-    bag, case = make_load_bag(src_bag, src_case, out / f'bag_{a.width}x{a.height}_{a.fps:g}',
-                              width=a.width, height=a.height, fps=a.fps)
     results = []
-    for method in a.methods:
-        result = run_load(bag, case, method=method, seconds=a.seconds,
-                          log_dir=out / f'logs_{method}',
-                          progress=lambda m: print(m, file=sys.stderr))
-        print(format_load(result), flush=True)
-        results.append(result)
+    try:
+        bag, case = make_load_bag(src_bag, src_case,
+                                  out / f'bag_{a.width}x{a.height}_{a.fps:g}',
+                                  width=a.width, height=a.height, fps=a.fps)
+        for method in a.methods:
+            result = run_load(bag, case, method=method, seconds=a.seconds,
+                              log_dir=out / f'logs_{method}',
+                              progress=lambda m: print(m, file=sys.stderr))
+            print(format_load(result), flush=True)
+            results.append(result)
+    except OverlayError as exc:
+        print(f'load benchmark failed: {exc}', file=sys.stderr)
+        return 1
     (out / 'load.json').write_text(json.dumps(results, indent=2))
     print(f'results: {out / "load.json"}')
     return 0

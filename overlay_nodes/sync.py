@@ -4,13 +4,15 @@ An image whose result never comes (the stage skipped it, or failed to answer in 
 released without one after a timeout, so every frame still reaches the display, marked.
 A stamp more than ``jump_back_s`` older than the newest released one is a jump back in time
 (a looped replay, a restarted source): the matcher starts afresh, as tf does.
+
+``DisplayQueue`` holds what the matcher released for a display that may fall behind.
 """
 from __future__ import annotations
 
-from collections import OrderedDict
-from typing import Any
+from collections import OrderedDict, deque
+from typing import Any, Callable
 
-__all__ = ['StampMatcher']
+__all__ = ['DisplayQueue', 'StampMatcher']
 
 
 class StampMatcher:
@@ -22,6 +24,7 @@ class StampMatcher:
         self.max_pending = max_pending
         self.jump_back_ns = int(jump_back_s * 1e9)
         self.jumps = 0        # how often time jumped back
+        self.late_results = 0  # results that came after their image was released
         self._reset()
 
     def _reset(self) -> None:
@@ -53,6 +56,7 @@ class StampMatcher:
         """Add a result; returns what is ready."""
         self._check_jump(stamp)
         if stamp <= self._released:
+            self.late_results += 1
             return []
         self._results[stamp] = result
         for s in [s for s in self._results if s < stamp - int(10e9)]:
@@ -87,3 +91,42 @@ class StampMatcher:
     @property
     def pending(self) -> int:
         return len(self._images)
+
+
+class DisplayQueue:
+    """Frames ready to draw, oldest first, for a display slower than its stream at times.
+
+    ``take`` gives the next frame to draw and drops what the display should skip:
+    - late: the oldest frame waited more than ``max_lag_s`` and newer ones wait: every frame
+      but the newest is dropped, so the display jumps to the present instead of catching
+      up frame by frame (a backlog never lasts);
+    - superseded: a frame without a pose while a newer one with a pose waits (upstream
+      skipped it); drawn, it would flash "not registered" between posed frames.
+    A display that keeps up never drops: each frame is taken before the next arrives.
+    """
+
+    def __init__(self, max_lag_s: float, has_pose: Callable[[Any], bool]):
+        self.max_lag_s = max_lag_s
+        self.has_pose = has_pose
+        self._items: deque[tuple[float, Any]] = deque()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def put(self, item: Any, now: float) -> None:
+        self._items.append((now, item))
+
+    def take(self, now: float) -> tuple[Any, int, int]:
+        """``(item or None when empty, dropped late, dropped superseded)``."""
+        late = 0
+        if len(self._items) > 1 and now - self._items[0][0] > self.max_lag_s:
+            late = len(self._items) - 1
+            for _ in range(late):
+                self._items.popleft()
+        superseded = 0
+        while len(self._items) > 1 and not self.has_pose(self._items[0][1]) and \
+                any(self.has_pose(item) for _, item in self._items):
+            self._items.popleft()
+            superseded += 1
+        item = self._items.popleft()[1] if self._items else None
+        return item, late, superseded

@@ -6,9 +6,9 @@ publishes ``/overlay/image`` (rgb8, the source header) and ``/overlay/image/comp
 without one is shown plainly marked as not registered.
 
 Frames are drawn in a worker thread, in order. When drawing falls behind (a stream faster
-than the compositor), a frame that has waited longer than ``max_lag_s`` while a newer one
-is waiting is dropped (counted in ``/diagnostics``): the display stays current instead of
-queueing.
+than the compositor) by more than ``max_lag_s``, it jumps to the newest frame, and a frame
+without a pose is not drawn when a newer one with a pose waits (``sync.DisplayQueue``;
+both counted in ``/diagnostics``): the display stays current instead of queueing.
 """
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ from ..errors import OverlayError
 from ..geometry import CameraModel, make_pose
 from ..imaging import encode_jpeg, image_to_rgb, rgb_to_image_fields
 from ..overlay import OverlayModel, OverlayStyle, draw_status_bar, render_overlay
-from ..sync import StampMatcher
+from ..sync import DisplayQueue, StampMatcher
 from . import qos
 from .common import (declare_settings, msg_to_pose, raw_image, spin_node, stamp_ns,
                      steady_clock, warm_up, when_spinning)
@@ -59,7 +59,8 @@ class CompositorNode(Node):
             self.declare_parameter('max_pending_frames', 30).value))
         self.camera: CameraModel | None = None
         self.published = collections.deque(maxlen=31)   # wall times, for the fps readout
-        self.ready: collections.deque = collections.deque()   # (when ready, image, status)
+        self.ready = DisplayQueue(  # (image, status) pairs
+            self.max_lag_s, has_pose=lambda pair: pair[1] is not None and pair[1].pose_valid)
         self.wake = threading.Condition()
         # Warm up before subscribing: once the subscriptions are visible, frames may come.
         warm_up()
@@ -103,28 +104,32 @@ class CompositorNode(Node):
         self._emit(self.matcher.add_image(stamp_ns(msg.header.stamp), msg, time.monotonic()))
 
     def _on_status(self, msg: RegistrationStatus) -> None:
+        late = self.matcher.late_results
         self._emit(self.matcher.add_result(stamp_ns(msg.header.stamp), msg, time.monotonic()))
+        if self.matcher.late_results > late:     # its frame was shown without it
+            self.diag.count('results too late')
 
     def _emit(self, ready) -> None:
         if ready:
             now = time.monotonic()
             with self.wake:
-                self.ready.extend((now, image, status) for _, image, status in ready)
+                for _, image, status in ready:
+                    self.ready.put((image, status), now)
                 self.wake.notify()
 
     def _work(self) -> None:
         while True:
             with self.wake:
-                while not self.ready:
+                while not len(self.ready):
                     self.wake.wait()
-                since, image, status = self.ready.popleft()
-                lag = time.monotonic() - since
-                late = bool(self.ready) and lag > self.max_lag_s
+                (image, status), late, superseded = self.ready.take(time.monotonic())
             if late:
-                self.diag.count('frames dropped (late)')
-                self.get_logger().warning(f'{lag:.2f} s behind: a frame dropped for a newer one',
-                                          throttle_duration_sec=2.0)
-                continue
+                self.diag.count('frames dropped (late)', late)
+                self.get_logger().warning(
+                    f'over {self.max_lag_s:.2f} s behind: {late} frame(s) dropped for the '
+                    f'newest', throttle_duration_sec=2.0)
+            if superseded:
+                self.diag.count('frames dropped (superseded)', superseded)
             try:
                 self._compose(image, status)
             except OverlayError as exc:

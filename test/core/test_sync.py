@@ -1,5 +1,5 @@
-"""Image/result pairing by stamp: order, late results, timeouts."""
-from overlay_nodes.sync import StampMatcher
+"""Image/result pairing by stamp: order, late results, timeouts; the display queue."""
+from overlay_nodes.sync import DisplayQueue, StampMatcher
 
 SEC = 1_000_000_000
 
@@ -12,6 +12,7 @@ def test_pairs_by_stamp_in_order_and_releases_skipped_frames():
     # The result of 3 arrives: 1 and 2 (skipped by the stage) go out unmatched first.
     assert m.add_result(3, 'r3', 0.03) == [(1, 'a', None), (2, 'b', None), (3, 'c', 'r3')]
     assert m.add_result(2, 'late', 0.04) == []          # too late, never re-shown
+    assert m.late_results == 1
 
 
 def test_result_before_image_and_timeout():
@@ -35,3 +36,35 @@ def test_a_jump_back_in_time_starts_afresh():
     assert m.jumps == 1
     assert m.add_image(SEC - 1, 'late', 1.0) == []     # a little back: just late
     assert m.jumps == 1
+
+
+def _queue():
+    return DisplayQueue(max_lag_s=0.25, has_pose=lambda item: item.endswith('+pose'))
+
+
+def test_a_display_that_keeps_up_draws_every_frame_in_order():
+    q = _queue()
+    taken = []
+    for k in range(5):      # one frame at a time, some without a pose
+        q.put(f'{k}' + ('+pose' if k % 2 else ''), now=k * 0.03)
+        taken.append(q.take(now=k * 0.03 + 0.01))
+    assert taken == [('0', 0, 0), ('1+pose', 0, 0), ('2', 0, 0), ('3+pose', 0, 0),
+                     ('4', 0, 0)]
+    assert q.take(now=1.0) == (None, 0, 0)
+
+
+def test_behind_the_display_jumps_to_the_newest_frame():
+    q = _queue()
+    for k in range(4):
+        q.put(f'{k}+pose', now=k * 0.1)
+    assert q.take(now=0.2) == ('0+pose', 0, 0)          # 0.2 s behind: still in order
+    assert q.take(now=0.4) == ('3+pose', 2, 0)          # 0.3 s behind: 1 and 2 dropped
+    assert len(q) == 0
+
+
+def test_an_unposed_frame_is_skipped_for_a_newer_posed_one():
+    q = _queue()
+    for name in ['0', '1', '2+pose', '3']:              # the stage skipped 0 and 1
+        q.put(name, now=0.0)
+    assert q.take(now=0.01) == ('2+pose', 0, 2)
+    assert q.take(now=0.02) == ('3', 0, 0)               # nothing newer: drawn, marked
