@@ -181,6 +181,17 @@ def graph_environment(base=None) -> dict:
     return env
 
 
+def join_graph() -> dict:
+    """:func:`graph_environment`, with this process's own DDS settings made the same, so
+    that its node (the launcher's, a benchmark's probe) meets the graph; call before
+    ``rclpy.init``."""
+    env = graph_environment()
+    os.environ.update({k: env[k] for k in ('FASTRTPS_DEFAULT_PROFILES_FILE',
+                                           'ROS_AUTOMATIC_DISCOVERY_RANGE',
+                                           'RMW_IMPLEMENTATION')})
+    return env
+
+
 class Graph:
     """The node processes of one run."""
 
@@ -256,7 +267,7 @@ def _last_line(path: Path) -> str:
     return (errors or lines or ['(empty log)'])[-1]
 
 
-def _wait_ready(node, graph: Graph, timeout_s: float) -> None:
+def wait_ready(node, graph: Graph, timeout_s: float) -> None:
     """Until every edge of EDGES and every recorded topic is subscribed by its node."""
     import rclpy
     from std_srvs.srv import Trigger
@@ -353,10 +364,7 @@ def run(plan: GraphPlan, *, log_dir: Path, connect_timeout_s: float = 60.0,
 
     Writes ``cpu.json`` (CPU seconds per node over the replay) into ``log_dir``.
     """
-    env = graph_environment()
-    os.environ.update({k: env[k] for k in ('FASTRTPS_DEFAULT_PROFILES_FILE',
-                                           'ROS_AUTOMATIC_DISCOVERY_RANGE',
-                                           'RMW_IMPLEMENTATION')})
+    env = join_graph()
     import rclpy
     rclpy.init(args=[])
     node = rclpy.create_node('overlay_launch')
@@ -365,7 +373,7 @@ def run(plan: GraphPlan, *, log_dir: Path, connect_timeout_s: float = 60.0,
     cpu_at_start, started = {}, None
     try:
         graph.start()
-        _wait_ready(node, graph, connect_timeout_s)
+        wait_ready(node, graph, connect_timeout_s)
         progress(f'replaying {plan.images} images from {plan.bag} (logs: {log_dir})')
         graph.sample_cpu()
         cpu_at_start, started = dict(graph.cpu_s), time.monotonic()

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import shutil
 import time
 from pathlib import Path
@@ -136,14 +135,11 @@ def run_load(bag, case, *, method: str = 'pnp', seconds: float = 60.0, log_dir,
     """Replay ``bag`` in a loop through the graph for ``seconds``; the measurements."""
     import rclpy
 
-    from ..launch import Graph, LaunchError, _wait_ready, graph_environment, plan_graph
+    from ..launch import Graph, LaunchError, join_graph, plan_graph, wait_ready
     log_dir = Path(log_dir)
     plan = plan_graph(bag, case, method=method, record=log_dir / 'not-recorded')
     plan = dataclasses.replace(plan, record_topics=())
-    env = graph_environment()
-    os.environ.update({k: env[k] for k in ('FASTRTPS_DEFAULT_PROFILES_FILE',
-                                           'ROS_AUTOMATIC_DISCOVERY_RANGE',
-                                           'RMW_IMPLEMENTATION')})
+    env = join_graph()
     rclpy.init(args=[])
     node = rclpy.create_node('overlay_load')
     probe = _Probe(node)
@@ -152,7 +148,7 @@ def run_load(bag, case, *, method: str = 'pnp', seconds: float = 60.0, log_dir,
     rss: dict[str, list[float]] = {}
     try:
         graph.start()
-        _wait_ready(node, graph, 90.0)
+        wait_ready(node, graph, 90.0)
         progress(f'{method}: streaming {bag} in a loop for {seconds:.0f} s')
         start = time.monotonic()
         next_sample = start
