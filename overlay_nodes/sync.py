@@ -98,8 +98,8 @@ class DisplayQueue:
 
     ``take`` gives the next frame to draw and drops what the display should skip:
     - late: the oldest frame waited more than ``max_lag_s`` and newer ones wait: every frame
-      but the newest is dropped, so the display jumps to the present instead of catching
-      up frame by frame (a backlog never lasts);
+      before the newest with a pose (or the newest, when none has one) is dropped, so the
+      display jumps to the present instead of catching up frame by frame;
     - superseded: a frame without a pose while a newer one with a pose waits (upstream
       skipped it); drawn, it would flash "not registered" between posed frames.
     A display that keeps up never drops: each frame is taken before the next arrives.
@@ -120,7 +120,8 @@ class DisplayQueue:
         """``(item or None when empty, dropped late, dropped superseded)``."""
         late = 0
         if len(self._items) > 1 and now - self._items[0][0] > self.max_lag_s:
-            late = len(self._items) - 1
+            posed = [k for k, (_, item) in enumerate(self._items) if self.has_pose(item)]
+            late = posed[-1] if posed else len(self._items) - 1
             for _ in range(late):
                 self._items.popleft()
         superseded = 0

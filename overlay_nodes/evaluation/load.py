@@ -12,7 +12,6 @@ lazy set-up in every stage); "end" is the last memory sample.
 from __future__ import annotations
 
 import dataclasses
-import json
 import shutil
 import time
 from pathlib import Path
@@ -106,6 +105,7 @@ class _Probe:
         self.info_at: dict[int, int] = {}
         self.latency_ms: list[tuple[float, float]] = []   # (arrival s, latency ms)
         self.totals: dict[str, dict[str, float]] = {}
+        self.stage_ms: dict[str, list[float]] = {}   # each second's median compute time
         node.create_subscription(CameraInfo, '/endoscope/camera_info', self._on_info, qos.STATE)
         node.create_subscription(CompressedImage, '/overlay/image/compressed', self._on_overlay,
                                  qos.IMAGE_SUB_DISPLAY, raw=True)
@@ -127,6 +127,9 @@ class _Probe:
             for kv in status.values:
                 if kv.key.endswith(' total'):
                     values[kv.key[:-6]] = float(kv.value)
+                elif kv.key == 'stage time p50 ms':
+                    self.stage_ms.setdefault(status.name.removeprefix('overlay/'), []).append(
+                        float(kv.value))
             self.totals[status.name.removeprefix('overlay/')] = values
 
 
@@ -199,7 +202,9 @@ def _summarise(method, seconds, probe: _Probe, rss, start: float) -> dict:
                            ('overlays out', 'doubtful out', 'unregistered out')), 'ingest'),
     }
     stages = {name: {'in': i, 'out': o,
-                     'dropped': max(0, stages[up][1] - o) if up else 0}
+                     'dropped': max(0, stages[up][1] - o) if up else 0,
+                     'compute_ms_p50': (round(float(np.median(probe.stage_ms[name])), 1)
+                                        if probe.stage_ms.get(name) else None)}
               for name, (i, o, up) in stages.items()}
     produced = stages['ingest']['out']
     warm = int(max(3.0, seconds / 10))          # seconds; memory samples are 1 s apart
@@ -238,14 +243,11 @@ def format_load(result: dict) -> str:
              f"p50 {lat['p50']}  "
              f"p95 {lat['p95']}  p99 {lat['p99']}  max {lat['max']}  "
              f"(p50 by third of the run: {result['latency_p50_by_third_ms']})",
-             f"  {'stage':<13}{'in':>7}{'out':>7}{'dropped':>9}{'RSS start MB':>14}"
-             f"{'RSS end MB':>12}"]
+             f"  {'stage':<13}{'in':>7}{'out':>7}{'dropped':>9}{'ms/frame':>10}"
+             f"{'RSS start MB':>14}{'RSS end MB':>12}"]
     for name, s in result['stages'].items():
         mem = result['rss_mb'].get(name, {})
-        lines.append(f"  {name:<13}{s['in']:>7}{s['out']:>7}{s['dropped']:>9}"
+        compute = '-' if s.get('compute_ms_p50') is None else s['compute_ms_p50']
+        lines.append(f"  {name:<13}{s['in']:>7}{s['out']:>7}{s['dropped']:>9}{compute:>10}"
                      f"{mem.get('start', float('nan')):>14}{mem.get('end', float('nan')):>12}")
     return '\n'.join(lines)
-
-
-def write_result(result: dict, path) -> None:
-    Path(path).write_text(json.dumps(result, indent=2))

@@ -131,7 +131,9 @@ class CompositorNode(Node):
             if superseded:
                 self.diag.count('frames dropped (superseded)', superseded)
             try:
+                started = time.perf_counter()
                 self._compose(image, status)
+                self.diag.stage_time(1e3 * (time.perf_counter() - started))
             except OverlayError as exc:
                 self.get_logger().warning(f'frame skipped: {exc}', throttle_duration_sec=2.0)
                 self.diag.count('frames skipped')

@@ -60,6 +60,10 @@ def test_behind_the_display_jumps_to_the_newest_frame():
     assert q.take(now=0.2) == ('0+pose', 0, 0)          # 0.2 s behind: still in order
     assert q.take(now=0.4) == ('3+pose', 2, 0)          # 0.3 s behind: 1 and 2 dropped
     assert len(q) == 0
+    for k, name in enumerate(['4', '5+pose', '6', '7']):
+        q.put(name, now=0.5 + k * 0.01)
+    assert q.take(now=0.8) == ('5+pose', 1, 0)          # behind: to the newest posed one
+    assert q.take(now=0.81) == ('7', 1, 0)              # still behind: to the newest
 
 
 def test_an_unposed_frame_is_skipped_for_a_newer_posed_one():
