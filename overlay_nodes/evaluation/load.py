@@ -227,6 +227,7 @@ def _summarise(method, seconds, probe: _Probe, rss, start: float) -> dict:
         'warm_up_s': warm,
         'latency_ms': _percentiles(latency),
         'latency_p50_by_third_ms': thirds,
+        'counters': t,                  # every node's last /diagnostics totals
         'rss_mb': {n: {'start': round(v[min(len(v) - 1, warm)], 1), 'end': round(v[-1], 1),
                        'max': round(max(v), 1), 'series': [round(x, 1) for x in v]}
                    for n, v in rss.items() if v},
