@@ -5,16 +5,18 @@ publishes ``/overlay/image`` (rgb8, the source header) and ``/overlay/image/comp
 (jpeg). A frame is drawn only with the pose computed from that very frame; a frame
 without one is shown plainly marked as not registered.
 
-Frames are drawn in a worker thread, in order. When drawing falls behind (a stream faster
-than the compositor) by more than ``max_lag_s``, it jumps to the newest frame, and a frame
-without a pose is not drawn when a newer one with a pose waits (``sync.DisplayQueue``;
-both counted in ``/diagnostics``): the display stays current instead of queueing.
+Frames are drawn in order as the matcher releases them. When drawing falls behind (a
+stream faster than the compositor) by more than ``max_lag_s``, it jumps to the newest
+frame, and a frame without a pose is not drawn when a newer one with a pose waits
+(``sync.DisplayQueue``; both counted in ``/diagnostics``): the display stays current
+instead of queueing. Drawing happens in the executor's thread: a worker thread was
+measured to double the latency at 720p30 (its GIL hand-offs with the executor), and while
+a frame is drawn the newest frames wait in the subscription's short history.
 """
 from __future__ import annotations
 
 import collections
 import dataclasses
-import threading
 import time
 
 import numpy as np
@@ -61,7 +63,6 @@ class CompositorNode(Node):
         self.published = collections.deque(maxlen=31)   # wall times, for the fps readout
         self.ready = DisplayQueue(  # (image, status) pairs
             self.max_lag_s, has_pose=lambda pair: pair[1] is not None and pair[1].pose_valid)
-        self.wake = threading.Condition()
         # Warm up before subscribing: once the subscriptions are visible, frames may come.
         warm_up()
         self._warm_up_rendering()
@@ -76,7 +77,6 @@ class CompositorNode(Node):
             Image, '/endoscope/image_raw', self._on_image, qos.IMAGE_SUB_DISPLAY, raw=True))
         self.create_timer(0.05, lambda: self._emit(self.matcher.expire(time.monotonic())),
                           clock=steady_clock())
-        threading.Thread(target=self._work, daemon=True).start()
         self.get_logger().info(f'ready: {len(self.model.names)} structures')
 
     def _warm_up_rendering(self, width: int = 1280, height: int = 720) -> None:
@@ -110,19 +110,11 @@ class CompositorNode(Node):
             self.diag.count('results too late')
 
     def _emit(self, ready) -> None:
-        if ready:
-            now = time.monotonic()
-            with self.wake:
-                for _, image, status in ready:
-                    self.ready.put((image, status), now)
-                self.wake.notify()
-
-    def _work(self) -> None:
-        while True:
-            with self.wake:
-                while not len(self.ready):
-                    self.wake.wait()
-                (image, status), late, superseded = self.ready.take(time.monotonic())
+        now = time.monotonic()
+        for _, image, status in ready:
+            self.ready.put((image, status), now)
+        while len(self.ready):
+            (image, status), late, superseded = self.ready.take(time.monotonic())
             if late:
                 self.diag.count('frames dropped (late)', late)
                 self.get_logger().warning(
@@ -138,7 +130,7 @@ class CompositorNode(Node):
                 self.get_logger().warning(f'frame skipped: {exc}', throttle_duration_sec=2.0)
                 self.diag.count('frames skipped')
                 self.diag.set_state(WARN, f'frame skipped: {exc}')
-            except Exception as exc:  # noqa: BLE001 (a bad frame must not end the worker)
+            except Exception as exc:  # noqa: BLE001 (a bad frame must not stop the node)
                 self.get_logger().error(f'frame skipped: {exc}', throttle_duration_sec=2.0)
                 self.diag.count('frames skipped')
 
