@@ -343,7 +343,6 @@ class Supervisor:
             self.progress(f'node {name} {event["exit"]}; restarted it '
                           f'({event["restart"]} of {self.policy.max_restarts})')
             self._announce(event)
-        if self.events:
             (self.graph.log_dir / 'restarts.json').write_text(json.dumps(self.events, indent=2))
 
     def _announce(self, event: dict) -> None:

@@ -102,9 +102,11 @@ class TrackerNode(Node):
                                           throttle_duration_sec=2.0)
 
     def _on_confident_pose(self, msg: PoseStamped) -> None:
-        T = msg_to_pose(msg.pose)
-        if np.all(np.isfinite(T)):
-            self.confident_T = T
+        try:
+            self.confident_T = msg_to_pose(msg.pose)
+        except OverlayError as exc:      # NaN, inf or a non-unit quaternion
+            self.get_logger().warning(f'confident pose ignored: {exc}',
+                                      throttle_duration_sec=2.0)
 
     def _resume(self, gray: np.ndarray):
         """Start tracking again from the cached key frame, at the view predicted by the
