@@ -65,7 +65,7 @@ compositor:
     max_pending_frames: 30 # frames held for their registration result at most (then drawn without)
     min_confidence: 0.3    # below it (or DEGRADED) the model is faded and marked doubtful
     doubtful_alpha: 0.35   # fade of a doubtful pose (1: as a confident one)
-    max_lag_s: 0.25        # when behind, a frame older than this is dropped for a newer
+    max_lag_s: 0.25        # when more than this behind, jump to the newest posed frame
     style:
       render_scale: 0.35
       fill_alpha_visible: 0.40
