@@ -124,10 +124,10 @@ class DisplayQueue:
             late = posed[-1] if posed else len(self._items) - 1
             for _ in range(late):
                 self._items.popleft()
-        superseded = 0
-        while len(self._items) > 1 and not self.has_pose(self._items[0][1]) and \
-                any(self.has_pose(item) for _, item in self._items):
+        # Unposed frames before the oldest posed one (none when no frame has a pose).
+        superseded = next((k for k, (_, item) in enumerate(self._items)
+                           if self.has_pose(item)), 0)
+        for _ in range(superseded):
             self._items.popleft()
-            superseded += 1
         item = self._items.popleft()[1] if self._items else None
         return item, late, superseded

@@ -9,7 +9,7 @@ import numpy as np
 from .. import bagio
 from ..geometry import pose_from_quaternion
 
-__all__ = ['FrameRecord', 'RecordedRun', 'read_run', 'INPUT_TOPICS']
+__all__ = ['FrameRecord', 'RecordedRun', 'read_run', 'read_diagnostics', 'INPUT_TOPICS']
 
 INPUT_TOPICS = (bagio.IMAGE_TOPIC, bagio.COMPRESSED_TOPIC)
 OVERLAY_TOPICS = ('/overlay/image', '/overlay/image/compressed')
@@ -70,3 +70,13 @@ def read_run(path) -> RecordedRun:
             rec.keypoints = msg
     frames = [by_stamp[s] for s in sorted(set(images))]
     return RecordedRun(path, frames, {t: c for t, (_, c) in info.topics.items()})
+
+
+def read_diagnostics(path) -> list[tuple[int, str, dict]]:
+    """``(log time ns, status name, {key: value})`` of every recorded ``/diagnostics``
+    status, in log order."""
+    out = []
+    for _, msgtype, log_ns, raw in bagio.iter_messages(path, ['/diagnostics']):
+        for status in bagio.deserialize(raw, msgtype).status:
+            out.append((log_ns, status.name, {kv.key: kv.value for kv in status.values}))
+    return out

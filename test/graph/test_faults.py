@@ -10,10 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from overlay_nodes import bagio
 from overlay_nodes.case import load_case
 from overlay_nodes.evaluation.metrics import target_points, tre_mm
-from overlay_nodes.evaluation.runs import read_run
+from overlay_nodes.evaluation.runs import read_diagnostics, read_run
 
 pytestmark = pytest.mark.graph
 
@@ -44,15 +43,6 @@ def _pid_of(node: str, marker: str) -> int | None:
     return None
 
 
-def _diagnostics(path):
-    """(log time, status name, {key: value}) of every recorded /diagnostics status."""
-    out = []
-    for _, msgtype, log_ns, raw in bagio.iter_messages(path, ['/diagnostics']):
-        for status in bagio.deserialize(raw, msgtype).status:
-            out.append((log_ns, status.name, {kv.key: kv.value for kv in status.values}))
-    return out
-
-
 @pytest.mark.parametrize('node', ['tracker', 'registration', 'compositor', 'ingest'])
 def test_killed_node_is_restarted_and_the_graph_recovers(long_surgery, tmp_path, node):
     """SIGKILL one node 2.5 s into the replay. The launcher restarts it; within 1 s of the
@@ -78,7 +68,7 @@ def test_killed_node_is_restarted_and_the_graph_recovers(long_surgery, tmp_path,
     assert proc.returncode == 0, err
     assert f'node {node} killed by SIGKILL; restarted it (1 of 3)' in err
 
-    diagnostics = _diagnostics(out)
+    diagnostics = read_diagnostics(out)
     events = [v for _, name, v in diagnostics if name == 'overlay/launcher']
     assert [e['node'] for e in events] == [node]
     new_pid = events[0]['pid']

@@ -129,12 +129,9 @@ def test_recorded_bag_passes_mcap_validation_and_reads_in_rosbags(graph_run, tmp
 
 def test_every_node_reports_on_diagnostics(graph_run):
     """Each node publishes its counters, stage time and state on /diagnostics."""
-    from overlay_nodes import bagio
+    from overlay_nodes.evaluation.runs import read_diagnostics
     run, _, spec = graph_run
-    last = {}
-    for _, msgtype, _, raw in bagio.iter_messages(run.path, ['/diagnostics']):
-        for status in bagio.deserialize(raw, msgtype).status:
-            last[status.name] = {kv.key: kv.value for kv in status.values}
+    last = {name: values for _, name, values in read_diagnostics(run.path)}
     assert {'overlay/ingest', 'overlay/tracker', 'overlay/registration',
             'overlay/compositor', 'overlay/recorder'} <= set(last)
     # Within a second of the end the counters have (nearly) caught up with the run.

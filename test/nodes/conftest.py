@@ -25,3 +25,16 @@ def spinner():
             assert cond()
         return spin_until
     return make
+
+
+@pytest.fixture
+def camera_info():
+    """``camera_info(camera)``: the rclpy CameraInfo message of a CameraModel."""
+    from sensor_msgs.msg import CameraInfo
+
+    def make(cam):
+        msg = CameraInfo(width=cam.width, height=cam.height, distortion_model='plumb_bob')
+        msg.k = cam.K.ravel().tolist()
+        msg.d = cam.dist.tolist()
+        return msg
+    return make

@@ -16,7 +16,7 @@ from overlay_nodes.nodes.compositor import CompositorNode  # noqa: E402
 
 
 @pytest.fixture
-def compositor(ros, small_surgery, spinner):
+def compositor(ros, small_surgery, spinner, camera_info):
     """``(send, out, spin_until, node, camera, case)``: ``send(sec, rgb, state, confidence,
     pose)`` publishes an image and its status; ``out`` collects overlays by stamp second."""
     _, case_path, spec = small_surgery
@@ -38,10 +38,7 @@ def compositor(ros, small_surgery, spinner):
                status_pub.get_subscription_count() > 0 and
                info_pub.get_subscription_count() > 0 and
                node.pub.get_subscription_count() > 0)
-    info = CameraInfo(width=cam.width, height=cam.height, distortion_model='plumb_bob')
-    info.k = cam.K.ravel().tolist()
-    info.d = cam.dist.tolist()
-    info_pub.publish(info)
+    info_pub.publish(camera_info(cam))
     spin_until(lambda: node.camera is not None)
 
     def send(sec, rgb, state=RegistrationStatus.STATE_REGISTERED, confidence=0.9, pose=None):

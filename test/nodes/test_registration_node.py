@@ -17,13 +17,6 @@ from overlay_nodes.nodes.registration import RegistrationNode  # noqa: E402
 from overlay_nodes.synthetic.surgery import camera_path  # noqa: E402
 
 
-def _info(cam):
-    msg = CameraInfo(width=cam.width, height=cam.height, distortion_model='plumb_bob')
-    msg.k = cam.K.ravel().tolist()
-    msg.d = cam.dist.tolist()
-    return msg
-
-
 def _keypoints(uv, stamp_sec):
     msg = TrackedKeypoints(state=TrackedKeypoints.STATE_TRACKING)
     msg.header.stamp.sec = stamp_sec
@@ -34,7 +27,7 @@ def _keypoints(uv, stamp_sec):
     return msg
 
 
-def test_status_and_pose_for_good_and_bad_frames(ros, small_surgery, spinner):
+def test_status_and_pose_for_good_and_bad_frames(ros, small_surgery, spinner, camera_info):
     _, case_path, spec = small_surgery
     node = RegistrationNode(parameter_overrides=[Parameter('case', value=str(case_path))])
     probe = rclpy.create_node('probe')
@@ -54,7 +47,7 @@ def test_status_and_pose_for_good_and_bad_frames(ros, small_surgery, spinner):
     points_3d = np.concatenate(cast_cue_points(case, cam))
     spin_until(lambda: node.count_subscribers('/endoscope/camera_info') > 0 and
                info_pub.get_subscription_count() > 0 and kp_pub.get_subscription_count() > 0)
-    info_pub.publish(_info(cam))
+    info_pub.publish(camera_info(cam))
     spin_until(lambda: node.registrar is not None)
 
     T = camera_path(spec, 0.5)
