@@ -127,6 +127,7 @@ class RegistrationNode(Node):
                                                  settings=self.silhouette_settings,
                                                  degraded_iou=self.degraded_iou,
                                                  max_jump_m=self.max_jump_m)
+            self.registrar.warm_up(self.camera)
             self.worker.start()
         self.get_logger().info(f'cue initialised: {len(points_3d)} 3D key points')
         while self.pending:   # in order, none skipped: the key frame is among them

@@ -156,7 +156,8 @@ class SilhouetteRegistrar:
         self.degraded_iou = degraded_iou
         self.max_jump_m = max_jump_m
         self.previous = np.asarray(keyframe_T_cam_model, dtype=np.float64)
-        self.key_length = self._length(np.vstack([c.points_px for c in self.cues]))
+        self.key_points = np.vstack([c.points_px for c in self.cues])   # the drawing
+        self.key_length = self._length(self.key_points)
 
     def _length(self, points: np.ndarray) -> float:
         total, start = 0.0, 0
@@ -165,6 +166,14 @@ class SilhouetteRegistrar:
             start += len(cue.points_px)
             total += float(polyline_arc(p, cue.closed)[1][-1])
         return total
+
+    def warm_up(self, camera: CameraModel) -> None:
+        """Register the key frame's own drawing once and forget the result: the first
+        silhouette registration sets up torch (measured at 1080p: about 170 MB and most of
+        a second), which should not fall on the first real frame."""
+        previous = self.previous
+        self.register(self.key_points, np.ones(len(self.key_points), bool), camera)
+        self.previous = previous
 
     def register(self, points_2d: np.ndarray, visible: np.ndarray,
                  camera: CameraModel) -> FrameResult:

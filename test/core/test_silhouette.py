@@ -8,7 +8,8 @@ from scipy.spatial.transform import Rotation
 from overlay_nodes.case import Cue
 from overlay_nodes.errors import RegistrationError
 from overlay_nodes.evaluation.metrics import target_points, tre_mm
-from overlay_nodes.geometry import CameraModel, invert_pose, make_pose, transform_points
+from overlay_nodes.geometry import (CameraModel, invert_pose, make_pose, pose_distance,
+                                    transform_points)
 from overlay_nodes.raster import rasterize
 from overlay_nodes.registration import RegistrationState, SilhouetteRegistrar
 from overlay_nodes.registration.silhouette import (AdamSettings, SilhouetteProblem, fit_adam,
@@ -126,18 +127,40 @@ def test_round_trip_recovers_the_pose(seed):
     assert adam.loss < adam.history[0]
 
 
-def test_an_empty_mask_and_nan_key_points_are_named_not_fatal():
-    scene = make_scene(np.random.default_rng(5))
-    with pytest.raises(RegistrationError, match='no pixels'):
-        SilhouetteProblem(scene.cue.vertices, scene.cue.faces, K, np.zeros((720, 1280)))
+def _registrar(scene):
+    """A hybrid registrar whose key frame is ``scene`` seen from 7 cm; (registrar, pose,
+    the key frame's drawing (N, 2))."""
     T = invert_pose(_look_from(scene, 0.07))
     k3 = np.ascontiguousarray(scene.boundary[::3], dtype=np.float64)
     k2 = cv2.projectPoints(k3, cv2.Rodrigues(T[:3, :3])[0], T[:3, 3], K, None)[0]
     cue = Cue('c', k2.reshape(-1, 2), True, 8.0)
-    reg = SilhouetteRegistrar('hybrid', (scene.cue.vertices, scene.cue.faces), k3, [cue], T)
+    return SilhouetteRegistrar('hybrid', (scene.cue.vertices, scene.cue.faces), k3, [cue],
+                               T), T, k2
+
+
+def test_an_empty_mask_and_nan_key_points_are_named_not_fatal():
+    scene = make_scene(np.random.default_rng(5))
+    with pytest.raises(RegistrationError, match='no pixels'):
+        SilhouetteProblem(scene.cue.vertices, scene.cue.faces, K, np.zeros((720, 1280)))
+    reg, _, k2 = _registrar(scene)
     bad = k2.reshape(-1, 2).copy()
     bad[0] = np.nan
     result = reg.register(bad, np.ones(len(bad), bool), CAMERA)
     assert result.state == RegistrationState.LOST and 'NaN' in result.message
     good = reg.register(k2.reshape(-1, 2), np.ones(len(bad), bool), CAMERA)
     assert good.T_cam_model is not None             # the bad frame did not break the next
+
+
+def test_the_warm_up_leaves_no_trace_on_the_next_frame():
+    """A warmed-up registrar registers the next frame as a fresh one would."""
+    scene = make_scene(np.random.default_rng(5))
+    warmed, T, k2 = _registrar(scene)
+    warmed.warm_up(CAMERA)
+    assert np.array_equal(warmed.previous, T)
+    fresh, _, _ = _registrar(scene)
+    frame = (k2.reshape(-1, 2) + [1.5, -1.0], np.ones(len(k2), bool), CAMERA)
+    a, b = warmed.register(*frame), fresh.register(*frame)
+    assert a.state == b.state
+    # Equal but for float32 rendering noise (measured 4e-6 m); a kept warm-up pose would
+    # show as the start pose differing (asserted exactly above).
+    assert pose_distance(a.T_cam_model, b.T_cam_model, radius=0.03) < 1e-5
