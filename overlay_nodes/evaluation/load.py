@@ -228,7 +228,8 @@ def _summarise(method, seconds, probe: _Probe, rss, start: float) -> dict:
         'latency_ms': _percentiles(latency),
         'latency_p50_by_third_ms': thirds,
         'counters': t,                  # every node's last /diagnostics totals
-        'rss_mb': {n: {'start': round(v[min(len(v) - 1, warm)], 1), 'end': round(v[-1], 1),
+        'rss_mb': {n: {'start': round(v[min(len(v) - 1, warm)], 1),
+                       'half': round(v[len(v) // 2], 1), 'end': round(v[-1], 1),
                        'max': round(max(v), 1), 'series': [round(x, 1) for x in v]}
                    for n, v in rss.items() if v},
     }

@@ -31,5 +31,8 @@ def test_1080p60_stays_current_and_flat(load_bag, tmp_path, method):
     latency = result['latency_ms']
     assert latency['p99'] < 2500, latency   # a queue would grow ~1 s per second here
     assert result['latency_p50_by_third_ms'][-1] < 1000
+    # Memory over the second half: a leak grows through the run, a warm-up levels off
+    # (the silhouette registration's takes 5 s or more on a slow machine, longer than this
+    # run's 3 s warm-up). 100 MB in 5 s: more than three 6 MB frames a second.
     for name, mem in result['rss_mb'].items():
-        assert mem['end'] - mem['start'] < 150, (name, mem)   # a 1080p frame is 6 MB
+        assert mem['end'] - mem['half'] < 100, (name, mem)
