@@ -95,31 +95,48 @@ def _rss_mb(pid: int) -> float:
 
 
 class _Probe:
-    """The benchmark's own subscriber: arrival times by stamp and the nodes' counters."""
+    """The benchmark's own subscriber: arrival times by stamp and the nodes' counters.
+
+    Latency is taken between the middleware's reception times (``MessageInfo``), not the
+    callbacks' clocks, and matched after the run (each overlay with the newest camera_info
+    of its stamp received before it), with camera_info in a recorder-deep history: a
+    probe starved of CPU by the loaded graph would otherwise add its own delay, or,
+    behind on camera_info, measure a looped stamp against the lap before.
+    """
 
     def __init__(self, node):
         from diagnostic_msgs.msg import DiagnosticArray
         from sensor_msgs.msg import CameraInfo, CompressedImage
 
         from ..nodes import qos
-        self.info_at: dict[int, int] = {}
-        self.latency_ms: list[tuple[float, float]] = []   # (arrival s, latency ms)
+        self.info_at: dict[int, list[int]] = {}     # stamp -> reception times (ns)
+        self.overlays: list[tuple[float, int, int]] = []   # (arrival s, stamp, received ns)
         self.totals: dict[str, dict[str, float]] = {}
         self.stage_ms: dict[str, list[float]] = {}   # each second's median compute time
-        node.create_subscription(CameraInfo, '/endoscope/camera_info', self._on_info, qos.STATE)
+        node.create_subscription(CameraInfo, '/endoscope/camera_info', self._on_info,
+                                 qos.record_profile(()))
         node.create_subscription(CompressedImage, '/overlay/image/compressed', self._on_overlay,
                                  qos.IMAGE_SUB_DISPLAY, raw=True)
         node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, qos.STATE)
 
-    def _on_info(self, msg) -> None:
-        self.info_at[bagio.stamp_ns(msg.header.stamp)] = time.monotonic_ns()
+    def _on_info(self, msg, info) -> None:
+        self.info_at.setdefault(bagio.stamp_ns(msg.header.stamp), []).append(
+            info['received_timestamp'])
 
-    def _on_overlay(self, raw: bytes) -> None:
-        now = time.monotonic_ns()
+    def _on_overlay(self, raw: bytes, info) -> None:
         msg = bagio.deserialize(raw, 'sensor_msgs/msg/CompressedImage')
-        sent = self.info_at.get(bagio.stamp_ns(msg.header.stamp))
-        if sent is not None and sent <= now:     # a looped stamp: the newest lap's
-            self.latency_ms.append((now / 1e9, (now - sent) / 1e6))
+        self.overlays.append((time.monotonic(), bagio.stamp_ns(msg.header.stamp),
+                              info['received_timestamp']))
+
+    def latency_ms(self) -> list[tuple[float, float]]:
+        """(arrival s, latency ms) of every overlay whose camera_info was received first;
+        a looped stamp is measured from its newest lap's camera_info before the overlay."""
+        out = []
+        for arrival, stamp, received in self.overlays:
+            sent = [t for t in self.info_at.get(stamp, ()) if t <= received]
+            if sent:
+                out.append((arrival, (received - max(sent)) / 1e6))
+        return out
 
     def _on_diag(self, msg) -> None:
         for status in msg.status:
@@ -208,12 +225,13 @@ def _summarise(method, seconds, probe: _Probe, rss, start: float) -> dict:
               for name, (i, o, up) in stages.items()}
     produced = stages['ingest']['out']
     warm = int(max(3.0, seconds / 10))          # seconds; memory samples are 1 s apart
-    arrivals = np.array([a for a, _ in probe.latency_ms])
+    measured = probe.latency_ms()
+    arrivals = np.array([a for a, _ in measured])
     span = float(arrivals[-1] - arrivals[0]) if arrivals.size > 1 else 0.0
     overlays = int(arrivals.size)
     settled = arrivals >= start + warm
     arrivals = arrivals[settled]
-    latency = np.array([v for _, v in probe.latency_ms])[settled]
+    latency = np.array([v for _, v in measured])[settled]
     thirds = []
     if latency.size >= 3:
         for part in np.array_split(latency, 3):
