@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -201,7 +202,8 @@ class Graph:
         self.cpu_s: dict[str, float] = {}     # last seen CPU time (user + system) per node
         self.cpu_before: dict[str, float] = {}   # CPU time of the processes replaced
         # Per-run state a restarted node resumes from.
-        self.extra = {'tracker': {'keyframe_cache': str(log_dir / 'state' / 'keyframe.npz')}}
+        self.state_dir = log_dir / 'state'
+        self.extra = {'tracker': {'state_dir': str(self.state_dir)}}
 
     def sample_cpu(self) -> None:
         """Read each live node's CPU time from /proc (Linux; silently skipped elsewhere)."""
@@ -215,6 +217,7 @@ class Graph:
 
     def start(self) -> None:
         self.log_dir.mkdir(parents=True, exist_ok=True)
+        shutil.rmtree(self.state_dir, ignore_errors=True)   # a former run's is not ours
         for name in self.nodes:
             self.start_node(name)
 

@@ -4,16 +4,16 @@ Subscribes ``/endoscope/image_raw``; publishes ``tracking/keypoints``
 (``overlay_msgs/TrackedKeypoints``) for every processed image and ``tracking/cue_mask``
 (mono8, the polyline through the points ``width_px`` wide) when someone listens.
 
-With ``keyframe_cache`` set, the key frame is kept in that file. A tracker restarted
-mid-replay (the key frame long gone) reads it back, waits for the last confident pose
-(``registration/confident_pose``, latched) and for camera_info, predicts the cue's view
-from them and finds the cue around that prediction.
+With ``state_dir`` set, the tracker keeps there what a restarted tracker resumes from
+(:mod:`overlay_nodes.resume_state`): the key frame, the camera and the newest confident
+pose (``registration/confident_pose``, latched). A tracker restarted mid-replay (the key
+frame long gone) reads them back, predicts the cue's view on its first image and finds the
+cue around that prediction; a newer confident pose from the graph replaces the kept one.
 """
 from __future__ import annotations
 
-import os
+import math
 import time
-from pathlib import Path
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped
@@ -25,11 +25,16 @@ from ..case import cast_cue_points, load_case
 from ..errors import OverlayError
 from ..geometry import CameraModel, project_points
 from ..imaging import image_to_gray, mono_to_image_fields
+from ..resume_state import ResumeState
 from ..tracking import KeypointTracker, TrackerSettings, draw_cue_mask, homography_between
 from . import qos
 from .common import (declare_settings, msg_to_pose, raw_image, spin_node, stamp_ns,
                      warm_up, when_spinning)
 from .diagnostics import OK, WARN, NodeDiagnostics
+
+# The confident pose is kept at most this often: each write costs about half a millisecond
+# of the tracker's frame time, and a restart takes longer than this anyway.
+VIEW_KEEP_PERIOD_S = 0.2
 
 
 class TrackerNode(Node):
@@ -42,10 +47,13 @@ class TrackerNode(Node):
         self.min_points = int(self.declare_parameter('min_points', 4).value)
         self.case = load_case(case_path)
         self.points_px = np.concatenate([c.points_px for c in self.case.cues])
-        self.cache = Path(self.declare_parameter('keyframe_cache', '').value or os.devnull)
-        self.cached_key = self._read_cache()
+        state_dir = self.declare_parameter('state_dir', '').value
+        self.state = ResumeState(state_dir, self.points_px) if state_dir else None
+        self.view_saved = -math.inf      # monotonic time the view was last kept
         self.camera: CameraModel | None = None
         self.confident_T: np.ndarray | None = None
+        self.resume_points_3d: np.ndarray | None = None   # the cue in 3D, for a resume
+        self.cached_key = self._read_state()
         self.tracker = KeypointTracker(self.settings)
         # Warm up before subscribing: once the subscription is visible, frames may come.
         self.tracker.warm_up()
@@ -54,44 +62,41 @@ class TrackerNode(Node):
         self.pub = self.create_publisher(TrackedKeypoints, 'tracking/keypoints', qos.STATE)
         self.diag = NodeDiagnostics(self)
         self.mask_pub = self.create_publisher(Image, 'tracking/cue_mask', qos.IMAGE_PUB)
+        self.create_subscription(CameraInfo, '/endoscope/camera_info', self._on_info,
+                                 qos.STATE)
+        self.create_subscription(PoseStamped, 'registration/confident_pose',
+                                 self._on_confident_pose, qos.LATCHED)
         if self.cached_key is not None:
-            self.create_subscription(CameraInfo, '/endoscope/camera_info', self._on_info,
-                                     qos.STATE)
-            self.create_subscription(PoseStamped, 'registration/confident_pose',
-                                     self._on_confident_pose, qos.LATCHED)
-            self.get_logger().warning(f'restarted: resuming from the key frame in {self.cache} '
-                                      'and the last confident pose')
+            self.get_logger().warning(f'restarted: resuming from the key frame in {state_dir}'
+                                      + (' and the last confident pose kept there'
+                                         if self.confident_T is not None else ''))
         when_spinning(self, lambda: self.create_subscription(
             Image, '/endoscope/image_raw', self._on_image, qos.IMAGE_SUB, raw=True))
         self.get_logger().info(f'ready: {len(self.points_px)} key points in '
                                f'{len(self.case.cues)} cue(s)')
 
-    def _read_cache(self) -> np.ndarray | None:
-        """The cached key frame (grey), if the cache holds one drawn for these key points."""
-        if not self.cache.is_file():
+    def _read_state(self) -> np.ndarray | None:
+        """The kept key frame (grey), with the camera and pose kept beside it, if any."""
+        if self.state is None:
             return None
         try:
-            with np.load(self.cache, allow_pickle=False) as data:
-                gray, points = data['gray'], data['points_px']
-        except (OSError, ValueError, KeyError) as exc:
-            self.get_logger().warning(f'ignoring the key-frame cache {self.cache}: {exc}')
+            gray = self.state.load_keyframe()
+            view = self.state.load_view() if gray is not None else None
+            if view is not None:
+                points_3d = np.concatenate(cast_cue_points(self.case, view[0]))
+        except OverlayError as exc:
+            self.get_logger().warning(f'starting afresh: {exc}')
             return None
-        if points.shape != self.points_px.shape or not np.allclose(points, self.points_px):
-            self.get_logger().warning(f'ignoring the key-frame cache {self.cache}: it was '
-                                      'made for other key points')
-            return None
+        if view is not None:
+            (self.camera, self.confident_T), self.resume_points_3d = view, points_3d
         return gray
 
-    def _write_cache(self, gray: np.ndarray) -> None:
-        if self.cache == Path(os.devnull):
-            return
-        tmp = self.cache.with_name(self.cache.name + '.tmp.npz')
+    def _keep(self, what: str, save, *args) -> None:
         try:
-            self.cache.parent.mkdir(parents=True, exist_ok=True)
-            np.savez(tmp, gray=gray, points_px=self.points_px)
-            os.replace(tmp, self.cache)       # a restart never reads half a file
-        except OSError as exc:
-            self.get_logger().warning(f'cannot write the key-frame cache {self.cache}: {exc}')
+            save(*args)
+        except OverlayError as exc:
+            self.get_logger().warning(f'cannot keep the {what} for a restart: {exc}',
+                                      throttle_duration_sec=5.0)
 
     def _on_info(self, msg: CameraInfo) -> None:
         if self.camera is None:
@@ -107,6 +112,13 @@ class TrackerNode(Node):
         except OverlayError as exc:      # NaN, inf or a non-unit quaternion
             self.get_logger().warning(f'confident pose ignored: {exc}',
                                       throttle_duration_sec=2.0)
+            return
+        now = time.monotonic()
+        if self.state is not None and self.camera is not None and \
+                now - self.view_saved >= VIEW_KEEP_PERIOD_S:
+            self.view_saved = now
+            self._keep('last confident pose', self.state.save_view, self.camera,
+                       self.confident_T)
 
     def _resume(self, gray: np.ndarray):
         """Start tracking again from the cached key frame, at the view predicted by the
@@ -115,8 +127,9 @@ class TrackerNode(Node):
             self.get_logger().info('resuming: waiting for camera_info and the last '
                                    'confident pose', throttle_duration_sec=1.0)
             return None
-        points_3d = np.concatenate(cast_cue_points(self.case, self.camera))
-        predicted, _ = project_points(self.camera, self.confident_T, points_3d)
+        if self.resume_points_3d is None:
+            self.resume_points_3d = np.concatenate(cast_cue_points(self.case, self.camera))
+        predicted, _ = project_points(self.camera, self.confident_T, self.resume_points_3d)
         self.tracker.resume(self.cached_key, self.points_px,
                             homography_between(self.points_px, predicted))
         self.cached_key = None
@@ -145,7 +158,8 @@ class TrackerNode(Node):
                 gray = image_to_gray(msg)
                 result = self.tracker.initialise(gray, self.points_px)
                 self.cached_key = None
-                self._write_cache(gray)
+                if self.state is not None:
+                    self._keep('key frame', self.state.save_keyframe, gray)
             elif self.tracker.initialised:
                 result = self.tracker.track(image_to_gray(msg))
             elif self.cached_key is not None:
