@@ -5,6 +5,8 @@ overlay_launch:            # the launcher itself
   ros__parameters:
     restart: on-failure    # restart a node that crashes or is killed (or: never)
     max_restarts: 3        # per node and run; then the run ends with an error
+    prefork: true          # fork every node from a server that imported their code once
+                           # (false: start each with python -m, a second of imports)
 
 ingest:
   ros__parameters:

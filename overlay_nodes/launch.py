@@ -28,6 +28,8 @@ from .errors import BagError, CaseError, ConfigError, OverlayError
 from .geometry import CameraModel
 from .registration.methods import METHODS
 from .resources import config_dir
+from .participants import ParticipantIds
+from .prefork import NodeProcess, node_module, start_fork_server
 from .restarts import RestartPolicy, describe_exit
 
 __all__ = ['main', 'GraphPlan', 'plan_graph']
@@ -66,6 +68,7 @@ class GraphPlan:
     sim_time: bool = False
     restart: str = 'on-failure'
     max_restarts: int = 3
+    prefork: bool = True
 
 
 def _section_params(files, node: str) -> dict:
@@ -121,6 +124,9 @@ def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
     launcher = _section_params(files, 'overlay_launch')
     policy = RestartPolicy(launcher.get('restart', 'on-failure'),
                            launcher.get('max_restarts', 3))
+    prefork = launcher.get('prefork', True)
+    if not isinstance(prefork, bool):
+        raise ConfigError(f'overlay_launch prefork must be true or false, got {prefork!r}')
     topics = [info.image_topic] + [t for t in rec.get('topics', []) if t != info.image_topic]
     stop_topic = rec.get('stop_topic', '/overlay/image/compressed')
     if stop_topic not in topics:
@@ -128,7 +134,7 @@ def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
     return GraphPlan(bag, case, method, record, float(rate), files, info.image_topic,
                      len(stamps), stamps[case_obj.keyframe_index], max(stamps),
                      info.duration_s, tuple(topics), stop_topic, bool(sim_time),
-                     policy.mode, policy.max_restarts)
+                     policy.mode, policy.max_restarts, prefork)
 
 
 def _ingest_subscribers(plan: GraphPlan) -> dict[str, int]:
@@ -167,6 +173,9 @@ def _node_args(plan: GraphPlan, name: str, extra: dict | None = None) -> list[st
     return args
 
 
+THREAD_VARS = ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS')
+
+
 def graph_environment(base=None) -> dict:
     """Environment for the graph's processes: the Fast DDS profile and localhost discovery,
     unless the caller configured them."""
@@ -176,7 +185,7 @@ def graph_environment(base=None) -> dict:
     env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
     # One BLAS/OpenMP thread per node: the nodes already share the cores, and idle BLAS
     # worker threads spin (measured: a compositor burnt 2x its wall time in CPU).
-    for var in ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS'):
+    for var in THREAD_VARS:
         env.setdefault(var, '1')
     env['PYTHONUNBUFFERED'] = '1'
     return env
@@ -184,12 +193,13 @@ def graph_environment(base=None) -> dict:
 
 def join_graph() -> dict:
     """:func:`graph_environment`, with this process's own DDS settings made the same, so
-    that its node (the launcher's, a benchmark's probe) meets the graph; call before
-    ``rclpy.init``."""
+    that its node (the launcher's, a benchmark's probe) meets the graph, and its thread
+    counts, which the fork server (:mod:`overlay_nodes.prefork`) inherits and numpy reads
+    on import; call before ``rclpy.init``."""
     env = graph_environment()
     os.environ.update({k: env[k] for k in ('FASTRTPS_DEFAULT_PROFILES_FILE',
                                            'ROS_AUTOMATIC_DISCOVERY_RANGE',
-                                           'RMW_IMPLEMENTATION')})
+                                           'RMW_IMPLEMENTATION') + THREAD_VARS})
     return env
 
 
@@ -203,6 +213,8 @@ class Graph:
         self.cpu_before: dict[str, float] = {}   # CPU time of the processes replaced
         # Per-run state a restarted node resumes from.
         self.state_dir = log_dir / 'state'
+        self.ids = ParticipantIds(env['FASTRTPS_DEFAULT_PROFILES_FILE'], log_dir / 'dds',
+                                  int(env.get('ROS_DOMAIN_ID') or 0))
         self.extra = {'tracker': {'state_dir': str(self.state_dir)}}
 
     def sample_cpu(self) -> None:
@@ -218,8 +230,18 @@ class Graph:
     def start(self) -> None:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         shutil.rmtree(self.state_dir, ignore_errors=True)   # a former run's is not ours
+        if self.plan.prefork:
+            self.fork_server = start_fork_server(self.preload())
         for name in self.nodes:
             self.start_node(name)
+
+    def preload(self) -> list[str]:
+        """What the fork server imports: the nodes' modules, and torch for a method that
+        renders silhouettes."""
+        modules = [node_module(name) for name in self.nodes]
+        if self.plan.method != 'pnp':
+            modules.append('overlay_nodes.registration.silhouette')
+        return modules
 
     def start_node(self, name: str, extra: dict | None = None) -> None:
         """Start (or restart) one node; a restart appends to its log."""
@@ -230,11 +252,16 @@ class Graph:
         if restart:
             log.write(f'--- restarted by overlay-launch at {time.time_ns()} ns ---\n')
             log.flush()
-        cmd = [sys.executable, '-m', f'overlay_nodes.nodes.{name}'] + \
-            _node_args(self.plan, name, {**self.extra.get(name, {}), **(extra or {})})
-        self.procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
-                                            env=self.env, start_new_session=True)
         log.close()
+        args = _node_args(self.plan, name, {**self.extra.get(name, {}), **(extra or {})})
+        env = {**self.env, 'FASTRTPS_DEFAULT_PROFILES_FILE': str(self.ids.profile_for(name))}
+        if self.plan.prefork:
+            self.procs[name] = NodeProcess(self.fork_server, name, args, log.name, env)
+        else:
+            with open(log.name, 'a') as log:
+                self.procs[name] = subprocess.Popen(
+                    [sys.executable, '-m', node_module(name), *args], stdout=log,
+                    stderr=subprocess.STDOUT, env=env, start_new_session=True)
 
     def cpu_total(self) -> dict[str, float]:
         """CPU seconds per node over the run, restarted processes included."""
@@ -338,9 +365,10 @@ class Supervisor:
             extra = {}
             if name == 'ingest':
                 extra = {'autostart': True, 'resume_after_stamp_ns': self.last_stamp_ns}
+            started_ns = time.time_ns()
             self.graph.start_node(name, extra)
             event = {'node': name, 'exit': describe_exit(code), 'exit_code': code,
-                     'restart': self.policy.counts[name], 'time_ns': time.time_ns(),
+                     'restart': self.policy.counts[name], 'time_ns': started_ns,
                      'pid': self.graph.procs[name].pid}
             self.events.append(event)
             self.progress(f'node {name} {event["exit"]}; restarted it '

@@ -29,16 +29,16 @@ def long_surgery(tmp_path_factory):
 
 
 def _pid_of(node: str, marker: str) -> int | None:
-    """The process of the graph's ``node`` whose command line names ``marker``."""
+    """The process of the graph's ``node`` whose command line names ``marker`` (a forked
+    node is titled as the ``python -m`` command it stands for: one string, no NULs)."""
     for entry in Path('/proc').iterdir():
         if not entry.name.isdigit():
             continue
         try:
-            cmd = (entry / 'cmdline').read_bytes().split(b'\0')
+            cmd = (entry / 'cmdline').read_bytes().replace(b'\0', b' ')
         except OSError:
             continue
-        if f'overlay_nodes.nodes.{node}'.encode() in cmd and \
-                any(marker.encode() in part for part in cmd):
+        if f' -m overlay_nodes.nodes.{node} '.encode() in cmd and marker.encode() in cmd:
             return int(entry.name)
     return None
 
@@ -46,8 +46,8 @@ def _pid_of(node: str, marker: str) -> int | None:
 @pytest.mark.parametrize('node', ['tracker', 'registration', 'compositor', 'ingest'])
 def test_killed_node_is_restarted_and_the_graph_recovers(long_surgery, tmp_path, node):
     """SIGKILL one node 2.5 s into the replay. The launcher restarts it; within 1 s of the
-    new process being ready, frames are registered and overlaid again, and the poses after
-    that are as accurate as the graph's target."""
+    restart, frames are registered and overlaid again, and the poses after that are as
+    accurate as the graph's target."""
     bag, case, spec = long_surgery
     out, logs = tmp_path / 'rec', tmp_path / 'logs'
     proc = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launch', '--bag', str(bag),
@@ -63,8 +63,12 @@ def test_killed_node_is_restarted_and_the_graph_recovers(long_surgery, tmp_path,
         os.kill(pid, signal.SIGKILL)
         _, err = proc.communicate(timeout=120)
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        if proc.poll() is None:       # stop the graph in order, so no node outlives the test
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
     assert proc.returncode == 0, err
     assert f'node {node} killed by SIGKILL; restarted it (1 of 3)' in err
 
@@ -74,18 +78,18 @@ def test_killed_node_is_restarted_and_the_graph_recovers(long_surgery, tmp_path,
     new_pid = events[0]['pid']
     ready = [int(v['ready time ns']) for _, name, v in diagnostics
              if name == f'overlay/{node}' and v['pid'] == new_pid and 'ready time ns' in v]
-    assert ready and ready[0] > int(events[0]['time_ns'])
-    ready_ns = ready[0]
+    restart_ns = int(events[0]['time_ns'])
+    assert ready and ready[0] > restart_ns
 
     run = read_run(out)
     overlaid = [f for f in run.frames if '/overlay/image/compressed' in f.log_ns]
-    after = [f for f in overlaid if f.log_ns['/overlay/image/compressed'] > ready_ns]
+    after = [f for f in overlaid if f.log_ns['/overlay/image/compressed'] > ready[0]]
     recovered = [f for f in after if f.status is not None and f.status.state == REGISTERED
                  and f.T_est is not None]
     assert recovered, 'nothing was registered after the restart'
-    gap_s = (recovered[0].log_ns['/overlay/image/compressed'] - ready_ns) / 1e9
-    print(f'{node}: restart to ready {(ready_ns - int(events[0]["time_ns"])) / 1e9:.2f} s, '
-          f'ready to first registered overlay {gap_s:.2f} s')
+    gap_s = (recovered[0].log_ns['/overlay/image/compressed'] - restart_ns) / 1e9
+    print(f'{node}: restart to ready {(ready[0] - restart_ns) / 1e9:.2f} s, '
+          f'restart to first registered overlay {gap_s:.2f} s')
     assert gap_s < 1.0
     # From the recovery on, nearly every frame is posed, and accurately.
     targets = target_points(load_case(case).targets[0].mesh, 500)
