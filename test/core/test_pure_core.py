@@ -11,7 +11,8 @@ CORE = ['overlay_nodes.geometry', 'overlay_nodes.imaging', 'overlay_nodes.case',
         'overlay_nodes.registration.silhouette', 'overlay_nodes.registration.single',
         'overlay_nodes.synthetic.cases', 'overlay_nodes.evaluation.register_cases',
         'overlay_nodes.evaluation.cases_eval', 'overlay_nodes.evaluation.tune',
-        'overlay_nodes.cue_quality']
+        'overlay_nodes.cue_quality', 'overlay_nodes.resume_state', 'overlay_nodes.participants',
+        'overlay_nodes.prefork', 'overlay_nodes.restarts']
 
 
 def test_core_imports_no_rclpy_or_messages():
