@@ -23,6 +23,7 @@ from pathlib import Path
 import yaml
 
 from . import bagio
+from .bag_segments import has_segments, join_segments
 from .case import MIN_PNP_POINTS, cast_cue_points, load_case
 from .errors import BagError, CaseError, ConfigError, OverlayError
 from .geometry import CameraModel
@@ -30,7 +31,7 @@ from .registration.methods import METHODS
 from .resources import config_dir
 from .participants import ParticipantIds
 from .prefork import NodeProcess, node_module, start_fork_server
-from .restarts import RestartPolicy, describe_exit
+from .restarts import INCOMPLETE_EXIT_CODE, RestartPolicy, describe_exit
 
 __all__ = ['main', 'GraphPlan', 'plan_graph']
 
@@ -331,9 +332,11 @@ def wait_ready(node, graph: Graph, timeout_s: float) -> None:
 class Supervisor:
     """Restarts the nodes that die during the replay, as the plan's policy says.
 
-    Each restart is announced on ``/diagnostics`` (``overlay/launcher``; recorded with the
-    run), on stderr, and in ``restarts.json`` of the log folder. A restarted ingest
-    resumes after the last image its predecessor published (``ingest/replay_status``).
+    Each restart is announced on stderr, in ``restarts.json`` of the log folder and on
+    ``/diagnostics`` (``overlay/launcher``, recorded with the run): at once, then every
+    second with the restarts so far, so that a restarted recorder records it too. A
+    restarted ingest resumes after the last image its predecessor published
+    (``ingest/replay_status``); a restarted recorder writes the next segment of the bag.
     """
 
     def __init__(self, node, graph: Graph, progress):
@@ -348,23 +351,28 @@ class Supervisor:
         self.diag_pub = node.create_publisher(DiagnosticArray, '/diagnostics', qos.STATE)
         node.create_subscription(ReplayStatus, 'ingest/replay_status', self._on_replay,
                                  qos.LATCHED)
+        node.create_timer(1.0, self._repeat_last)
 
     def _on_replay(self, msg) -> None:
         self.last_stamp_ns = max(self.last_stamp_ns, bagio.stamp_ns(msg.header.stamp))
 
     def check(self) -> None:
-        """Restart each node that exited (the recorder's exit is the run's end, not here);
-        raises LaunchError when the policy says the run cannot go on."""
+        """Restart each node that died (a recorder that finished is the run's end, not
+        here); raises LaunchError when the policy says the run cannot go on."""
         for name, proc in list(self.graph.procs.items()):
-            if name == 'recorder' or proc.poll() is None:
+            if proc.poll() is None:
                 continue
             code = proc.returncode
+            if name == 'recorder' and code in (0, INCOMPLETE_EXIT_CODE):
+                continue
             why = self.policy.decide(name, code)
             if why is not None:
                 raise LaunchError(f'{why}: {_last_line(self.graph.log_dir / f"{name}.log")}')
             extra = {}
             if name == 'ingest':
                 extra = {'autostart': True, 'resume_after_stamp_ns': self.last_stamp_ns}
+            elif name == 'recorder':       # a new segment of the bag, joined at the end
+                extra = {'segment': self.policy.counts[name]}
             started_ns = time.time_ns()
             self.graph.start_node(name, extra)
             event = {'node': name, 'exit': describe_exit(code), 'exit_code': code,
@@ -376,13 +384,18 @@ class Supervisor:
             self._announce(event)
             (self.graph.log_dir / 'restarts.json').write_text(json.dumps(self.events, indent=2))
 
+    def _repeat_last(self) -> None:
+        if self.events:
+            self._announce(self.events[-1])
+
     def _announce(self, event: dict) -> None:
         from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
         status = DiagnosticStatus(
             level=DiagnosticStatus.WARN, name='overlay/launcher', hardware_id='overlay_nodes',
             message=f'restarted {event["node"]} ({event["exit"]})',
             values=[KeyValue(key=k, value=str(event[k])) for k in
-                    ('node', 'exit_code', 'restart', 'time_ns', 'pid')])
+                    ('node', 'exit_code', 'restart', 'time_ns', 'pid')] +
+            [KeyValue(key='restarts total', value=str(len(self.events)))])
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.node.get_clock().now().to_msg()
         self.diag_pub.publish(msg)
@@ -408,15 +421,17 @@ def run(plan: GraphPlan, *, log_dir: Path, connect_timeout_s: float = 60.0,
         graph.sample_cpu()
         cpu_at_start, started = dict(graph.cpu_s), time.monotonic()
         deadline = started + plan.duration_s / plan.rate + 60.0
-        while graph.procs['recorder'].poll() is None:
+        while True:
             graph.sample_cpu()
             supervisor.check()
+            if graph.procs['recorder'].poll() is not None:
+                break
             if time.monotonic() > deadline + 10.0 * len(supervisor.events):
                 raise LaunchError('the last frame did not reach the recorder in time '
                                   f'(see {log_dir})')
             rclpy.spin_once(node, timeout_sec=0.1)
         recorder = graph.procs['recorder']
-        if recorder.returncode == 3:
+        if recorder.returncode == INCOMPLETE_EXIT_CODE:
             raise LaunchError(f'the replay ended but the last frame never reached '
                               f'{plan.stop_topic} (see {log_dir}); {plan.record} holds the rest')
         if recorder.returncode != 0:
@@ -426,6 +441,8 @@ def run(plan: GraphPlan, *, log_dir: Path, connect_timeout_s: float = 60.0,
         graph.stop()
         node.destroy_node()
         rclpy.try_shutdown()
+        if has_segments(plan.record):       # the recorder was restarted (on SIGINT too)
+            _join_recording(plan.record, progress)
         if started is not None:
             used = {k: round(v - cpu_at_start.get(k, 0.0), 3)
                     for k, v in graph.cpu_total().items()}
@@ -433,6 +450,16 @@ def run(plan: GraphPlan, *, log_dir: Path, connect_timeout_s: float = 60.0,
                 {'replay_wall_s': round(time.monotonic() - started, 3), 'cpu_s': used},
                 indent=2))
     return plan.images
+
+
+def _join_recording(record: Path, progress) -> None:
+    try:
+        report = join_segments(record)
+    except BagError as exc:
+        raise LaunchError(f'{exc}; the segments stay in {record}') from None
+    cut = f'; cut short by a kill: {", ".join(report.cut_short)}' if report.cut_short else ''
+    progress(f'joined {report.segments} recorder segments into {record} '
+             f'({report.messages} messages{cut})')
 
 
 def _interrupt(signum, frame):

@@ -9,14 +9,17 @@ from dataclasses import dataclass, field
 
 from .errors import ConfigError
 
-__all__ = ['RestartPolicy', 'RESTARTABLE', 'CONFIG_EXIT_CODE', 'describe_exit']
+__all__ = ['RestartPolicy', 'RESTARTABLE', 'CONFIG_EXIT_CODE', 'INCOMPLETE_EXIT_CODE',
+           'describe_exit']
 
-# The recorder holds the output bag open: a new one could not append to what the killed
-# one wrote, so its death ends the run instead.
-RESTARTABLE = ('ingest', 'tracker', 'registration', 'compositor')
+# Every node; a restarted recorder writes a new segment of the bag (bag_segments).
+RESTARTABLE = ('ingest', 'tracker', 'registration', 'compositor', 'recorder')
 # A node that exits with this code refused its configuration: a restart would only refuse
 # it again (see nodes.common.spin_node).
 CONFIG_EXIT_CODE = 2
+# The recorder ends the run with 0 (the last frame was recorded) or with this code (the
+# replay ended but the last frame never came): neither is a failure to restart.
+INCOMPLETE_EXIT_CODE = 3
 
 
 def describe_exit(code: int) -> str:
@@ -52,7 +55,7 @@ class RestartPolicy:
         if self.mode == 'never':
             return f'{why} (restart policy: never)'
         if node not in RESTARTABLE:
-            return f'{why}; it is not restarted (its bag stays open in the dead process)'
+            return f'{why}; it is not restarted'
         if code == CONFIG_EXIT_CODE:
             return f'{why}: it refused its configuration'
         if self.counts.get(node, 0) >= self.max_restarts:

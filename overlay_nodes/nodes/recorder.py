@@ -6,6 +6,10 @@ wall-clock time at which the recorder received it. With ``stop_topic`` and
 delivered that stamp (the launcher's "the last frame went through every stage"), or, should
 that frame never come, once the ingest has finished and ``stop_topic`` stayed silent for
 ``finish_idle_s``.
+
+A recorder restarted after a crash (``segment`` k > 0, set by the launcher) writes the
+segment ``<output>/segment_<k>/``; the launcher joins the segments into one bag at the
+end of the run (:mod:`overlay_nodes.bag_segments`).
 """
 from __future__ import annotations
 
@@ -17,6 +21,8 @@ from overlay_msgs.msg import ReplayStatus
 from rclpy.node import Node
 
 from .. import bagio
+from ..bag_segments import segment_path
+from ..restarts import INCOMPLETE_EXIT_CODE
 from . import qos
 from .common import msg_class, spin_node, steady_clock, warm_up
 from .diagnostics import OK, NodeDiagnostics
@@ -30,8 +36,12 @@ class RecorderNode(Node):
         self.stop_topic = self.declare_parameter('stop_topic', '').value
         self.stop_stamp = int(self.declare_parameter('stop_after_stamp_ns', 0).value)
         self.finish_idle_s = float(self.declare_parameter('finish_idle_s', 3.0).value)
+        segment = int(self.declare_parameter('segment', 0).value)
         if not output:
             raise bagio.BagError('parameter "output" (the bag to write) is empty')
+        if segment:
+            self.get_logger().warning(f'restarted: recording segment {segment} of {output}')
+        output = segment_path(output, segment)
         self.writer = bagio.BagWriter(output)
         warm_up()
         self.counts = {t: 0 for t in self.topics}
@@ -89,7 +99,7 @@ class RecorderNode(Node):
         self.done = True
         self.close()
         if problem:
-            self.exit_code = 3
+            self.exit_code = INCOMPLETE_EXIT_CODE
             self.get_logger().error(f'{problem}; stopped after the replay: {self.counts}')
         else:
             self.get_logger().info(f'last frame recorded: {self.counts}')

@@ -16,7 +16,8 @@ def test_crashes_are_restarted_up_to_the_limit():
 def test_what_is_not_restarted():
     policy = RestartPolicy('on-failure', 3)
     assert 'refused its configuration' in policy.decide('registration', 2)
-    assert 'not restarted' in policy.decide('recorder', -9)
+    assert 'not restarted' in policy.decide('console', -9)      # not a node of the graph
+    assert policy.decide('recorder', -9) is None        # it writes the bag's next segment
     assert 'during the replay' in policy.decide('tracker', 0)
     assert 'killed by SIGKILL' in RestartPolicy('never').decide('ingest', -9)
 

@@ -43,7 +43,8 @@ def _pid_of(node: str, marker: str) -> int | None:
     return None
 
 
-@pytest.mark.parametrize('node', ['tracker', 'registration', 'compositor', 'ingest'])
+@pytest.mark.parametrize('node', ['tracker', 'registration', 'compositor', 'ingest',
+                                  'recorder'])
 def test_killed_node_is_restarted_and_the_graph_recovers(long_surgery, tmp_path, node):
     """SIGKILL one node 2.5 s into the replay. The launcher restarts it; within 1 s of the
     restart, frames are registered and overlaid again, and the poses after that are as
@@ -58,7 +59,7 @@ def test_killed_node_is_restarted_and_the_graph_recovers(long_surgery, tmp_path,
         first = proc.stderr.readline()           # 'replaying ...' once the graph is up
         assert 'replaying' in first, first + proc.stderr.read()
         time.sleep(2.5)
-        pid = _pid_of(node, str(case) if node != 'ingest' else str(bag))
+        pid = _pid_of(node, {'ingest': str(bag), 'recorder': str(out)}.get(node, str(case)))
         assert pid is not None, f'no {node} process found'
         os.kill(pid, signal.SIGKILL)
         _, err = proc.communicate(timeout=120)
@@ -71,9 +72,14 @@ def test_killed_node_is_restarted_and_the_graph_recovers(long_surgery, tmp_path,
                 proc.kill()
     assert proc.returncode == 0, err
     assert f'node {node} killed by SIGKILL; restarted it (1 of 3)' in err
+    if node == 'recorder':        # its two segments became one bag
+        assert 'joined 2 recorder segments' in err
+        assert not list(out.glob('segment_*')) and (out / 'metadata.yaml').is_file()
 
     diagnostics = read_diagnostics(out)
-    events = [v for _, name, v in diagnostics if name == 'overlay/launcher']
+    # Announced at once and then every second: one restart, seen again and again.
+    events = list({v['time_ns']: v for _, name, v in diagnostics
+                   if name == 'overlay/launcher'}.values())
     assert [e['node'] for e in events] == [node]
     new_pid = events[0]['pid']
     ready = [int(v['ready time ns']) for _, name, v in diagnostics

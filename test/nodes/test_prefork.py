@@ -21,7 +21,7 @@ def test_forked_node_runs_as_its_command_and_its_exit_is_seen(small_surgery, tmp
                           log, env)
     assert refused.wait(60) == 2                  # a configuration error, one line
     text = log.read_text()
-    assert '[tracker] error:' in text and 'no.yaml' in text and 'Traceback' not in text
+    assert 'error: case file' in text and 'no.yaml' in text and 'Traceback' not in text
 
     node = NodeProcess(ctx, 'tracker', ['--ros-args', '-p', f'case:={case}'], log, env)
     try:
