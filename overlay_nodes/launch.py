@@ -247,22 +247,22 @@ class Graph:
     def start_node(self, name: str, extra: dict | None = None) -> None:
         """Start (or restart) one node; a restart appends to its log."""
         restart = name in self.procs
+        log = self.log_dir / f'{name}.log'
         if restart:
             self.cpu_before[name] = self.cpu_s.pop(name, 0.0) + self.cpu_before.get(name, 0.0)
-        log = open(self.log_dir / f'{name}.log', 'a' if restart else 'w')
-        if restart:
-            log.write(f'--- restarted by overlay-launch at {time.time_ns()} ns ---\n')
-            log.flush()
-        log.close()
+            with open(log, 'a') as f:
+                f.write(f'--- restarted by overlay-launch at {time.time_ns()} ns ---\n')
+        else:
+            log.write_text('')
         args = _node_args(self.plan, name, {**self.extra.get(name, {}), **(extra or {})})
         env = {**self.env, 'FASTRTPS_DEFAULT_PROFILES_FILE': str(self.ids.profile_for(name))}
         if self.plan.prefork:
-            self.procs[name] = NodeProcess(self.fork_server, name, args, log.name, env)
-        else:
-            with open(log.name, 'a') as log:
-                self.procs[name] = subprocess.Popen(
-                    [sys.executable, '-m', node_module(name), *args], stdout=log,
-                    stderr=subprocess.STDOUT, env=env, start_new_session=True)
+            self.procs[name] = NodeProcess(self.fork_server, name, args, log, env)
+            return
+        with open(log, 'a') as f:
+            self.procs[name] = subprocess.Popen(
+                [sys.executable, '-m', node_module(name), *args], stdout=f,
+                stderr=subprocess.STDOUT, env=env, start_new_session=True)
 
     def cpu_total(self) -> dict[str, float]:
         """CPU seconds per node over the run, restarted processes included."""
@@ -441,14 +441,14 @@ def run(plan: GraphPlan, *, log_dir: Path, connect_timeout_s: float = 60.0,
         graph.stop()
         node.destroy_node()
         rclpy.try_shutdown()
-        if has_segments(plan.record):       # the recorder was restarted (on SIGINT too)
-            _join_recording(plan.record, progress)
         if started is not None:
             used = {k: round(v - cpu_at_start.get(k, 0.0), 3)
                     for k, v in graph.cpu_total().items()}
             (log_dir / 'cpu.json').write_text(json.dumps(
                 {'replay_wall_s': round(time.monotonic() - started, 3), 'cpu_s': used},
                 indent=2))
+        if has_segments(plan.record):       # the recorder was restarted (on SIGINT too)
+            _join_recording(plan.record, progress)
     return plan.images
 
 
