@@ -76,18 +76,19 @@ def _messages(path: Path, report: JoinReport) -> Iterator[tuple[int, int, str, s
 def join_segments(out: str | Path) -> JoinReport:
     """Rewrite the bag ``OUT`` and its segments into one bag at ``OUT``.
 
+    A segment without an ``.mcap`` (a recorder killed while it started) adds nothing; a
+    file that is not mcap at all is listed in ``cut_short`` and adds nothing either.
+
     Raises:
-        BagError: a segment cannot be read at all, or the joined bag cannot be written.
+        BagError: the joined bag cannot be written (the segments are left as they were).
     """
     out = Path(out)
     report = JoinReport()
     files = []
     for seg in _segments(out):
         found = sorted(seg.glob('*.mcap'))
-        if not found and seg != out:
-            raise BagError(f'segment {seg} of the recording holds no .mcap file')
         files += found
-        report.segments += 1
+        report.segments += bool(found)
     staging = out.with_name(f'.{out.name}.joining')   # the joined bag is named as OUT
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir()

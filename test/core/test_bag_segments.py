@@ -1,6 +1,5 @@
 """A recording written by a killed recorder and its successor is joined into one bag."""
 import numpy as np
-import pytest
 
 from overlay_nodes import bagio
 from overlay_nodes.bag_segments import has_segments, join_segments, segment_path
@@ -51,10 +50,12 @@ def test_a_killed_segment_and_its_successor_become_one_bag(tmp_path):
     assert info.topics['/header'][1] >= len(stamps) - 1    # a chunk may split a pair
 
 
-def test_a_segment_without_data_is_refused(tmp_path):
+def test_a_segment_without_data_adds_nothing(tmp_path):
+    """A recorder killed while it started leaves a segment folder and no file."""
     out = tmp_path / 'rec'
     _record(out, range(3))
     (out / 'segment_1').mkdir()
-    with pytest.raises(bagio.BagError, match='segment_1 of the recording holds no .mcap'):
-        join_segments(out)
-    assert (out / 'metadata.yaml').is_file()          # nothing lost
+    _record(segment_path(out, 2), range(10, 12))
+    report = join_segments(out)
+    assert report.segments == 2 and report.cut_short == []
+    assert _stamps(out) == [i * 10**8 for i in (0, 1, 2, 10, 11)]
