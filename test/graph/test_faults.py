@@ -43,6 +43,16 @@ def _pid_of(node: str, marker: str) -> int | None:
     return None
 
 
+def _stalls(diagnostics, restart_ns: int) -> str:
+    """What the ingest published each second around the restart, to tell a slow restart
+    from the stall of every publisher that Fast DDS's shared memory can cause when a
+    process is killed mid-transfer (Fast DDS issue #5469; seen once in 28 kills)."""
+    seen = [(round((t - restart_ns) / 1e9, 1), v.get('images out total', '0'))
+            for t, name, v in diagnostics
+            if name == 'overlay/ingest' and -2e9 < t - restart_ns < 4e9]
+    return f'ingest images out (s from the restart, total): {seen}'
+
+
 @pytest.mark.parametrize('node', ['tracker', 'registration', 'compositor', 'ingest',
                                   'recorder'])
 def test_killed_node_is_restarted_and_the_graph_recovers(long_surgery, tmp_path, node):
@@ -96,7 +106,7 @@ def test_killed_node_is_restarted_and_the_graph_recovers(long_surgery, tmp_path,
     gap_s = (recovered[0].log_ns['/overlay/image/compressed'] - restart_ns) / 1e9
     print(f'{node}: restart to ready {(ready[0] - restart_ns) / 1e9:.2f} s, '
           f'restart to first registered overlay {gap_s:.2f} s')
-    assert gap_s < 1.0
+    assert gap_s < 1.0, _stalls(diagnostics, restart_ns)
     # From the recovery on, nearly every frame is posed, and accurately.
     targets = target_points(load_case(case).targets[0].mesh, 500)
     later = [f for f in run.frames if f.stamp_ns >= recovered[0].stamp_ns]
