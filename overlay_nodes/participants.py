@@ -7,7 +7,9 @@ first sample: measured here with a 30 Hz publisher, 0.5 to 3.5 s after a ``SIGKI
 (0.03 s after a clean exit, or with a fresh id; Fast DDS issues #2057 and #5053 describe
 the same). So the launcher starts each process with a profile derived from the graph's,
 with ``<participantID>`` set to an id not used before in the run whose discovery port is
-free.
+free and whose shared-memory port no killed process left behind (a clean exit removes
+``/dev/shm/fastrtps_port<port>``, a kill leaves it: checked here), so that a run started
+after a crash does not meet the same wait.
 """
 from __future__ import annotations
 
@@ -17,7 +19,7 @@ from pathlib import Path
 
 from .errors import ConfigError
 
-__all__ = ['ParticipantIds', 'discovery_port']
+__all__ = ['ParticipantIds', 'discovery_port', 'data_port']
 
 NS = 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'
 # Ids below this stay for the processes that pick their own (the launcher, probes, tools).
@@ -28,6 +30,11 @@ MAX_ID = 119       # the RTPS port formula leaves 120 ids per domain
 def discovery_port(domain: int, participant_id: int) -> int:
     """The RTPS metatraffic unicast port (PB 7400, DG 250, PG 2, d1 10)."""
     return 7400 + 250 * domain + 10 + 2 * participant_id
+
+
+def data_port(domain: int, participant_id: int) -> int:
+    """The RTPS user-traffic unicast port (d3 11), which names the shared-memory port."""
+    return 7400 + 250 * domain + 11 + 2 * participant_id
 
 
 def _port_free(port: int) -> bool:
@@ -46,9 +53,10 @@ class ParticipantIds:
     (``is_default_profile="true"``) gets the id.
     """
 
-    def __init__(self, profile: str | Path, out_dir: Path, domain: int):
-        self.out_dir, self.domain = Path(out_dir), int(domain)
-        self.next_id = FIRST_ID
+    def __init__(self, profile: str | Path, out_dir: Path, domain: int, *,
+                 shm_dir: str | Path = '/dev/shm'):
+        self.out_dir, self.domain, self.shm_dir = Path(out_dir), int(domain), Path(shm_dir)
+        self.used: set[int] = set()
         try:
             self.tree = ET.parse(profile)
         except (OSError, ET.ParseError) as exc:
@@ -60,14 +68,25 @@ class ParticipantIds:
             raise ConfigError(f'the Fast DDS profile {profile} has no default participant '
                               'profile (is_default_profile="true")')
 
+    def _next_id(self) -> int:
+        """The lowest id not used in this run whose discovery port is free, preferring one
+        whose shared-memory port no killed process left (those pile up in /dev/shm until
+        cleaned; with all taken, Fast DDS's own recovery of such a port is the fallback)."""
+        fallback = None
+        for i in range(FIRST_ID, MAX_ID + 1):
+            if i in self.used or not _port_free(discovery_port(self.domain, i)):
+                continue
+            if not (self.shm_dir / f'fastrtps_port{data_port(self.domain, i)}').exists():
+                return i
+            fallback = i if fallback is None else fallback
+        if fallback is None:
+            raise ConfigError(f'no free DDS participant id left in domain {self.domain}')
+        return fallback
+
     def profile_for(self, name: str) -> Path:
         """A profile for a new process of node ``name``: the graph's, with a fresh id."""
-        while self.next_id <= MAX_ID and not _port_free(discovery_port(self.domain,
-                                                                       self.next_id)):
-            self.next_id += 1
-        if self.next_id > MAX_ID:
-            raise ConfigError(f'no free DDS participant id left in domain {self.domain}')
-        pid, self.next_id = self.next_id, self.next_id + 1
+        pid = self._next_id()
+        self.used.add(pid)
         rtps = self.participant.find(f'{{{NS}}}rtps')
         if rtps is None:
             rtps = ET.SubElement(self.participant, f'{{{NS}}}rtps')
