@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import rclpy
 import rclpy.executors
+import rclpy.utilities
 from geometry_msgs.msg import Pose
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
@@ -63,14 +64,14 @@ def spin_node(node_cls, args=None, *, executor: str = 'events') -> int:
     Returns the node's ``exit_code`` attribute (0 if it has none), for ``sys.exit``."""
     cv2.setNumThreads(1)
     rclpy.init(args=args)
-    node = None
+    node = spinner = None
     code = 0
     try:
         node = node_cls()
-        executor = make_executor(executor)
-        executor.add_node(node)
+        spinner = make_executor(executor)
+        spinner.add_node(node)
         while rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
+            spinner.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except OverlayError as exc:
@@ -78,10 +79,16 @@ def spin_node(node_cls, args=None, *, executor: str = 'events') -> int:
         print(f'[{name}] error: {exc}', flush=True)
         raise SystemExit(2) from None
     finally:
+        if spinner is not None:
+            spinner.shutdown()
         if node is not None:
             code = int(getattr(node, 'exit_code', 0))
             node.destroy_node()
         rclpy.try_shutdown()
+        # Finalise the context now, not at interpreter exit: that deletes the DDS
+        # participant and its shared-memory segment (about 70 MB in /dev/shm), which a
+        # process forked from the fork server (it ends with os._exit) would leave behind.
+        rclpy.utilities.get_default_context().destroy()
     return code
 
 

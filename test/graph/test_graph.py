@@ -1,6 +1,8 @@
 """The whole graph as separate processes on a generated bag, judged from what it recorded."""
+import re
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,14 +19,33 @@ def _launch(*args, timeout=240):
                           capture_output=True, text=True, timeout=timeout)
 
 
+def _shm_segments() -> set[str]:
+    """Fast DDS's shared-memory segments (one per participant that sent through one)."""
+    return {p.name for p in Path('/dev/shm').glob('fastrtps_*')
+            if re.fullmatch(r'fastrtps_[0-9a-f]{16}', p.name)}
+
+
+_run_left_in_shm: list[str] = []     # segments the graph_run left behind
+
+
 @pytest.fixture(scope='module')
 def graph_run(small_surgery, tmp_path_factory):
     bag, case, spec = small_surgery
     out = tmp_path_factory.mktemp('run') / 'recorded'
+    before = _shm_segments()
     proc = _launch('--bag', str(bag), '--case', str(case), '--record', str(out),
                    '--log-dir', str(out.parent / 'logs'))
     assert proc.returncode == 0, proc.stderr
+    _run_left_in_shm[:] = sorted(_shm_segments() - before)
     return read_run(out), load_case(case), spec
+
+
+def test_a_run_leaves_nothing_in_shared_memory(graph_run):
+    """Every node finalises its DDS participant: a forked node ends with os._exit, which
+    left each one's 70 MB segment in /dev/shm until spin_node destroyed the context."""
+    if not Path('/dev/shm').is_dir():
+        pytest.skip('no /dev/shm here')
+    assert _run_left_in_shm == []
 
 
 def test_every_frame_got_an_overlay(graph_run):
