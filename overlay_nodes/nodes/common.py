@@ -61,7 +61,8 @@ def spin_node(node_cls, args=None, *, executor: str = 'events') -> int:
     return on SIGINT here. OpenCV runs single-threaded in every node: the graph's
     processes already share the cores, and per-call thread pools only add contention.
 
-    Returns the node's ``exit_code`` attribute (0 if it has none), for ``sys.exit``."""
+    Returns the node's ``exit_code`` attribute (0 if it has none), for ``sys.exit``. It
+    finalises the default rclpy context on the way out: one call per process."""
     cv2.setNumThreads(1)
     rclpy.init(args=args)
     node = spinner = None
