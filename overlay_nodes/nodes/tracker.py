@@ -83,13 +83,19 @@ class TrackerNode(Node):
             gray = self.state.load_keyframe()
             view = self.state.load_view() if gray is not None else None
             if view is not None:
-                points_3d = np.concatenate(cast_cue_points(self.case, view[0]))
+                self.camera, self.confident_T = view
+                self._cue_3d()                 # cast now, not on the first frame
         except OverlayError as exc:
             self.get_logger().warning(f'starting afresh: {exc}')
+            self.camera = self.confident_T = self.resume_points_3d = None
             return None
-        if view is not None:
-            (self.camera, self.confident_T), self.resume_points_3d = view, points_3d
         return gray
+
+    def _cue_3d(self) -> np.ndarray:
+        """The cue's 3D key points seen by the known camera (ray casting, done once)."""
+        if self.resume_points_3d is None:
+            self.resume_points_3d = np.concatenate(cast_cue_points(self.case, self.camera))
+        return self.resume_points_3d
 
     def _keep(self, what: str, save, *args) -> None:
         try:
@@ -127,9 +133,7 @@ class TrackerNode(Node):
             self.get_logger().info('resuming: waiting for camera_info and the last '
                                    'confident pose', throttle_duration_sec=1.0)
             return None
-        if self.resume_points_3d is None:
-            self.resume_points_3d = np.concatenate(cast_cue_points(self.case, self.camera))
-        predicted, _ = project_points(self.camera, self.confident_T, self.resume_points_3d)
+        predicted, _ = project_points(self.camera, self.confident_T, self._cue_3d())
         self.tracker.resume(self.cached_key, self.points_px,
                             homography_between(self.points_px, predicted))
         self.cached_key = None
