@@ -12,10 +12,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .geometry import CameraModel, project_points, transform_points
+from .geometry import CameraModel, transform_points
 from .raster import rasterize
 
 __all__ = ['OverlayModel', 'OverlayStyle', 'render_overlay', 'draw_status_bar']
+
+_NEAR = 1e-3   # metres: vertices nearer the camera than this are not drawn
 
 
 @dataclass(frozen=True)
@@ -31,7 +33,13 @@ class OverlayStyle:
 
 @dataclass(frozen=True)
 class OverlayModel:
-    """The structures to draw, flattened into one vertex/face list with a layer per face."""
+    """The structures to draw, flattened into one vertex/face list with a layer per face.
+
+    Structure ``i`` owns faces ``[face_start[i], face_start[i + 1])``. A coarser copy of
+    each structure (``depth_*``) serves the z-buffer that decides which structure is in
+    front: that buffer is rasterized at a quarter of the fill's resolution, where the
+    display mesh's faces would be mostly sub-pixel.
+    """
 
     names: tuple[str, ...]
     colors: np.ndarray     # (S, 3) RGB 0..1
@@ -39,33 +47,57 @@ class OverlayModel:
     faces: np.ndarray      # (F, 3)
     layers: np.ndarray     # (F,) structure index
     vertex_start: np.ndarray  # (S + 1,) structure i owns vertices [start[i], start[i + 1])
+    face_start: np.ndarray    # (S + 1,) and faces [face_start[i], face_start[i + 1])
+    depth_vertices: np.ndarray  # (V', 3) the coarser copy
+    depth_faces: np.ndarray     # (F', 3)
+    depth_layers: np.ndarray    # (F',) structure index
 
     def structure_faces(self, i: int) -> np.ndarray:
-        return self.faces[self.layers == i]
+        return self.faces[self.face_start[i]:self.face_start[i + 1]]
 
     @staticmethod
-    def from_structures(structures, *, max_faces: int = 1000) -> 'OverlayModel':
-        """Flatten the structures; meshes above ``max_faces`` are decimated for display
-        (quadric simplification; registration and evaluation keep the full meshes)."""
-        verts, faces, layers, offset = [], [], [], 0
-        for i, s in enumerate(structures):
-            mesh = s.mesh
-            if max_faces and len(mesh.faces) > max_faces:
-                mesh = mesh.simplify_quadric_decimation(face_count=max_faces)
-            verts.append(np.asarray(mesh.vertices, dtype=np.float64))
-            faces.append(np.asarray(mesh.faces, dtype=np.int64) + offset)
-            layers.append(np.full(len(mesh.faces), i))
-            offset += len(mesh.vertices)
+    def from_structures(structures, *, max_faces: int = 1000,
+                        depth_faces: int = 200) -> 'OverlayModel':
+        """Flatten the structures; meshes above ``max_faces`` (``depth_faces`` for the
+        z-buffer's copy) are decimated for display by quadric simplification (registration
+        and evaluation keep the full meshes)."""
+        meshes = [s.mesh for s in structures]
+        verts, faces, layers = _flatten([_decimated(m, max_faces) for m in meshes])
+        d_verts, d_faces, d_layers = _flatten([_decimated(m, depth_faces) for m in meshes])
         return OverlayModel(tuple(s.name for s in structures),
                             np.array([s.color for s in structures], dtype=np.float64),
-                            np.concatenate(verts), np.concatenate(faces),
-                            np.concatenate(layers),
-                            np.cumsum([0] + [len(v) for v in verts]))
+                            np.concatenate(verts), faces, layers,
+                            np.cumsum([0] + [len(v) for v in verts]),
+                            np.searchsorted(layers, np.arange(len(meshes) + 1)),
+                            np.concatenate(d_verts), d_faces, d_layers)
 
 
-def _roi(camera: CameraModel, model: OverlayModel, T: np.ndarray, margin: int = 4):
-    uv, depth = project_points(camera, T, model.vertices)
-    ok = depth > 1e-3
+def _decimated(mesh, max_faces: int):
+    if max_faces and len(mesh.faces) > max_faces:
+        return mesh.simplify_quadric_decimation(face_count=max_faces)
+    return mesh
+
+
+def _flatten(meshes):
+    """Per-mesh vertex arrays, then all faces offset into their concatenation, and the
+    structure index of each face."""
+    verts, faces, layers, offset = [], [], [], 0
+    for i, mesh in enumerate(meshes):
+        verts.append(np.asarray(mesh.vertices, dtype=np.float64))
+        faces.append(np.asarray(mesh.faces, dtype=np.int64) + offset)
+        layers.append(np.full(len(mesh.faces), i))
+        offset += len(mesh.vertices)
+    return verts, np.concatenate(faces), np.concatenate(layers)
+
+
+def _pinhole(K: np.ndarray, verts_cam: np.ndarray) -> np.ndarray:
+    """(V, 2) pixels of camera-frame vertices (the overlay ignores lens distortion)."""
+    with np.errstate(divide='ignore', invalid='ignore'):
+        return verts_cam[:, :2] / verts_cam[:, 2:] @ K[:2, :2].T + K[:2, 2]
+
+
+def _roi(camera: CameraModel, uv: np.ndarray, z: np.ndarray, margin: int = 4):
+    ok = z > _NEAR
     if not ok.any():
         return None
     lo = np.floor(uv[ok].min(0)).astype(int) - margin
@@ -77,31 +109,84 @@ def _roi(camera: CameraModel, model: OverlayModel, T: np.ndarray, margin: int = 
     return x0, y0, x1, y1
 
 
-def _coverage(shape, px: np.ndarray, depth: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Silhouette mask of the camera-facing triangles, filled by OpenCV in one call.
-
-    ``px`` (V, 2) are projected vertices, ``depth`` (V,) their camera-frame z.
-    """
-    mask = np.zeros(shape, np.uint8)
-    tri = px[faces]                                          # (F, 3, 2)
+def _coverage(shape, px: np.ndarray, z: np.ndarray, model: OverlayModel) -> np.ndarray:
+    """(S, H, W) uint8 silhouette of each structure: its camera-facing triangles, filled by
+    OpenCV in one call per structure. ``px`` (V, 2) are the projected vertices, ``z`` (V,)
+    their camera-frame depth."""
+    masks = np.zeros((len(model.names),) + shape, np.uint8)
+    tri = px[model.faces]                                    # (F, 3, 2)
     e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
     # Outward normals by the right-hand rule face the camera where the image-space winding
     # is clockwise with v down, i.e. a positive cross product.
-    front = (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] > 0) & np.all(depth[faces] > 1e-3, 1)
-    if front.any():
-        shift = 4
-        polys = np.round((tri[front] + 0.5) * (1 << shift)).astype(np.int32)
-        cv2.fillPoly(mask, polys, 1, cv2.LINE_8, shift)          # (F, 3, 2): F polygons
-    return mask
+    front = (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] > 0) & np.all(z[model.faces] > _NEAR, 1)
+    shift = 4
+    polys = np.round(tri * (1 << shift)).astype(np.int32)   # pixel centres at integers
+    for i, (a, b) in enumerate(zip(model.face_start[:-1], model.face_start[1:])):
+        chosen = polys[a:b][front[a:b]]
+        if len(chosen):
+            cv2.fillPoly(masks[i], chosen, 1, cv2.LINE_8, shift)   # (F, 3, 2): F polygons
+    return masks
+
+
+def _front_structure(coarse: CameraModel, model: OverlayModel, T_cam_model: np.ndarray,
+                     shape) -> np.ndarray:
+    """(H, W) uint8 index of the structure nearest the camera at each pixel, from the
+    coarse copy's z-buffer per structure, enlarged to ``shape``."""
+    verts = transform_points(T_cam_model, model.depth_vertices)
+    depth = rasterize(coarse, verts, model.depth_faces, layers=model.depth_layers,
+                      num_layers=len(model.names)).depth
+    return cv2.resize(np.argmin(depth, axis=0).astype(np.uint8), shape[::-1],
+                      interpolation=cv2.INTER_NEAREST)
+
+
+def _composite(masks, front, order, colors, visible: float, hidden: float):
+    """Fill near to far: structure i covers a fraction a_i of what lies behind it.
+
+    Returns the fraction of the frame that shows through (H, W) and the premultiplied
+    colour laid over it (H, W, 3), both float32 0..1.
+    """
+    shape = masks.shape[1:]
+    through = np.ones(shape, np.float32)
+    weights = np.empty((len(order),) + shape, np.float32)   # each structure's share
+    for k, i in enumerate(order):
+        a = np.where(front == i, np.float32(visible), np.float32(hidden)) * masks[i]
+        np.multiply(a, through, out=weights[k])
+        through -= weights[k]
+    # Colour = sum of shares x colours: one (3, S) x (S, H*W) product.
+    tint = colors[order].T.astype(np.float32) @ weights.reshape(len(order), -1)
+    return through, cv2.merge(list(tint.reshape((3,) + shape)))
+
+
+def _blend(region: np.ndarray, through: np.ndarray, tint: np.ndarray) -> None:
+    """``region = region * through + tint`` in place, the two maps enlarged to the region
+    by bilinear interpolation; all in 8 bits (OpenCV's vectorised paths)."""
+    size = (region.shape[1], region.shape[0])
+    keep = cv2.resize(_to_u8(through), size, interpolation=cv2.INTER_LINEAR)
+    cv2.multiply(region, cv2.cvtColor(keep, cv2.COLOR_GRAY2RGB), dst=region, scale=1 / 255)
+    cv2.add(region, cv2.resize(_to_u8(tint), size, interpolation=cv2.INTER_LINEAR),
+            dst=region)
+
+
+def _to_u8(values: np.ndarray) -> np.ndarray:
+    return (values * 255 + 0.5).astype(np.uint8)
+
+
+def _outline(out, mask, scale, offset, color, width: int) -> None:
+    """Draw the outer contour of a low-resolution ``mask`` on ``out`` (anti-aliased)."""
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    lines = [np.round((cv2.approxPolyDP(c, 0.6, True).reshape(-1, 2) + 0.5) * scale - 0.5
+                      + offset).astype(np.int32) for c in contours]
+    cv2.polylines(out, lines, True, tuple(int(255 * c) for c in color), width, cv2.LINE_AA)
 
 
 def render_overlay(rgb: np.ndarray, camera: CameraModel, model: OverlayModel,
                    T_cam_model: np.ndarray, style: OverlayStyle = OverlayStyle()) -> np.ndarray:
     """Composite the model at ``T_cam_model`` over an RGB frame.
 
-    Coverage (each structure's silhouette) is filled at ``render_scale``; which structure
-    is in front is decided by a z-buffer per structure at a quarter of that scale (it only
-    chooses between two fill strengths).
+    Coverage (each structure's silhouette) is filled at ``render_scale`` within the
+    model's bounding box; which structure is in front is decided by a z-buffer per
+    structure at a quarter of that scale (it only chooses between two fill strengths).
+    Outlines are drawn at full resolution.
 
     Args:
         rgb: (H, W, 3) uint8 frame; not modified.
@@ -114,7 +199,9 @@ def render_overlay(rgb: np.ndarray, camera: CameraModel, model: OverlayModel,
         A new (H, W, 3) uint8 RGB image.
     """
     out = rgb.copy()
-    roi = _roi(camera, model, T_cam_model)
+    verts_cam = transform_points(T_cam_model, model.vertices)
+    z = verts_cam[:, 2]
+    roi = _roi(camera, _pinhole(camera.K, verts_cam), z)
     if roi is None:
         return out
     x0, y0, x1, y1 = roi
@@ -124,51 +211,26 @@ def render_overlay(rgb: np.ndarray, camera: CameraModel, model: OverlayModel,
     K[1, 2] -= y0
     roi_cam = CameraModel(K, camera.dist, x1 - x0, y1 - y0)
     sub = roi_cam.scaled(style.render_scale)
-    coarse = roi_cam.scaled(style.render_scale / 4)
-    verts_cam = transform_points(T_cam_model, model.vertices)
-    n = len(model.names)
-    depth = rasterize(coarse, verts_cam, model.faces, layers=model.layers, num_layers=n).depth
-    front = cv2.resize(np.argmin(depth, axis=0).astype(np.uint8), (sub.width, sub.height),
-                       interpolation=cv2.INTER_NEAREST)
-    z = verts_cam[:, 2]
-    with np.errstate(divide='ignore', invalid='ignore'):
-        px = verts_cam[:, :2] / z[:, None] @ sub.K[:2, :2].T + sub.K[:2, 2]
     shape = (sub.height, sub.width)
-    masks = np.stack([_coverage(shape, px, z, model.structure_faces(i)) for i in range(n)])
-    # Composite near to far: weight_i = a_i * prod over nearer structures of (1 - a_j), so
-    # each structure tints what lies behind it (order by mean depth).
+    masks = _coverage(shape, _pinhole(sub.K, verts_cam), z, model)
+    front = _front_structure(roi_cam.scaled(style.render_scale / 4), model, T_cam_model,
+                             shape)
     s0 = model.vertex_start
-    order = np.argsort([float(np.mean(z[s0[i]:s0[i + 1]])) for i in range(n)])
-    visible = np.float32(style.fill_alpha_visible * style.dim_alpha)
-    hidden = np.float32(style.fill_alpha_hidden * style.dim_alpha)
-    through = np.ones(shape, np.float32)
-    weights = np.empty((n,) + shape, np.float32)
-    for k, i in enumerate(order):
-        a = np.where(front == i, visible, hidden) * masks[i]
-        weights[k] = a * through
-        through *= 1 - a
-    alpha = 1 - through
-    color = np.tensordot(weights, model.colors[order].astype(np.float32), axes=(0, 0))
-    np.divide(color, alpha[..., None], out=color, where=alpha[..., None] > 0)
-    size = (x1 - x0, y1 - y0)
-    w = cv2.resize(alpha, size, interpolation=cv2.INTER_LINEAR)
-    tint = cv2.resize(np.clip(color * 255, 0, 255).astype(np.uint8), size,
-                      interpolation=cv2.INTER_LINEAR)
-    out[y0:y1, x0:x1] = cv2.blendLinear(out[y0:y1, x0:x1], tint, 1 - w, w)
+    order = np.argsort([float(np.mean(z[s0[i]:s0[i + 1]])) for i in range(len(model.names))])
+    through, tint = _composite(masks, front, order, model.colors,
+                               style.fill_alpha_visible * style.dim_alpha,
+                               style.fill_alpha_hidden * style.dim_alpha)
+    region = out[y0:y1, x0:x1]
+    _blend(region, through, tint)
     # Silhouette outlines at full resolution; a dimmed model gets translucent outlines.
     scale = np.array([(x1 - x0) / sub.width, (y1 - y0) / sub.height])
-    under = out[y0:y1, x0:x1].copy() if style.dim_alpha < 1 else None
+    under = region.copy() if style.dim_alpha < 1 else None
     for i in order:
-        if not masks[i].any():
-            continue
-        contours, _ = cv2.findContours(masks[i], cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-        lines = [np.round((cv2.approxPolyDP(c, 0.6, True).reshape(-1, 2) + 0.5) * scale - 0.5
-                          + [x0, y0]).astype(np.int32) for c in contours]
-        rgb_color = tuple(int(255 * c) for c in model.colors[i])
-        cv2.polylines(out, lines, True, rgb_color, style.outline_px, cv2.LINE_AA)
+        if masks[i].any():
+            _outline(out, masks[i], scale, (x0, y0), model.colors[i], style.outline_px)
     if under is not None:
         d = float(np.clip(style.dim_alpha, 0.0, 1.0))
-        out[y0:y1, x0:x1] = cv2.addWeighted(out[y0:y1, x0:x1], d, under, 1 - d, 0)
+        region[:] = cv2.addWeighted(region, d, under, 1 - d, 0)
     return out
 
 

@@ -73,3 +73,12 @@ def test_jpeg_round_trip_and_bad_data(rgb):
     assert np.abs(decoded.astype(int) - big).mean() < 12
     with pytest.raises(ImageError, match='cannot be decoded'):
         decode_compressed(SimpleNamespace(format='jpeg', data=b'not a jpeg'))
+    with pytest.raises(ImageError, match='cannot be decoded'):   # a JPEG cut short
+        decode_compressed(SimpleNamespace(format='jpeg', data=encode_jpeg(big, 95)[:40]))
+
+
+def test_png_decodes_losslessly(rgb):
+    ok, png = cv2.imencode('.png', cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    assert ok
+    assert np.array_equal(decode_compressed(SimpleNamespace(format='png', data=png.tobytes())),
+                          rgb)

@@ -1,9 +1,11 @@
 """The z-buffer rasterizer and the overlay compositing."""
+import dataclasses
+
 import numpy as np
 import trimesh
 
 from overlay_nodes.geometry import CameraModel, make_pose, project_points
-from overlay_nodes.overlay import OverlayModel, render_overlay
+from overlay_nodes.overlay import OverlayModel, OverlayStyle, render_overlay
 from overlay_nodes.raster import rasterize
 
 CAM = CameraModel(np.array([[500.0, 0, 159.5], [0, 500.0, 119.5], [0, 0, 1]]), np.zeros(5),
@@ -43,3 +45,59 @@ def test_overlay_tints_only_where_the_model_projects():
     assert centre[0] > 130 and centre[1] < 80          # red, translucent
     assert np.array_equal(out[:, :40], frame[:, :40])  # far from the organ: untouched
     assert np.array_equal(frame, np.full_like(frame, 100))   # input not modified
+
+
+def _structure(name, mesh, color):
+    return type('S', (), {'name': name, 'mesh': mesh, 'color': color})
+
+
+def test_a_structure_inside_another_shows_through_at_the_hidden_strength():
+    """Fills compose near to far: the organ's surface is in front (visible alpha), the
+    tumour inside it behind (hidden alpha), each tinting what lies behind it."""
+    organ = trimesh.creation.icosphere(subdivisions=3, radius=0.02)
+    tumour = trimesh.creation.icosphere(subdivisions=3, radius=0.006)
+    tumour.apply_translation([0, 0, 0.004])        # inside, a little further from the camera
+    model = OverlayModel.from_structures([_structure('organ', organ, (1.0, 0.0, 0.0)),
+                                          _structure('tumour', tumour, (0.0, 1.0, 0.0))])
+    frame = np.full((240, 320, 3), 100, np.uint8)
+    style = OverlayStyle(fill_alpha_visible=0.4, fill_alpha_hidden=0.22)
+    T = make_pose(np.eye(3), [0, 0, 0.15])
+    out = render_overlay(frame, CAM, model, T, style).astype(float)
+    # Centre: organ a = 0.4 over tumour a = 0.22 x 0.6 left; frame 0.6 x 0.78 = 0.468.
+    assert np.allclose(out[120, 160], [46.8 + 102, 46.8 + 0.132 * 255, 46.8], atol=3)
+    # On the organ beside the tumour (30 px off centre; the tumour spans about 20 px).
+    assert np.allclose(out[120, 190], [60 + 102, 60, 60], atol=3)
+    dimmed = render_overlay(frame, CAM, model, T,
+                            dataclasses.replace(style, dim_alpha=0.5)).astype(float)
+    assert np.allclose(dimmed[120, 190], [80 + 51, 80, 80], atol=3)
+
+
+def test_outlines_are_drawn_at_the_silhouette_in_the_structure_colour():
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=0.01)
+    model = OverlayModel.from_structures([_structure('organ', mesh, (0.0, 0.0, 1.0))])
+    frame = np.zeros((240, 320, 3), np.uint8)
+    d = 0.1
+    out = render_overlay(frame, CAM, model, make_pose(np.eye(3), [0, 0, d]),
+                         OverlayStyle(fill_alpha_visible=0.0, fill_alpha_hidden=0.0))
+    r_px = 500 * 0.01 / np.sqrt(d * d - 0.01 ** 2)      # about 50 px
+    row = out[120, :, 2].astype(int)
+    edges = np.flatnonzero(row > 128)
+    assert abs(edges.min() - (159.5 - r_px)) < 3 and abs(edges.max() - (159.5 + r_px)) < 3
+    assert abs((edges.min() + edges.max()) / 2 - 159.5) < 1      # centred, not shifted
+    assert row[160] == 0 and out[120, :, :2].max() == 0   # no fill; blue only
+
+
+def test_the_fill_is_centred_on_the_projection_at_reduced_resolution():
+    """Filling at a fraction of the image must not shift the fill (pixel-centre
+    convention): a sphere's tint is centred where its centre projects."""
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=0.01)
+    model = OverlayModel.from_structures([_structure('organ', mesh, (0.0, 0.0, 1.0))])
+    for scale in (0.35, 1.0):
+        out = render_overlay(np.zeros((240, 320, 3), np.uint8), CAM, model,
+                             make_pose(np.eye(3), [0, 0, 0.1]),
+                             OverlayStyle(render_scale=scale, fill_alpha_visible=1.0,
+                                          fill_alpha_hidden=1.0, outline_px=1))
+        w = out[..., 2].astype(float)
+        ys, xs = np.mgrid[:240, :320]
+        centroid = np.array([(xs * w).sum(), (ys * w).sum()]) / w.sum()
+        assert np.allclose(centroid, [159.5, 119.5], atol=0.35), (scale, centroid)
