@@ -375,7 +375,7 @@ class KeypointTracker:
         idx = np.flatnonzero(inside)
         # The guess is within a few pixels: one pyramid level is enough.
         new, err = self._flow(canvas, gray, pred[idx], guess[idx], (x0, y0, x1, y1),
-                              max_level=2)
+                              max_level=1)
         points[idx], fb[idx] = new, err
         ncc[idx] = _ncc(canvas, pred[idx], gray, new, s.patch_px // 2)
         return points, fb, ncc
