@@ -52,9 +52,6 @@ class OverlayModel:
     depth_faces: np.ndarray     # (F', 3)
     depth_layers: np.ndarray    # (F',) structure index
 
-    def structure_faces(self, i: int) -> np.ndarray:
-        return self.faces[self.face_start[i]:self.face_start[i + 1]]
-
     @staticmethod
     def from_structures(structures, *, max_faces: int = 1000,
                         depth_faces: int = 200) -> 'OverlayModel':
