@@ -373,9 +373,11 @@ class KeypointTracker:
         canvas = gray.copy()
         canvas[y0:y1, x0:x1] = warped
         idx = np.flatnonzero(inside)
-        # The guess is within a few pixels: one pyramid level is enough.
+        # The guess is within a few pixels, a recovered point's within recover_radius_px:
+        # two pyramid levels above the base. With one, the default bag's instrument
+        # occlusion left 3 of 8 points in three frames (4 or more with two).
         new, err = self._flow(canvas, gray, pred[idx], guess[idx], (x0, y0, x1, y1),
-                              max_level=1)
+                              max_level=2)
         points[idx], fb[idx] = new, err
         ncc[idx] = _ncc(canvas, pred[idx], gray, new, s.patch_px // 2)
         return points, fb, ncc
