@@ -15,18 +15,45 @@ import json
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import cv2
+import numpy as np
 import yaml
 
+from overlay_nodes import bagio
 from overlay_nodes.case import load_case
 from overlay_nodes.evaluation.metrics import target_points
 from overlay_nodes.evaluation.report import format_summary, summarise
 from overlay_nodes.evaluation.runs import read_run
+from overlay_nodes.geometry import CameraModel
+from overlay_nodes.imaging import decode_compressed, image_to_rgb
+from overlay_nodes.overlay import OverlayModel, render_overlay
 from overlay_nodes.resources import config_dir
 
 TARGETS = {'tre_median_mm': 2.0, 'pose_fraction': 0.98, 'latency_p50_ms': 30.0,
            'latency_p95_ms': 50.0}
+
+
+def reference_render_ms(bag: str, case_path: str, repeats: int = 30) -> float:
+    """Median time of one ``render_overlay`` of the case's model at its key-frame pose
+    over the bag's first frame, in this process (single-threaded OpenCV, as the nodes)."""
+    case = load_case(case_path)
+    info = next(bagio.deserialize(raw, mt) for _, mt, _, raw in
+                bagio.iter_messages(bag, [bagio.CAMERA_INFO_TOPIC]))
+    topic = bagio.inspect_bag(bag).image_topic
+    msg = next(bagio.deserialize(raw, mt) for _, mt, _, raw in bagio.iter_messages(bag, [topic]))
+    rgb = decode_compressed(msg) if topic == bagio.COMPRESSED_TOPIC else image_to_rgb(msg)
+    camera = CameraModel.from_fields(info.k, info.d, info.width, info.height)
+    model = OverlayModel.from_structures(case.structures)
+    cv2.setNumThreads(1)
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        render_overlay(rgb, camera, model, case.keyframe_T_cam_model)
+        times.append(1e3 * (time.perf_counter() - started))
+    return float(np.median(times[1:]))
 
 
 def main(argv=None) -> int:
@@ -51,9 +78,11 @@ def main(argv=None) -> int:
            '--method', a.method, '--record', str(out / 'run'), '--params', str(params),
            '--log-dir', str(out / 'logs')]
     print('running:', ' '.join(cmd), flush=True)
+    speed_before = reference_render_ms(a.bag, a.case)
     proc = subprocess.run(cmd)
     if proc.returncode != 0:
         return proc.returncode
+    speed_after = reference_render_ms(a.bag, a.case)
     run = read_run(out / 'run')
     summary = summarise(run, target_points(load_case(a.case).targets[0].mesh, 1000))
     (out / 'summary.json').write_text(json.dumps(summary, indent=2))
@@ -73,6 +102,11 @@ def main(argv=None) -> int:
     for node, seconds in sorted(cpu['cpu_s'].items(), key=lambda kv: -kv[1]):
         print(f'  {node:13s} {seconds:7.2f} s  {100 * seconds / wall:5.1f} %  '
               f'{1000 * seconds / max(summary["frames"], 1):6.2f} ms/frame')
+    # The machine is shared and its speed drifts: a fixed workload timed around the run
+    # tells a slow period from a slow change.
+    print(f'machine speed: the reference render (one render_overlay of the first frame, '
+          f'alone) took {speed_before:.1f} ms before the run and {speed_after:.1f} ms after; '
+          'compare runs whose reference agrees')
     for name, (value, op) in checks.items():
         ok = value <= TARGETS[name] if op == '<=' else value >= TARGETS[name]
         print(f'  {name:16s} {value:8.3f}  target {op} {TARGETS[name]:<6}  '
