@@ -35,14 +35,16 @@ def segment_path(out: str | Path, index: int) -> Path:
 
 
 def _segments(out: Path) -> list[Path]:
-    extra = sorted((p for p in out.glob('segment_*') if p.is_dir()),
-                   key=lambda p: int(p.name.split('_')[1]))
-    return [out] + extra
+    """``OUT`` and its segment folders (``segment_<k>``, as :func:`segment_path` names
+    them), in recording order."""
+    extra = [p for p in out.glob('segment_*')
+             if p.is_dir() and p.name.removeprefix('segment_').isdigit()]
+    return [out] + sorted(extra, key=lambda p: int(p.name.removeprefix('segment_')))
 
 
 def has_segments(out: str | Path) -> bool:
     out = Path(out)
-    return out.is_dir() and any(p.is_dir() for p in out.glob('segment_*'))
+    return out.is_dir() and len(_segments(out)) > 1
 
 
 @dataclass
