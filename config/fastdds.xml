@@ -6,7 +6,9 @@
      Participants announce themselves every 250 ms (Fast DDS: 3 s) and are presumed dead
      5 s after their last announcement (20 s): a restarted node is matched within about
      half a second (measured: up to 3 s with the defaults), and a killed one is forgotten
-     soon. -->
+     soon. Reliable writers send their periodic heartbeat every 100 ms (Fast DDS: 3 s): a
+     small sample (a compressed frame) carries none, so its readers acknowledge it only
+     on the next one, and the ingest waits for the first frame's acknowledgements. -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
     <transport_descriptor>
@@ -38,4 +40,9 @@
       </builtin>
     </rtps>
   </participant>
+  <data_writer profile_name="overlay_writer" is_default_profile="true">
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>100000000</nanosec></heartbeatPeriod>
+    </times>
+  </data_writer>
 </profiles>

@@ -17,7 +17,8 @@ import simplejpeg
 from .errors import ImageError
 
 __all__ = ['ImageFields', 'image_to_rgb', 'image_to_gray', 'rgb_to_image_fields',
-           'mono_to_image_fields', 'decode_compressed', 'encode_jpeg', 'SUPPORTED_ENCODINGS']
+           'mono_to_image_fields', 'decode_compressed', 'frame_to_rgb', 'frame_to_gray',
+           'encode_jpeg', 'SUPPORTED_ENCODINGS']
 
 # encoding -> (channels, conversion to RGB or None for mono)
 _ENCODINGS = {
@@ -108,28 +109,47 @@ def mono_to_image_fields(mono: np.ndarray) -> ImageFields:
     return ImageFields(h, w, 'mono8', 0, w, np.ascontiguousarray(mono).tobytes())
 
 
-def decode_compressed(msg) -> np.ndarray:
-    """(H, W, 3) RGB uint8 from a CompressedImage (``jpeg``/``png``, image_transport style).
+def decode_compressed(msg, *, gray: bool = False) -> np.ndarray:
+    """(H, W, 3) RGB uint8 from a CompressedImage (``jpeg``/``png``, image_transport style);
+    with ``gray``, (H, W) grey levels.
 
     JPEG goes through simplejpeg (libjpeg-turbo straight into RGB: half the time of
-    OpenCV's decoder, the same pixels), PNG through OpenCV."""
+    OpenCV's decoder, the same pixels; grey is the decoded luma, a third less time again),
+    PNG through OpenCV."""
     fmt = str(msg.format).lower()
     if fmt and not any(name in fmt for name in ('jpeg', 'jpg', 'png')):
         raise ImageError(f'unsupported compressed image format {msg.format!r} (jpeg or png)')
     data = np.frombuffer(msg.data, dtype=np.uint8)
-    rgb = None
+    out = None
     if data[:2].tobytes() == _JPEG_MAGIC:
         try:
-            rgb = simplejpeg.decode_jpeg(data, 'RGB')
+            out = simplejpeg.decode_jpeg(data, 'GRAY' if gray else 'RGB')
         except ValueError:
             pass
+        else:
+            out = out[:, :, 0] if gray else out
     elif data.size:
-        bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
-        rgb = None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    if rgb is None:
+        out = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE if gray else cv2.IMREAD_COLOR)
+        if out is not None and not gray:
+            out = cv2.cvtColor(out, cv2.COLOR_BGR2RGB)
+    if out is None:
         raise ImageError(f'compressed image ({fmt or "no format"}, {data.size} bytes) '
                          'cannot be decoded')
-    return rgb
+    return out
+
+
+def _is_compressed(msg) -> bool:
+    return hasattr(msg, 'format') and not hasattr(msg, 'encoding')
+
+
+def frame_to_rgb(msg) -> np.ndarray:
+    """(H, W, 3) RGB uint8 from an Image or a CompressedImage message."""
+    return decode_compressed(msg) if _is_compressed(msg) else image_to_rgb(msg)
+
+
+def frame_to_gray(msg) -> np.ndarray:
+    """(H, W) uint8 grey levels from an Image or a CompressedImage message."""
+    return decode_compressed(msg, gray=True) if _is_compressed(msg) else image_to_gray(msg)
 
 
 def encode_jpeg(rgb: np.ndarray, quality: int = 85) -> bytes:

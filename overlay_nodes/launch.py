@@ -36,9 +36,11 @@ from .restarts import INCOMPLETE_EXIT_CODE, RestartPolicy, describe_exit
 __all__ = ['main', 'GraphPlan', 'plan_graph']
 
 NODES = ('recorder', 'registration', 'compositor', 'tracker', 'ingest')
-# Subscriptions that must be matched before the replay starts: topic -> nodes.
+# Subscriptions that must be matched before the replay starts: topic -> nodes. The nodes
+# that take the frames take them as the bag holds them (``image_transport``): a compressed
+# bag's JPEGs cost them less to receive and decode than raw frames cost to receive.
+IMAGE_CONSUMERS = ('tracker', 'compositor')
 EDGES = {
-    '/endoscope/image_raw': ('tracker', 'compositor'),
     '/endoscope/camera_info': ('registration', 'compositor'),
     '/tracking/keypoints': ('registration',),
     '/registration/status': ('compositor',),
@@ -70,6 +72,15 @@ class GraphPlan:
     restart: str = 'on-failure'
     max_restarts: int = 3
     prefork: bool = True
+
+    @property
+    def image_transport(self) -> str:
+        """How the tracker and compositor take the frames: as the bag holds them."""
+        return 'compressed' if self.image_topic == bagio.COMPRESSED_TOPIC else 'raw'
+
+    def edges(self) -> dict[str, tuple[str, ...]]:
+        """Every subscription of the graph that must match before the replay."""
+        return {self.image_topic: IMAGE_CONSUMERS, **EDGES}
 
 
 def _section_params(files, node: str) -> dict:
@@ -140,7 +151,7 @@ def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
 
 def _ingest_subscribers(plan: GraphPlan) -> dict[str, int]:
     """How many subscriptions each topic the ingest publishes will have in this graph."""
-    counts = {topic: len(nodes) for topic, nodes in EDGES.items()
+    counts = {topic: len(nodes) for topic, nodes in plan.edges().items()
               if topic.startswith('/endoscope/')}
     for topic in plan.record_topics:
         if topic.startswith('/endoscope/') or topic == bagio.GROUND_TRUTH_TOPIC:
@@ -157,9 +168,10 @@ def _node_args(plan: GraphPlan, name: str, extra: dict | None = None) -> list[st
                    'publish_clock': plan.sim_time,
                    'expected_subscribers': '[' + ','.join(
                        f'{t}={n}' for t, n in _ingest_subscribers(plan).items()) + ']'},
-        'tracker': {'case': str(plan.case), 'keyframe_stamp_ns': plan.keyframe_stamp_ns},
+        'tracker': {'case': str(plan.case), 'keyframe_stamp_ns': plan.keyframe_stamp_ns,
+                    'image_transport': plan.image_transport},
         'registration': {'case': str(plan.case), 'method': plan.method},
-        'compositor': {'case': str(plan.case)},
+        'compositor': {'case': str(plan.case), 'image_transport': plan.image_transport},
         'recorder': {'output': str(plan.record), 'stop_topic': plan.stop_topic,
                      'stop_after_stamp_ns': plan.last_stamp_ns,
                      'topics': '[' + ','.join(plan.record_topics) + ']'},
@@ -299,7 +311,7 @@ def _last_line(path: Path) -> str:
 
 
 def wait_ready(node, graph: Graph, timeout_s: float) -> None:
-    """Until every edge of EDGES and every recorded topic is subscribed by its node."""
+    """Until every edge of the graph and every recorded topic is subscribed by its node."""
     import rclpy
     from std_srvs.srv import Trigger
     deadline = time.monotonic() + timeout_s
@@ -308,7 +320,7 @@ def wait_ready(node, graph: Graph, timeout_s: float) -> None:
         graph.check_alive()
         rclpy.spin_once(node, timeout_sec=0.1)
         missing = []
-        for topic, subscribers in EDGES.items():
+        for topic, subscribers in graph.plan.edges().items():
             have = {i.node_name for i in node.get_subscriptions_info_by_topic(topic)}
             missing += [f'{n} on {topic}' for n in subscribers if n not in have]
         published = {t for t, _ in node.get_topic_names_and_types()}

@@ -177,7 +177,8 @@ def _outline(out, mask, scale, offset, color, width: int) -> None:
 
 
 def render_overlay(rgb: np.ndarray, camera: CameraModel, model: OverlayModel,
-                   T_cam_model: np.ndarray, style: OverlayStyle = OverlayStyle()) -> np.ndarray:
+                   T_cam_model: np.ndarray, style: OverlayStyle = OverlayStyle(), *,
+                   in_place: bool = False) -> np.ndarray:
     """Composite the model at ``T_cam_model`` over an RGB frame.
 
     Coverage (each structure's silhouette) is filled at ``render_scale`` within the
@@ -186,16 +187,17 @@ def render_overlay(rgb: np.ndarray, camera: CameraModel, model: OverlayModel,
     Outlines are drawn at full resolution.
 
     Args:
-        rgb: (H, W, 3) uint8 frame; not modified.
+        rgb: (H, W, 3) uint8 frame; not modified unless ``in_place``.
         camera: the frame's camera (H, W must match).
         model: the structures.
         T_cam_model: 4x4 pose.
         style: drawing options.
+        in_place: draw into ``rgb`` itself (writeable and C-contiguous), sparing a copy.
 
     Returns:
-        A new (H, W, 3) uint8 RGB image.
+        The (H, W, 3) uint8 RGB image drawn: a new one, or ``rgb`` when ``in_place``.
     """
-    out = rgb.copy()
+    out = rgb if in_place else rgb.copy()
     verts_cam = transform_points(T_cam_model, model.vertices)
     z = verts_cam[:, 2]
     roi = _roi(camera, _pinhole(camera.K, verts_cam), z)

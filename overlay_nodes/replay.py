@@ -1,15 +1,16 @@
 """What the ingest node publishes and when: bag replay (as ``ros2 bag play``) and video files.
 
 Produces batches of serialized messages with their due time; the node shell only sleeps
-and publishes. Compressed bag images are also decoded and published raw; camera_info is
-re-published with every image, carrying that image's header (contract).
+and publishes. Compressed bag images are also decoded and published raw while someone
+subscribes to the raw topic (as image_transport publishes only what is listened to);
+camera_info is re-published with every image, carrying that image's header (contract).
 """
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import cv2
 import numpy as np
@@ -75,11 +76,17 @@ def _stamp_or_none(raw, msgtype: str) -> int | None:
 
 
 class BagReplay:
-    """Replays a rosbag2 bag: every topic as recorded, plus decoded images and camera_info."""
+    """Replays a rosbag2 bag: every topic as recorded, plus decoded images and camera_info.
 
-    def __init__(self, path, settings: ReplaySettings = ReplaySettings()):
+    ``want_raw`` is asked for each compressed image, just before its decoding (a frame or
+    two ahead of its due time): False skips the decoding and the raw image.
+    """
+
+    def __init__(self, path, settings: ReplaySettings = ReplaySettings(), *,
+                 want_raw: Callable[[], bool] = lambda: True):
         self.path = Path(path)
         self.settings = settings
+        self.want_raw = want_raw
         self.info = bagio.inspect_bag(self.path)
         self._camera_info = self._first_camera_info()
 
@@ -133,7 +140,8 @@ class BagReplay:
     def _add_image(self, batch: Batch, topic: str, msgtype: str, raw) -> None:
         msg = bagio.deserialize(raw, msgtype)
         batch.image_stamp_ns = bagio.stamp_ns(msg.header.stamp)
-        if topic == bagio.COMPRESSED_TOPIC and self.settings.decode_compressed:
+        if topic == bagio.COMPRESSED_TOPIC and self.settings.decode_compressed and \
+                self.want_raw():
             try:
                 rgb = decode_compressed(msg)
             except OverlayError as exc:

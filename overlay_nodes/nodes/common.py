@@ -16,11 +16,13 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 
 from .. import bagio
-from ..errors import OverlayError
+from ..errors import ConfigError, OverlayError
 from ..geometry import pose_from_quaternion, quaternion_from_pose
+from ..imaging import encode_jpeg, frame_to_gray, frame_to_rgb
 
 __all__ = ['declare_settings', 'spin_node', 'pose_to_msg', 'msg_to_pose', 'stamp_ns',
-           'raw_image', 'warm_up', 'msg_class', 'steady_clock', 'when_spinning']
+           'raw_image', 'warm_up', 'msg_class', 'steady_clock', 'when_spinning',
+           'ImageInput', 'image_input']
 
 
 def declare_settings(node, cls, prefix: str = ''):
@@ -117,6 +119,35 @@ def raw_image(raw: bytes, msgtype: str = 'sensor_msgs/msg/Image'):
     return bagio.deserialize(raw, msgtype)
 
 
+@dataclasses.dataclass(frozen=True)
+class ImageInput:
+    """Where a node takes the endoscope frames from (``image_transport``, as ROS's
+    image_transport names it): ``raw`` (``/endoscope/image_raw``, Image) or ``compressed``
+    (``/endoscope/image_raw/compressed``, CompressedImage, decoded by the node)."""
+
+    transport: str
+    topic: str
+    msgtype: str
+
+
+IMAGE_INPUTS = {
+    'raw': ImageInput('raw', bagio.IMAGE_TOPIC, 'sensor_msgs/msg/Image'),
+    'compressed': ImageInput('compressed', bagio.COMPRESSED_TOPIC,
+                             'sensor_msgs/msg/CompressedImage'),
+}
+
+
+def image_input(node) -> ImageInput:
+    """The node's ``image_transport`` parameter (default ``raw``). From a compressed source
+    the compressed frames are cheaper to take: a 720p raw frame costs a subscriber about
+    three copies of 2.7 MB in the middleware, more than decoding its JPEG."""
+    transport = node.declare_parameter('image_transport', 'raw').value
+    if transport not in IMAGE_INPUTS:
+        raise ConfigError(f'image_transport must be one of {", ".join(IMAGE_INPUTS)}, '
+                           f'got {transport!r}')
+    return IMAGE_INPUTS[transport]
+
+
 def warm_up() -> None:
     """Build the rosbags typestore and its generated image (de)serializers now, not on the
     first frame: that takes about a hundred milliseconds, during which a latest-frame-wins
@@ -130,6 +161,10 @@ def warm_up() -> None:
             ('sensor_msgs/msg/CompressedImage', types['sensor_msgs/msg/CompressedImage'](
                 header=header, format='jpeg', data=np.zeros(1, np.uint8)))):
         bagio.deserialize(bagio.serialize(msg, msgtype), msgtype)
+    jpeg = types['sensor_msgs/msg/CompressedImage'](
+        header=header, format='jpeg',
+        data=np.frombuffer(encode_jpeg(np.zeros((16, 16, 3), np.uint8)), np.uint8))
+    frame_to_rgb(jpeg), frame_to_gray(jpeg)
 
 
 def msg_class(msgtype: str):

@@ -1,6 +1,7 @@
 """Compositor node: the patient model drawn over each endoscope frame for the surgeon.
 
-Subscribes ``/endoscope/image_raw``, ``/endoscope/camera_info`` and ``registration/status``;
+Subscribes ``/endoscope/image_raw`` (or its ``compressed`` sibling, with the parameter
+``image_transport``), ``/endoscope/camera_info`` and ``registration/status``;
 publishes ``/overlay/image`` (rgb8, the source header) and ``/overlay/image/compressed``
 (jpeg). A frame is drawn only with the pose computed from that very frame; a frame
 without one is shown plainly marked as not registered.
@@ -18,6 +19,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import time
+from typing import Any, NamedTuple
 
 import numpy as np
 from overlay_msgs.msg import RegistrationStatus
@@ -28,13 +30,22 @@ from std_msgs.msg import Header
 from ..case import load_case
 from ..errors import OverlayError
 from ..geometry import CameraModel, make_pose
-from ..imaging import encode_jpeg, image_to_rgb, rgb_to_image_fields
+from ..imaging import encode_jpeg, frame_to_rgb, rgb_to_image_fields
 from ..overlay import OverlayModel, OverlayStyle, draw_status_bar, render_overlay
 from ..sync import DisplayQueue, StampMatcher
 from . import qos
-from .common import (declare_settings, msg_to_pose, raw_image, spin_node, stamp_ns,
-                     steady_clock, warm_up, when_spinning)
+from .common import (declare_settings, image_input, msg_class, msg_to_pose, raw_image,
+                     spin_node, stamp_ns, steady_clock, warm_up, when_spinning)
 from .diagnostics import OK, WARN, NodeDiagnostics
+
+class _Frame(NamedTuple):
+    """A received frame: its header, pixels (possibly a read-only view of the message)
+    and the time its decoding took."""
+
+    header: Any             # the message's (rosbags) header
+    rgb: np.ndarray
+    decode_s: float
+
 
 STATE_NAMES = {RegistrationStatus.STATE_INITIALISING: 'INITIALISING',
                RegistrationStatus.STATE_REGISTERED: 'REGISTERED',
@@ -47,6 +58,7 @@ class CompositorNode(Node):
         super().__init__('compositor', **kwargs)
         self.style = declare_settings(self, OverlayStyle, 'style.')
         self.jpeg_quality = int(self.declare_parameter('jpeg_quality', 80).value)
+        self.input = image_input(self)
         timeout = float(self.declare_parameter('result_timeout_s', 0.5).value)
         # A pose the registration doubts (DEGRADED, or confidence below this) is drawn
         # faded to doubtful_alpha and the status line says why.
@@ -74,7 +86,8 @@ class CompositorNode(Node):
         self.create_subscription(RegistrationStatus, 'registration/status', self._on_status,
                                  qos.STATE)
         when_spinning(self, lambda: self.create_subscription(
-            Image, '/endoscope/image_raw', self._on_image, qos.IMAGE_SUB_DISPLAY, raw=True))
+            msg_class(self.input.msgtype), self.input.topic, self._on_image,
+            qos.IMAGE_SUB_DISPLAY, raw=True))
         self.create_timer(0.05, lambda: self._emit(self.matcher.expire(time.monotonic())),
                           clock=steady_clock())
         self.get_logger().info(f'ready: {len(self.model.names)} structures')
@@ -99,9 +112,18 @@ class CompositorNode(Node):
         self.camera = camera
 
     def _on_image(self, raw: bytes) -> None:
-        msg = raw_image(raw)
+        """Decode (or view) the frame as it arrives: while it waits for its registration
+        result, not after."""
+        started = time.perf_counter()
         self.diag.count('images in')
-        self._emit(self.matcher.add_image(stamp_ns(msg.header.stamp), msg, time.monotonic()))
+        try:
+            msg = raw_image(raw, self.input.msgtype)
+            frame = _Frame(msg.header, frame_to_rgb(msg), time.perf_counter() - started)
+        except OverlayError as exc:
+            self._skipped(exc)
+            return
+        self._emit(self.matcher.add_image(stamp_ns(msg.header.stamp), frame,
+                                          time.monotonic()))
 
     def _on_status(self, msg: RegistrationStatus) -> None:
         late = self.matcher.late_results
@@ -125,17 +147,20 @@ class CompositorNode(Node):
             try:
                 started = time.perf_counter()
                 self._compose(image, status)
-                self.diag.stage_time(1e3 * (time.perf_counter() - started))
+                self.diag.stage_time(1e3 * (time.perf_counter() - started + image.decode_s))
             except OverlayError as exc:
-                self.get_logger().warning(f'frame skipped: {exc}', throttle_duration_sec=2.0)
-                self.diag.count('frames skipped')
-                self.diag.set_state(WARN, f'frame skipped: {exc}')
+                self._skipped(exc)
             except Exception as exc:  # noqa: BLE001 (a bad frame must not stop the node)
                 self.get_logger().error(f'frame skipped: {exc}', throttle_duration_sec=2.0)
                 self.diag.count('frames skipped')
 
-    def _compose(self, image, status: RegistrationStatus | None) -> None:
-        rgb = image_to_rgb(image)
+    def _skipped(self, exc: OverlayError) -> None:
+        self.get_logger().warning(f'frame skipped: {exc}', throttle_duration_sec=2.0)
+        self.diag.count('frames skipped')
+        self.diag.set_state(WARN, f'frame skipped: {exc}')
+
+    def _compose(self, image: '_Frame', status: RegistrationStatus | None) -> None:
+        rgb = image.rgb
         camera = self.camera
         if camera is not None and (camera.width, camera.height) != (rgb.shape[1], rgb.shape[0]):
             raise OverlayError(f'image is {rgb.shape[1]}x{rgb.shape[0]} but camera_info says '
@@ -150,11 +175,11 @@ class CompositorNode(Node):
         registered = T is not None and camera is not None
         doubtful = registered and (status.state == RegistrationStatus.STATE_DEGRADED
                                    or not status.confidence >= self.min_confidence)
-        if registered:
-            rgb = render_overlay(rgb, camera, self.model, T,
-                                 self.doubtful_style if doubtful else self.style)
-        else:
+        if not rgb.flags.writeable:     # a view of the received message
             rgb = rgb.copy()
+        if registered:
+            render_overlay(rgb, camera, self.model, T,
+                           self.doubtful_style if doubtful else self.style, in_place=True)
         now = time.monotonic()
         self.published.append(now)
         fps = ((len(self.published) - 1) / (now - self.published[0])

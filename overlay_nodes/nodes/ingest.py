@@ -1,8 +1,9 @@
 """Ingest node: replays a recorded surgery (bag) or a video file onto the graph's topics.
 
 Publishes with the recorded stamps, like ``ros2 bag play``: every recorded topic, raw
-images decoded from a compressed bag, camera_info stamped like its image, optionally
-``/clock``; and ``ingest/replay_status`` (latched) with its progress.
+images decoded from a compressed bag (while ``/endoscope/image_raw`` has a subscriber),
+camera_info stamped like its image, optionally ``/clock``; and ``ingest/replay_status``
+(latched) with its progress.
 """
 from __future__ import annotations
 
@@ -45,7 +46,7 @@ class IngestNode(Node):
         if bool(bag) == bool(video):
             raise ConfigError('set exactly one of the parameters "bag" and "video"')
         if bag:
-            self.source = BagReplay(bag, self.settings)
+            self.source = BagReplay(bag, self.settings, want_raw=self._raw_wanted)
         else:
             self.source = VideoReplay(video, camera_yaml.removeprefix('file://'),
                                       settings=self.settings, frame_id=frame_id)
@@ -66,6 +67,10 @@ class IngestNode(Node):
             self._started.set()
         self.get_logger().info(f'ready: {self.source.images_total} images from '
                                f'{bag or video} at rate {self.settings.rate}')
+
+    def _raw_wanted(self) -> bool:
+        pub = self.pubs.get(bagio.IMAGE_TOPIC)
+        return pub is not None and pub.get_subscription_count() > 0
 
     def _on_start(self, request, response):
         response.success = not self._started.is_set()
@@ -105,11 +110,14 @@ class IngestNode(Node):
             time.sleep(0.02)
 
     def _wait_acked(self, timeout_s: float = 1.0) -> None:
-        """Until the tracker and compositor have the first raw frame (or a timeout)."""
-        pub = self.pubs.get(bagio.IMAGE_TOPIC)
-        if pub is not None and not pub.wait_for_all_acked(Duration(seconds=timeout_s)):
-            self.get_logger().warning(f'the first frame on {bagio.IMAGE_TOPIC} was not '
-                                      f'acknowledged within {timeout_s} s')
+        """Until every subscriber (the tracker and compositor) has the first frame, raw or
+        compressed (or a timeout)."""
+        for topic in (bagio.COMPRESSED_TOPIC, bagio.IMAGE_TOPIC):
+            pub = self.pubs.get(topic)
+            if pub is not None and pub.get_subscription_count() > 0 and \
+                    not pub.wait_for_all_acked(Duration(seconds=timeout_s)):
+                self.get_logger().warning(f'the first frame on {topic} was not '
+                                          f'acknowledged within {timeout_s} s')
 
     def _run(self) -> None:
         self._started.wait()

@@ -1,6 +1,7 @@
 """Tracker node: follows the case's cue key points from the key frame through the video.
 
-Subscribes ``/endoscope/image_raw``; publishes ``tracking/keypoints``
+Subscribes ``/endoscope/image_raw`` (or its ``compressed`` sibling, with the parameter
+``image_transport``); publishes ``tracking/keypoints``
 (``overlay_msgs/TrackedKeypoints``) for every processed image and ``tracking/cue_mask``
 (mono8, the polyline through the points ``width_px`` wide) when someone listens.
 
@@ -24,12 +25,12 @@ from sensor_msgs.msg import CameraInfo, Image
 from ..case import cast_cue_points, load_case
 from ..errors import OverlayError
 from ..geometry import CameraModel, project_points
-from ..imaging import image_to_gray, mono_to_image_fields
+from ..imaging import frame_to_gray, mono_to_image_fields
 from ..resume_state import ResumeState
 from ..tracking import KeypointTracker, TrackerSettings, draw_cue_mask, homography_between
 from . import qos
-from .common import (declare_settings, msg_to_pose, raw_image, spin_node, stamp_ns,
-                     warm_up, when_spinning)
+from .common import (declare_settings, image_input, msg_class, msg_to_pose, raw_image,
+                     spin_node, stamp_ns, warm_up, when_spinning)
 from .diagnostics import OK, WARN, NodeDiagnostics
 
 # The confident pose is kept at most this often: each write costs about half a millisecond
@@ -45,6 +46,7 @@ class TrackerNode(Node):
         # The launcher resolves the key frame to its stamp; live sources count images.
         self.keyframe_stamp = int(self.declare_parameter('keyframe_stamp_ns', 0).value)
         self.min_points = int(self.declare_parameter('min_points', 4).value)
+        self.input = image_input(self)
         self.case = load_case(case_path)
         self.points_px = np.concatenate([c.points_px for c in self.case.cues])
         state_dir = self.declare_parameter('state_dir', '').value
@@ -71,7 +73,8 @@ class TrackerNode(Node):
                                       + (' and the last confident pose kept there'
                                          if self.confident_T is not None else ''))
         when_spinning(self, lambda: self.create_subscription(
-            Image, '/endoscope/image_raw', self._on_image, qos.IMAGE_SUB, raw=True))
+            msg_class(self.input.msgtype), self.input.topic, self._on_image, qos.IMAGE_SUB,
+            raw=True))
         self.get_logger().info(f'ready: {len(self.points_px)} key points in '
                                f'{len(self.case.cues)} cue(s)')
 
@@ -151,23 +154,23 @@ class TrackerNode(Node):
         self.frame_index += 1
         t0 = time.perf_counter()
         try:
-            msg = raw_image(raw)
+            msg = raw_image(raw, self.input.msgtype)
             stamp = stamp_ns(msg.header.stamp)
             out = TrackedKeypoints()
             out.header.stamp.sec, out.header.stamp.nanosec = (int(msg.header.stamp.sec),
                                                               int(msg.header.stamp.nanosec))
             out.header.frame_id = str(msg.header.frame_id)
             out.frame_index = self.frame_index
+            gray = frame_to_gray(msg)
             if self._is_keyframe(stamp):
-                gray = image_to_gray(msg)
                 result = self.tracker.initialise(gray, self.points_px)
                 self.cached_key = None
                 if self.state is not None:
                     self._keep('key frame', self.state.save_keyframe, gray)
             elif self.tracker.initialised:
-                result = self.tracker.track(image_to_gray(msg))
+                result = self.tracker.track(gray)
             elif self.cached_key is not None:
-                result = self._resume(image_to_gray(msg))
+                result = self._resume(gray)
             else:
                 result = None
                 if self.keyframe_stamp and stamp > self.keyframe_stamp:
@@ -198,7 +201,7 @@ class TrackerNode(Node):
                                 f'{int(result.visible.sum())}/{len(result.visible)} points '
                                 'tracked')
         if result is not None and self.mask_pub.get_subscription_count() > 0:
-            self._publish_mask(out.header, (int(msg.height), int(msg.width)), result.points)
+            self._publish_mask(out.header, gray.shape, result.points)
 
     def _keypoints(self, result) -> list:
         points, k = [], 0

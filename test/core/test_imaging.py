@@ -7,8 +7,9 @@ import pytest
 
 from overlay_nodes import bagio
 from overlay_nodes.errors import ImageError
-from overlay_nodes.imaging import (decode_compressed, encode_jpeg, image_to_gray,
-                                   image_to_rgb, rgb_to_image_fields)
+from overlay_nodes.imaging import (decode_compressed, encode_jpeg, frame_to_gray,
+                                   frame_to_rgb, image_to_gray, image_to_rgb,
+                                   rgb_to_image_fields)
 
 
 def _msg(arr, encoding, pad=0):
@@ -82,3 +83,42 @@ def test_png_decodes_losslessly(rgb):
     assert ok
     assert np.array_equal(decode_compressed(SimpleNamespace(format='png', data=png.tobytes())),
                           rgb)
+
+
+def _texture(h=96, w=128):
+    """Smooth colour texture, as JPEG sees tissue (not pixel noise)."""
+    noise = np.random.default_rng(1).integers(0, 256, (h, w, 3), dtype=np.uint8)
+    return cv2.GaussianBlur(noise, (0, 0), 2.0)
+
+
+def test_grey_decoding_is_the_luma_of_the_colour_decoding():
+    """The tracker decodes grey straight from the JPEG (its luma); it must match the grey
+    of the RGB decoding, as the tracker saw it from raw frames; PNG too."""
+    rgb = _texture()
+    jpeg = SimpleNamespace(format='jpeg', data=encode_jpeg(rgb, 90))
+    luma = frame_to_gray(jpeg)
+    assert luma.shape == rgb.shape[:2] and luma.dtype == np.uint8
+    assert luma.flags['C_CONTIGUOUS']
+    of_rgb = cv2.cvtColor(frame_to_rgb(jpeg), cv2.COLOR_RGB2GRAY).astype(int)
+    assert np.abs(luma - of_rgb).mean() < 0.5 and np.abs(luma - of_rgb).max() <= 8
+    ok, png = cv2.imencode('.png', cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    grey = frame_to_gray(SimpleNamespace(format='png', data=png.tobytes())).astype(int)
+    assert np.abs(grey - cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)).max() <= 1
+    with pytest.raises(ImageError, match='cannot be decoded'):
+        frame_to_gray(SimpleNamespace(format='jpeg', data=encode_jpeg(rgb, 90)[:60]))
+
+
+def test_frames_of_either_kind_convert(rgb):
+    """``frame_to_*`` take an Image or a CompressedImage alike (rosbags messages here)."""
+    types = bagio.typestore().types
+    header = bagio.make_header(5, 'cam')
+    raw = types['sensor_msgs/msg/Image'](
+        header=header, height=rgb.shape[0], width=rgb.shape[1], encoding='rgb8',
+        is_bigendian=0, step=rgb.shape[1] * 3, data=rgb.reshape(-1))
+    ok, png = cv2.imencode('.png', cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    packed = types['sensor_msgs/msg/CompressedImage'](header=header, format='png',
+                                                       data=png.reshape(-1))
+    for msg in (raw, packed):
+        assert np.array_equal(frame_to_rgb(msg), rgb)
+        assert np.abs(frame_to_gray(msg).astype(int)
+                      - cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)).max() <= 1

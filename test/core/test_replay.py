@@ -26,6 +26,25 @@ def test_compressed_bag_is_replayed_raw_with_stamped_camera_info(small_surgery):
     assert np.allclose(np.diff(due), 1 / spec.fps / 2.0, atol=1e-6)   # rate 2
 
 
+def test_raw_images_are_decoded_only_while_wanted(small_surgery):
+    """As image_transport publishes only what is listened to: with nobody on the raw topic
+    the compressed images go out undecoded; from the moment someone is, decoded too."""
+    bag, _, spec = small_surgery
+    wanted = [False]
+    replay = BagReplay(bag, want_raw=lambda: wanted[0])
+    kinds = []
+    for batch in replay.batches():
+        if batch.image_stamp_ns is None:
+            continue
+        kinds.append({m.topic for m in batch.messages})
+        if len(kinds) == 10:
+            wanted[0] = True
+    assert len(kinds) == spec.num_frames
+    without = {bagio.COMPRESSED_TOPIC, bagio.CAMERA_INFO_TOPIC}
+    assert all(k == without for k in kinds[:10])
+    assert all(k == without | {bagio.IMAGE_TOPIC} for k in kinds[10:])
+
+
 def test_start_offset_skips_the_beginning(small_surgery):
     bag, _, spec = small_surgery
     replay = BagReplay(bag, ReplaySettings(start_offset_s=1.0))

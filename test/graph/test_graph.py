@@ -72,6 +72,29 @@ def test_pose_stamps_are_image_stamps(graph_run):
             assert f.status is not None and f.status.pose_valid
 
 
+def test_a_raw_bag_runs_through_the_raw_transport(tmp_path_factory):
+    """A bag of raw frames (no compressed sibling): the tracker and compositor take
+    ``/endoscope/image_raw`` as the ingest replays it; every frame gets an overlay, posed
+    within the TRE target. (The compressed bags of the other tests go compressed.)"""
+    from overlay_nodes.synthetic.surgery import SurgerySpec, make_surgery
+    spec = SurgerySpec(width=640, height=360, seconds=1.5, fps=30.0, seed=2,
+                       compressed=False, instrument=False)
+    root = tmp_path_factory.mktemp('raw_surgery')
+    bag, case = make_surgery(root, spec)
+    proc = _launch('--bag', str(bag), '--case', str(case), '--record', str(root / 'rec'),
+                   '--log-dir', str(root / 'logs'))
+    assert proc.returncode == 0, proc.stderr
+    run = read_run(root / 'rec')
+    assert '/endoscope/image_raw' in run.topics
+    assert '/endoscope/image_raw/compressed' not in run.topics
+    assert len(run.frames) == spec.num_frames
+    assert all('/overlay/image/compressed' in f.log_ns for f in run.frames)
+    targets = target_points(load_case(case).targets[0].mesh, 500)
+    errors = [tre_mm(f.T_est, f.T_true, targets) for f in run.frames
+              if f.T_est is not None and f.T_true is not None]
+    assert len(errors) >= 0.9 * len(run.frames) and np.median(errors) < 2.0
+
+
 def test_bad_input_is_one_line_and_nonzero(small_surgery, tmp_path):
     _, case, _ = small_surgery
     proc = _launch('--bag', str(tmp_path / 'missing'), '--case', str(case), timeout=60)

@@ -1,5 +1,6 @@
 """The compositor in-process: a doubtful pose is drawn faded, a confident one is not; a
-frame that disagrees with camera_info or a pose with NaN is handled and the node goes on."""
+frame that disagrees with camera_info, a JPEG that cannot be decoded or a pose with NaN is
+handled and the node goes on."""
 import math
 
 import numpy as np
@@ -8,27 +9,34 @@ import pytest
 rclpy = pytest.importorskip('rclpy')
 from overlay_msgs.msg import RegistrationStatus  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
-from sensor_msgs.msg import CameraInfo, Image  # noqa: E402
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image  # noqa: E402
 
 from overlay_nodes.case import load_case  # noqa: E402
+from overlay_nodes.errors import ConfigError  # noqa: E402
+from overlay_nodes.imaging import encode_jpeg  # noqa: E402
 from overlay_nodes.nodes.common import pose_to_msg  # noqa: E402
 from overlay_nodes.nodes.compositor import CompositorNode  # noqa: E402
 
 
 @pytest.fixture
-def compositor(ros, small_surgery, spinner, camera_info):
+def compositor(request, ros, small_surgery, spinner, camera_info):
     """``(send, out, spin_until, node, camera, case)``: ``send(sec, rgb, state, confidence,
-    pose)`` publishes an image and its status; ``out`` collects overlays by stamp second."""
+    pose)`` publishes an image and its status; ``out`` collects overlays by stamp second.
+    The images go raw, or as JPEG with the fixture's parameter ``'compressed'``."""
     _, case_path, spec = small_surgery
+    transport = getattr(request, 'param', 'raw')
     cam = spec.camera()
     case = load_case(case_path)
-    node = CompositorNode(parameter_overrides=[Parameter('case', value=str(case_path))])
+    node = CompositorNode(parameter_overrides=[Parameter('case', value=str(case_path)),
+                                               Parameter('image_transport', value=transport)])
     probe = rclpy.create_node('probe')
     out = {}
     probe.create_subscription(Image, '/overlay/image',
                               lambda m: out.__setitem__(m.header.stamp.sec, m), 10)
     info_pub = probe.create_publisher(CameraInfo, '/endoscope/camera_info', 10)
-    image_pub = probe.create_publisher(Image, '/endoscope/image_raw', 10)
+    image_pub = (probe.create_publisher(Image, '/endoscope/image_raw', 10)
+                 if transport == 'raw' else
+                 probe.create_publisher(CompressedImage, '/endoscope/image_raw/compressed', 10))
     status_pub = probe.create_publisher(RegistrationStatus, 'registration/status', 10)
     executor = rclpy.executors.SingleThreadedExecutor()
     executor.add_node(node)
@@ -41,11 +49,17 @@ def compositor(ros, small_surgery, spinner, camera_info):
     info_pub.publish(camera_info(cam))
     spin_until(lambda: node.camera is not None)
 
-    def send(sec, rgb, state=RegistrationStatus.STATE_REGISTERED, confidence=0.9, pose=None):
-        img = Image(height=rgb.shape[0], width=rgb.shape[1], encoding='rgb8',
-                    step=rgb.shape[1] * 3)
+    def send(sec, rgb, state=RegistrationStatus.STATE_REGISTERED, confidence=0.9, pose=None,
+             cut=False):
+        if transport == 'raw':
+            img = Image(height=rgb.shape[0], width=rgb.shape[1], encoding='rgb8',
+                        step=rgb.shape[1] * 3)
+            img.data = rgb.tobytes()
+        else:
+            jpeg = encode_jpeg(rgb, 95)
+            img = CompressedImage(format='jpeg')
+            img.data = jpeg[:len(jpeg) // 2] if cut else jpeg
         img.header.stamp.sec = sec
-        img.data = rgb.tobytes()
         image_pub.publish(img)
         status = RegistrationStatus(method='pnp', state=state, pose_valid=True,
                                     confidence=confidence)
@@ -59,6 +73,13 @@ def compositor(ros, small_surgery, spinner, camera_info):
     probe.destroy_node()
 
 
+def _drawn(out, sec, plain):
+    """How much the overlay changed the frame, below the status line."""
+    h, w = plain.shape[:2]
+    rgb = np.frombuffer(bytes(out[sec].data), np.uint8).reshape(h, w, 3)
+    return np.abs(rgb[40:].astype(int) - plain[40:]).mean()
+
+
 def test_doubtful_poses_are_faded(compositor):
     send, out, spin_until, _, cam, _ = compositor
     plain = np.full((cam.height, cam.width, 3), 90, np.uint8)
@@ -66,12 +87,31 @@ def test_doubtful_poses_are_faded(compositor):
     send(2, plain, state=RegistrationStatus.STATE_DEGRADED)
     send(3, plain, confidence=0.05)
     spin_until(lambda: len(out) == 3)
+    assert _drawn(out, 1, plain) > 1.0
+    assert _drawn(out, 2, plain) < 0.6 * _drawn(out, 1, plain)
+    assert _drawn(out, 3, plain) < 0.6 * _drawn(out, 1, plain)
 
-    def drawn(sec):   # how much the overlay changed the frame, below the status line
-        rgb = np.frombuffer(bytes(out[sec].data), np.uint8).reshape(cam.height, cam.width, 3)
-        return np.abs(rgb[40:].astype(int) - plain[40:]).mean()
-    assert drawn(1) > 1.0
-    assert drawn(2) < 0.6 * drawn(1) and drawn(3) < 0.6 * drawn(1)
+
+@pytest.mark.parametrize('compositor', ['compressed'], indirect=True)
+def test_compressed_frames_are_drawn_and_a_broken_one_skipped(compositor):
+    """With ``image_transport`` compressed the JPEG frames are decoded and drawn; one cut
+    short is skipped (counted) and the next is drawn."""
+    send, out, spin_until, node, cam, _ = compositor
+    plain = np.full((cam.height, cam.width, 3), 90, np.uint8)
+    send(1, plain)
+    send(2, plain, cut=True)
+    send(3, plain)
+    spin_until(lambda: 3 in out)
+    assert 2 not in out and node.diag.totals['frames skipped'] == 1
+    assert _drawn(out, 1, plain) > 1.0 and _drawn(out, 3, plain) > 1.0
+    assert node.diag.totals['overlays out'] == 2
+
+
+def test_an_unknown_image_transport_is_refused(ros, small_surgery):
+    _, case_path, _ = small_surgery
+    with pytest.raises(ConfigError, match='image_transport must be one of raw, compressed'):
+        CompositorNode(parameter_overrides=[Parameter('case', value=str(case_path)),
+                                            Parameter('image_transport', value='theora')])
 
 
 def test_bad_frames_are_skipped_or_marked_and_the_node_goes_on(compositor):
