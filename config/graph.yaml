@@ -19,6 +19,8 @@ ingest:
 
 tracker:
   ros__parameters:
+    # image_transport: raw or compressed (the frames as the bag holds them: overlay-launch
+    # sets it per run; a live graph on a raw camera keeps the default, raw)
     win_size: 21
     max_level: 2
     fb_threshold_px: 0.8
@@ -62,6 +64,7 @@ registration:
 
 compositor:
   ros__parameters:
+    # image_transport: raw or compressed, as for the tracker (set by overlay-launch)
     jpeg_quality: 80
     result_timeout_s: 0.5
     max_pending_frames: 30 # frames held for their registration result at most (then drawn without)

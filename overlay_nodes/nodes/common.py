@@ -144,7 +144,7 @@ def image_input(node) -> ImageInput:
     transport = node.declare_parameter('image_transport', 'raw').value
     if transport not in IMAGE_INPUTS:
         raise ConfigError(f'image_transport must be one of {", ".join(IMAGE_INPUTS)}, '
-                           f'got {transport!r}')
+                          f'got {transport!r}')
     return IMAGE_INPUTS[transport]
 
 

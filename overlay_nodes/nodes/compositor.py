@@ -4,7 +4,8 @@ Subscribes ``/endoscope/image_raw`` (or its ``compressed`` sibling, with the par
 ``image_transport``), ``/endoscope/camera_info`` and ``registration/status``;
 publishes ``/overlay/image`` (rgb8, the source header) and ``/overlay/image/compressed``
 (jpeg). A frame is drawn only with the pose computed from that very frame; a frame
-without one is shown plainly marked as not registered.
+without one is shown plainly marked as not registered. A frame is decoded as it arrives,
+while it waits for its result.
 
 Frames are drawn in order as the matcher releases them. When drawing falls behind (a
 stream faster than the compositor) by more than ``max_lag_s``, it jumps to the newest
@@ -37,6 +38,7 @@ from . import qos
 from .common import (declare_settings, image_input, msg_class, msg_to_pose, raw_image,
                      spin_node, stamp_ns, steady_clock, warm_up, when_spinning)
 from .diagnostics import OK, WARN, NodeDiagnostics
+
 
 class _Frame(NamedTuple):
     """A received frame: its header, pixels (possibly a read-only view of the message)
