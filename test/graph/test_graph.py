@@ -105,13 +105,17 @@ def test_bad_input_is_one_line_and_nonzero(small_surgery, tmp_path):
     assert proc.returncode == 2 and 'unknown --method' in proc.stderr
 
 
-def test_simulated_time_and_rate(small_surgery, tmp_path):
+def test_simulated_time_and_rate(tmp_path):
     """Under /clock at twice the speed the frames still come out, and the recorder's log
-    times stay wall-clock (contract). At 60 fps on two cores the compositor may fall behind
-    for a moment and drop a frame that waited over max_lag_s for a newer one, as it should
-    live; nearly all must come out."""
+    times stay wall-clock (contract). The surgery is recorded at 15 fps, so that twice its
+    speed is the 30 fps of the other runs: at 60 fps this shared two-core machine is at
+    its limit, and the graph drops frames by design when a stage falls behind (whether it
+    keeps up is the load benchmark's question, not this test's); nearly all must come out."""
     import time
-    bag, case, spec = small_surgery
+
+    from overlay_nodes.synthetic.surgery import SurgerySpec, make_surgery
+    spec = SurgerySpec(width=640, height=360, seconds=3.0, fps=15.0, seed=1)
+    bag, case = make_surgery(tmp_path / 'surgery', spec)
     start = time.time_ns()
     proc = _launch('--bag', str(bag), '--case', str(case), '--record', str(tmp_path / 'rec'),
                    '--rate', '2', '--clock', '--log-dir', str(tmp_path / 'logs'))
