@@ -109,7 +109,10 @@ def test_killed_node_is_restarted_and_the_graph_recovers(long_surgery, tmp_path,
     assert gap_s < 1.0, _stalls(diagnostics, restart_ns)
     # From the recovery on, nearly every frame is posed, and accurately.
     targets = target_points(load_case(case).targets[0].mesh, 500)
-    later = [f for f in run.frames if f.stamp_ns >= recovered[0].stamp_ns]
+    # (A restarted recorder may have missed the ground truth of the frames around its
+    # restart, published before it subscribed: those cannot be scored.)
+    later = [f for f in run.frames
+             if f.stamp_ns >= recovered[0].stamp_ns and f.T_true is not None]
     errors = [tre_mm(f.T_est, f.T_true, targets) for f in later if f.T_est is not None]
     assert len(later) >= 30 and len(errors) >= 0.95 * len(later)
     assert np.median(errors) < 2.0
