@@ -28,7 +28,7 @@ from overlay_nodes.evaluation.metrics import target_points
 from overlay_nodes.evaluation.report import format_summary, summarise
 from overlay_nodes.evaluation.runs import read_run
 from overlay_nodes.geometry import CameraModel
-from overlay_nodes.imaging import decode_compressed, image_to_rgb
+from overlay_nodes.imaging import frame_to_rgb
 from overlay_nodes.overlay import OverlayModel, render_overlay
 from overlay_nodes.resources import config_dir
 
@@ -36,24 +36,29 @@ TARGETS = {'tre_median_mm': 2.0, 'pose_fraction': 0.98, 'latency_p50_ms': 30.0,
            'latency_p95_ms': 50.0}
 
 
-def reference_render_ms(bag: str, case_path: str, repeats: int = 30) -> float:
-    """Median time of one ``render_overlay`` of the case's model at its key-frame pose
-    over the bag's first frame, in this process (single-threaded OpenCV, as the nodes)."""
+def reference_render(bag: str, case_path: str, repeats: int = 30):
+    """A timer of a fixed workload: calling it gives the median time (ms) of one
+    ``render_overlay`` of the case's model at its key-frame pose over the bag's first
+    frame, in this process (single-threaded OpenCV, as the nodes). The bag and model are
+    loaded once, here."""
     case = load_case(case_path)
     info = next(bagio.deserialize(raw, mt) for _, mt, _, raw in
                 bagio.iter_messages(bag, [bagio.CAMERA_INFO_TOPIC]))
     topic = bagio.inspect_bag(bag).image_topic
     msg = next(bagio.deserialize(raw, mt) for _, mt, _, raw in bagio.iter_messages(bag, [topic]))
-    rgb = decode_compressed(msg) if topic == bagio.COMPRESSED_TOPIC else image_to_rgb(msg)
+    rgb = frame_to_rgb(msg)
     camera = CameraModel.from_fields(info.k, info.d, info.width, info.height)
     model = OverlayModel.from_structures(case.structures)
     cv2.setNumThreads(1)
-    times = []
-    for _ in range(repeats):
-        started = time.perf_counter()
-        render_overlay(rgb, camera, model, case.keyframe_T_cam_model)
-        times.append(1e3 * (time.perf_counter() - started))
-    return float(np.median(times[1:]))
+
+    def time_ms() -> float:
+        times = []
+        for _ in range(repeats):
+            started = time.perf_counter()
+            render_overlay(rgb, camera, model, case.keyframe_T_cam_model)
+            times.append(1e3 * (time.perf_counter() - started))
+        return float(np.median(times[1:]))
+    return time_ms
 
 
 def main(argv=None) -> int:
@@ -78,11 +83,12 @@ def main(argv=None) -> int:
            '--method', a.method, '--record', str(out / 'run'), '--params', str(params),
            '--log-dir', str(out / 'logs')]
     print('running:', ' '.join(cmd), flush=True)
-    speed_before = reference_render_ms(a.bag, a.case)
+    reference = reference_render(a.bag, a.case)
+    speed_before = reference()
     proc = subprocess.run(cmd)
     if proc.returncode != 0:
         return proc.returncode
-    speed_after = reference_render_ms(a.bag, a.case)
+    speed_after = reference()
     run = read_run(out / 'run')
     summary = summarise(run, target_points(load_case(a.case).targets[0].mesh, 1000))
     (out / 'summary.json').write_text(json.dumps(summary, indent=2))

@@ -21,7 +21,7 @@ import numpy as np
 import yaml
 
 from .. import bagio
-from ..imaging import decode_compressed, encode_jpeg
+from ..imaging import encode_jpeg, frame_to_rgb
 
 __all__ = ['make_load_bag', 'run_load', 'format_load']
 
@@ -63,8 +63,7 @@ def make_load_bag(src_bag, src_case, out_dir, *, width: int = 1920, height: int 
         for i, msg in enumerate(images):
             t_ns = start + i * period_ns
             header = bagio.make_header(t_ns, msg.header.frame_id)
-            rgb = (decode_compressed(msg) if hasattr(msg, 'format') else
-                   np.asarray(msg.data).reshape(msg.height, msg.width, -1))
+            rgb = frame_to_rgb(msg)
             rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_LINEAR)
             jpeg = types['sensor_msgs/msg/CompressedImage'](
                 header=header, format='jpeg', data=np.frombuffer(encode_jpeg(rgb, 90), np.uint8))

@@ -22,7 +22,7 @@ from ..case import Case, Cue, cast_rays, load_case
 from ..cue_quality import cue_warnings
 from ..errors import CaseError, OverlayError
 from ..geometry import CameraModel, make_pose
-from ..imaging import decode_compressed, image_to_rgb
+from ..imaging import frame_to_rgb
 from ..overlay import OverlayModel, render_overlay
 
 __all__ = ['InitSession', 'load_keyframe']
@@ -46,7 +46,7 @@ def load_keyframe(bag, index: int) -> tuple[np.ndarray, CameraModel]:
             continue
         n += 1
         if n == index:
-            rgb = decode_compressed(msg) if 'Compressed' in msgtype else image_to_rgb(msg)
+            rgb = frame_to_rgb(msg)
             break
     if camera is None:   # camera_info recorded after the image: take the first one
         for _, msgtype, _, raw in bagio.iter_messages(bag, [bagio.CAMERA_INFO_TOPIC]):

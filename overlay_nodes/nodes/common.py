@@ -125,15 +125,13 @@ class ImageInput:
     image_transport names it): ``raw`` (``/endoscope/image_raw``, Image) or ``compressed``
     (``/endoscope/image_raw/compressed``, CompressedImage, decoded by the node)."""
 
-    transport: str
     topic: str
     msgtype: str
 
 
 IMAGE_INPUTS = {
-    'raw': ImageInput('raw', bagio.IMAGE_TOPIC, 'sensor_msgs/msg/Image'),
-    'compressed': ImageInput('compressed', bagio.COMPRESSED_TOPIC,
-                             'sensor_msgs/msg/CompressedImage'),
+    'raw': ImageInput(bagio.IMAGE_TOPIC, 'sensor_msgs/msg/Image'),
+    'compressed': ImageInput(bagio.COMPRESSED_TOPIC, 'sensor_msgs/msg/CompressedImage'),
 }
 
 
