@@ -46,7 +46,7 @@ def _pid_of(node: str, marker: str) -> int | None:
 def _stalls(diagnostics, restart_ns: int) -> str:
     """What the ingest published each second around the restart, to tell a slow restart
     from the stall of every publisher that Fast DDS's shared memory can cause when a
-    process is killed mid-transfer (Fast DDS issue #5469; seen once in 43 kills)."""
+    process is killed mid-transfer (Fast DDS issue #5469; seen twice in about 76 kills)."""
     seen = [(round((t - restart_ns) / 1e9, 1), v.get('images out total', '0'))
             for t, name, v in diagnostics
             if name == 'overlay/ingest' and -2e9 < t - restart_ns < 4e9]
