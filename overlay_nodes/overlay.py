@@ -3,19 +3,22 @@
 Each structure is filled over its whole silhouette (so a structure inside another, a
 tumour in the prostate, still shows) and a z-buffer per structure decides which one is in
 front at each pixel: surfaces seen directly are filled more strongly than surfaces hidden
-behind another structure. Outlines are the silhouettes of each structure.
+behind another structure. Outlines are the silhouettes of each structure. The silhouettes
+and depths come from one rasterization at reduced resolution (:mod:`.raster`), the fill
+shares from a compiled loop over its pixels.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 
 from .geometry import CameraModel, transform_points
 from .raster import rasterize
 
-__all__ = ['OverlayModel', 'OverlayStyle', 'render_overlay', 'draw_status_bar']
+__all__ = ['OverlayModel', 'OverlayStyle', 'render_overlay', 'draw_status_bar', 'load_kernels']
 
 _NEAR = 1e-3   # metres: vertices nearer the camera than this are not drawn
 
@@ -35,10 +38,7 @@ class OverlayStyle:
 class OverlayModel:
     """The structures to draw, flattened into one vertex/face list with a layer per face.
 
-    Structure ``i`` owns faces ``[face_start[i], face_start[i + 1])``. A coarser copy of
-    each structure (``depth_*``) serves the z-buffer that decides which structure is in
-    front: that buffer is rasterized at a quarter of the fill's resolution, where the
-    display mesh's faces would be mostly sub-pixel.
+    Structure ``i`` owns faces ``[face_start[i], face_start[i + 1])``.
     """
 
     names: tuple[str, ...]
@@ -48,25 +48,18 @@ class OverlayModel:
     layers: np.ndarray     # (F,) structure index
     vertex_start: np.ndarray  # (S + 1,) structure i owns vertices [start[i], start[i + 1])
     face_start: np.ndarray    # (S + 1,) and faces [face_start[i], face_start[i + 1])
-    depth_vertices: np.ndarray  # (V', 3) the coarser copy
-    depth_faces: np.ndarray     # (F', 3)
-    depth_layers: np.ndarray    # (F',) structure index
 
     @staticmethod
-    def from_structures(structures, *, max_faces: int = 1000,
-                        depth_faces: int = 200) -> 'OverlayModel':
-        """Flatten the structures; meshes above ``max_faces`` (``depth_faces`` for the
-        z-buffer's copy) are decimated for display by quadric simplification (registration
-        and evaluation keep the full meshes)."""
+    def from_structures(structures, *, max_faces: int = 1000) -> 'OverlayModel':
+        """Flatten the structures; meshes above ``max_faces`` are decimated for display by
+        quadric simplification (registration and evaluation keep the full meshes)."""
         meshes = [s.mesh for s in structures]
         verts, faces, layers = _flatten([_decimated(m, max_faces) for m in meshes])
-        d_verts, d_faces, d_layers = _flatten([_decimated(m, depth_faces) for m in meshes])
         return OverlayModel(tuple(s.name for s in structures),
                             np.array([s.color for s in structures], dtype=np.float64),
                             np.concatenate(verts), faces, layers,
                             np.cumsum([0] + [len(v) for v in verts]),
-                            np.searchsorted(layers, np.arange(len(meshes) + 1)),
-                            np.concatenate(d_verts), d_faces, d_layers)
+                            np.searchsorted(layers, np.arange(len(meshes) + 1)))
 
 
 def _decimated(mesh, max_faces: int):
@@ -106,66 +99,44 @@ def _roi(camera: CameraModel, uv: np.ndarray, z: np.ndarray, margin: int = 4):
     return x0, y0, x1, y1
 
 
-def _coverage(shape, px: np.ndarray, z: np.ndarray, model: OverlayModel) -> np.ndarray:
-    """(S, H, W) uint8 silhouette of each structure: its camera-facing triangles, filled by
-    OpenCV in one call per structure. ``px`` (V, 2) are the projected vertices, ``z`` (V,)
-    their camera-frame depth."""
-    masks = np.zeros((len(model.names),) + shape, np.uint8)
-    tri = px[model.faces]                                    # (F, 3, 2)
-    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    # Outward normals by the right-hand rule face the camera where the image-space winding
-    # is clockwise with v down, i.e. a positive cross product.
-    front = (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] > 0) & np.all(z[model.faces] > _NEAR, 1)
-    shift = 4
-    polys = np.round(tri * (1 << shift)).astype(np.int32)   # pixel centres at integers
-    for i, (a, b) in enumerate(zip(model.face_start[:-1], model.face_start[1:])):
-        chosen = polys[a:b][front[a:b]]
-        if len(chosen):
-            cv2.fillPoly(masks[i], chosen, 1, cv2.LINE_8, shift)   # (F, 3, 2): F polygons
-    return masks
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _fill_shares(depth, order, colors, visible, hidden, keep, tint):
+    """Fill near to far: structure i covers a fraction a_i of what lies behind it, a_i
+    being ``visible`` where it is the nearest structure and ``hidden`` where another is in
+    front of it.
 
-
-def _front_structure(coarse: CameraModel, model: OverlayModel, T_cam_model: np.ndarray,
-                     shape) -> np.ndarray:
-    """(H, W) uint8 index of the structure nearest the camera at each pixel, from the
-    coarse copy's z-buffer per structure, enlarged to ``shape``."""
-    verts = transform_points(T_cam_model, model.depth_vertices)
-    depth = rasterize(coarse, verts, model.depth_faces, layers=model.depth_layers,
-                      num_layers=len(model.names)).depth
-    return cv2.resize(np.argmin(depth, axis=0).astype(np.uint8), shape[::-1],
-                      interpolation=cv2.INTER_NEAREST)
-
-
-def _composite(masks, front, order, colors, visible: float, hidden: float):
-    """Fill near to far: structure i covers a fraction a_i of what lies behind it.
-
-    Returns the fraction of the frame that shows through (H, W) and the premultiplied
-    colour laid over it (H, W, 3), both float32 0..1.
+    ``depth`` (S, h, w) holds each structure's z-buffer (inf where it does not cover);
+    ``keep`` (h, w) receives the fraction of the frame that shows through and ``tint``
+    (h, w, 3) the premultiplied colour laid over it, both uint8 (255 = 1).
     """
-    shape = masks.shape[1:]
-    through = np.ones(shape, np.float32)
-    weights = np.empty((len(order),) + shape, np.float32)   # each structure's share
-    for k, i in enumerate(order):
-        a = np.where(front == i, np.float32(visible), np.float32(hidden)) * masks[i]
-        np.multiply(a, through, out=weights[k])
-        through -= weights[k]
-    # Colour = sum of shares x colours: one (3, S) x (S, H*W) product.
-    tint = colors[order].T.astype(np.float32) @ weights.reshape(len(order), -1)
-    return through, cv2.merge(list(tint.reshape((3,) + shape)))
+    S, h, w = depth.shape
+    for y in range(h):
+        for x in range(w):
+            nearest, z = -1, np.inf
+            for i in range(S):
+                if depth[i, y, x] < z:
+                    nearest, z = i, depth[i, y, x]
+            through, r, g, b = 1.0, 0.0, 0.0, 0.0
+            for i in order:
+                if depth[i, y, x] < np.inf:
+                    share = (visible if i == nearest else hidden) * through
+                    through -= share
+                    r += share * colors[i, 0]
+                    g += share * colors[i, 1]
+                    b += share * colors[i, 2]
+            keep[y, x] = int(through * 255 + 0.5)
+            tint[y, x, 0] = int(r * 255 + 0.5)
+            tint[y, x, 1] = int(g * 255 + 0.5)
+            tint[y, x, 2] = int(b * 255 + 0.5)
 
 
-def _blend(region: np.ndarray, through: np.ndarray, tint: np.ndarray) -> None:
-    """``region = region * through + tint`` in place, the two maps enlarged to the region
-    by bilinear interpolation; all in 8 bits (OpenCV's vectorised paths)."""
+def _blend(region: np.ndarray, keep: np.ndarray, tint: np.ndarray) -> None:
+    """``region = region * keep / 255 + tint`` in place, the two maps enlarged to the
+    region by bilinear interpolation; all in 8 bits (OpenCV's vectorised paths)."""
     size = (region.shape[1], region.shape[0])
-    keep = cv2.resize(_to_u8(through), size, interpolation=cv2.INTER_LINEAR)
+    keep = cv2.resize(keep, size, interpolation=cv2.INTER_LINEAR)
     cv2.multiply(region, cv2.cvtColor(keep, cv2.COLOR_GRAY2RGB), dst=region, scale=1 / 255)
-    cv2.add(region, cv2.resize(_to_u8(tint), size, interpolation=cv2.INTER_LINEAR),
-            dst=region)
-
-
-def _to_u8(values: np.ndarray) -> np.ndarray:
-    return (values * 255 + 0.5).astype(np.uint8)
+    cv2.add(region, cv2.resize(tint, size, interpolation=cv2.INTER_LINEAR), dst=region)
 
 
 def _outline(out, mask, scale, offset, color, width: int) -> None:
@@ -176,15 +147,25 @@ def _outline(out, mask, scale, offset, color, width: int) -> None:
     cv2.polylines(out, lines, True, tuple(int(255 * c) for c in color), width, cv2.LINE_AA)
 
 
+def load_kernels() -> None:
+    """Compile the rendering's kernels now, or load them from numba's cache: the first
+    call in a process takes about 0.4 s (seconds on a machine without the cache), which
+    should not fall on a frame."""
+    camera = CameraModel(np.array([[8.0, 0, 4], [0, 8, 4], [0, 0, 1]]), np.zeros(5), 8, 8)
+    depth = rasterize(camera, np.array([[-0.1, -0.1, 1], [0.1, -0.1, 1], [0, 0.1, 1]]),
+                      np.array([[0, 2, 1]]), conservative=True).depth
+    _fill_shares(depth, np.zeros(1, np.int64), np.ones((1, 3)), 0.4, 0.2,
+                 np.empty((8, 8), np.uint8), np.empty((8, 8, 3), np.uint8))
+
+
 def render_overlay(rgb: np.ndarray, camera: CameraModel, model: OverlayModel,
                    T_cam_model: np.ndarray, style: OverlayStyle = OverlayStyle(), *,
                    in_place: bool = False) -> np.ndarray:
     """Composite the model at ``T_cam_model`` over an RGB frame.
 
-    Coverage (each structure's silhouette) is filled at ``render_scale`` within the
-    model's bounding box; which structure is in front is decided by a z-buffer per
-    structure at a quarter of that scale (it only chooses between two fill strengths).
-    Outlines are drawn at full resolution.
+    Each structure's silhouette and z-buffer are rasterized at ``render_scale`` within the
+    model's bounding box; the fill is enlarged from there. Outlines are drawn at full
+    resolution.
 
     Args:
         rgb: (H, W, 3) uint8 frame; not modified unless ``in_place``.
@@ -210,23 +191,23 @@ def render_overlay(rgb: np.ndarray, camera: CameraModel, model: OverlayModel,
     K[1, 2] -= y0
     roi_cam = CameraModel(K, camera.dist, x1 - x0, y1 - y0)
     sub = roi_cam.scaled(style.render_scale)
-    shape = (sub.height, sub.width)
-    masks = _coverage(shape, _pinhole(sub.K, verts_cam), z, model)
-    front = _front_structure(roi_cam.scaled(style.render_scale / 4), model, T_cam_model,
-                             shape)
+    depth = rasterize(sub, verts_cam, model.faces, layers=model.layers,
+                      num_layers=len(model.names), near=_NEAR, conservative=True).depth
     s0 = model.vertex_start
     order = np.argsort([float(np.mean(z[s0[i]:s0[i + 1]])) for i in range(len(model.names))])
-    through, tint = _composite(masks, front, order, model.colors,
-                               style.fill_alpha_visible * style.dim_alpha,
-                               style.fill_alpha_hidden * style.dim_alpha)
+    keep = np.empty((sub.height, sub.width), np.uint8)
+    tint = np.empty((sub.height, sub.width, 3), np.uint8)
+    _fill_shares(depth, order, model.colors, style.fill_alpha_visible * style.dim_alpha,
+                 style.fill_alpha_hidden * style.dim_alpha, keep, tint)
     region = out[y0:y1, x0:x1]
-    _blend(region, through, tint)
+    _blend(region, keep, tint)
     # Silhouette outlines at full resolution; a dimmed model gets translucent outlines.
     scale = np.array([(x1 - x0) / sub.width, (y1 - y0) / sub.height])
     under = region.copy() if style.dim_alpha < 1 else None
     for i in order:
-        if masks[i].any():
-            _outline(out, masks[i], scale, (x0, y0), model.colors[i], style.outline_px)
+        mask = np.isfinite(depth[i]).view(np.uint8)
+        if mask.any():
+            _outline(out, mask, scale, (x0, y0), model.colors[i], style.outline_px)
     if under is not None:
         d = float(np.clip(style.dim_alpha, 0.0, 1.0))
         region[:] = cv2.addWeighted(region, d, under, 1 - d, 0)

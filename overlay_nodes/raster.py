@@ -1,19 +1,27 @@
-"""A vectorised z-buffer triangle rasterizer in numpy (no OpenGL on a headless console).
+"""A z-buffer triangle rasterizer, compiled with numba (no OpenGL on a headless console).
 
 Convention: vertices are in the camera optical frame (metres, z forward); pixel centres
-at integer coordinates; ``face_index`` is -1 where no triangle covers the pixel.
+at integer coordinates; a pixel is covered where all three edge functions are >= -1e-9;
+``face_index`` is -1 where no triangle covers the pixel.
+
+The rasterizers considered do not fit (PyTorch3D has no wheel, pyrender needs an OpenGL
+context), so the scan loop is written here and compiled by numba: 6 to 12 times faster
+than the vectorised numpy version it replaced (the default case's meshes, 720p and 0.35 of
+it), with the same pixels, and without its arrays of candidate pixels. The
+machine code is cached beside this file (numba's ``cache=True``); the first call in a
+process loads it (about 0.4 s), the first call on a machine compiles it (a few seconds).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from .geometry import CameraModel
 
 __all__ = ['Fragments', 'rasterize']
-
-_CHUNK = 4_000_000  # candidate pixels processed at once (memory bound)
 
 
 @dataclass(frozen=True)
@@ -41,7 +49,7 @@ def _project(camera: CameraModel, vertices_cam: np.ndarray) -> np.ndarray:
 def rasterize(camera: CameraModel, vertices_cam: np.ndarray, faces: np.ndarray, *,
               layers: np.ndarray | None = None, num_layers: int = 1,
               cull_backfaces: bool = True, need_bary: bool = False,
-              near: float = 1e-3) -> Fragments:
+              near: float = 1e-3, conservative: bool = False) -> Fragments:
     """Rasterize triangles with a z-buffer per layer.
 
     Args:
@@ -54,96 +62,85 @@ def rasterize(camera: CameraModel, vertices_cam: np.ndarray, faces: np.ndarray, 
         cull_backfaces: drop faces whose normal points away from the camera.
         need_bary: also return barycentric coordinates.
         near: faces with a vertex closer than this (metres) are dropped.
+        conservative: cover every pixel whose square the triangle overlaps, not only those
+            whose centre it contains: on a coarse grid, the centres of a silhouette's
+            outermost pixels then lie on the true silhouette, not up to a pixel inside it
+            (depth and barycentrics are extrapolated to those pixels).
 
     Returns:
         The fragments, one z-buffer per layer.
     """
     H, W = camera.height, camera.width
-    faces = np.asarray(faces, dtype=np.int64)
-    layers = np.zeros(len(faces), np.int64) if layers is None else np.asarray(layers, np.int64)
-    tri = vertices_cam[faces]                           # (F, 3, 3)
-    keep = np.all(tri[:, :, 2] > near, axis=1)
-    if cull_backfaces:
-        normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        keep &= np.einsum('ij,ij->i', normal, tri[:, 0]) < 0
-    uv = _project(camera, vertices_cam)[faces]          # (F, 3, 2)
-    zf = tri[:, :, 2]
+    verts = np.ascontiguousarray(vertices_cam, dtype=np.float64).reshape(-1, 3)
+    faces = np.ascontiguousarray(faces, dtype=np.int64).reshape(-1, 3)
+    layers = (np.zeros(len(faces), np.int64) if layers is None
+              else np.ascontiguousarray(layers, dtype=np.int64).ravel())
+    if len(layers) != len(faces) or (len(layers) and not 0 <= layers.min() <= layers.max()
+                                     < num_layers):
+        raise ValueError(f'layers must give each of the {len(faces)} faces a layer in '
+                         f'0..{num_layers - 1}')
+    if len(faces) and not 0 <= faces.min() <= faces.max() < len(verts):
+        raise ValueError(f'faces index vertices outside 0..{len(verts) - 1}')
+    depth = np.full((num_layers, H, W), np.inf, np.float32)
+    face_index = np.full((num_layers, H, W), -1, np.int32)
+    bary = np.zeros((num_layers, H, W, 3) if need_bary else (1, 1, 1, 3), np.float32)
+    _scan(verts, _project(camera, verts), faces, layers, bool(cull_backfaces), float(near),
+          bool(need_bary), 0.5 if conservative else 0.0, depth, face_index, bary)
+    return Fragments(face_index, depth, bary if need_bary else None)
 
-    # Edge functions w_i(x, y) = a_i x + b_i y + c_i, normalised so that w0 + w1 + w2 = 1.
-    x0, y0 = uv[:, 0, 0], uv[:, 0, 1]
-    x1, y1 = uv[:, 1, 0], uv[:, 1, 1]
-    x2, y2 = uv[:, 2, 0], uv[:, 2, 1]
-    area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
-    keep &= np.abs(area) > 1e-9
-    xmin = np.clip(np.ceil(uv[:, :, 0].min(1)), 0, W)
-    xmax = np.clip(np.floor(uv[:, :, 0].max(1)), -1, W - 1)
-    ymin = np.clip(np.ceil(uv[:, :, 1].min(1)), 0, H)
-    ymax = np.clip(np.floor(uv[:, :, 1].max(1)), -1, H - 1)
-    bw = (xmax - xmin + 1).astype(np.int64)
-    bh = (ymax - ymin + 1).astype(np.int64)
-    keep &= (bw > 0) & (bh > 0)
-    idx = np.flatnonzero(keep)
 
-    with np.errstate(divide='ignore', invalid='ignore'):
+@numba.njit(cache=True, nogil=True, error_model='numpy')
+def _scan(verts, uv, faces, layers, cull, near, need_bary, reach, depth, face_index, bary):
+    """Scan every face over its clipped bounding box; keep the nearest per layer (a later
+    face wins a tie). A pixel is covered where each edge function, moved ``reach`` pixels
+    in x and in y towards the triangle, is >= -1e-9 (0: its centre is inside; 0.5: its
+    square overlaps). ``depth``, ``face_index`` and ``bary`` are filled in place."""
+    H, W = depth.shape[1], depth.shape[2]
+    for f in range(faces.shape[0]):
+        i0, i1, i2 = faces[f, 0], faces[f, 1], faces[f, 2]
+        if verts[i0, 2] <= near or verts[i1, 2] <= near or verts[i2, 2] <= near:
+            continue
+        if cull:
+            # Outward normal (right-hand rule) against the ray to the first vertex.
+            ax, ay, az = (verts[i1, 0] - verts[i0, 0], verts[i1, 1] - verts[i0, 1],
+                          verts[i1, 2] - verts[i0, 2])
+            bx, by, bz = (verts[i2, 0] - verts[i0, 0], verts[i2, 1] - verts[i0, 1],
+                          verts[i2, 2] - verts[i0, 2])
+            if ((ay * bz - az * by) * verts[i0, 0] + (az * bx - ax * bz) * verts[i0, 1]
+                    + (ax * by - ay * bx) * verts[i0, 2]) >= 0:
+                continue
+        x0, y0 = uv[i0, 0], uv[i0, 1]
+        x1, y1 = uv[i1, 0], uv[i1, 1]
+        x2, y2 = uv[i2, 0], uv[i2, 1]
+        area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+        if not abs(area) > 1e-9:
+            continue
+        # Edge functions w_i(x, y) = a_i x + b_i y + c_i, normalised so w0 + w1 + w2 = 1.
         inv = 1.0 / area
-    # Two of the three weights as 1-D coefficient arrays (the third is 1 - w0 - w1).
-    coef = ((y1 - y2) * inv, (x2 - x1) * inv, (x1 * y2 - x2 * y1) * inv,
-            (y2 - y0) * inv, (x0 - x2) * inv, (x2 * y0 - x0 * y2) * inv)
-    inv_z = 1.0 / np.where(zf > 0, zf, 1.0)
-
-    size = H * W
-    zbuf = np.full(num_layers * size, np.inf, np.float64)
-    fbuf = np.full(num_layers * size, -1, np.int32)
-    bbuf = np.zeros((num_layers * size, 3), np.float32) if need_bary else None
-
-    counts = bw[idx] * bh[idx]
-    start = 0
-    while start < len(idx):
-        # Take faces until the chunk of candidate pixels is full (at least one face).
-        cum = np.cumsum(counts[start:])
-        stop = start + max(1, int(np.searchsorted(cum, _CHUNK, side='right')))
-        _raster_chunk(idx[start:stop], counts[start:stop], xmin, ymin, bw, coef, inv_z,
-                      layers, W, size, zbuf, fbuf, bbuf)
-        start = stop
-
-    shape = (num_layers, H, W)
-    depth = zbuf.reshape(shape).astype(np.float32)
-    bary = bbuf.reshape(shape + (3,)) if need_bary else None
-    return Fragments(fbuf.reshape(shape), depth, bary)
-
-
-def _raster_chunk(fids, counts, xmin, ymin, bw, coef, inv_z, layers, W, size,
-                  zbuf, fbuf, bbuf) -> None:
-    total = int(counts.sum())
-    if total == 0:
-        return
-    # Every per-face quantity is expanded with a 1-D np.repeat (the candidates of a face are
-    # contiguous), far cheaper than fancy indexing; pixel indices stay exact in float64.
-    def rep(values):
-        return np.repeat(values[fids], counts)
-
-    offset = np.repeat(np.cumsum(counts) - counts, counts)
-    local = np.arange(total, dtype=np.float64) - offset
-    width = rep(bw).astype(np.float64)
-    ly = np.floor(local / width)
-    px = rep(xmin) + (local - ly * width)
-    py = rep(ymin) + ly
-    a0, b0, c0, a1, b1, c1 = (rep(c) for c in coef)
-    w0 = a0 * px + b0 * py + c0
-    w1 = a1 * px + b1 * py + c1
-    w2 = 1.0 - w0 - w1
-    inside = np.flatnonzero((w0 >= -1e-9) & (w1 >= -1e-9) & (w2 >= -1e-9))
-    if inside.size == 0:
-        return
-    face = np.repeat(fids, counts)[inside]
-    iz = inv_z[face]
-    w0, w1, w2 = w0[inside], w1[inside], w2[inside]
-    inv_depth = w0 * iz[:, 0] + w1 * iz[:, 1] + w2 * iz[:, 2]
-    z = 1.0 / inv_depth
-    key = layers[face] * size + (py[inside] * W + px[inside]).astype(np.int64)
-    np.minimum.at(zbuf, key, z)
-    win = z <= zbuf[key]
-    fbuf[key[win]] = face[win]
-    if bbuf is not None:
-        wz = np.stack([w0[win] * iz[win, 0], w1[win] * iz[win, 1], w2[win] * iz[win, 2]], 1)
-        bbuf[key[win]] = (wz / inv_depth[win, None]).astype(np.float32)
+        a0, b0, c0 = (y1 - y2) * inv, (x2 - x1) * inv, (x1 * y2 - x2 * y1) * inv
+        a1, b1, c1 = (y2 - y0) * inv, (x0 - x2) * inv, (x2 * y0 - x0 * y2) * inv
+        t0 = 1e-9 + reach * (abs(a0) + abs(b0))
+        t1 = 1e-9 + reach * (abs(a1) + abs(b1))
+        t2 = 1e-9 + reach * (abs(a0 + a1) + abs(b0 + b1))
+        iz0, iz1, iz2 = 1.0 / verts[i0, 2], 1.0 / verts[i1, 2], 1.0 / verts[i2, 2]
+        xmin = int(max(math.ceil(min(x0, x1, x2) - reach), 0.0))
+        xmax = int(min(math.floor(max(x0, x1, x2) + reach), W - 1.0))
+        ymin = int(max(math.ceil(min(y0, y1, y2) - reach), 0.0))
+        ymax = int(min(math.floor(max(y0, y1, y2) + reach), H - 1.0))
+        layer = layers[f]
+        for py in range(ymin, ymax + 1):
+            for px in range(xmin, xmax + 1):
+                w0 = a0 * px + b0 * py + c0
+                w1 = a1 * px + b1 * py + c1
+                w2 = 1.0 - w0 - w1
+                if w0 < -t0 or w1 < -t1 or w2 < -t2:
+                    continue
+                inv_depth = w0 * iz0 + w1 * iz1 + w2 * iz2
+                z = 1.0 / inv_depth
+                if z <= depth[layer, py, px]:
+                    depth[layer, py, px] = z
+                    face_index[layer, py, px] = f
+                    if need_bary:
+                        bary[layer, py, px, 0] = w0 * iz0 / inv_depth
+                        bary[layer, py, px, 1] = w1 * iz1 / inv_depth
+                        bary[layer, py, px, 2] = w2 * iz2 / inv_depth

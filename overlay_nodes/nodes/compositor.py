@@ -32,7 +32,8 @@ from ..case import load_case
 from ..errors import OverlayError
 from ..geometry import CameraModel, make_pose
 from ..imaging import encode_jpeg, frame_to_rgb, rgb_to_image_fields
-from ..overlay import OverlayModel, OverlayStyle, draw_status_bar, render_overlay
+from ..overlay import (OverlayModel, OverlayStyle, draw_status_bar, load_kernels,
+                       render_overlay)
 from ..sync import DisplayQueue, StampMatcher
 from . import qos
 from .common import (declare_settings, image_input, msg_class, msg_to_pose, raw_image,
@@ -48,6 +49,10 @@ class _Frame(NamedTuple):
     rgb: np.ndarray
     decode_s: float
 
+
+# At import, so that the launcher's fork server does it once and every compositor forked
+# from it, first or restarted, starts with the kernels ready.
+load_kernels()
 
 STATE_NAMES = {RegistrationStatus.STATE_INITIALISING: 'INITIALISING',
                RegistrationStatus.STATE_REGISTERED: 'REGISTERED',
