@@ -87,6 +87,10 @@ def _roi(points: np.ndarray, margin: int, shape) -> tuple[int, int, int, int]:
     return int(x0), int(y0), int(max(x1, x0 + 1)), int(max(y1, y0 + 1))
 
 
+# Pyramid levels above the base in the anchored refinement (see KeypointTracker._anchor).
+_ANCHOR_LEVELS = 2
+
+
 class KeypointTracker:
     """Tracks a fixed set of key points initialised on a key frame."""
 
@@ -167,11 +171,11 @@ class KeypointTracker:
         good = np.zeros(n, bool)
         idx = np.flatnonzero(self._prev_visible)
         if idx.size:
-            roi = _roi(self._prev_points[idx], s.roi_margin_px, gray.shape)
+            x0, y0, x1, y1 = _roi(self._prev_points[idx], s.roi_margin_px, gray.shape)
             # Estimates only: the RANSAC homography and the anchored refinement check them,
             # so this pass skips its own backward check.
-            new, err = self._flow(self._prev_gray, gray, self._prev_points[idx], None, roi,
-                                  backward=False)
+            new, err = self._flow(self._prev_gray[y0:y1, x0:x1], gray[y0:y1, x0:x1], (x0, y0),
+                                  self._prev_points[idx], None, backward=False)
             ok = err < s.fb_threshold_px
             estimate[idx[ok]] = new[ok]
             good[idx[ok]] = True
@@ -315,12 +319,11 @@ class KeypointTracker:
         far = np.min(np.linalg.norm(corners[:, None] - cue[None], axis=2), axis=1) > 4
         return corners[far]
 
-    def _flow(self, prev, cur, pts, guess, roi, max_level=None, backward=True):
-        """LK ``prev`` -> ``cur`` inside ``roi`` with a backward check; (new, fb_error).
+    def _flow(self, a, b, offset, pts, guess, max_level=None, backward=True):
+        """LK from the crop ``a`` to the crop ``b`` (the same region of two images, its
+        corner at ``offset``) with a backward check; (new, fb_error) in image pixels.
         Without ``backward`` the error is 0 for every point LK converged on."""
-        x0, y0, x1, y1 = roi
-        off = np.array([x0, y0], np.float32)
-        a, b = prev[y0:y1, x0:x1], cur[y0:y1, x0:x1]
+        off = np.asarray(offset, np.float32)
         p0 = (pts - off).astype(np.float32).reshape(-1, 1, 2)
         lk = dict(self._lk)
         if max_level is not None:
@@ -338,10 +341,10 @@ class KeypointTracker:
             err[(st1.ravel() == 0) | (st2.ravel() == 0)] = np.inf
         else:
             err = np.where(st1.ravel() == 0, np.inf, 0.0)
-        new = p1.reshape(-1, 2).astype(np.float64) + off
-        inside = np.all((new >= [x0, y0]) & (new <= [x1 - 1, y1 - 1]), axis=1)
+        new = p1.reshape(-1, 2).astype(np.float64)
+        inside = np.all((new >= 0) & (new <= [b.shape[1] - 1, b.shape[0] - 1]), axis=1)
         err[~inside] = np.inf
-        return new, err
+        return new + off, err
 
     def _homography(self, estimate, good):
         """Key frame -> this frame from the good estimates (a shift when fewer than 4)."""
@@ -365,21 +368,23 @@ class KeypointTracker:
         points = guess.copy()
         if not inside.any():
             return points, fb, ncc
-        x0, y0, x1, y1 = _roi(np.vstack([pred[inside], guess[inside]]), s.roi_margin_px,
-                              gray.shape)
+        # Only the region the refinement can reach is warped: each point's window at the
+        # top of the pyramid (2**levels times its size, and the pyramid filter's border),
+        # around any position between its guess and its prediction.
+        reach = 2 ** _ANCHOR_LEVELS * (s.win_size // 2 + 2) + int(np.ceil(s.recover_radius_px))
+        x0, y0, x1, y1 = _roi(np.vstack([pred[inside], guess[inside]]), reach, gray.shape)
         shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64)
         warped = cv2.warpPerspective(self._key_gray, shift @ H, (x1 - x0, y1 - y0),
                                      flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        canvas = gray.copy()
-        canvas[y0:y1, x0:x1] = warped
         idx = np.flatnonzero(inside)
         # The guess is within a few pixels, a recovered point's within recover_radius_px:
         # two pyramid levels above the base. With one, the default bag's instrument
         # occlusion left 3 of 8 points in three frames (4 or more with two).
-        new, err = self._flow(canvas, gray, pred[idx], guess[idx], (x0, y0, x1, y1),
-                              max_level=2)
+        crop = gray[y0:y1, x0:x1]
+        new, err = self._flow(warped, crop, (x0, y0), pred[idx], guess[idx],
+                              max_level=_ANCHOR_LEVELS)
         points[idx], fb[idx] = new, err
-        ncc[idx] = _ncc(canvas, pred[idx], gray, new, s.patch_px // 2)
+        ncc[idx] = _ncc(warped, pred[idx] - [x0, y0], crop, new - [x0, y0], s.patch_px // 2)
         return points, fb, ncc
 
 
