@@ -27,35 +27,29 @@ from overlay_nodes.case import load_case
 from overlay_nodes.evaluation.metrics import target_points
 from overlay_nodes.evaluation.report import format_summary, summarise
 from overlay_nodes.evaluation.runs import read_run
-from overlay_nodes.geometry import CameraModel
 from overlay_nodes.imaging import frame_to_rgb
-from overlay_nodes.overlay import OverlayModel, render_overlay
 from overlay_nodes.resources import config_dir
 
 TARGETS = {'tre_median_mm': 2.0, 'pose_fraction': 0.98, 'latency_p50_ms': 30.0,
            'latency_p95_ms': 50.0}
 
 
-def reference_render(bag: str, case_path: str, repeats: int = 30):
-    """A timer of a fixed workload: calling it gives the median time (ms) of one
-    ``render_overlay`` of the case's model at its key-frame pose over the bag's first
-    frame, in this process (single-threaded OpenCV, as the nodes). The bag and model are
-    loaded once, here."""
-    case = load_case(case_path)
-    info = next(bagio.deserialize(raw, mt) for _, mt, _, raw in
-                bagio.iter_messages(bag, [bagio.CAMERA_INFO_TOPIC]))
+def reference_workload(bag: str, repeats: int = 30):
+    """A timer of a fixed workload that no change of this project alters: calling it gives
+    the median time (ms) of decoding the bag's first frame with OpenCV, converting, blurring
+    and halving it, in this process (single-threaded OpenCV, as the nodes). The frame is
+    read once, here."""
     topic = bagio.inspect_bag(bag).image_topic
     msg = next(bagio.deserialize(raw, mt) for _, mt, _, raw in bagio.iter_messages(bag, [topic]))
-    rgb = frame_to_rgb(msg)
-    camera = CameraModel.from_fields(info.k, info.d, info.width, info.height)
-    model = OverlayModel.from_structures(case.structures)
+    data = cv2.imencode('.jpg', frame_to_rgb(msg))[1]
     cv2.setNumThreads(1)
 
     def time_ms() -> float:
         times = []
         for _ in range(repeats):
             started = time.perf_counter()
-            render_overlay(rgb, camera, model, case.keyframe_T_cam_model)
+            frame = cv2.cvtColor(cv2.imdecode(data, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            cv2.resize(cv2.GaussianBlur(frame, (5, 5), 0), None, fx=0.5, fy=0.5)
             times.append(1e3 * (time.perf_counter() - started))
         return float(np.median(times[1:]))
     return time_ms
@@ -83,7 +77,7 @@ def main(argv=None) -> int:
            '--method', a.method, '--record', str(out / 'run'), '--params', str(params),
            '--log-dir', str(out / 'logs')]
     print('running:', ' '.join(cmd), flush=True)
-    reference = reference_render(a.bag, a.case)
+    reference = reference_workload(a.bag)
     speed_before = reference()
     proc = subprocess.run(cmd)
     if proc.returncode != 0:
@@ -110,9 +104,9 @@ def main(argv=None) -> int:
               f'{1000 * seconds / max(summary["frames"], 1):6.2f} ms/frame')
     # The machine is shared and its speed drifts: a fixed workload timed around the run
     # tells a slow period from a slow change.
-    print(f'machine speed: the reference render (one render_overlay of the first frame, '
-          f'alone) took {speed_before:.1f} ms before the run and {speed_after:.1f} ms after; '
-          'compare runs whose reference agrees')
+    print(f'machine speed: the reference workload (OpenCV decoding, blurring and halving '
+          f'the first frame, alone) took {speed_before:.1f} ms before the run and '
+          f'{speed_after:.1f} ms after; compare runs whose reference agrees')
     for name, (value, op) in checks.items():
         ok = value <= TARGETS[name] if op == '<=' else value >= TARGETS[name]
         print(f'  {name:16s} {value:8.3f}  target {op} {TARGETS[name]:<6}  '
