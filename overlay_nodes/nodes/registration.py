@@ -182,12 +182,12 @@ class RegistrationNode(Node):
             result = self.registrar.register(uv, visible, self.camera)
             self._fill(status, result)
         status.registration_time_ms = (time.perf_counter() - t0) * 1e3
+        self.status_pub.publish(status)    # first: the compositor waits for it
         if status.pose_valid:
             pose = PoseStamped(header=status.header, pose=status.pose)
             self.pose_pub.publish(pose)
             if status.state == RegistrationStatus.STATE_REGISTERED:
                 self.confident_pub.publish(pose)
-        self.status_pub.publish(status)
         name = RegistrationState(status.state).name
         self.diag.count(f'frames {name.lower()}')
         self.diag.stage_time(status.registration_time_ms)
