@@ -115,6 +115,7 @@ class KeypointTracker:
         """Forget the key frame."""
         self._key_gray = self._key_points = self._last_H = None
         self._prev_gray = self._prev_points = self._prev_visible = None
+        self._canvases = [np.empty((0, 0), np.uint8)] * 2   # see _prepare
         self._num_cue = 0
         self._resuming = False
 
@@ -232,10 +233,16 @@ class KeypointTracker:
         if around is None:
             return cv2.addWeighted(gray, 2.0, cv2.boxFilter(gray, -1, (k, k)), -2.0, 128.0)
         x0, y0, x1, y1 = _roi(around, 2 * self.settings.roi_margin_px, gray.shape)
-        out = np.full_like(gray, 128)
+        # Two frames are kept and filled in turn (the previous frame's stays in use until
+        # the next): a fresh megabyte a frame costs its page faults.
+        if self._canvases[0].shape != gray.shape:
+            self._canvases = [np.empty_like(gray), np.empty_like(gray)]
+        self._canvases.reverse()
+        out = self._canvases[0]
+        out.fill(128)
         region = gray[y0:y1, x0:x1]
-        out[y0:y1, x0:x1] = cv2.addWeighted(region, 2.0, cv2.boxFilter(region, -1, (k, k)),
-                                            -2.0, 128.0)
+        cv2.addWeighted(region, 2.0, cv2.boxFilter(region, -1, (k, k)), -2.0, 128.0,
+                        dst=out[y0:y1, x0:x1])
         return out
 
     def _relocate(self, raw: np.ndarray, H: np.ndarray) -> np.ndarray:
