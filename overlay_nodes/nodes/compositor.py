@@ -13,13 +13,16 @@ frame, and a frame without a pose is not drawn when a newer one with a pose wait
 (``sync.DisplayQueue``; both counted in ``/diagnostics``): the display stays current
 instead of queueing. Drawing happens in the executor's thread: a worker thread was
 measured to double the latency at 720p30 (its GIL hand-offs with the executor), and while
-a frame is drawn the newest frames wait in the subscription's short history.
+a frame is drawn the newest frames wait in the subscription's short history. Only the
+lower half of each JPEG is encoded by a helper thread, in OpenCV without the GIL, while
+the executor's thread encodes the upper half.
 """
 from __future__ import annotations
 
 import collections
 import dataclasses
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -65,6 +68,9 @@ class CompositorNode(Node):
         super().__init__('compositor', **kwargs)
         self.style = declare_settings(self, OverlayStyle, 'style.')
         self.jpeg_quality = int(self.declare_parameter('jpeg_quality', 80).value)
+        # The lower half of each JPEG is encoded here while the executor's thread encodes
+        # the upper (imaging.encode_jpeg): both in OpenCV, without the GIL.
+        self.encoder = ThreadPoolExecutor(1, thread_name_prefix='jpeg')
         self.input = image_input(self)
         timeout = float(self.declare_parameter('result_timeout_s', 0.5).value)
         # A pose the registration doubts (DEGRADED, or confidence below this) is drawn
@@ -108,7 +114,7 @@ class CompositorNode(Node):
         T = make_pose(np.eye(3), [0, 0, 3 * float(np.ptp(self.model.vertices))])
         rgb = render_overlay(np.zeros((height, width, 3), np.uint8), camera, self.model, T)
         draw_status_bar(rgb, 'warm-up', ok=False)
-        encode_jpeg(rgb, self.jpeg_quality)
+        encode_jpeg(rgb, self.jpeg_quality, pool=self.encoder)
 
     def _on_info(self, msg: CameraInfo) -> None:
         try:
@@ -215,11 +221,12 @@ class CompositorNode(Node):
             self.pub.publish(out)
         if self.jpeg_pub.get_subscription_count() > 0:
             jpeg = CompressedImage(header=header, format='jpeg')
-            jpeg.data = encode_jpeg(rgb, self.jpeg_quality)
+            jpeg.data = encode_jpeg(rgb, self.jpeg_quality, pool=self.encoder)
             self.jpeg_pub.publish(jpeg)
 
     def destroy_node(self):
         self.get_logger().info(f'frames: {dict(self.diag.totals)}')
+        self.encoder.shutdown(wait=False)
         return super().destroy_node()
 
     @staticmethod

@@ -1,4 +1,5 @@
 """Image message <-> array conversion, including padded rows and rosbags messages."""
+from concurrent.futures import ThreadPoolExecutor
 from types import SimpleNamespace
 
 import cv2
@@ -76,6 +77,23 @@ def test_jpeg_round_trip_and_bad_data(rgb):
         decode_compressed(SimpleNamespace(format='jpeg', data=b'not a jpeg'))
     with pytest.raises(ImageError, match='cannot be decoded'):   # a JPEG cut short
         decode_compressed(SimpleNamespace(format='jpeg', data=encode_jpeg(big, 95)[:40]))
+
+
+@pytest.mark.parametrize('shape', [(720, 1280), (400, 333), (256, 200)])
+def test_jpeg_encoded_in_two_halves_is_the_one_pass_jpeg(shape):
+    """The halves encoded at once and joined give, byte for byte, what libjpeg writes in
+    one pass with a restart marker after every MCU row (here through OpenCV directly)."""
+    rgb = _texture(*shape)
+    with ThreadPoolExecutor(1) as pool:
+        joined = encode_jpeg(rgb, 80, pool=pool)
+    ok, one_pass = cv2.imencode('.jpg', cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [
+        cv2.IMWRITE_JPEG_QUALITY, 80, cv2.IMWRITE_JPEG_RST_INTERVAL, -(-shape[1] // 16),
+        cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420])
+    assert ok and joined == one_pass.tobytes()
+    decoded = decode_compressed(SimpleNamespace(format='jpeg', data=joined))
+    assert decoded.shape == rgb.shape and np.abs(decoded.astype(int) - rgb).mean() < 6
+    by_opencv = cv2.imdecode(np.frombuffer(joined, np.uint8), cv2.IMREAD_COLOR)
+    assert np.array_equal(by_opencv, cv2.cvtColor(decoded, cv2.COLOR_RGB2BGR))
 
 
 def test_png_decodes_losslessly(rgb):
