@@ -22,6 +22,19 @@ def test_sphere_covers_its_analytic_disc_and_depth_is_front_surface():
     assert np.isclose(frags.depth[0, 120, 160], d - R, atol=2e-4)
 
 
+def test_conservative_coverage_adds_only_the_pixels_the_silhouette_touches():
+    R, d = 0.01, 0.1
+    mesh = trimesh.creation.icosphere(subdivisions=4, radius=R)
+    centre, touched = (rasterize(CAM, mesh.vertices + [0, 0, d], mesh.faces,
+                                 conservative=c).face_index[0] >= 0 for c in (False, True))
+    assert np.all(touched[centre])                      # a superset of the centre rule
+    r_px = 500 * R / np.sqrt(d * d - R * R)
+    ys, xs = np.nonzero(touched & ~centre)
+    dist = np.hypot(xs - 159.5, ys - 119.5)
+    assert len(dist) > 2 * np.pi * r_px * 0.5            # a ring all round
+    assert dist.min() > r_px - 1.5 and dist.max() < r_px + np.sqrt(0.5) + 0.05
+
+
 def test_nearer_triangle_wins_and_layers_keep_their_own_depth():
     tri = np.array([[-0.05, -0.05, 0], [0.05, -0.05, 0], [0, 0.05, 0]])
     verts = np.concatenate([tri + [0, 0, 0.2], tri * 0.5 + [0, 0, 0.1]])
