@@ -41,7 +41,7 @@ def reference_workload(bag: str, repeats: int = 30):
     read once, here."""
     topic = bagio.inspect_bag(bag).image_topic
     msg = next(bagio.deserialize(raw, mt) for _, mt, _, raw in bagio.iter_messages(bag, [topic]))
-    data = cv2.imencode('.jpg', frame_to_rgb(msg))[1]
+    data = cv2.imencode('.jpg', cv2.cvtColor(frame_to_rgb(msg), cv2.COLOR_RGB2BGR))[1]
     cv2.setNumThreads(1)
 
     def time_ms() -> float:

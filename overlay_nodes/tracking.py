@@ -44,7 +44,7 @@ class TrackerSettings:
     min_ncc: float = 0.75           # correlation with the warped key-frame patch
     recover_radius_px: float = 16.0  # how far from its prediction a lost point may be found
     patch_px: int = 21              # side of the correlation patch
-    roi_margin_px: int = 96         # image margin kept around the points for LK
+    roi_margin_px: int = 96         # margin around the points for frame-to-frame LK
     highpass_px: int = 9            # box size of the shading removed before LK (0: off)
     support_points: int = 40        # texture corners near the cue that steady the homography
     support_margin_px: int = 24     # how far outside the cue support corners may lie
