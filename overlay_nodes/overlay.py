@@ -16,7 +16,7 @@ import numba
 import numpy as np
 
 from .geometry import CameraModel, transform_points
-from .raster import rasterize
+from .raster import project_pinhole, rasterize
 
 __all__ = ['OverlayModel', 'OverlayStyle', 'render_overlay', 'draw_status_bar', 'load_kernels']
 
@@ -38,7 +38,8 @@ class OverlayStyle:
 class OverlayModel:
     """The structures to draw, flattened into one vertex/face list with a layer per face.
 
-    Structure ``i`` owns faces ``[face_start[i], face_start[i + 1])``.
+    Structure ``i`` owns vertices ``[vertex_start[i], vertex_start[i + 1])`` and the faces
+    whose ``layers`` entry is ``i``.
     """
 
     names: tuple[str, ...]
@@ -47,7 +48,6 @@ class OverlayModel:
     faces: np.ndarray      # (F, 3)
     layers: np.ndarray     # (F,) structure index
     vertex_start: np.ndarray  # (S + 1,) structure i owns vertices [start[i], start[i + 1])
-    face_start: np.ndarray    # (S + 1,) and faces [face_start[i], face_start[i + 1])
 
     @staticmethod
     def from_structures(structures, *, max_faces: int = 1000) -> 'OverlayModel':
@@ -58,8 +58,7 @@ class OverlayModel:
         return OverlayModel(tuple(s.name for s in structures),
                             np.array([s.color for s in structures], dtype=np.float64),
                             np.concatenate(verts), faces, layers,
-                            np.cumsum([0] + [len(v) for v in verts]),
-                            np.searchsorted(layers, np.arange(len(meshes) + 1)))
+                            np.cumsum([0] + [len(v) for v in verts]))
 
 
 def _decimated(mesh, max_faces: int):
@@ -78,12 +77,6 @@ def _flatten(meshes):
         layers.append(np.full(len(mesh.faces), i))
         offset += len(mesh.vertices)
     return verts, np.concatenate(faces), np.concatenate(layers)
-
-
-def _pinhole(K: np.ndarray, verts_cam: np.ndarray) -> np.ndarray:
-    """(V, 2) pixels of camera-frame vertices (the overlay ignores lens distortion)."""
-    with np.errstate(divide='ignore', invalid='ignore'):
-        return verts_cam[:, :2] / verts_cam[:, 2:] @ K[:2, :2].T + K[:2, 2]
 
 
 def _roi(camera: CameraModel, uv: np.ndarray, z: np.ndarray, margin: int = 4):
@@ -181,7 +174,7 @@ def render_overlay(rgb: np.ndarray, camera: CameraModel, model: OverlayModel,
     out = rgb if in_place else rgb.copy()
     verts_cam = transform_points(T_cam_model, model.vertices)
     z = verts_cam[:, 2]
-    roi = _roi(camera, _pinhole(camera.K, verts_cam), z)
+    roi = _roi(camera, project_pinhole(camera, verts_cam), z)
     if roi is None:
         return out
     x0, y0, x1, y1 = roi

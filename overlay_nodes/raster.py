@@ -21,7 +21,7 @@ import numpy as np
 
 from .geometry import CameraModel
 
-__all__ = ['Fragments', 'rasterize']
+__all__ = ['Fragments', 'rasterize', 'project_pinhole']
 
 
 @dataclass(frozen=True)
@@ -39,7 +39,9 @@ class Fragments:
     bary: np.ndarray | None
 
 
-def _project(camera: CameraModel, vertices_cam: np.ndarray) -> np.ndarray:
+def project_pinhole(camera: CameraModel, vertices_cam: np.ndarray) -> np.ndarray:
+    """(V, 2) pixels of camera-frame vertices, ignoring lens distortion (as the
+    rasterizer does); non-finite for vertices at z = 0."""
     z = vertices_cam[:, 2]
     with np.errstate(divide='ignore', invalid='ignore'):
         xy = vertices_cam[:, :2] / z[:, None]
@@ -84,8 +86,8 @@ def rasterize(camera: CameraModel, vertices_cam: np.ndarray, faces: np.ndarray, 
     depth = np.full((num_layers, H, W), np.inf, np.float32)
     face_index = np.full((num_layers, H, W), -1, np.int32)
     bary = np.zeros((num_layers, H, W, 3) if need_bary else (1, 1, 1, 3), np.float32)
-    _scan(verts, _project(camera, verts), faces, layers, bool(cull_backfaces), float(near),
-          bool(need_bary), 0.5 if conservative else 0.0, depth, face_index, bary)
+    _scan(verts, project_pinhole(camera, verts), faces, layers, bool(cull_backfaces),
+          float(near), bool(need_bary), 0.5 if conservative else 0.0, depth, face_index, bary)
     return Fragments(face_index, depth, bary if need_bary else None)
 
 
