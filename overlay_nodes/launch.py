@@ -249,12 +249,13 @@ class Graph:
             self.start_node(name)
 
     def preload(self) -> list[str]:
-        """What the fork server imports: the nodes' modules, and torch for a method that
-        renders silhouettes."""
+        """What the fork server imports: the nodes' modules, torch for a method that
+        renders silhouettes, and last the start-up work they share
+        (:mod:`overlay_nodes.nodes.preload`)."""
         modules = [node_module(name) for name in self.nodes]
         if self.plan.method != 'pnp':
             modules.append('overlay_nodes.registration.silhouette')
-        return modules
+        return modules + ['overlay_nodes.nodes.preload']
 
     def start_node(self, name: str, extra: dict | None = None) -> None:
         """Start (or restart) one node; a restart appends to its log."""

@@ -26,6 +26,8 @@ from .geometry import CameraModel, check_rigid
 
 __all__ = ['ResumeState']
 
+KEYFRAME_FILE = 'keyframe.npz'
+
 
 class ResumeState:
     """The tracker's resume files in ``folder`` for the cue key points ``points_px``."""
@@ -34,9 +36,14 @@ class ResumeState:
         self.folder = Path(folder)
         self.points_px = np.asarray(points_px, dtype=np.float64)
 
+    @staticmethod
+    def has_keyframe(folder: str | os.PathLike) -> bool:
+        """Whether ``folder`` holds a kept key frame (usable or not): a restart."""
+        return (Path(folder) / KEYFRAME_FILE).is_file()
+
     @property
     def keyframe_path(self) -> Path:
-        return self.folder / 'keyframe.npz'
+        return self.folder / KEYFRAME_FILE
 
     @property
     def view_path(self) -> Path:

@@ -87,6 +87,29 @@ def _roi(points: np.ndarray, margin: int, shape) -> tuple[int, int, int, int]:
     return int(x0), int(y0), int(max(x1, x0 + 1)), int(max(y1, y0 + 1))
 
 
+def _best_match(image, key, H, q, half, radius, scales, centre=None):
+    """The best correlation of the key-frame patch around the prediction ``q`` (warped by
+    ``H`` into ``image``, scaled about ``q`` by each of ``scales``) within ``radius`` of
+    ``centre`` (default ``q``): ((x, y) of the patch centre, scale, score), or None where
+    the search window leaves the image."""
+    h, w = image.shape
+    c = np.round(q if centre is None else centre).astype(int)
+    x0, y0 = c - radius - half
+    x1, y1 = c + radius + half + 1
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    if x1 - x0 <= 2 * half + 1 or y1 - y0 <= 2 * half + 1:
+        return None
+    best = None
+    for k in scales:
+        crop = np.array([[k, 0, half - k * q[0]], [0, k, half - k * q[1]], [0, 0, 1]])
+        patch = cv2.warpPerspective(key, crop @ H, (2 * half + 1,) * 2)
+        score = cv2.matchTemplate(image[y0:y1, x0:x1], patch, cv2.TM_CCOEFF_NORMED)
+        _, value, _, (bx, by) = cv2.minMaxLoc(score)
+        if best is None or value > best[2]:
+            best = (x0 + bx + half, y0 + by + half), k, value
+    return best
+
+
 # Pyramid levels above the base in the anchored refinement (see KeypointTracker._anchor).
 _ANCHOR_LEVELS = 2
 
@@ -274,28 +297,17 @@ class KeypointTracker:
         patch, warped by ``H`` and tried at a few scales, is searched by correlation within
         ``resume_radius_px`` of its prediction, and a RANSAC homography is fitted to the
         matches. Copes with the zoom of a long gap and with an instrument over part of the
-        cue; about 0.1 s per 720p frame, so only a resume uses it."""
+        cue. The search runs at half resolution and is then refined at full resolution
+        around the best match (:meth:`_match_point`): about 15 ms per 640x360 frame, a
+        tenth of a full-resolution search, so that a restarted tracker is back quickly."""
         s = self.settings
-        half, radius = s.patch_px // 2, s.resume_radius_px
         pred = cv2.perspectiveTransform(self._key_points.reshape(-1, 1, 2), H).reshape(-1, 2)
         frame = self._prepare(raw)
-        h, w = raw.shape
+        levels = (frame, self._key_gray), (cv2.pyrDown(frame), cv2.pyrDown(self._key_gray))
         src, dst = [], []
         for p, q in zip(self._key_points, pred):
-            x0, y0 = (np.round(q) - radius - half).astype(int)
-            x1, y1 = x0 + 2 * (radius + half) + 1, y0 + 2 * (radius + half) + 1
-            x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
-            if x1 - x0 <= 2 * half + 1 or y1 - y0 <= 2 * half + 1:
-                continue
-            best, where = -1.0, None
-            for k in (0.8, 1.0, 1.25):
-                crop = np.array([[k, 0, half - k * q[0]], [0, k, half - k * q[1]], [0, 0, 1]])
-                patch = cv2.warpPerspective(self._key_gray, crop @ H, (2 * half + 1,) * 2)
-                score = cv2.matchTemplate(frame[y0:y1, x0:x1], patch, cv2.TM_CCOEFF_NORMED)
-                _, value, _, (bx, by) = cv2.minMaxLoc(score)
-                if value > best:
-                    best, where = value, (x0 + bx + half, y0 + by + half)
-            if best >= s.resume_ncc:
+            where = self._match_point(levels, H, q)
+            if where is not None:
                 src.append(p)
                 dst.append(where)
         if len(src) < 6:
@@ -305,6 +317,28 @@ class KeypointTracker:
         if found is None or inliers is None or int(inliers.sum()) < 6:
             return H
         return found
+
+    def _match_point(self, levels, H: np.ndarray, q: np.ndarray):
+        """Where the key-frame patch predicted at ``q`` lies in the frame, or None.
+
+        ``levels`` holds (frame, key frame) at full and at half resolution. At half
+        resolution the patch is tried at three scales (a zoom since the pose was kept)
+        within ``resume_radius_px`` of ``q``; at full resolution the best scale is matched
+        within two pixels of that match, and must correlate by ``resume_ncc``."""
+        s = self.settings
+        (frame, key), (small, key_small) = levels
+        half = s.patch_px // 2
+        to_small = np.diag([0.5, 0.5, 1.0])
+        H_small = to_small @ H @ np.diag([2.0, 2.0, 1.0])
+        coarse = _best_match(small, key_small, H_small, q / 2, max(half // 2, 2),
+                             s.resume_radius_px // 2, (0.8, 1.0, 1.25))
+        if coarse is None:
+            return None
+        (cx, cy), k, _ = coarse
+        fine = _best_match(frame, key, H, q, half, 2, (k,), centre=(2 * cx, 2 * cy))
+        if fine is None or fine[2] < s.resume_ncc:
+            return None
+        return fine[0]
 
     def _support(self, gray: np.ndarray, cue: np.ndarray) -> np.ndarray:
         """Texture corners on the tissue inside and just around the cue (M, 2)."""

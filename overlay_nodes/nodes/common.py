@@ -21,8 +21,8 @@ from ..geometry import pose_from_quaternion, quaternion_from_pose
 from ..imaging import encode_jpeg, frame_to_gray, frame_to_rgb
 
 __all__ = ['declare_settings', 'spin_node', 'pose_to_msg', 'msg_to_pose', 'stamp_ns',
-           'raw_image', 'warm_up', 'msg_class', 'steady_clock', 'when_spinning',
-           'ImageInput', 'image_input']
+           'raw_image', 'warm_up', 'warm_up_serializers', 'msg_class', 'steady_clock',
+           'when_spinning', 'ImageInput', 'image_input']
 
 
 def declare_settings(node, cls, prefix: str = ''):
@@ -146,10 +146,11 @@ def image_input(node) -> ImageInput:
     return IMAGE_INPUTS[transport]
 
 
-def warm_up() -> None:
+def warm_up_serializers() -> None:
     """Build the rosbags typestore and its generated image (de)serializers now, not on the
     first frame: that takes about a hundred milliseconds, during which a latest-frame-wins
-    subscription drops frames."""
+    subscription drops frames. Pure Python: the fork server does it too
+    (:mod:`overlay_nodes.nodes.preload`)."""
     types = bagio.typestore().types
     header = bagio.make_header(0, '')
     for msgtype, msg in (
@@ -159,7 +160,14 @@ def warm_up() -> None:
             ('sensor_msgs/msg/CompressedImage', types['sensor_msgs/msg/CompressedImage'](
                 header=header, format='jpeg', data=np.zeros(1, np.uint8)))):
         bagio.deserialize(bagio.serialize(msg, msgtype), msgtype)
-    jpeg = types['sensor_msgs/msg/CompressedImage'](
+
+
+def warm_up() -> None:
+    """The serializers (:func:`warm_up_serializers`, at once if already built) and one JPEG
+    encoded and decoded each way the nodes do it."""
+    warm_up_serializers()
+    header = bagio.make_header(0, '')
+    jpeg = bagio.typestore().types['sensor_msgs/msg/CompressedImage'](
         header=header, format='jpeg',
         data=np.frombuffer(encode_jpeg(np.zeros((16, 16, 3), np.uint8)), np.uint8))
     frame_to_rgb(jpeg), frame_to_gray(jpeg)

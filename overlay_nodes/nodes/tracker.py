@@ -47,20 +47,9 @@ class TrackerNode(Node):
         self.keyframe_stamp = int(self.declare_parameter('keyframe_stamp_ns', 0).value)
         self.min_points = int(self.declare_parameter('min_points', 4).value)
         self.input = image_input(self)
-        self.case = load_case(case_path)
-        self.points_px = np.concatenate([c.points_px for c in self.case.cues])
         state_dir = self.declare_parameter('state_dir', '').value
-        self.state = ResumeState(state_dir, self.points_px) if state_dir else None
-        self.view_saved = -math.inf      # monotonic time the view was last kept
-        self.camera: CameraModel | None = None
-        self.confident_T: np.ndarray | None = None
-        self.resume_points_3d: np.ndarray | None = None   # the cue in 3D, for a resume
-        self.cached_key = self._read_state()
-        self.tracker = KeypointTracker(self.settings)
-        # Warm up before subscribing: once the subscription is visible, frames may come.
-        self.tracker.warm_up()
-        warm_up()
-        self.frame_index = -1
+        # The endpoints come first, so that the graph discovers them while the node loads
+        # the case; no callback runs before the node spins.
         self.pub = self.create_publisher(TrackedKeypoints, 'tracking/keypoints', qos.STATE)
         self.diag = NodeDiagnostics(self)
         self.mask_pub = self.create_publisher(Image, 'tracking/cue_mask', qos.IMAGE_PUB)
@@ -68,15 +57,35 @@ class TrackerNode(Node):
                                  qos.STATE)
         self.create_subscription(PoseStamped, 'registration/confident_pose',
                                  self._on_confident_pose, qos.LATCHED)
+        # At the graph's start the replay begins once it sees this subscription, so the
+        # tracker subscribes only from its first executor turn, warmed up. A tracker
+        # restarted mid-run (a key frame kept) subscribes now: the replay is under way.
+        if state_dir and ResumeState.has_keyframe(state_dir):
+            self._subscribe_images()
+        else:
+            when_spinning(self, self._subscribe_images)
+        self.case = load_case(case_path)
+        self.points_px = np.concatenate([c.points_px for c in self.case.cues])
+        self.state = ResumeState(state_dir, self.points_px) if state_dir else None
+        self.view_saved = -math.inf      # monotonic time the view was last kept
+        self.camera: CameraModel | None = None
+        self.confident_T: np.ndarray | None = None
+        self.resume_points_3d: np.ndarray | None = None   # the cue in 3D, for a resume
+        self.cached_key = self._read_state()
+        self.tracker = KeypointTracker(self.settings)
+        self.tracker.warm_up()
+        warm_up()
+        self.frame_index = -1
         if self.cached_key is not None:
             self.get_logger().warning(f'restarted: resuming from the key frame in {state_dir}'
                                       + (' and the last confident pose kept there'
                                          if self.confident_T is not None else ''))
-        when_spinning(self, lambda: self.create_subscription(
-            msg_class(self.input.msgtype), self.input.topic, self._on_image, qos.IMAGE_SUB,
-            raw=True))
         self.get_logger().info(f'ready: {len(self.points_px)} key points in '
                                f'{len(self.case.cues)} cue(s)')
+
+    def _subscribe_images(self) -> None:
+        self.create_subscription(msg_class(self.input.msgtype), self.input.topic,
+                                 self._on_image, qos.IMAGE_SUB, raw=True)
 
     def _read_state(self) -> np.ndarray | None:
         """The kept key frame (grey), with the camera and pose kept beside it, if any."""
