@@ -3,12 +3,15 @@
      64 MiB shared-memory segment, and UDP (discovery) stays on the loopback interface.
      Loaded through FASTRTPS_DEFAULT_PROFILES_FILE with
      ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT (LOCALHOST would replace these transports).
-     Participants announce themselves every 250 ms (Fast DDS: 3 s) and are presumed dead
-     5 s after their last announcement (20 s): a restarted node is matched within about
-     half a second (measured: up to 3 s with the defaults), and a killed one is forgotten
-     soon. Reliable writers send their periodic heartbeat every 100 ms (Fast DDS: 3 s): a
-     small sample (a compressed frame) carries none, so its readers acknowledge it only
-     on the next one, and the ingest waits for the first frame's acknowledgements. -->
+     Participants announce themselves every 100 ms (Fast DDS: 3 s) and are presumed dead
+     5 s after their last announcement (20 s), so a killed one is forgotten soon. A
+     restarted node learns of the running ones, and receives from them, only once it has
+     their announcement: a registration killed mid-run was back with a registered overlay
+     0.34-0.48 s after its restart (8 runs), against 0.32-0.91 s with 250 ms (11 runs) and
+     up to 3 s with the defaults. Reliable writers send their periodic heartbeat every
+     100 ms (Fast DDS: 3 s): a small sample (a compressed frame) carries none, so its
+     readers acknowledge it only on the next one, and the ingest waits for the first
+     frame's acknowledgements. -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
     <transport_descriptor>
@@ -35,7 +38,7 @@
       <builtin>
         <discovery_config>
           <leaseDuration><sec>5</sec></leaseDuration>
-          <leaseAnnouncement><sec>0</sec><nanosec>250000000</nanosec></leaseAnnouncement>
+          <leaseAnnouncement><sec>0</sec><nanosec>100000000</nanosec></leaseAnnouncement>
         </discovery_config>
       </builtin>
     </rtps>

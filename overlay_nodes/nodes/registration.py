@@ -49,8 +49,7 @@ class RegistrationNode(Node):
         if self.method not in METHODS:
             raise ConfigError(f'unknown registration method {self.method!r} '
                               f'(available: {", ".join(METHODS)})')
-        self.case = load_case(self.declare_parameter('case', '').value)
-        self.case.target_intersector            # build the ray-casting tree before frames come
+        case_path = self.declare_parameter('case', '').value
         self.camera: CameraModel | None = None
         self.registrar: PnPRegistrar | None = None
         # Key points that came before the first camera_info (the two race at start-up):
@@ -68,6 +67,10 @@ class RegistrationNode(Node):
         self.create_subscription(CameraInfo, '/endoscope/camera_info', self._on_info, qos.STATE)
         self.create_subscription(TrackedKeypoints, 'tracking/keypoints', self._on_keypoints,
                                  qos.STATE)
+        # After the endpoints, so that the graph discovers them meanwhile; no callback runs
+        # before the node spins, and the subscriptions keep 30 messages each.
+        self.case = load_case(case_path)
+        self.case.target_intersector            # build the ray-casting tree before frames come
         self.get_logger().info(f'ready: method {self.method}')
 
     def _silhouette_settings(self):
