@@ -12,7 +12,7 @@ import pytest
 
 from overlay_nodes.case import load_case
 from overlay_nodes.evaluation.metrics import target_points, tre_mm
-from overlay_nodes.evaluation.runs import read_diagnostics, read_run
+from overlay_nodes.evaluation.runs import INPUT_TOPICS, read_diagnostics, read_run
 
 pytestmark = pytest.mark.graph
 
@@ -43,14 +43,25 @@ def _pid_of(node: str, marker: str) -> int | None:
     return None
 
 
-def _stalls(diagnostics, restart_ns: int) -> str:
-    """What the ingest published each second around the restart, to tell a slow restart
-    from the stall of every publisher that Fast DDS's shared memory can cause when a
-    process is killed mid-transfer (Fast DDS issue #5469; seen twice in about 76 kills)."""
+def _stalls(diagnostics, restart_ns: int, run=None) -> str:
+    """What the ingest published each second around the restart, and the longest pauses
+    between the input images that the recorder received, to tell a slow restart from the
+    stall of every publisher that Fast DDS's shared memory can cause when a process is
+    killed mid-transfer (Fast DDS issue #5469; seen twice in about 76 kills, and as pauses
+    of about 0.35 s in a few of about 60 kills on another day)."""
     seen = [(round((t - restart_ns) / 1e9, 1), v.get('images out total', '0'))
             for t, name, v in diagnostics
             if name == 'overlay/ingest' and -2e9 < t - restart_ns < 4e9]
-    return f'ingest images out (s from the restart, total): {seen}'
+    text = f'ingest images out (s from the restart, total): {seen}'
+    if run is not None:
+        times = np.sort([t for f in run.frames for topic, t in f.log_ns.items()
+                         if topic in INPUT_TOPICS])
+        gaps = np.diff(times)
+        longest = sorted(np.argsort(gaps)[-3:])
+        text += '; longest pauses between input images (s from the restart, s): ' + str(
+            [(round(float(times[i] - restart_ns) / 1e9, 2), round(float(gaps[i]) / 1e9, 2))
+             for i in longest])
+    return text
 
 
 @pytest.mark.parametrize('node', ['tracker', 'registration', 'compositor', 'ingest',
@@ -106,7 +117,7 @@ def test_killed_node_is_restarted_and_the_graph_recovers(long_surgery, tmp_path,
     gap_s = (recovered[0].log_ns['/overlay/image/compressed'] - restart_ns) / 1e9
     print(f'{node}: restart to ready {(ready[0] - restart_ns) / 1e9:.2f} s, '
           f'restart to first registered overlay {gap_s:.2f} s')
-    assert gap_s < 1.0, _stalls(diagnostics, restart_ns)
+    assert gap_s < 1.0, _stalls(diagnostics, restart_ns, run)
     # From the recovery on, nearly every frame is posed, and accurately.
     targets = target_points(load_case(case).targets[0].mesh, 500)
     # (A restarted recorder may have missed the ground truth of the frames around its
@@ -114,5 +125,8 @@ def test_killed_node_is_restarted_and_the_graph_recovers(long_surgery, tmp_path,
     later = [f for f in run.frames
              if f.stamp_ns >= recovered[0].stamp_ns and f.T_true is not None]
     errors = [tre_mm(f.T_est, f.T_true, targets) for f in later if f.T_est is not None]
-    assert len(later) >= 30 and len(errors) >= 0.95 * len(later)
+    assert len(later) >= 30
+    assert len(errors) >= 0.95 * len(later), (f'{len(later) - len(errors)} of {len(later)} '
+                                              'frames unposed after the recovery; '
+                                              + _stalls(diagnostics, restart_ns, run))
     assert np.median(errors) < 2.0
