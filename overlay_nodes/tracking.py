@@ -298,8 +298,9 @@ class KeypointTracker:
         ``resume_radius_px`` of its prediction, and a RANSAC homography is fitted to the
         matches. Copes with the zoom of a long gap and with an instrument over part of the
         cue. The search runs at half resolution and is then refined at full resolution
-        around the best match (:meth:`_match_point`): about 15 ms per 640x360 frame, a
-        tenth of a full-resolution search, so that a restarted tracker is back quickly."""
+        around the best match (:meth:`_match_point`), so that a restarted tracker is back
+        quickly: the resume frame took 42 ms at 640x360, against 118 ms searched at full
+        resolution."""
         s = self.settings
         pred = cv2.perspectiveTransform(self._key_points.reshape(-1, 1, 2), H).reshape(-1, 2)
         frame = self._prepare(raw)

@@ -13,7 +13,8 @@ redoing it:
   module: about 80 ms with the nodes' imports.
 
 Measured on a tracker restarted mid-run (fork to its ``ready`` line, the machine
-otherwise idle): 0.39–0.50 s without this module, 0.21–0.23 s with it.
+otherwise idle, five restarts each, one set after the other): 0.53–0.56 s without this
+module, 0.24–0.26 s with it.
 
 Nothing here starts a thread or opens a DDS participant: the fork server must stay safe
 to fork.

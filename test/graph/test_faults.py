@@ -48,7 +48,7 @@ def _stalls(diagnostics, restart_ns: int, run=None) -> str:
     between the input images that the recorder received, to tell a slow restart from the
     stall of every publisher that Fast DDS's shared memory can cause when a process is
     killed mid-transfer (Fast DDS issue #5469; seen twice in about 76 kills, and as pauses
-    of about 0.35 s in a few of about 60 kills on another day)."""
+    of about 0.35 s in about one kill in ten over some stretches of another evening)."""
     seen = [(round((t - restart_ns) / 1e9, 1), v.get('images out total', '0'))
             for t, name, v in diagnostics
             if name == 'overlay/ingest' and -2e9 < t - restart_ns < 4e9]
