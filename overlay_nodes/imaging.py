@@ -170,7 +170,8 @@ def encode_jpeg(rgb: np.ndarray, quality: int = 85, *, pool: Executor | None = N
 
 
 _MCU = 16                 # pixels per 4:2:0 MCU, in each direction
-_HALF_ALIGN = 8 * _MCU    # restart markers count modulo 8: halves start on a multiple of 8 MCU rows
+# Restart markers count modulo 8, so the halves split on a multiple of 8 MCU rows.
+_HALF_ALIGN = 8 * _MCU
 
 
 def _encode_with_restarts(rgb: np.ndarray, quality: int) -> bytes:

@@ -304,10 +304,13 @@ class KeypointTracker:
         s = self.settings
         pred = cv2.perspectiveTransform(self._key_points.reshape(-1, 1, 2), H).reshape(-1, 2)
         frame = self._prepare(raw)
-        levels = (frame, self._key_gray), (cv2.pyrDown(frame), cv2.pyrDown(self._key_gray))
+        # The homography between the half-resolution images, whose pixel 2i is pixel i.
+        H_small = np.diag([0.5, 0.5, 1.0]) @ H @ np.diag([2.0, 2.0, 1.0])
+        levels = ((frame, self._key_gray, H),
+                  (cv2.pyrDown(frame), cv2.pyrDown(self._key_gray), H_small))
         src, dst = [], []
         for p, q in zip(self._key_points, pred):
-            where = self._match_point(levels, H, q)
+            where = self._match_point(levels, q)
             if where is not None:
                 src.append(p)
                 dst.append(where)
@@ -319,18 +322,17 @@ class KeypointTracker:
             return H
         return found
 
-    def _match_point(self, levels, H: np.ndarray, q: np.ndarray):
+    def _match_point(self, levels, q: np.ndarray):
         """Where the key-frame patch predicted at ``q`` lies in the frame, or None.
 
-        ``levels`` holds (frame, key frame) at full and at half resolution. At half
-        resolution the patch is tried at three scales (a zoom since the pose was kept)
-        within ``resume_radius_px`` of ``q``; at full resolution the best scale is matched
-        within two pixels of that match, and must correlate by ``resume_ncc``."""
+        ``levels`` holds (frame, key frame, homography between them) at full and at half
+        resolution. At half resolution the patch is tried at three scales (a zoom since
+        the pose was kept) within ``resume_radius_px`` of ``q``; at full resolution the
+        best scale is matched within two pixels of that match, and must correlate by
+        ``resume_ncc``."""
         s = self.settings
-        (frame, key), (small, key_small) = levels
+        (frame, key, H), (small, key_small, H_small) = levels
         half = s.patch_px // 2
-        to_small = np.diag([0.5, 0.5, 1.0])
-        H_small = to_small @ H @ np.diag([2.0, 2.0, 1.0])
         coarse = _best_match(small, key_small, H_small, q / 2, max(half // 2, 2),
                              s.resume_radius_px // 2, (0.8, 1.0, 1.25))
         if coarse is None:
