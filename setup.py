@@ -21,7 +21,7 @@ setup(
     license='Apache-2.0',
     entry_points={
         'console_scripts': [
-            'overlay-launch = overlay_nodes.launch:main',
+            'overlay-launch = overlay_nodes.launcher.cli:main',
             'overlay-ingest = overlay_nodes.nodes.ingest:main',
             'overlay-tracker = overlay_nodes.nodes.tracker:main',
             'overlay-registration = overlay_nodes.nodes.registration:main',

@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 import yaml
 
-from overlay_nodes import bagio
+from overlay_nodes.io import bagio
 from overlay_nodes.case import load_case
 from overlay_nodes.evaluation.metrics import target_points
 from overlay_nodes.evaluation.report import format_summary, summarise
@@ -73,7 +73,7 @@ def main(argv=None) -> int:
         topics += ['/endoscope/image_raw', '/overlay/image']
     params = out / 'bench_params.yaml'
     params.write_text(yaml.safe_dump({'recorder': {'ros__parameters': {'topics': topics}}}))
-    cmd = [sys.executable, '-m', 'overlay_nodes.launch', '--bag', a.bag, '--case', a.case,
+    cmd = [sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag', a.bag, '--case', a.case,
            '--method', a.method, '--record', str(out / 'run'), '--params', str(params),
            '--log-dir', str(out / 'logs')]
     print('running:', ' '.join(cmd), flush=True)

@@ -14,7 +14,8 @@ import sys
 from pathlib import Path
 
 from overlay_nodes.errors import OverlayError
-from overlay_nodes.evaluation.load import format_load, make_load_bag, run_load
+from overlay_nodes.evaluation.load import format_load, make_load_bag
+from overlay_nodes.launcher.load import run_load
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -2,7 +2,7 @@
 
 __all__ = [
     'OverlayError', 'CaseError', 'BagError', 'ImageError', 'TrackingError',
-    'RegistrationError', 'ConfigError',
+    'RegistrationError', 'ConfigError', 'LaunchError',
 ]
 
 
@@ -32,3 +32,7 @@ class RegistrationError(OverlayError):
 
 class ConfigError(OverlayError):
     """A parameter or command-line option is out of range."""
+
+
+class LaunchError(OverlayError):
+    """The graph failed while running (a node died, or the replay never finished)."""

@@ -1,7 +1,7 @@
 """Load test of the node graph: a high-resolution, high-rate stream for a fixed time.
 
 :func:`make_load_bag` rescales a recorded surgery (its frames, camera_info and case) to
-another size and rate; :func:`run_load` replays it in a loop through the processing nodes
+another size and rate; :func:`overlay_nodes.launcher.load.run_load` replays it in a loop through the processing nodes
 (no recorder: nothing is written to disk) and measures, from its own subscriber, what a
 console would see: frames in and out of every stage (from ``/diagnostics``), drops,
 latency from camera_info to compressed overlay of the same stamp, and each node's resident
@@ -11,19 +11,17 @@ lazy set-up in every stage); "end" is the last memory sample.
 """
 from __future__ import annotations
 
-import dataclasses
 import shutil
-import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import yaml
 
-from .. import bagio
+from ..io import bagio
 from ..imaging import encode_jpeg, frame_to_rgb
 
-__all__ = ['make_load_bag', 'run_load', 'format_load']
+__all__ = ['make_load_bag', 'summarise', 'format_load', 'rss_mb', 'STAGES']
 
 STAGES = ('ingest', 'tracker', 'registration', 'compositor')
 
@@ -83,7 +81,7 @@ def make_load_bag(src_bag, src_case, out_dir, *, width: int = 1920, height: int 
     return bag, case
 
 
-def _rss_mb(pid: int) -> float:
+def rss_mb(pid: int) -> float:
     try:
         for line in Path(f'/proc/{pid}/status').read_text().splitlines():
             if line.startswith('VmRSS:'):
@@ -91,104 +89,6 @@ def _rss_mb(pid: int) -> float:
     except OSError:
         pass
     return float('nan')
-
-
-class _Probe:
-    """The benchmark's own subscriber: arrival times by stamp and the nodes' counters.
-
-    Latency is taken between the middleware's reception times (``MessageInfo``), not the
-    callbacks' clocks, and matched after the run (each overlay with the newest camera_info
-    of its stamp received before it), with camera_info in a recorder-deep history: a
-    probe starved of CPU by the loaded graph would otherwise add its own delay, or,
-    behind on camera_info, measure a looped stamp against the lap before.
-    """
-
-    def __init__(self, node):
-        from diagnostic_msgs.msg import DiagnosticArray
-        from sensor_msgs.msg import CameraInfo, CompressedImage
-
-        from ..nodes import qos
-        self.info_at: dict[int, list[int]] = {}     # stamp -> reception times (ns)
-        self.overlays: list[tuple[float, int, int]] = []   # (arrival s, stamp, received ns)
-        self.totals: dict[str, dict[str, float]] = {}
-        self.stage_ms: dict[str, list[float]] = {}   # each second's median compute time
-        node.create_subscription(CameraInfo, '/endoscope/camera_info', self._on_info,
-                                 qos.record_profile(()))
-        node.create_subscription(CompressedImage, '/overlay/image/compressed', self._on_overlay,
-                                 qos.IMAGE_SUB_DISPLAY, raw=True)
-        node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, qos.STATE)
-
-    def _on_info(self, msg, info) -> None:
-        self.info_at.setdefault(bagio.stamp_ns(msg.header.stamp), []).append(
-            info['received_timestamp'])
-
-    def _on_overlay(self, raw: bytes, info) -> None:
-        msg = bagio.deserialize(raw, 'sensor_msgs/msg/CompressedImage')
-        self.overlays.append((time.monotonic(), bagio.stamp_ns(msg.header.stamp),
-                              info['received_timestamp']))
-
-    def latency_ms(self) -> list[tuple[float, float]]:
-        """(arrival s, latency ms) of every overlay whose camera_info was received first;
-        a looped stamp is measured from its newest lap's camera_info before the overlay."""
-        out = []
-        for arrival, stamp, received in self.overlays:
-            sent = [t for t in self.info_at.get(stamp, ()) if t <= received]
-            if sent:
-                out.append((arrival, (received - max(sent)) / 1e6))
-        return out
-
-    def _on_diag(self, msg) -> None:
-        for status in msg.status:
-            values = {}
-            for kv in status.values:
-                if kv.key.endswith(' total'):
-                    values[kv.key[:-6]] = float(kv.value)
-                elif kv.key == 'stage time p50 ms':
-                    self.stage_ms.setdefault(status.name.removeprefix('overlay/'), []).append(
-                        float(kv.value))
-            self.totals[status.name.removeprefix('overlay/')] = values
-
-
-def run_load(bag, case, *, method: str = 'pnp', seconds: float = 60.0, log_dir,
-             progress=print) -> dict:
-    """Replay ``bag`` in a loop through the graph for ``seconds``; the measurements."""
-    import rclpy
-
-    from ..launch import Graph, LaunchError, join_graph, plan_graph, wait_ready
-    log_dir = Path(log_dir)
-    plan = plan_graph(bag, case, method=method, record=log_dir / 'not-recorded')
-    plan = dataclasses.replace(plan, record_topics=())
-    env = join_graph()
-    rclpy.init(args=[])
-    node = rclpy.create_node('overlay_load')
-    probe = _Probe(node)
-    graph = Graph(plan, log_dir, env, nodes=STAGES)
-    graph.extra['ingest'] = {'loop': True}
-    rss: dict[str, list[float]] = {}
-    try:
-        graph.start()
-        wait_ready(node, graph, 90.0)
-        progress(f'{method}: streaming {bag} in a loop for {seconds:.0f} s')
-        start = time.monotonic()
-        next_sample = start
-        while time.monotonic() - start < seconds:
-            rclpy.spin_once(node, timeout_sec=0.02)
-            graph.check_alive()
-            if time.monotonic() >= next_sample:
-                for name, proc in graph.procs.items():
-                    rss.setdefault(name, []).append(_rss_mb(proc.pid))
-                next_sample += 1.0
-        graph.procs['ingest'].send_signal(2)         # stop the source, let the rest drain
-        drain = time.monotonic() + 2.5
-        while time.monotonic() < drain:
-            rclpy.spin_once(node, timeout_sec=0.02)
-        if graph.procs['ingest'].poll() is None:
-            raise LaunchError('the ingest did not stop')
-    finally:
-        graph.stop()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return _summarise(method, seconds, probe, rss, start)
 
 
 def _percentiles(values) -> dict:
@@ -199,7 +99,7 @@ def _percentiles(values) -> dict:
             for k, q in (('p50', 50), ('p95', 95), ('p99', 99), ('max', 100))}
 
 
-def _summarise(method, seconds, probe: _Probe, rss, start: float) -> dict:
+def summarise(method, seconds, probe, rss, start: float) -> dict:
     t = probe.totals
     get = lambda node, key: int(t.get(node, {}).get(key, 0))   # noqa: E731
     registration_keys = [k for k in t.get('registration', {}) if k.startswith('frames ')

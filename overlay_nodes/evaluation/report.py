@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .. import bagio
+from ..io import bagio
 from ..case import load_case
 from ..errors import OverlayError
 from ..imaging import decode_compressed

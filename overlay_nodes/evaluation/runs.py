@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import bagio
+from ..io import bagio
 from ..geometry import pose_from_quaternion
 
 __all__ = ['FrameRecord', 'RecordedRun', 'read_run', 'read_diagnostics', 'INPUT_TOPICS']

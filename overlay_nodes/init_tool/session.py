@@ -17,13 +17,13 @@ import cv2
 import numpy as np
 import yaml
 
-from .. import bagio
+from ..io import bagio
 from ..case import Case, Cue, cast_rays, load_case
 from ..cue_quality import cue_warnings
 from ..errors import CaseError, OverlayError
 from ..geometry import CameraModel, make_pose
 from ..imaging import frame_to_rgb
-from ..overlay import OverlayModel, render_overlay
+from ..render.overlay import OverlayModel, render_overlay
 
 __all__ = ['InitSession', 'load_keyframe']
 

@@ -15,7 +15,7 @@ from geometry_msgs.msg import Pose
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 
-from .. import bagio
+from ..io import bagio
 from ..errors import ConfigError, OverlayError
 from ..geometry import pose_from_quaternion, quaternion_from_pose
 from ..imaging import encode_jpeg, frame_to_gray, frame_to_rgb

@@ -35,9 +35,9 @@ from ..case import load_case
 from ..errors import OverlayError
 from ..geometry import CameraModel, make_pose
 from ..imaging import encode_jpeg, frame_to_rgb, rgb_to_image_fields
-from ..overlay import (OverlayModel, OverlayStyle, draw_status_bar, load_kernels,
+from ..render.overlay import (OverlayModel, OverlayStyle, draw_status_bar, load_kernels,
                        render_overlay)
-from ..sync import DisplayQueue, StampMatcher
+from ..render.sync import DisplayQueue, StampMatcher
 from . import qos
 from .common import (declare_settings, image_input, msg_class, msg_to_pose, raw_image,
                      spin_node, stamp_ns, steady_clock, warm_up, when_spinning)

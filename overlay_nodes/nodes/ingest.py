@@ -18,9 +18,9 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import Trigger
 
-from .. import bagio
+from ..io import bagio
 from ..errors import ConfigError, OverlayError
-from ..replay import BagReplay, ReplaySettings, VideoReplay
+from ..io.replay import BagReplay, ReplaySettings, VideoReplay
 from . import qos
 from .common import declare_settings, msg_class, spin_node
 from .diagnostics import ERROR, OK, NodeDiagnostics

@@ -1,6 +1,6 @@
 """Start-up work that every node does, done once in the launcher's fork server.
 
-The fork server (:mod:`overlay_nodes.prefork`) imports this module after the nodes'
+The fork server (:mod:`overlay_nodes.launcher.prefork`) imports this module after the nodes'
 modules, so every node forked from it, first or restarted, inherits the result instead of
 redoing it:
 

@@ -9,7 +9,7 @@ that frame never come, once the ingest has finished and ``stop_topic`` stayed si
 
 A recorder restarted after a crash (``segment`` k > 0, set by the launcher) writes the
 segment ``<output>/segment_<k>/``; the launcher joins the segments into one bag at the
-end of the run (:mod:`overlay_nodes.bag_segments`).
+end of the run (:mod:`overlay_nodes.io.bag_segments`).
 """
 from __future__ import annotations
 
@@ -20,9 +20,9 @@ import rclpy
 from overlay_msgs.msg import ReplayStatus
 from rclpy.node import Node
 
-from .. import bagio
-from ..bag_segments import segment_path
-from ..restarts import INCOMPLETE_EXIT_CODE
+from ..io import bagio
+from ..io.bag_segments import segment_path
+from ..launcher.restarts import INCOMPLETE_EXIT_CODE
 from . import qos
 from .common import msg_class, spin_node, steady_clock, warm_up
 from .diagnostics import OK, NodeDiagnostics

@@ -6,7 +6,7 @@ Subscribes ``/endoscope/image_raw`` (or its ``compressed`` sibling, with the par
 (mono8, the polyline through the points ``width_px`` wide) when someone listens.
 
 With ``state_dir`` set, the tracker keeps there what a restarted tracker resumes from
-(:mod:`overlay_nodes.resume_state`): the key frame, the camera and the newest confident
+(:mod:`overlay_nodes.tracking.resume_state`): the key frame, the camera and the newest confident
 pose (``registration/confident_pose``, latched). A tracker restarted mid-replay (the key
 frame long gone) reads them back, predicts the cue's view on its first image and finds the
 cue around that prediction; a newer confident pose from the graph replaces the kept one.
@@ -26,8 +26,8 @@ from ..case import cast_cue_points, load_case
 from ..errors import OverlayError
 from ..geometry import CameraModel, project_points
 from ..imaging import frame_to_gray, mono_to_image_fields
-from ..resume_state import ResumeState
-from ..tracking import KeypointTracker, TrackerSettings, draw_cue_mask, homography_between
+from ..tracking.resume_state import ResumeState
+from ..tracking.tracker import KeypointTracker, TrackerSettings, draw_cue_mask, homography_between
 from . import qos
 from .common import (declare_settings, image_input, msg_class, msg_to_pose, raw_image,
                      spin_node, stamp_ns, warm_up, when_spinning)

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..errors import RegistrationError
 from ..geometry import CameraModel, polyline_arc, pose_distance
-from ..tracking import draw_cue_mask
+from ..tracking.tracker import draw_cue_mask
 from .pnp import PnPSettings, solve_pnp
 
 __all__ = ['RegistrationState', 'FrameResult', 'PnPRegistrar', 'SilhouetteRegistrar']

@@ -28,7 +28,7 @@ from ..errors import OverlayError
 from ..evaluation.metrics import target_points
 from ..geometry import (CameraModel, invert_pose, make_pose, polyline_arc, project_points,
                         transform_points)
-from ..raster import rasterize
+from ..render.raster import rasterize
 from .anatomy import make_blob
 
 __all__ = ['CaseSplit', 'SPLITS', 'Scene', 'make_scene', 'make_cases']

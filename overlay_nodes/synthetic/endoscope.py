@@ -8,7 +8,7 @@ import numpy as np
 import trimesh
 
 from ..geometry import CameraModel, transform_points
-from ..raster import rasterize
+from ..render.raster import rasterize
 from .texture import TissueTexture
 
 __all__ = ['SceneObject', 'render_frame', 'EndoscopeOptics']

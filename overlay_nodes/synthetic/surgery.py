@@ -8,7 +8,7 @@ from typing import Callable
 
 import numpy as np
 
-from .. import bagio
+from ..io import bagio
 from ..case import Cue, cast_cue_points, load_case, write_case
 from ..geometry import CameraModel, invert_pose, make_pose, project_points, quaternion_from_pose
 from ..imaging import encode_jpeg

@@ -1,8 +1,8 @@
 """A recording written by a killed recorder and its successor is joined into one bag."""
 import numpy as np
 
-from overlay_nodes import bagio
-from overlay_nodes.bag_segments import has_segments, join_segments, segment_path
+from overlay_nodes.io import bagio
+from overlay_nodes.io.bag_segments import has_segments, join_segments, segment_path
 
 TOPIC, TYPE = '/endoscope/image_raw/compressed', 'sensor_msgs/msg/CompressedImage'
 

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from overlay_nodes import bagio
+from overlay_nodes.io import bagio
 from overlay_nodes.errors import BagError
 
 

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from overlay_nodes import bagio
+from overlay_nodes.io import bagio
 from overlay_nodes.errors import ImageError
 from overlay_nodes.imaging import (decode_compressed, encode_jpeg, frame_to_gray,
                                    frame_to_rgb, image_to_gray, image_to_rgb,

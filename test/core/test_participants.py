@@ -5,7 +5,7 @@ import xml.etree.ElementTree as ET
 import pytest
 
 from overlay_nodes.errors import ConfigError
-from overlay_nodes.participants import (FIRST_ID, MAX_ID, NS, ParticipantIds, data_port,
+from overlay_nodes.launcher.participants import (FIRST_ID, MAX_ID, NS, ParticipantIds, data_port,
                                         discovery_port)
 from overlay_nodes.resources import config_dir
 

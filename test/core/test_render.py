@@ -5,8 +5,8 @@ import numpy as np
 import trimesh
 
 from overlay_nodes.geometry import CameraModel, make_pose, project_points
-from overlay_nodes.overlay import OverlayModel, OverlayStyle, render_overlay
-from overlay_nodes.raster import rasterize
+from overlay_nodes.render.overlay import OverlayModel, OverlayStyle, render_overlay
+from overlay_nodes.render.raster import rasterize
 
 CAM = CameraModel(np.array([[500.0, 0, 159.5], [0, 500.0, 119.5], [0, 0, 1]]), np.zeros(5),
                   320, 240)

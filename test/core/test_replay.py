@@ -1,9 +1,9 @@
 """Bag replay: what ingest publishes, with which stamps and when."""
 import numpy as np
 
-from overlay_nodes import bagio
+from overlay_nodes.io import bagio
 from overlay_nodes.imaging import image_to_rgb
-from overlay_nodes.replay import BagReplay, ReplaySettings
+from overlay_nodes.io.replay import BagReplay, ReplaySettings
 
 
 def test_compressed_bag_is_replayed_raw_with_stamped_camera_info(small_surgery):

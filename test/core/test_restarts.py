@@ -2,7 +2,7 @@
 import pytest
 
 from overlay_nodes.errors import ConfigError
-from overlay_nodes.restarts import RestartPolicy
+from overlay_nodes.launcher.restarts import RestartPolicy
 
 
 def test_crashes_are_restarted_up_to_the_limit():

@@ -4,7 +4,7 @@ import pytest
 
 from overlay_nodes.errors import OverlayError
 from overlay_nodes.geometry import CameraModel, make_pose
-from overlay_nodes.resume_state import ResumeState
+from overlay_nodes.tracking.resume_state import ResumeState
 
 POINTS = np.array([[10.0, 20.0], [30.5, 40.0], [50.0, 61.25], [70.0, 80.0]])
 CAMERA = CameraModel(np.array([[800.0, 0, 320], [0, 800.0, 180], [0, 0, 1]]),

@@ -10,7 +10,7 @@ from overlay_nodes.errors import RegistrationError
 from overlay_nodes.evaluation.metrics import target_points, tre_mm
 from overlay_nodes.geometry import (CameraModel, invert_pose, make_pose, pose_distance,
                                     transform_points)
-from overlay_nodes.raster import rasterize
+from overlay_nodes.render.raster import rasterize
 from overlay_nodes.registration import RegistrationState, SilhouetteRegistrar
 from overlay_nodes.registration.silhouette import (AdamSettings, SilhouetteProblem, fit_adam,
                                                    fit_lm)

@@ -1,5 +1,5 @@
 """Image/result pairing by stamp: order, late results, timeouts; the display queue."""
-from overlay_nodes.sync import DisplayQueue, StampMatcher
+from overlay_nodes.render.sync import DisplayQueue, StampMatcher
 
 SEC = 1_000_000_000
 

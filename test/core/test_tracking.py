@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from overlay_nodes.errors import TrackingError
-from overlay_nodes.tracking import (KeypointTracker, PointStatus, draw_cue_mask,
+from overlay_nodes.tracking.tracker import (KeypointTracker, PointStatus, draw_cue_mask,
                                    homography_between)
 
 

@@ -3,12 +3,12 @@ import cv2
 import numpy as np
 import pytest
 
-from overlay_nodes import bagio
-from overlay_nodes.calibration import camera_yaml_text, load_camera_yaml
+from overlay_nodes.io import bagio
+from overlay_nodes.io.calibration import camera_yaml_text, load_camera_yaml
 from overlay_nodes.errors import OverlayError
 from overlay_nodes.geometry import CameraModel
 from overlay_nodes.imaging import image_to_rgb
-from overlay_nodes.replay import ReplaySettings, VideoReplay
+from overlay_nodes.io.replay import ReplaySettings, VideoReplay
 
 CAM = CameraModel(np.array([[300.0, 0, 159.5], [0, 300.0, 119.5], [0, 0, 1]]),
                   np.array([-0.1, 0.01, 0, 0, 0]), 320, 240)

@@ -34,7 +34,7 @@ def test_console_shows_live_frames_state_and_latency(small_surgery, tmp_path, br
                 return None
         assert wait_for(ready, 30, 'the console to serve')['frames'] == 0
         driver.get(url)
-        graph = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launch', '--bag',
+        graph = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag',
                                   str(bag), '--case', str(case), '--rate', '0.5', '--record',
                                   str(tmp_path / 'rec'), '--log-dir', str(tmp_path / 'logs')],
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

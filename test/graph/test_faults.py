@@ -72,7 +72,7 @@ def test_killed_node_is_restarted_and_the_graph_recovers(long_surgery, tmp_path,
     accurate as the graph's target."""
     bag, case, spec = long_surgery
     out, logs = tmp_path / 'rec', tmp_path / 'logs'
-    proc = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launch', '--bag', str(bag),
+    proc = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag', str(bag),
                              '--case', str(case), '--record', str(out),
                              '--log-dir', str(logs)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

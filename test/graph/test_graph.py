@@ -15,7 +15,7 @@ pytestmark = pytest.mark.graph
 
 
 def _launch(*args, timeout=240):
-    return subprocess.run([sys.executable, '-m', 'overlay_nodes.launch', *args],
+    return subprocess.run([sys.executable, '-m', 'overlay_nodes.launcher.cli', *args],
                           capture_output=True, text=True, timeout=timeout)
 
 
@@ -156,7 +156,7 @@ def test_recorded_bag_passes_mcap_validation_and_reads_in_rosbags(graph_run, tmp
     from mcap.reader import make_reader
     from rosbags.highlevel import AnyReader
 
-    from overlay_nodes import bagio
+    from overlay_nodes.io import bagio
     run, _, _ = graph_run
     files = sorted(run.path.glob('*.mcap'))
     assert files
@@ -194,10 +194,10 @@ def test_sigint_mid_replay_leaves_a_readable_bag(small_surgery, tmp_path):
     import signal
     import time
 
-    from overlay_nodes import bagio
+    from overlay_nodes.io import bagio
     bag, case, spec = small_surgery
     out = tmp_path / 'rec'
-    proc = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launch', '--bag', str(bag),
+    proc = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag', str(bag),
                              '--case', str(case), '--record', str(out), '--rate', '0.3',
                              '--log-dir', str(tmp_path / 'logs')],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -81,7 +81,7 @@ def test_align_draw_and_save_make_a_case_the_graph_runs(small_surgery, tmp_path,
     assert saved.cues[0].closed
     # Clicks land on whole screen pixels: within a pixel of the intended image points.
     assert np.abs(saved.cues[0].points_px - original.cues[0].points_px).max() < 1.5
-    proc = subprocess.run([sys.executable, '-m', 'overlay_nodes.launch', '--bag', str(bag),
+    proc = subprocess.run([sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag', str(bag),
                            '--case', str(work), '--record', str(tmp_path / 'rec'),
                            '--log-dir', str(tmp_path / 'logs')],
                           capture_output=True, text=True, timeout=240)

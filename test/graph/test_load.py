@@ -5,7 +5,8 @@ from pathlib import Path
 
 import pytest
 
-from overlay_nodes.evaluation.load import STAGES, format_load, make_load_bag, run_load
+from overlay_nodes.evaluation.load import STAGES, format_load, make_load_bag
+from overlay_nodes.launcher.load import run_load
 
 pytestmark = pytest.mark.graph
 

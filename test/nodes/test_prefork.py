@@ -10,8 +10,8 @@ pytest.importorskip('rclpy')
 
 
 def test_forked_node_runs_as_its_command_and_its_exit_is_seen(small_surgery, tmp_path):
-    from overlay_nodes.launch import graph_environment
-    from overlay_nodes.prefork import NodeProcess, start_fork_server
+    from overlay_nodes.launcher.processes import graph_environment
+    from overlay_nodes.launcher.prefork import NodeProcess, start_fork_server
     _, case, _ = small_surgery
     env = graph_environment()
     ctx = start_fork_server(['overlay_nodes.nodes.tracker'])

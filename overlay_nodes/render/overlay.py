@@ -15,7 +15,7 @@ import cv2
 import numba
 import numpy as np
 
-from .geometry import CameraModel, transform_points
+from ..geometry import CameraModel, transform_points
 from .raster import project_pinhole, rasterize
 
 __all__ = ['OverlayModel', 'OverlayStyle', 'render_overlay', 'draw_status_bar', 'load_kernels']

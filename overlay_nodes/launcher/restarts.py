@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from .errors import ConfigError
+from ..errors import ConfigError
 
 __all__ = ['RestartPolicy', 'RESTARTABLE', 'CONFIG_EXIT_CODE', 'INCOMPLETE_EXIT_CODE',
            'describe_exit']

@@ -17,8 +17,8 @@ import numpy as np
 
 from . import bagio
 from .calibration import load_camera_yaml
-from .errors import BagError, ConfigError, OverlayError
-from .imaging import decode_compressed
+from ..errors import BagError, ConfigError, OverlayError
+from ..imaging import decode_compressed
 
 __all__ = ['ReplaySettings', 'Outgoing', 'Batch', 'BagReplay', 'VideoReplay']
 

@@ -8,7 +8,7 @@ log-time order, into one bag at ``OUT``. A segment cut short is read with mcap's
 reader up to its last complete chunk (rosbags' writer keeps up to 1 MiB of messages in
 memory before it writes a chunk: that much of a killed recorder's last second is lost).
 
-Pure: no ROS; the message types come from :func:`overlay_nodes.bagio.typestore`.
+Pure: no ROS; the message types come from :func:`overlay_nodes.io.bagio.typestore`.
 """
 from __future__ import annotations
 

@@ -14,8 +14,8 @@ from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from .errors import BagError
-from .resources import msg_dir
+from ..errors import BagError
+from ..resources import msg_dir
 
 __all__ = ['typestore', 'serialize', 'deserialize', 'BagInfo', 'inspect_bag', 'iter_messages',
            'BagWriter', 'stamp_ns', 'make_header', 'IMAGE_TOPIC', 'COMPRESSED_TOPIC',

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from .geometry import CameraModel
+from ..geometry import CameraModel
 
 __all__ = ['Fragments', 'rasterize', 'project_pinhole']
 

@@ -17,7 +17,7 @@ import socket
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-from .errors import ConfigError
+from ..errors import ConfigError
 
 __all__ = ['ParticipantIds', 'discovery_port', 'data_port']
 

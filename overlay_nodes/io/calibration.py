@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .errors import OverlayError
-from .geometry import CameraModel
+from ..errors import OverlayError
+from ..geometry import CameraModel
 
 __all__ = ['load_camera_yaml', 'camera_yaml_text']
 

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import OverlayError
-from .geometry import CameraModel, check_rigid
+from ..errors import OverlayError
+from ..geometry import CameraModel, check_rigid
 
 __all__ = ['ResumeState']
 

@@ -1,0 +1,1 @@
+"""Recorded data in and out: rosbag2 bags, their replay, video files, calibration files."""

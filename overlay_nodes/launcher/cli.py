@@ -1,0 +1,132 @@
+"""``overlay-launch``: the whole node graph, headless, on one recorded surgery.
+
+launch_ros is not on PyPI, so this is a small launcher of its own: it checks the inputs,
+starts each node as its own process with its parameters from ``config/``, waits until
+every edge of the graph is connected, starts the replay, restarts a node that dies (the
+``overlay_launch`` section of the parameters: ``restart``, ``max_restarts``), waits until
+the last frame has been recorded after the compositor, and stops every node.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+import time
+from datetime import datetime
+from pathlib import Path
+
+from ..errors import BagError, CaseError, ConfigError, LaunchError, OverlayError
+from ..io.bag_segments import has_segments, join_segments
+from ..registration.methods import METHODS
+from .plan import GraphPlan, plan_graph
+from .processes import Graph, join_graph, last_line, wait_ready
+from .restarts import INCOMPLETE_EXIT_CODE, describe_exit
+from .supervisor import Supervisor
+
+__all__ = ['main', 'run']
+
+
+def run(plan: GraphPlan, *, log_dir: Path, connect_timeout_s: float = 60.0,
+        progress=print) -> int:
+    """Run the graph to the end of the bag; returns the number of recorded images.
+
+    Writes ``cpu.json`` (CPU seconds per node over the replay) into ``log_dir``.
+    """
+    env = join_graph()
+    import rclpy
+    rclpy.init(args=[])
+    node = rclpy.create_node('overlay_launch')
+    graph = Graph(plan, log_dir, env)
+    supervisor = Supervisor(node, graph, progress)
+    cpu_at_start, started = {}, None
+    try:
+        graph.start()
+        wait_ready(node, graph, connect_timeout_s)
+        progress(f'replaying {plan.images} images from {plan.bag} (logs: {log_dir})')
+        graph.sample_cpu()
+        cpu_at_start, started = dict(graph.cpu_s), time.monotonic()
+        deadline = started + plan.duration_s / plan.rate + 60.0
+        while True:
+            graph.sample_cpu()
+            supervisor.check()
+            if graph.procs['recorder'].poll() is not None:
+                break
+            if time.monotonic() > deadline + 10.0 * len(supervisor.events):
+                raise LaunchError('the last frame did not reach the recorder in time '
+                                  f'(see {log_dir})')
+            rclpy.spin_once(node, timeout_sec=0.1)
+        recorder = graph.procs['recorder']
+        if recorder.returncode == INCOMPLETE_EXIT_CODE:
+            raise LaunchError(f'the replay ended but the last frame never reached '
+                              f'{plan.stop_topic} (see {log_dir}); {plan.record} holds the rest')
+        if recorder.returncode != 0:
+            raise LaunchError(f'recorder {describe_exit(recorder.returncode)}: '
+                              f'{last_line(log_dir / "recorder.log")}')
+    finally:
+        graph.stop()
+        node.destroy_node()
+        rclpy.try_shutdown()
+        if started is not None:
+            used = {k: round(v - cpu_at_start.get(k, 0.0), 3)
+                    for k, v in graph.cpu_total().items()}
+            (log_dir / 'cpu.json').write_text(json.dumps(
+                {'replay_wall_s': round(time.monotonic() - started, 3), 'cpu_s': used},
+                indent=2))
+        if has_segments(plan.record):       # the recorder was restarted (on SIGINT too)
+            _join_recording(plan.record, progress)
+    return plan.images
+
+
+def _join_recording(record: Path, progress) -> None:
+    try:
+        report = join_segments(record)
+    except BagError as exc:
+        raise LaunchError(f'{exc}; the segments stay in {record}') from None
+    cut = f'; cut short by a kill: {", ".join(report.cut_short)}' if report.cut_short else ''
+    progress(f'joined {report.segments} recorder segments into {record} '
+             f'({report.messages} messages{cut})')
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog='overlay-launch', description=__doc__.splitlines()[0])
+    p.add_argument('--bag', required=True, help='rosbag2 folder or .mcap file to replay')
+    p.add_argument('--case', required=True, help='case file (YAML)')
+    p.add_argument('--method', default='pnp', help=f'registration method ({", ".join(METHODS)})')
+    p.add_argument('--record', help='output bag (rosbag2 mcap); default runs/overlay_<time>')
+    p.add_argument('--rate', type=float, default=1.0, help='replay rate (1 = recorded speed)')
+    p.add_argument('--params', help='extra ROS parameter file, applied after config/graph.yaml')
+    p.add_argument('--clock', action='store_true',
+                   help='publish /clock from the bag and run every node with use_sim_time')
+    p.add_argument('--log-dir', help='node logs (default ~/.ros/log/overlay_<time>)')
+    a = p.parse_args(argv)
+    stamp = datetime.now().strftime('overlay_%Y%m%d_%H%M%S')
+    log_dir = Path(a.log_dir) if a.log_dir else \
+        Path(os.environ.get('ROS_LOG_DIR', Path.home() / '.ros' / 'log')) / stamp
+    signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        plan = plan_graph(a.bag, a.case, method=a.method, record=a.record, rate=a.rate,
+                          params=a.params, sim_time=a.clock)
+        images = run(plan, log_dir=log_dir, progress=lambda m: print(m, file=sys.stderr))
+    except (BagError, CaseError, ConfigError) as exc:
+        print(f'overlay-launch: {exc}', file=sys.stderr)
+        return 2
+    except OverlayError as exc:
+        print(f'overlay-launch: {exc}', file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print('overlay-launch: interrupted; nodes stopped, the bag holds what was recorded',
+              file=sys.stderr)
+        return 130
+    print(f'overlay-launch: {images} images replayed; recorded to {plan.record}',
+          file=sys.stderr)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Drawing the patient model: the rasterizer, the overlay, and pairing frames with poses."""
