@@ -22,13 +22,14 @@ import cv2
 import numpy as np
 import yaml
 
-from overlay_nodes.io import bagio
+from overlay_nodes import graph
 from overlay_nodes.case import load_case
 from overlay_nodes.evaluation.metrics import target_points
 from overlay_nodes.evaluation.report import format_summary, summarise
 from overlay_nodes.evaluation.runs import read_run
 from overlay_nodes.imaging import frame_to_rgb
-from overlay_nodes.resources import config_dir
+from overlay_nodes.io import bagio
+from overlay_nodes.settings import RecorderSettings
 
 TARGETS = {'tre_median_mm': 2.0, 'pose_fraction': 0.98, 'latency_p50_ms': 30.0,
            'latency_p95_ms': 50.0}
@@ -67,13 +68,13 @@ def main(argv=None) -> int:
     out = Path(a.out)
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
-    graph = yaml.safe_load((config_dir() / 'graph.yaml').read_text())
-    topics = list(graph['recorder']['ros__parameters']['topics'])
+    topics = list(RecorderSettings.topics)
     if a.raw:
-        topics += ['/endoscope/image_raw', '/overlay/image']
+        topics += [graph.IMAGE.path, graph.OVERLAY.path]
     params = out / 'bench_params.yaml'
     params.write_text(yaml.safe_dump({'recorder': {'ros__parameters': {'topics': topics}}}))
-    cmd = [sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag', a.bag, '--case', a.case,
+    cmd = [sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag', a.bag, '--case',
+           a.case,
            '--method', a.method, '--record', str(out / 'run'), '--params', str(params),
            '--log-dir', str(out / 'logs')]
     print('running:', ' '.join(cmd), flush=True)
@@ -88,7 +89,7 @@ def main(argv=None) -> int:
     (out / 'summary.json').write_text(json.dumps(summary, indent=2))
     print(format_summary(summary))
     dropped = summary['frames'] - summary['overlays']
-    lat = summary['latency_ms_from_input']['/overlay/image/compressed']
+    lat = summary['latency_ms_from_input'][graph.OVERLAY_COMPRESSED.path]
     checks = {
         'tre_median_mm': (summary['tre_mm']['p50'], '<='),
         'pose_fraction': (summary['pose_fraction'], '>='),

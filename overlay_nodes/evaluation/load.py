@@ -1,13 +1,14 @@
 """Load test of the node graph: a high-resolution, high-rate stream for a fixed time.
 
 :func:`make_load_bag` rescales a recorded surgery (its frames, camera_info and case) to
-another size and rate; :func:`overlay_nodes.launcher.load.run_load` replays it in a loop through the processing nodes
-(no recorder: nothing is written to disk) and measures, from its own subscriber, what a
-console would see: frames in and out of every stage (from ``/diagnostics``), drops,
-latency from camera_info to compressed overlay of the same stamp, and each node's resident
-memory once a second. Latency figures and "start" memory are taken after the warm-up (the
-first tenth of the run, at least 3 s: the first 1080p frames meet first-touch buffers and
-lazy set-up in every stage); "end" is the last memory sample.
+another size and rate; :func:`overlay_nodes.launcher.load.run_load` replays it in a loop
+through the processing nodes (no recorder: nothing is written to disk) and measures, from
+its own subscriber, what a console would see: frames in and out of every stage (from
+``/diagnostics``), drops, latency from camera_info to compressed overlay of the same stamp,
+and each node's resident memory once a second; :func:`summarise` makes the figures of it.
+Latency figures and "start" memory are taken after the warm-up (the first tenth of the
+run, at least 3 s: the first 1080p frames meet first-touch buffers and lazy set-up in
+every stage); "end" is the last memory sample.
 """
 from __future__ import annotations
 
@@ -18,12 +19,14 @@ import cv2
 import numpy as np
 import yaml
 
+from .. import graph
 from ..io import bagio
 from ..imaging import encode_jpeg, frame_to_rgb
+from ..registration.frames import RegistrationState
 
 __all__ = ['make_load_bag', 'summarise', 'format_load', 'rss_mb', 'STAGES']
 
-STAGES = ('ingest', 'tracker', 'registration', 'compositor')
+STAGES = ('ingest', 'tracker', 'registration', 'compositor')   # no recorder
 
 
 def make_load_bag(src_bag, src_case, out_dir, *, width: int = 1920, height: int = 1080,
@@ -42,11 +45,11 @@ def make_load_bag(src_bag, src_case, out_dir, *, width: int = 1920, height: int 
     images, info, truth = [], None, {}
     for topic, msgtype, _, raw in bagio.iter_messages(src_bag):
         msg = bagio.deserialize(raw, msgtype)
-        if topic == bagio.CAMERA_INFO_TOPIC and info is None:
+        if topic == graph.CAMERA_INFO.path and info is None:
             info = msg
-        elif topic == bagio.GROUND_TRUTH_TOPIC:
+        elif topic == graph.GROUND_TRUTH.path:
             truth[bagio.stamp_ns(msg.header.stamp)] = msg
-        elif topic in (bagio.COMPRESSED_TOPIC, bagio.IMAGE_TOPIC) and len(images) < frames:
+        elif topic in (graph.COMPRESSED.path, graph.IMAGE.path) and len(images) < frames:
             images.append(msg)
     if info is None or not images:
         raise bagio.BagError(f'{src_bag} has no camera_info or no images')
@@ -66,12 +69,12 @@ def make_load_bag(src_bag, src_case, out_dir, *, width: int = 1920, height: int 
             jpeg = types['sensor_msgs/msg/CompressedImage'](
                 header=header, format='jpeg', data=np.frombuffer(encode_jpeg(rgb, 90), np.uint8))
             info.header = header
-            writer.write(bagio.CAMERA_INFO_TOPIC, t_ns, info, 'sensor_msgs/msg/CameraInfo')
-            writer.write(bagio.COMPRESSED_TOPIC, t_ns, jpeg, 'sensor_msgs/msg/CompressedImage')
+            writer.write(graph.CAMERA_INFO.path, t_ns, info, 'sensor_msgs/msg/CameraInfo')
+            writer.write(graph.COMPRESSED.path, t_ns, jpeg, 'sensor_msgs/msg/CompressedImage')
             gt = truth.get(bagio.stamp_ns(msg.header.stamp))
             if gt is not None:
                 gt.header = header
-                writer.write(bagio.GROUND_TRUTH_TOPIC, t_ns, gt,
+                writer.write(graph.GROUND_TRUTH.path, t_ns, gt,
                              'geometry_msgs/msg/PoseStamped')
     doc = yaml.safe_load(case.read_text())
     for cue in doc['cues']:
@@ -100,22 +103,21 @@ def _percentiles(values) -> dict:
 
 
 def summarise(method, seconds, probe, rss, start: float) -> dict:
-    t = probe.totals
+    t, D = probe.totals, graph.DIAG
     get = lambda node, key: int(t.get(node, {}).get(key, 0))   # noqa: E731
-    registration_keys = [k for k in t.get('registration', {}) if k.startswith('frames ')
-                         and k != 'frames skipped']
+    registration_keys = [graph.DIAG.frames_in(s.name) for s in RegistrationState]
     # in: what reached the stage; out: what it published; dropped: what its upstream
     # published that it did not (latest frame wins at the subscriber, or skipped).
     registered = sum(get('registration', k) for k in registration_keys)
     stages = {
-        'ingest': (get('ingest', 'images out'), get('ingest', 'images out'), None),
-        'tracker': (get('tracker', 'images') + get('tracker', 'images skipped'),
-                    get('tracker', 'images'), 'ingest'),
-        'registration': (registered + get('registration', 'frames skipped'), registered,
+        'ingest': (get('ingest', D.images_out), get('ingest', D.images_out), None),
+        'tracker': (get('tracker', D.images_tracked) + get('tracker', D.images_skipped),
+                    get('tracker', D.images_tracked), 'ingest'),
+        'registration': (registered + get('registration', D.frames_skipped), registered,
                          'tracker'),
-        'compositor': (get('compositor', 'images in'),
+        'compositor': (get('compositor', D.images_in),
                        sum(get('compositor', k) for k in
-                           ('overlays out', 'doubtful out', 'unregistered out')), 'ingest'),
+                           (D.overlays_out, D.doubtful_out, D.unregistered_out)), 'ingest'),
     }
     stages = {name: {'in': i, 'out': o,
                      'dropped': max(0, stages[up][1] - o) if up else 0,

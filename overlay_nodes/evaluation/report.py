@@ -14,6 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .. import graph
 from ..io import bagio
 from ..case import load_case
 from ..errors import OverlayError
@@ -35,7 +36,7 @@ def _stats(values) -> dict:
 def summarise(run: RecordedRun, targets: np.ndarray) -> dict:
     """Per-run figures: coverage, TRE against ground truth, latencies and stage times."""
     n = len(run.frames)
-    input_topic = next(t for t in (bagio.IMAGE_TOPIC, bagio.COMPRESSED_TOPIC)
+    input_topic = next(t for t in (graph.IMAGE.path, graph.COMPRESSED.path)
                        if t in run.topics)
     t_in = run.log_times(input_topic)
     tre, trans, rot = [], [], []
@@ -51,7 +52,7 @@ def summarise(run: RecordedRun, targets: np.ndarray) -> dict:
                 ('INITIALISING', 'REGISTERED', 'DEGRADED', 'LOST')[f.status.state])
         states[name] = states.get(name, 0) + 1
     latency = {}
-    for topic in ('/tracking/keypoints', '/registration/status') + OVERLAY_TOPICS:
+    for topic in (graph.KEYPOINTS.path, graph.STATUS.path) + OVERLAY_TOPICS:
         if topic in run.topics:
             latency[topic] = _stats((run.log_times(topic) - t_in) / 1e6)
     status = [f.status for f in run.frames if f.status is not None]
@@ -106,7 +107,7 @@ def plot_summary(run: RecordedRun, targets: np.ndarray, path: Path) -> None:
     tre = np.array([tre_mm(f.T_est, f.T_true, targets)
                     if f.T_est is not None and f.T_true is not None else np.nan
                     for f in run.frames])
-    input_topic = next(x for x in (bagio.IMAGE_TOPIC, bagio.COMPRESSED_TOPIC) if x in run.topics)
+    input_topic = next(x for x in (graph.IMAGE.path, graph.COMPRESSED.path) if x in run.topics)
     fig, (a, b) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
     a.plot(t, tre, '.-', ms=3, lw=0.8)
     missing = np.array([f.T_est is None for f in run.frames])
@@ -116,7 +117,7 @@ def plot_summary(run: RecordedRun, targets: np.ndarray, path: Path) -> None:
     a.set_ylabel('TRE (mm)')
     a.set_title(f'{run.path.name}: registration error and latency per frame')
     a.grid(alpha=0.3)
-    for topic in ('/tracking/keypoints', '/registration/status') + OVERLAY_TOPICS:
+    for topic in (graph.KEYPOINTS.path, graph.STATUS.path) + OVERLAY_TOPICS:
         if topic in run.topics:
             b.plot(t, (run.log_times(topic) - run.log_times(input_topic)) / 1e6, '.', ms=3,
                    label=topic)
@@ -132,7 +133,7 @@ def plot_summary(run: RecordedRun, targets: np.ndarray, path: Path) -> None:
 def write_video(run_path: Path, out: Path, fps: float = 30.0) -> int:
     """``overlay.mp4`` from the recorded ``/overlay/image/compressed`` frames."""
     writer, count = None, 0
-    for _, msgtype, _, raw in bagio.iter_messages(run_path, ['/overlay/image/compressed']):
+    for _, msgtype, _, raw in bagio.iter_messages(run_path, [graph.OVERLAY_COMPRESSED.path]):
         rgb = decode_compressed(bagio.deserialize(raw, msgtype))
         if writer is None:
             writer = cv2.VideoWriter(str(out), cv2.VideoWriter_fourcc(*'mp4v'), fps,

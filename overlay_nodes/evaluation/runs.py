@@ -6,13 +6,14 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import graph
 from ..io import bagio
 from ..geometry import pose_from_quaternion
 
 __all__ = ['FrameRecord', 'RecordedRun', 'read_run', 'read_diagnostics', 'INPUT_TOPICS']
 
-INPUT_TOPICS = (bagio.IMAGE_TOPIC, bagio.COMPRESSED_TOPIC)
-OVERLAY_TOPICS = ('/overlay/image', '/overlay/image/compressed')
+INPUT_TOPICS = (graph.IMAGE.path, graph.COMPRESSED.path)
+OVERLAY_TOPICS = (graph.OVERLAY.path, graph.OVERLAY_COMPRESSED.path)
 
 
 @dataclass
@@ -50,7 +51,7 @@ def read_run(path) -> RecordedRun:
     by_stamp: dict[int, FrameRecord] = {}
     images: list[int] = []
     for topic, msgtype, log_ns, raw in bagio.iter_messages(path):
-        if topic == bagio.CAMERA_INFO_TOPIC:
+        if topic == graph.CAMERA_INFO.path:
             continue
         msg = bagio.deserialize(raw, msgtype)
         stamp = bagio.stamp_ns(msg.header.stamp) if hasattr(msg, 'header') else None
@@ -60,13 +61,13 @@ def read_run(path) -> RecordedRun:
         rec.log_ns.setdefault(topic, log_ns)
         if topic in INPUT_TOPICS and topic == info.image_topic:
             images.append(stamp)
-        elif topic == '/registration/pose':
+        elif topic == graph.POSE.path:
             rec.T_est = _pose(msg.pose)
-        elif topic == bagio.GROUND_TRUTH_TOPIC:
+        elif topic == graph.GROUND_TRUTH.path:
             rec.T_true = _pose(msg.pose)
-        elif topic == '/registration/status':
+        elif topic == graph.STATUS.path:
             rec.status = msg
-        elif topic == '/tracking/keypoints':
+        elif topic == graph.KEYPOINTS.path:
             rec.keypoints = msg
     frames = [by_stamp[s] for s in sorted(set(images))]
     return RecordedRun(path, frames, {t: c for t, (_, c) in info.topics.items()})
@@ -76,7 +77,7 @@ def read_diagnostics(path) -> list[tuple[int, str, dict]]:
     """``(log time ns, status name, {key: value})`` of every recorded ``/diagnostics``
     status, in log order."""
     out = []
-    for _, msgtype, log_ns, raw in bagio.iter_messages(path, ['/diagnostics']):
+    for _, msgtype, log_ns, raw in bagio.iter_messages(path, [graph.DIAGNOSTICS.path]):
         for status in bagio.deserialize(raw, msgtype).status:
             out.append((log_ns, status.name, {kv.key: kv.value for kv in status.values}))
     return out

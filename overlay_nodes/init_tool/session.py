@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 import yaml
 
+from .. import graph
 from ..io import bagio
 from ..case import Case, Cue, cast_rays, load_case
 from ..cue_quality import cue_warnings
@@ -39,9 +40,9 @@ def load_keyframe(bag, index: int) -> tuple[np.ndarray, CameraModel]:
                            f'{info.image_count} images')
     camera, n = None, -1
     for topic, msgtype, _, raw in bagio.iter_messages(bag, [info.image_topic,
-                                                             bagio.CAMERA_INFO_TOPIC]):
+                                                             graph.CAMERA_INFO.path]):
         msg = bagio.deserialize(raw, msgtype)
-        if topic == bagio.CAMERA_INFO_TOPIC:
+        if topic == graph.CAMERA_INFO.path:
             camera = CameraModel.from_fields(msg.k, msg.d, msg.width, msg.height)
             continue
         n += 1
@@ -49,7 +50,7 @@ def load_keyframe(bag, index: int) -> tuple[np.ndarray, CameraModel]:
             rgb = frame_to_rgb(msg)
             break
     if camera is None:   # camera_info recorded after the image: take the first one
-        for _, msgtype, _, raw in bagio.iter_messages(bag, [bagio.CAMERA_INFO_TOPIC]):
+        for _, msgtype, _, raw in bagio.iter_messages(bag, [graph.CAMERA_INFO.path]):
             msg = bagio.deserialize(raw, msgtype)
             camera = CameraModel.from_fields(msg.k, msg.d, msg.width, msg.height)
             break

@@ -14,17 +14,13 @@ from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
+from .. import graph
 from ..errors import BagError
 from ..resources import msg_dir
 
 __all__ = ['typestore', 'serialize', 'deserialize', 'BagInfo', 'inspect_bag', 'iter_messages',
-           'BagWriter', 'stamp_ns', 'make_header', 'IMAGE_TOPIC', 'COMPRESSED_TOPIC',
-           'CAMERA_INFO_TOPIC', 'GROUND_TRUTH_TOPIC']
+           'BagWriter', 'stamp_ns', 'make_header']
 
-IMAGE_TOPIC = '/endoscope/image_raw'
-COMPRESSED_TOPIC = '/endoscope/image_raw/compressed'
-CAMERA_INFO_TOPIC = '/endoscope/camera_info'
-GROUND_TRUTH_TOPIC = '/ground_truth/pose'
 OWN_PACKAGE = 'overlay_msgs'
 
 
@@ -107,13 +103,15 @@ def inspect_bag(path, *, require_camera: bool = True) -> BagInfo:
         duration = (reader.end_time - reader.start_time) / 1e9 if topics else 0.0
     finally:
         reader.close()
-    image_topic = next((t for t in (IMAGE_TOPIC, COMPRESSED_TOPIC) if topics.get(t, (0, 0))[1]),
+    image_topic = next((t for t in (graph.IMAGE.path, graph.COMPRESSED.path)
+                        if topics.get(t, (0, 0))[1]),
                        '')
     if require_camera:
         if not image_topic:
-            raise BagError(f'bag {path} has no images on {IMAGE_TOPIC} or {COMPRESSED_TOPIC}')
-        if not topics.get(CAMERA_INFO_TOPIC, (0, 0))[1]:
-            raise BagError(f'bag {path} has no {CAMERA_INFO_TOPIC} message')
+            raise BagError(f'bag {path} has no images on {graph.IMAGE.path} or '
+                           f'{graph.COMPRESSED.path}')
+        if not topics.get(graph.CAMERA_INFO.path, (0, 0))[1]:
+            raise BagError(f'bag {path} has no {graph.CAMERA_INFO.path} message')
     count = topics[image_topic][1] if image_topic else 0
     return BagInfo(path, topics, image_topic, count, duration)
 

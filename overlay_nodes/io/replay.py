@@ -15,6 +15,7 @@ from typing import Callable, Iterator
 import cv2
 import numpy as np
 
+from .. import graph
 from . import bagio
 from .calibration import load_camera_yaml
 from ..errors import BagError, ConfigError, OverlayError
@@ -95,16 +96,16 @@ class BagReplay:
         return self.info.image_count
 
     def _first_camera_info(self):
-        for _, msgtype, _, raw in bagio.iter_messages(self.path, [bagio.CAMERA_INFO_TOPIC]):
+        for _, msgtype, _, raw in bagio.iter_messages(self.path, [graph.CAMERA_INFO.path]):
             return bagio.deserialize(raw, msgtype)
-        raise BagError(f'bag {self.path} has no {bagio.CAMERA_INFO_TOPIC} message')
+        raise BagError(f'bag {self.path} has no {graph.CAMERA_INFO.path} message')
 
     def topics(self) -> dict[str, str]:
         """Every topic this replay publishes, with its type."""
         out = {t: m for t, (m, c) in self.info.topics.items() if c}
-        out[bagio.CAMERA_INFO_TOPIC] = CAMERA_INFO
-        if self.info.image_topic == bagio.COMPRESSED_TOPIC and self.settings.decode_compressed:
-            out[bagio.IMAGE_TOPIC] = IMAGE
+        out[graph.CAMERA_INFO.path] = CAMERA_INFO
+        if self.info.image_topic == graph.COMPRESSED.path and self.settings.decode_compressed:
+            out[graph.IMAGE.path] = IMAGE
         return out
 
     def batches(self) -> Iterator[Batch]:
@@ -118,7 +119,7 @@ class BagReplay:
                 if resume and first is None:
                     stamp = _stamp_or_none(raw, msgtype)
                     if stamp is not None and stamp <= resume:
-                        if topic == bagio.CAMERA_INFO_TOPIC:
+                        if topic == graph.CAMERA_INFO.path:
                             self._camera_info = bagio.deserialize(raw, msgtype)
                         continue
                 if first is None:
@@ -126,7 +127,7 @@ class BagReplay:
                 if t_ns < first:
                     continue
                 last_due = lap_start + (t_ns - first) / 1e9 / s.rate
-                if topic == bagio.CAMERA_INFO_TOPIC:
+                if topic == graph.CAMERA_INFO.path:
                     self._camera_info = bagio.deserialize(raw, msgtype)
                     continue     # re-published with each image instead
                 batch = Batch(last_due, t_ns, [Outgoing(topic, msgtype, bytes(raw))])
@@ -140,7 +141,7 @@ class BagReplay:
     def _add_image(self, batch: Batch, topic: str, msgtype: str, raw) -> None:
         msg = bagio.deserialize(raw, msgtype)
         batch.image_stamp_ns = bagio.stamp_ns(msg.header.stamp)
-        if topic == bagio.COMPRESSED_TOPIC and self.settings.decode_compressed and \
+        if topic == graph.COMPRESSED.path and self.settings.decode_compressed and \
                 self.want_raw():
             try:
                 rgb = decode_compressed(msg)
@@ -150,9 +151,9 @@ class BagReplay:
             image = bagio.typestore().types[IMAGE](
                 header=msg.header, height=rgb.shape[0], width=rgb.shape[1], encoding='rgb8',
                 is_bigendian=0, step=rgb.shape[1] * 3, data=rgb.reshape(-1))
-            batch.messages.append(Outgoing(bagio.IMAGE_TOPIC, IMAGE,
+            batch.messages.append(Outgoing(graph.IMAGE.path, IMAGE,
                                            bagio.serialize(image, IMAGE)))
-        batch.messages.append(Outgoing(bagio.CAMERA_INFO_TOPIC, CAMERA_INFO,
+        batch.messages.append(Outgoing(graph.CAMERA_INFO.path, CAMERA_INFO,
                                        _camera_info_for(self._camera_info, msg.header)))
 
 
@@ -189,7 +190,7 @@ class VideoReplay:
         return cap
 
     def topics(self) -> dict[str, str]:
-        return {bagio.IMAGE_TOPIC: IMAGE, bagio.CAMERA_INFO_TOPIC: CAMERA_INFO}
+        return {graph.IMAGE.path: IMAGE, graph.CAMERA_INFO.path: CAMERA_INFO}
 
     def batches(self, start_wall_ns: int) -> Iterator[Batch]:
         types = bagio.typestore().types
@@ -221,9 +222,9 @@ class VideoReplay:
                 image = types[IMAGE](header=header, height=cam.height, width=cam.width,
                                      encoding='rgb8', is_bigendian=0, step=cam.width * 3,
                                      data=rgb.reshape(-1))
-                yield Batch(due, t_ns, [Outgoing(bagio.IMAGE_TOPIC, IMAGE,
+                yield Batch(due, t_ns, [Outgoing(graph.IMAGE.path, IMAGE,
                                                  bagio.serialize(image, IMAGE)),
-                                        Outgoing(bagio.CAMERA_INFO_TOPIC, CAMERA_INFO,
+                                        Outgoing(graph.CAMERA_INFO.path, CAMERA_INFO,
                                                  _camera_info_for(info, header))], t_ns)
                 frame += 1
                 index += 1

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 from ..evaluation.load import STAGES, rss_mb, summarise
+from .. import graph
 from ..io import bagio
 
 __all__ = ['run_load']
@@ -34,11 +35,13 @@ class _Probe:
         self.overlays: list[tuple[float, int, int]] = []   # (arrival s, stamp, received ns)
         self.totals: dict[str, dict[str, float]] = {}
         self.stage_ms: dict[str, list[float]] = {}   # each second's median compute time
-        node.create_subscription(CameraInfo, '/endoscope/camera_info', self._on_info,
+        node.create_subscription(CameraInfo, graph.CAMERA_INFO.path, self._on_info,
                                  qos.record_profile(()))
-        node.create_subscription(CompressedImage, '/overlay/image/compressed', self._on_overlay,
+        node.create_subscription(CompressedImage, graph.OVERLAY_COMPRESSED.path,
+                                 self._on_overlay,
                                  qos.IMAGE_SUB_DISPLAY, raw=True)
-        node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, qos.STATE)
+        node.create_subscription(DiagnosticArray, graph.DIAGNOSTICS.path, self._on_diag,
+                                 qos.STATE)
 
     def _on_info(self, msg, info) -> None:
         self.info_at.setdefault(bagio.stamp_ns(msg.header.stamp), []).append(
@@ -61,19 +64,16 @@ class _Probe:
 
     def _on_diag(self, msg) -> None:
         for status in msg.status:
-            values = {}
-            for kv in status.values:
-                if kv.key.endswith(' total'):
-                    values[kv.key[:-6]] = float(kv.value)
-                elif kv.key == 'stage time p50 ms':
-                    self.stage_ms.setdefault(status.name.removeprefix('overlay/'), []).append(
-                        float(kv.value))
-            self.totals[status.name.removeprefix('overlay/')] = values
+            values = {kv.key: kv.value for kv in status.values}
+            node = graph.node_of(status.name)
+            if graph.DIAG.stage_p50_ms in values:
+                self.stage_ms.setdefault(node, []).append(float(values[graph.DIAG.stage_p50_ms]))
+            self.totals[node] = graph.totals(values)
 
 
 def run_load(bag, case, *, method: str = 'pnp', seconds: float = 60.0, log_dir,
              progress=print) -> dict:
-    """Replay ``bag`` in a loop through the graph for ``seconds``; the measurements."""
+    """Replay ``bag`` in a loop through the running for ``seconds``; the measurements."""
     import rclpy
 
     from ..errors import LaunchError
@@ -86,30 +86,30 @@ def run_load(bag, case, *, method: str = 'pnp', seconds: float = 60.0, log_dir,
     rclpy.init(args=[])
     node = rclpy.create_node('overlay_load')
     probe = _Probe(node)
-    graph = Graph(plan, log_dir, env, nodes=STAGES)
-    graph.extra['ingest'] = {'loop': True}
+    running = Graph(plan, log_dir, env, nodes=STAGES)
+    running.extra['ingest'] = {'loop': True}
     rss: dict[str, list[float]] = {}
     try:
-        graph.start()
-        wait_ready(node, graph, 90.0)
+        running.start()
+        wait_ready(node, running, 90.0)
         progress(f'{method}: streaming {bag} in a loop for {seconds:.0f} s')
         start = time.monotonic()
         next_sample = start
         while time.monotonic() - start < seconds:
             rclpy.spin_once(node, timeout_sec=0.02)
-            graph.check_alive()
+            running.check_alive()
             if time.monotonic() >= next_sample:
-                for name, proc in graph.procs.items():
+                for name, proc in running.procs.items():
                     rss.setdefault(name, []).append(rss_mb(proc.pid))
                 next_sample += 1.0
-        graph.procs['ingest'].send_signal(2)         # stop the source, let the rest drain
+        running.procs['ingest'].send_signal(2)         # stop the source, let the rest drain
         drain = time.monotonic() + 2.5
         while time.monotonic() < drain:
             rclpy.spin_once(node, timeout_sec=0.02)
-        if graph.procs['ingest'].poll() is None:
+        if running.procs['ingest'].poll() is None:
             raise LaunchError('the ingest did not stop')
     finally:
-        graph.stop()
+        running.stop()
         node.destroy_node()
         rclpy.try_shutdown()
     return summarise(method, seconds, probe, rss, start)

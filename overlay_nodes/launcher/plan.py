@@ -9,30 +9,18 @@ from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 
-import yaml
-
+from .. import graph
 from ..case import MIN_PNP_POINTS, cast_cue_points, load_case
-from ..errors import CaseError, ConfigError
+from ..errors import CaseError, ConfigError, OverlayError
 from ..geometry import CameraModel
 from ..io import bagio
 from ..registration.methods import METHODS
 from ..resources import config_dir
+from ..settings import (NODE_PARAMETERS, LauncherSettings, RecorderSettings, build,
+                        check_parameter_file, section_overrides)
 from .restarts import RestartPolicy
 
-__all__ = ['GraphPlan', 'plan_graph', 'node_arguments', 'NODES']
-
-NODES = ('recorder', 'registration', 'compositor', 'tracker', 'ingest')
-# Subscriptions that must be matched before the replay starts: topic -> nodes. The nodes
-# that take the frames take them as the bag holds them (``image_transport``): a compressed
-# bag's JPEGs cost them less to receive and decode than raw frames cost to receive.
-IMAGE_CONSUMERS = ('tracker', 'compositor')
-EDGES = {
-    '/endoscope/camera_info': ('registration', 'compositor'),
-    '/tracking/keypoints': ('registration',),
-    '/registration/status': ('compositor',),
-}
-
-
+__all__ = ['GraphPlan', 'plan_graph', 'node_values', 'node_arguments']
 
 @dataclass(frozen=True)
 class GraphPlan:
@@ -58,22 +46,13 @@ class GraphPlan:
 
     @property
     def image_transport(self) -> str:
-        """How the tracker and compositor take the frames: as the bag holds them."""
-        return 'compressed' if self.image_topic == bagio.COMPRESSED_TOPIC else 'raw'
+        """How the tracker and compositor take the frames: as the bag holds them. A
+        compressed bag's JPEGs cost them less to receive and decode than raw frames."""
+        return 'compressed' if self.image_topic == graph.COMPRESSED.path else 'raw'
 
     def edges(self) -> dict[str, tuple[str, ...]]:
         """Every subscription of the graph that must match before the replay."""
-        return {self.image_topic: IMAGE_CONSUMERS, **EDGES}
-
-
-def _section_params(files, node: str) -> dict:
-    """The parameters a node named ``node`` would get from these files, in order."""
-    merged = {}
-    for f in files:
-        doc = yaml.safe_load(Path(f).read_text()) or {}
-        for key in ('/**', node, f'/{node}'):
-            merged.update((doc.get(key) or {}).get('ros__parameters', {}) or {})
-    return merged
+        return graph.edges_before_replay(self.image_transport)
 
 
 def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
@@ -91,9 +70,9 @@ def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
                         f'at least {MIN_PNP_POINTS}')
     stamps, camera = [], None
     for topic, msgtype, _, raw in bagio.iter_messages(bag, [info.image_topic,
-                                                            bagio.CAMERA_INFO_TOPIC]):
+                                                            graph.CAMERA_INFO.path]):
         msg = bagio.deserialize(raw, msgtype)
-        if topic == bagio.CAMERA_INFO_TOPIC:
+        if topic == graph.CAMERA_INFO.path:
             if camera is None:
                 camera = CameraModel.from_fields(msg.k, msg.d, msg.width, msg.height)
         else:
@@ -109,61 +88,73 @@ def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
         raise ConfigError(f'--record {record} exists already; choose a new path')
     files = (config_dir() / 'graph.yaml',) + ((Path(params),) if params else ())
     for f in files:
-        if not f.is_file():
-            raise ConfigError(f'parameter file {f} does not exist')
-        try:
-            yaml.safe_load(f.read_text())
-        except yaml.YAMLError as exc:
-            raise ConfigError(f'parameter file {f} is not valid YAML ({exc})') from None
-    rec = _section_params(files, 'recorder')
-    launcher = _section_params(files, 'overlay_launch')
-    policy = RestartPolicy(launcher.get('restart', 'on-failure'),
-                           launcher.get('max_restarts', 3))
-    prefork = launcher.get('prefork', True)
-    if not isinstance(prefork, bool):
-        raise ConfigError(f'overlay_launch prefork must be true or false, got {prefork!r}')
-    topics = [info.image_topic] + [t for t in rec.get('topics', []) if t != info.image_topic]
-    stop_topic = rec.get('stop_topic', '/overlay/image/compressed')
+        check_parameter_file(f)
+    rec = section_overrides(files, 'recorder')
+    launcher = build(LauncherSettings, section_overrides(files, 'overlay_launch'))
+    policy = RestartPolicy(launcher.restart, launcher.max_restarts)
+    recorded = rec.get('topics', RecorderSettings.topics)
+    topics = [info.image_topic] + [t for t in recorded if t != info.image_topic]
+    stop_topic = rec.get('stop_topic') or graph.STOP_TOPIC.path
     if stop_topic not in topics:
         topics.append(stop_topic)
-    return GraphPlan(bag, case, method, record, float(rate), files, info.image_topic,
+    plan = GraphPlan(bag, case, method, record, float(rate), files, info.image_topic,
                      len(stamps), stamps[case_obj.keyframe_index], max(stamps),
                      info.duration_s, tuple(topics), stop_topic, bool(sim_time),
-                     policy.mode, policy.max_restarts, prefork)
+                     policy.mode, policy.max_restarts, launcher.prefork)
+    for name in graph.NODES:      # every node's settings as it will build them
+        values = {**section_overrides(files, name), **node_values(plan, name)}
+        for cls, prefix in NODE_PARAMETERS[name]:
+            try:
+                build(cls, values, prefix)
+            except ConfigError:
+                raise
+            except OverlayError as exc:     # a core dataclass's own range check
+                raise ConfigError(f'{name}: {exc}') from None
+    return plan
 
 
 def _ingest_subscribers(plan: GraphPlan) -> dict[str, int]:
     """How many subscriptions each topic the ingest publishes will have in this graph."""
+    published = {t.path for t in (graph.IMAGE, graph.COMPRESSED, graph.CAMERA_INFO,
+                                  graph.GROUND_TRUTH)}
     counts = {topic: len(nodes) for topic, nodes in plan.edges().items()
-              if topic.startswith('/endoscope/')}
+              if topic in published}
     for topic in plan.record_topics:
-        if topic.startswith('/endoscope/') or topic == bagio.GROUND_TRUTH_TOPIC:
+        if topic in published:
             counts[topic] = counts.get(topic, 0) + 1
     return counts
 
 
-def node_arguments(plan: GraphPlan, name: str, extra: dict | None = None) -> list[str]:
-    args = ['--ros-args', '-r', f'__node:={name}']
-    for f in plan.params_files:
-        args += ['--params-file', str(f)]
+def node_values(plan: GraphPlan, name: str) -> dict:
+    """The per-run parameters the launcher gives node ``name``, after the files."""
     values = {
         'ingest': {'bag': str(plan.bag), 'rate': plan.rate, 'autostart': False,
                    'publish_clock': plan.sim_time,
-                   'expected_subscribers': '[' + ','.join(
-                       f'{t}={n}' for t, n in _ingest_subscribers(plan).items()) + ']'},
+                   'expected_subscribers': [f'{t}={n}' for t, n in
+                                            _ingest_subscribers(plan).items()]},
         'tracker': {'case': str(plan.case), 'keyframe_stamp_ns': plan.keyframe_stamp_ns,
                     'image_transport': plan.image_transport},
         'registration': {'case': str(plan.case), 'method': plan.method},
         'compositor': {'case': str(plan.case), 'image_transport': plan.image_transport},
         'recorder': {'output': str(plan.record), 'stop_topic': plan.stop_topic,
                      'stop_after_stamp_ns': plan.last_stamp_ns,
-                     'topics': '[' + ','.join(plan.record_topics) + ']'},
+                     'topics': list(plan.record_topics)},
     }[name]
-    values.update(extra or {})
     if plan.sim_time and name != 'ingest':
         values['use_sim_time'] = True      # the nodes' clocks follow the bag's /clock
-    for key, value in values.items():
+    return values
+
+
+def node_arguments(plan: GraphPlan, name: str, extra: dict | None = None) -> list[str]:
+    """The ``--ros-args`` of node ``name``: the parameter files, then its per-run values
+    and ``extra`` (a restart's)."""
+    args = ['--ros-args', '-r', f'__node:={name}']
+    for f in plan.params_files:
+        args += ['--params-file', str(f)]
+    for key, value in {**node_values(plan, name), **(extra or {})}.items():
         if isinstance(value, bool):
             value = str(value).lower()
+        elif isinstance(value, (list, tuple)):
+            value = '[' + ','.join(str(v) for v in value) + ']'
         args += ['-p', f'{key}:={value}']
     return args

@@ -42,7 +42,8 @@ def start_fork_server(modules: list[str]):
     ``multiprocessing`` context that forks from it.
 
     The server inherits this process's environment: the thread counts that numpy and torch
-    read when imported must already be set here (:func:`overlay_nodes.launcher.processes.join_graph`).
+    read when imported must already be set here
+    (:func:`overlay_nodes.launcher.processes.join_graph`).
     """
     from multiprocessing import forkserver
     ctx = multiprocessing.get_context('forkserver')

@@ -9,10 +9,11 @@ import sys
 import time
 from pathlib import Path
 
+from ..graph import NODES, START_SERVICE
 from ..errors import LaunchError
 from ..resources import config_dir
 from .participants import ParticipantIds
-from .plan import NODES, GraphPlan, node_arguments
+from .plan import GraphPlan, node_arguments
 from .prefork import NodeProcess, node_module, start_fork_server
 
 __all__ = ['Graph', 'graph_environment', 'join_graph', 'wait_ready', 'last_line']
@@ -147,7 +148,7 @@ def wait_ready(node, graph: Graph, timeout_s: float) -> None:
     import rclpy
     from std_srvs.srv import Trigger
     deadline = time.monotonic() + timeout_s
-    client = node.create_client(Trigger, '/ingest/start')
+    client = node.create_client(Trigger, f'/ingest/{START_SERVICE}')
     while True:
         graph.check_alive()
         rclpy.spin_once(node, timeout_sec=0.1)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 import time
 
+from ..graph import DIAG, DIAGNOSTICS, REPLAY_STATUS, status_name, total_key
 from ..errors import LaunchError
 from ..io import bagio
 from .processes import Graph, last_line
@@ -30,8 +31,8 @@ class Supervisor:
         self.policy = RestartPolicy(graph.plan.restart, graph.plan.max_restarts)
         self.events: list[dict] = []
         self.last_stamp_ns = 0
-        self.diag_pub = node.create_publisher(DiagnosticArray, '/diagnostics', qos.STATE)
-        node.create_subscription(ReplayStatus, 'ingest/replay_status', self._on_replay,
+        self.diag_pub = node.create_publisher(DiagnosticArray, DIAGNOSTICS.name, qos.STATE)
+        node.create_subscription(ReplayStatus, REPLAY_STATUS.name, self._on_replay,
                                  qos.LATCHED)
         node.create_timer(1.0, self._repeat_last)
 
@@ -73,11 +74,13 @@ class Supervisor:
     def _announce(self, event: dict) -> None:
         from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
         status = DiagnosticStatus(
-            level=DiagnosticStatus.WARN, name='overlay/launcher', hardware_id='overlay_nodes',
+            level=DiagnosticStatus.WARN, name=status_name('launcher'),
+            hardware_id='overlay_nodes',
             message=f'restarted {event["node"]} ({event["exit"]})',
             values=[KeyValue(key=k, value=str(event[k])) for k in
                     ('node', 'exit_code', 'restart', 'time_ns', 'pid')] +
-            [KeyValue(key='restarts total', value=str(len(self.events)))])
+            [KeyValue(key=total_key(DIAG.restarts),
+                      value=str(len(self.events)))])
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.node.get_clock().now().to_msg()
         self.diag_pub.publish(msg)

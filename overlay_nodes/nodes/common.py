@@ -16,13 +16,14 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 
 from ..io import bagio
-from ..errors import ConfigError, OverlayError
+from ..errors import OverlayError
 from ..geometry import pose_from_quaternion, quaternion_from_pose
 from ..imaging import encode_jpeg, frame_to_gray, frame_to_rgb
+from ..settings import NODE_PARAMETERS
 
-__all__ = ['declare_settings', 'spin_node', 'pose_to_msg', 'msg_to_pose', 'stamp_ns',
-           'raw_image', 'warm_up', 'warm_up_serializers', 'msg_class', 'steady_clock',
-           'when_spinning', 'ImageInput', 'image_input']
+__all__ = ['declare_settings', 'declare_node_settings', 'spin_node', 'pose_to_msg',
+           'msg_to_pose', 'stamp_ns', 'raw_image', 'warm_up', 'warm_up_serializers',
+           'msg_class', 'steady_clock', 'when_spinning']
 
 
 def declare_settings(node, cls, prefix: str = ''):
@@ -44,6 +45,13 @@ def declare_settings(node, cls, prefix: str = ''):
             value = float(value)
         values[f.name] = tuple(value) if isinstance(f.default, tuple) else value
     return cls(**values)
+
+
+def declare_node_settings(node, name: str | None = None) -> tuple:
+    """Declare every parameter group of the node (:data:`overlay_nodes.settings.
+    NODE_PARAMETERS`, by the node's name unless given) and build them, in that order."""
+    return tuple(declare_settings(node, cls, prefix)
+                 for cls, prefix in NODE_PARAMETERS[name or node.get_name()])
 
 
 def make_executor(kind: str = 'events'):
@@ -117,33 +125,6 @@ def raw_image(raw: bytes, msgtype: str = 'sensor_msgs/msg/Image'):
     """Deserialize image bytes from a raw subscription with rosbags: the pixel data stays
     a zero-copy numpy view, several milliseconds cheaper per 720p frame than rclpy's."""
     return bagio.deserialize(raw, msgtype)
-
-
-@dataclasses.dataclass(frozen=True)
-class ImageInput:
-    """Where a node takes the endoscope frames from (``image_transport``, as ROS's
-    image_transport names it): ``raw`` (``/endoscope/image_raw``, Image) or ``compressed``
-    (``/endoscope/image_raw/compressed``, CompressedImage, decoded by the node)."""
-
-    topic: str
-    msgtype: str
-
-
-IMAGE_INPUTS = {
-    'raw': ImageInput(bagio.IMAGE_TOPIC, 'sensor_msgs/msg/Image'),
-    'compressed': ImageInput(bagio.COMPRESSED_TOPIC, 'sensor_msgs/msg/CompressedImage'),
-}
-
-
-def image_input(node) -> ImageInput:
-    """The node's ``image_transport`` parameter (default ``raw``). From a compressed source
-    the compressed frames are cheaper to take: a 720p raw frame costs a subscriber about
-    three copies of 2.7 MB in the middleware, more than decoding its JPEG."""
-    transport = node.declare_parameter('image_transport', 'raw').value
-    if transport not in IMAGE_INPUTS:
-        raise ConfigError(f'image_transport must be one of {", ".join(IMAGE_INPUTS)}, '
-                          f'got {transport!r}')
-    return IMAGE_INPUTS[transport]
 
 
 def warm_up_serializers() -> None:

@@ -1,26 +1,14 @@
 """Compositor node: the patient model drawn over each endoscope frame for the surgeon.
 
-Subscribes ``/endoscope/image_raw`` (or its ``compressed`` sibling, with the parameter
-``image_transport``), ``/endoscope/camera_info`` and ``registration/status``;
-publishes ``/overlay/image`` (rgb8, the source header) and ``/overlay/image/compressed``
-(jpeg). A frame is drawn only with the pose computed from that very frame; a frame
-without one is shown plainly marked as not registered. A frame is decoded as it arrives,
-while it waits for its result.
-
-Frames are drawn in order as the matcher releases them. When drawing falls behind (a
-stream faster than the compositor) by more than ``max_lag_s``, it jumps to the newest
-frame, and a frame without a pose is not drawn when a newer one with a pose waits
-(``sync.DisplayQueue``; both counted in ``/diagnostics``): the display stays current
-instead of queueing. Drawing happens in the executor's thread: a worker thread was
-measured to double the latency at 720p30 (its GIL hand-offs with the executor), and while
-a frame is drawn the newest frames wait in the subscription's short history. Only the
-lower half of each JPEG is encoded by a helper thread, in OpenCV without the GIL, while
-the executor's thread encodes the upper half.
+Subscribes the frames (raw or ``compressed``: ``image_transport``), camera_info and
+``registration/status``; publishes ``overlay/image`` (rgb8, the source header) and
+``overlay/image/compressed`` (jpeg), each only while subscribed. A frame is drawn only with
+the pose computed from it (:mod:`..render.sync`), decoded while it waits for that result;
+what is shown is :func:`..render.compose.present`'s. Drawing runs in the executor's thread
+(a worker thread's GIL hand-offs cost latency); a helper thread encodes half of each JPEG.
 """
 from __future__ import annotations
 
-import collections
-import dataclasses
 import time
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
@@ -31,110 +19,78 @@ from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
+from .. import graph
 from ..case import load_case
 from ..errors import OverlayError
-from ..geometry import CameraModel, make_pose
+from ..geometry import CameraModel
 from ..imaging import encode_jpeg, frame_to_rgb, rgb_to_image_fields
-from ..render.overlay import (OverlayModel, OverlayStyle, draw_status_bar, load_kernels,
-                       render_overlay)
+from ..render.compose import FpsMeter, FrameStatus, present
+from ..render.overlay import (OverlayModel, draw_status_bar, load_kernels, render_overlay,
+                              warm_up_overlay)
 from ..render.sync import DisplayQueue, StampMatcher
 from . import qos
-from .common import (declare_settings, image_input, msg_class, msg_to_pose, raw_image,
-                     spin_node, stamp_ns, steady_clock, warm_up, when_spinning)
+from .common import (declare_node_settings, msg_class, msg_to_pose, raw_image, spin_node,
+                     stamp_ns, steady_clock, warm_up, when_spinning)
 from .diagnostics import OK, WARN, NodeDiagnostics
 
-
-class _Frame(NamedTuple):
-    """A received frame: its header, pixels (possibly a read-only view of the message)
-    and the time its decoding took."""
-
-    header: Any             # the message's (rosbags) header
-    rgb: np.ndarray
-    decode_s: float
-
-
+DIAG = graph.DIAG
 # At import, so that the launcher's fork server does it once and every compositor forked
 # from it, first or restarted, starts with the kernels ready.
 load_kernels()
 
-STATE_NAMES = {RegistrationStatus.STATE_INITIALISING: 'INITIALISING',
-               RegistrationStatus.STATE_REGISTERED: 'REGISTERED',
-               RegistrationStatus.STATE_DEGRADED: 'DEGRADED',
-               RegistrationStatus.STATE_LOST: 'LOST'}
+
+class _Frame(NamedTuple):
+    header: Any             # the message's (rosbags) header
+    rgb: np.ndarray         # possibly a read-only view of the message
+    decode_s: float
 
 
 class CompositorNode(Node):
     def __init__(self, **kwargs):
         super().__init__('compositor', **kwargs)
-        self.style = declare_settings(self, OverlayStyle, 'style.')
-        self.jpeg_quality = int(self.declare_parameter('jpeg_quality', 80).value)
-        # The lower half of each JPEG is encoded here while the executor's thread encodes
-        # the upper (imaging.encode_jpeg): both in OpenCV, without the GIL.
+        self.settings, self.style = declare_node_settings(self, 'compositor')
+        s = self.settings
+        self.frames = graph.image_topic(s.image_transport)
         self.encoder = ThreadPoolExecutor(1, thread_name_prefix='jpeg')
-        self.input = image_input(self)
-        timeout = float(self.declare_parameter('result_timeout_s', 0.5).value)
-        # A pose the registration doubts (DEGRADED, or confidence below this) is drawn
-        # faded to doubtful_alpha and the status line says why.
-        self.min_confidence = float(self.declare_parameter('min_confidence', 0.3).value)
-        self.max_lag_s = float(self.declare_parameter('max_lag_s', 0.25).value)
-        self.doubtful_style = dataclasses.replace(
-            self.style, dim_alpha=float(self.declare_parameter('doubtful_alpha', 0.35).value))
-        self.model = OverlayModel.from_structures(
-            load_case(self.declare_parameter('case', '').value).structures)
-        # Frames held for their result are bounded in number too (memory: 6 MB each at 1080p).
-        self.matcher = StampMatcher(timeout_s=timeout, max_pending=int(
-            self.declare_parameter('max_pending_frames', 30).value))
+        self.doubtful_style = self.style.faded(s.doubtful_alpha)
+        self.model = OverlayModel.from_structures(load_case(s.case).structures)
+        self.matcher = StampMatcher(timeout_s=s.result_timeout_s,
+                                    max_pending=s.max_pending_frames)
         self.camera: CameraModel | None = None
-        self.published = collections.deque(maxlen=31)   # wall times, for the fps readout
+        self.fps = FpsMeter()
         self.ready = DisplayQueue(  # (image, status) pairs
-            self.max_lag_s, has_pose=lambda pair: pair[1] is not None and pair[1].pose_valid)
+            s.max_lag_s, has_pose=lambda pair: pair[1] is not None and pair[1].pose_valid)
         # Warm up before subscribing: once the subscriptions are visible, frames may come.
         warm_up()
-        self._warm_up_rendering()
-        self.pub = self.create_publisher(Image, '/overlay/image', qos.IMAGE_PUB)
+        encode_jpeg(warm_up_overlay(self.model), s.jpeg_quality, pool=self.encoder)
+        self.pub = self.create_publisher(Image, graph.OVERLAY.name, qos.IMAGE_PUB)
         self.diag = NodeDiagnostics(self)
-        self.jpeg_pub = self.create_publisher(CompressedImage, '/overlay/image/compressed',
+        self.jpeg_pub = self.create_publisher(CompressedImage, graph.OVERLAY_COMPRESSED.name,
                                               qos.IMAGE_PUB)
-        self.create_subscription(CameraInfo, '/endoscope/camera_info', self._on_info, qos.STATE)
-        self.create_subscription(RegistrationStatus, 'registration/status', self._on_status,
+        self.create_subscription(CameraInfo, graph.CAMERA_INFO.name, self._on_info, qos.STATE)
+        self.create_subscription(RegistrationStatus, graph.STATUS.name, self._on_status,
                                  qos.STATE)
         when_spinning(self, lambda: self.create_subscription(
-            msg_class(self.input.msgtype), self.input.topic, self._on_image,
+            msg_class(self.frames.msgtype), self.frames.name, self._on_image,
             qos.IMAGE_SUB_DISPLAY, raw=True))
         self.create_timer(0.05, lambda: self._emit(self.matcher.expire(time.monotonic())),
                           clock=steady_clock())
         self.get_logger().info(f'ready: {len(self.model.names)} structures')
 
-    def _warm_up_rendering(self, width: int = 1280, height: int = 720) -> None:
-        """Render, annotate and encode one HD frame so that the first real frames are not
-        slowed by lazy set-up (first-touch buffers, encoder initialisation)."""
-        f = 0.8 * width
-        camera = CameraModel(np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1]]),
-                             np.zeros(5), width, height)
-        T = make_pose(np.eye(3), [0, 0, 3 * float(np.ptp(self.model.vertices))])
-        rgb = render_overlay(np.zeros((height, width, 3), np.uint8), camera, self.model, T)
-        draw_status_bar(rgb, 'warm-up', ok=False)
-        encode_jpeg(rgb, self.jpeg_quality, pool=self.encoder)
-
     def _on_info(self, msg: CameraInfo) -> None:
         try:
-            camera = CameraModel.from_fields(msg.k, msg.d, msg.width, msg.height)
+            self.camera = CameraModel.from_fields(msg.k, msg.d, msg.width, msg.height)
         except OverlayError as exc:
             self.get_logger().warning(f'camera_info ignored: {exc}', throttle_duration_sec=5.0)
-            return
-        self.camera = camera
 
     def _on_image(self, raw: bytes) -> None:
-        """Decode (or view) the frame as it arrives: while it waits for its registration
-        result, not after."""
         started = time.perf_counter()
-        self.diag.count('images in')
+        self.diag.count(DIAG.images_in)
         try:
-            msg = raw_image(raw, self.input.msgtype)
+            msg = raw_image(raw, self.frames.msgtype)
             frame = _Frame(msg.header, frame_to_rgb(msg), time.perf_counter() - started)
         except OverlayError as exc:
-            self._skipped(exc)
-            return
+            return self._skipped(exc)
         self._emit(self.matcher.add_image(stamp_ns(msg.header.stamp), frame,
                                           time.monotonic()))
 
@@ -142,21 +98,20 @@ class CompositorNode(Node):
         late = self.matcher.late_results
         self._emit(self.matcher.add_result(stamp_ns(msg.header.stamp), msg, time.monotonic()))
         if self.matcher.late_results > late:     # its frame was shown without it
-            self.diag.count('results too late')
+            self.diag.count(DIAG.results_too_late)
 
     def _emit(self, ready) -> None:
-        now = time.monotonic()
         for _, image, status in ready:
-            self.ready.put((image, status), now)
+            self.ready.put((image, status), time.monotonic())
         while len(self.ready):
             (image, status), late, superseded = self.ready.take(time.monotonic())
             if late:
-                self.diag.count('frames dropped (late)', late)
+                self.diag.count(DIAG.dropped_late, late)
                 self.get_logger().warning(
-                    f'over {self.max_lag_s:.2f} s behind: {late} frame(s) dropped for the '
-                    f'newest', throttle_duration_sec=2.0)
+                    f'over {self.settings.max_lag_s:.2f} s behind: {late} frame(s) dropped '
+                    'for the newest', throttle_duration_sec=2.0)
             if superseded:
-                self.diag.count('frames dropped (superseded)', superseded)
+                self.diag.count(DIAG.dropped_superseded, superseded)
             try:
                 started = time.perf_counter()
                 self._compose(image, status)
@@ -165,16 +120,15 @@ class CompositorNode(Node):
                 self._skipped(exc)
             except Exception as exc:  # noqa: BLE001 (a bad frame must not stop the node)
                 self.get_logger().error(f'frame skipped: {exc}', throttle_duration_sec=2.0)
-                self.diag.count('frames skipped')
+                self.diag.count(DIAG.frames_skipped)
 
     def _skipped(self, exc: OverlayError) -> None:
         self.get_logger().warning(f'frame skipped: {exc}', throttle_duration_sec=2.0)
-        self.diag.count('frames skipped')
+        self.diag.count(DIAG.frames_skipped)
         self.diag.set_state(WARN, f'frame skipped: {exc}')
 
-    def _compose(self, image: '_Frame', status: RegistrationStatus | None) -> None:
-        rgb = image.rgb
-        camera = self.camera
+    def _compose(self, image: _Frame, status: RegistrationStatus | None) -> None:
+        rgb, camera = image.rgb, self.camera
         if camera is not None and (camera.width, camera.height) != (rgb.shape[1], rgb.shape[0]):
             raise OverlayError(f'image is {rgb.shape[1]}x{rgb.shape[0]} but camera_info says '
                                f'{camera.width}x{camera.height}')
@@ -184,63 +138,40 @@ class CompositorNode(Node):
                 T = msg_to_pose(status.pose)
             except OverlayError as exc:     # NaN, inf or a non-unit quaternion
                 self.get_logger().warning(f'pose ignored: {exc}', throttle_duration_sec=2.0)
-                self.diag.count('bad poses')
-        registered = T is not None and camera is not None
-        doubtful = registered and (status.state == RegistrationStatus.STATE_DEGRADED
-                                   or not status.confidence >= self.min_confidence)
+                self.diag.count(DIAG.bad_poses)
+        shown = present(FrameStatus.of(status), posed=T is not None and camera is not None,
+                        min_confidence=self.settings.min_confidence,
+                        fps=self.fps.tick(time.monotonic()))
         if not rgb.flags.writeable:     # a view of the received message
             rgb = rgb.copy()
-        if registered:
+        if shown.draw:
             render_overlay(rgb, camera, self.model, T,
-                           self.doubtful_style if doubtful else self.style, in_place=True)
-        now = time.monotonic()
-        self.published.append(now)
-        fps = ((len(self.published) - 1) / (now - self.published[0])
-               if len(self.published) > 1 and now > self.published[0] else 0.0)
-        text = self._status_text(status, fps, registered)
-        if doubtful:
-            text = (f'DOUBTFUL POSE (confidence {status.confidence:.2f}'
-                    f'{", " + status.message if status.message else ""}) - model faded | '
-                    + text)
-        draw_status_bar(rgb, text, ok=registered and not doubtful)
-        kind = 'doubtful out' if doubtful else 'overlays out' if registered else \
-            'unregistered out'
-        self.diag.count(kind)
-        self.diag.set_state(OK if registered and not doubtful else WARN, kind.replace(
-            ' out', ' frame'))
-        # Like image_transport, each representation is made only when someone listens.
-        header = Header(frame_id=str(image.header.frame_id))
-        header.stamp.sec, header.stamp.nanosec = (int(image.header.stamp.sec),
-                                                  int(image.header.stamp.nanosec))
+                           self.doubtful_style if shown.doubtful else self.style, in_place=True)
+        draw_status_bar(rgb, shown.text, ok=shown.ok)
+        self.diag.count(shown.counter)
+        self.diag.set_state(OK if shown.ok else WARN, shown.counter.replace(' out', ' frame'))
+        self._publish(image.header, rgb)
+
+    def _publish(self, source_header, rgb: np.ndarray) -> None:
+        """Like image_transport, each representation is made only when someone listens."""
+        header = Header(frame_id=str(source_header.frame_id))
+        header.stamp.sec, header.stamp.nanosec = (int(source_header.stamp.sec),
+                                                  int(source_header.stamp.nanosec))
         if self.pub.get_subscription_count() > 0:
-            fields = rgb_to_image_fields(rgb)
-            out = Image(header=header, height=fields.height, width=fields.width,
-                        encoding=fields.encoding, is_bigendian=fields.is_bigendian,
-                        step=fields.step)
-            out.data = fields.data
+            f = rgb_to_image_fields(rgb)
+            out = Image(header=header, height=f.height, width=f.width, encoding=f.encoding,
+                        is_bigendian=f.is_bigendian, step=f.step)
+            out.data = f.data
             self.pub.publish(out)
         if self.jpeg_pub.get_subscription_count() > 0:
             jpeg = CompressedImage(header=header, format='jpeg')
-            jpeg.data = encode_jpeg(rgb, self.jpeg_quality, pool=self.encoder)
+            jpeg.data = encode_jpeg(rgb, self.settings.jpeg_quality, pool=self.encoder)
             self.jpeg_pub.publish(jpeg)
 
     def destroy_node(self):
         self.get_logger().info(f'frames: {dict(self.diag.totals)}')
         self.encoder.shutdown(wait=False)
         return super().destroy_node()
-
-    @staticmethod
-    def _status_text(status, fps: float, registered: bool) -> str:
-        if status is None:
-            return f'NOT REGISTERED - no registration result for this frame | {fps:.1f} fps'
-        state = STATE_NAMES.get(status.state, str(status.state))
-        text = f'{status.method.upper()} | {state} | {fps:.1f} fps'
-        if registered:
-            text += (f' | {status.reprojection_error_px:.2f} px | '
-                     f'{status.num_inliers}/{status.num_points} pts')
-        else:
-            text = f'NOT REGISTERED - {status.message or state} | {text}'
-        return text
 
 
 def main(args=None):

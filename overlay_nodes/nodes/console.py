@@ -17,21 +17,22 @@ from overlay_msgs.msg import RegistrationStatus
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage
 
+from .. import graph
 from ..console import ConsoleState, make_app
+from ..render.compose import state_name
 from . import qos
 from .common import make_executor, stamp_ns
-from .compositor import STATE_NAMES
 
 
 class ConsoleNode(Node):
     def __init__(self, state: ConsoleState, **kwargs):
         super().__init__('console', **kwargs)
         self.state = state
-        self.create_subscription(CompressedImage, '/overlay/image/compressed', self._on_frame,
+        self.create_subscription(CompressedImage, graph.OVERLAY_COMPRESSED.name, self._on_frame,
                                  qos.IMAGE_SUB)
-        self.create_subscription(RegistrationStatus, 'registration/status', self._on_status,
+        self.create_subscription(RegistrationStatus, graph.STATUS.name, self._on_status,
                                  qos.STATE)
-        self.create_subscription(CameraInfo, '/endoscope/camera_info', self._on_info,
+        self.create_subscription(CameraInfo, graph.CAMERA_INFO.name, self._on_info,
                                  qos.STATE)
 
     def _on_info(self, msg: CameraInfo) -> None:
@@ -42,7 +43,7 @@ class ConsoleNode(Node):
 
     def _on_status(self, msg: RegistrationStatus) -> None:
         self.state.on_status(stamp_ns(msg.header.stamp),
-                             state=STATE_NAMES.get(msg.state, str(msg.state)),
+                             state=state_name(msg.state),
                              method=msg.method, message=msg.message,
                              registered=bool(msg.pose_valid))
 

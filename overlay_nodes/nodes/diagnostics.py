@@ -16,11 +16,13 @@ import time
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
+from .. import graph
 from . import qos
 from .common import steady_clock, when_spinning
 
 __all__ = ['NodeDiagnostics', 'OK', 'WARN', 'ERROR']
 
+DIAG = graph.DIAG
 OK, WARN, ERROR = DiagnosticStatus.OK, DiagnosticStatus.WARN, DiagnosticStatus.ERROR
 
 
@@ -32,7 +34,7 @@ class NodeDiagnostics:
 
     def __init__(self, node, *, period_s: float = 1.0):
         self.node = node
-        self.pub = node.create_publisher(DiagnosticArray, '/diagnostics', qos.STATE)
+        self.pub = node.create_publisher(DiagnosticArray, graph.DIAGNOSTICS.name, qos.STATE)
         self.lock = threading.Lock()
         self.totals: collections.Counter = collections.Counter()
         self.last_totals: collections.Counter = collections.Counter()
@@ -66,17 +68,17 @@ class NodeDiagnostics:
             rates = {k: (v - self.last_totals.get(k, 0)) / dt for k, v in totals.items()}
             self.last_totals, self.times_ms, self.last = collections.Counter(totals), [], now
             level, message = self.level, self.message
-        values = [KeyValue(key='pid', value=str(os.getpid()))]
+        values = [KeyValue(key=DIAG.pid, value=str(os.getpid()))]
         if self.ready_ns:
-            values.append(KeyValue(key='ready time ns', value=str(self.ready_ns)))
+            values.append(KeyValue(key=DIAG.ready_ns, value=str(self.ready_ns)))
         for k in sorted(totals):
-            values += [KeyValue(key=f'{k} total', value=str(totals[k])),
-                       KeyValue(key=f'{k} /s', value=f'{rates[k]:.2f}')]
+            values += [KeyValue(key=graph.total_key(k), value=str(totals[k])),
+                       KeyValue(key=graph.rate_key(k), value=f'{rates[k]:.2f}')]
         if times.size:
-            values += [KeyValue(key='stage time p50 ms', value=f'{np.median(times):.2f}'),
-                       KeyValue(key='stage time p95 ms',
+            values += [KeyValue(key=DIAG.stage_p50_ms, value=f'{np.median(times):.2f}'),
+                       KeyValue(key=DIAG.stage_p95_ms,
                                 value=f'{np.percentile(times, 95):.2f}')]
-        status = DiagnosticStatus(level=level, name=f'overlay/{self.node.get_name()}',
+        status = DiagnosticStatus(level=level, name=graph.status_name(self.node.get_name()),
                                   message=message, hardware_id='overlay_nodes',
                                   values=values)
         msg = DiagnosticArray(status=[status])

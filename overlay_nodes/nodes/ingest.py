@@ -18,11 +18,11 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import Trigger
 
-from ..io import bagio
-from ..errors import ConfigError, OverlayError
-from ..io.replay import BagReplay, ReplaySettings, VideoReplay
+from .. import graph
+from ..errors import OverlayError
+from ..io.replay import BagReplay, VideoReplay
 from . import qos
-from .common import declare_settings, msg_class, spin_node
+from .common import declare_node_settings, msg_class, spin_node
 from .diagnostics import ERROR, OK, NodeDiagnostics
 
 _IMAGE_TYPES = {'sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage'}
@@ -31,45 +31,35 @@ _IMAGE_TYPES = {'sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage'}
 class IngestNode(Node):
     def __init__(self, **kwargs):
         super().__init__('ingest', **kwargs)
-        self.settings = declare_settings(self, ReplaySettings)
-        bag = self.declare_parameter('bag', '').value
-        video = self.declare_parameter('video', '').value
-        camera_yaml = self.declare_parameter('camera_info_url', '').value
-        self.autostart = self.declare_parameter('autostart', True).value
-        # 'topic=count' entries: before the first message, wait (up to wait_timeout_s) until
-        # each of these publishers has matched that many subscriptions, so that no
-        # subscriber misses the key frame to discovery still in progress.
-        self.expected = _parse_expected(
-            self.declare_parameter('expected_subscribers', ['']).value)
-        self.wait_timeout_s = float(self.declare_parameter('wait_timeout_s', 10.0).value)
-        frame_id = self.declare_parameter('frame_id', 'endoscope_optical_frame').value
-        if bool(bag) == bool(video):
-            raise ConfigError('set exactly one of the parameters "bag" and "video"')
+        self.source_settings, self.settings = declare_node_settings(self, 'ingest')
+        src = self.source_settings
+        self.expected = src.expected()
+        bag, video = src.bag, src.video
         if bag:
             self.source = BagReplay(bag, self.settings, want_raw=self._raw_wanted)
         else:
-            self.source = VideoReplay(video, camera_yaml.removeprefix('file://'),
-                                      settings=self.settings, frame_id=frame_id)
+            self.source = VideoReplay(video, src.camera_info_url.removeprefix('file://'),
+                                      settings=self.settings, frame_id=src.frame_id)
         self.pubs = {topic: self.create_publisher(
             msg_class(msgtype), topic, qos.IMAGE_PUB if msgtype in _IMAGE_TYPES else qos.STATE)
             for topic, msgtype in self.source.topics().items()}
-        self.clock_pub = (self.create_publisher(Clock, '/clock', qos.CLOCK)
+        self.clock_pub = (self.create_publisher(Clock, graph.CLOCK.name, qos.CLOCK)
                           if self.settings.publish_clock else None)
-        self.status_pub = self.create_publisher(ReplayStatus, 'ingest/replay_status',
+        self.status_pub = self.create_publisher(ReplayStatus, graph.REPLAY_STATUS.name,
                                                 qos.LATCHED)
         self.diag = NodeDiagnostics(self)
         self.diag.set_state(OK, 'waiting for the start')
         self._started = threading.Event()
-        self.create_service(Trigger, '~/start', self._on_start)
+        self.create_service(Trigger, '~/' + graph.START_SERVICE, self._on_start)
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
-        if self.autostart:
+        if src.autostart:
             self._started.set()
         self.get_logger().info(f'ready: {self.source.images_total} images from '
                                f'{bag or video} at rate {self.settings.rate}')
 
     def _raw_wanted(self) -> bool:
-        pub = self.pubs.get(bagio.IMAGE_TOPIC)
+        pub = self.pubs.get(graph.IMAGE.path)
         return pub is not None and pub.get_subscription_count() > 0
 
     def _on_start(self, request, response):
@@ -97,7 +87,7 @@ class IngestNode(Node):
         out.put(None)
 
     def _wait_for_subscribers(self) -> None:
-        deadline = time.monotonic() + self.wait_timeout_s
+        deadline = time.monotonic() + self.source_settings.wait_timeout_s
         while rclpy.ok():
             missing = {t: n for t, n in self.expected.items()
                        if t in self.pubs and self.pubs[t].get_subscription_count() < n}
@@ -112,7 +102,7 @@ class IngestNode(Node):
     def _wait_acked(self, timeout_s: float = 1.0) -> None:
         """Until every subscriber (the tracker and compositor) has the first frame, raw or
         compressed (or a timeout)."""
-        for topic in (bagio.COMPRESSED_TOPIC, bagio.IMAGE_TOPIC):
+        for topic in (graph.COMPRESSED.path, graph.IMAGE.path):
             pub = self.pubs.get(topic)
             if pub is not None and pub.get_subscription_count() > 0 and \
                     not pub.wait_for_all_acked(Duration(seconds=timeout_s)):
@@ -154,7 +144,7 @@ class IngestNode(Node):
                 start = time.monotonic() - batch.due_s
             if batch.image_stamp_ns is not None:
                 published += 1
-                self.diag.count('images out')
+                self.diag.count(graph.DIAG.images_out)
                 self.diag.set_state(OK, f'replaying: {published} images')
                 last_stamp = batch.image_stamp_ns
                 self._publish_status(published, last_stamp, False)   # a restart resumes here
@@ -162,18 +152,6 @@ class IngestNode(Node):
         if self.diag.level != ERROR:
             self.diag.set_state(OK, f'finished: {published} images')
         self.get_logger().info(f'replay finished: {published} images published')
-
-
-def _parse_expected(entries) -> dict[str, int]:
-    out = {}
-    for entry in entries:
-        if not entry:
-            continue
-        topic, sep, count = str(entry).rpartition('=')
-        if not sep or not count.isdigit():
-            raise ConfigError(f'expected_subscribers entry {entry!r} is not "topic=count"')
-        out[topic] = int(count)
-    return out
 
 
 def main(args=None):

@@ -1,12 +1,14 @@
-"""The graph's QoS profiles, named once.
+"""The graph's QoS profiles as rclpy objects, built from their names in :mod:`..graph`.
 
 Images are RELIABLE (Fast DDS drops large BEST_EFFORT samples) with a short history: a
 slow subscriber keeps only the newest frames, so latest frame wins and nothing queues.
 """
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-__all__ = ['IMAGE_PUB', 'IMAGE_SUB', 'IMAGE_SUB_DISPLAY', 'STATE', 'CLOCK', 'LATCHED',
-           'record_profile']
+from .. import graph
+
+__all__ = ['profile', 'IMAGE_PUB', 'IMAGE_SUB', 'IMAGE_SUB_DISPLAY', 'STATE', 'CLOCK',
+           'LATCHED', 'record_profile']
 
 
 def _reliable(depth: int, durability=DurabilityPolicy.VOLATILE) -> QoSProfile:
@@ -14,19 +16,19 @@ def _reliable(depth: int, durability=DurabilityPolicy.VOLATILE) -> QoSProfile:
                       reliability=ReliabilityPolicy.RELIABLE, durability=durability)
 
 
-# Publishers keep a few frames so a reliable recorder can still catch up.
-IMAGE_PUB = _reliable(8)
-# Processing stages keep the newest two frames only.
-IMAGE_SUB = _reliable(2)
-# The compositor must show every frame; it holds images until their registration result
-# arrives anyway, so it may absorb a short burst (about 150 ms at 30 fps), never more.
-IMAGE_SUB_DISPLAY = _reliable(5)
-# Small per-frame results (key points, poses, status, camera_info). Volatile, so that any
-# publisher matches (a transient-local request would refuse volatile camera drivers).
-STATE = _reliable(30)
-CLOCK = _reliable(10)
-# Progress that a late joiner must still see.
-LATCHED = _reliable(1, DurabilityPolicy.TRANSIENT_LOCAL)
+def profile(name: str) -> QoSProfile:
+    """The profile of a QoS name of :data:`overlay_nodes.graph.QOS`."""
+    spec = graph.QOS[name]
+    return _reliable(spec.depth, DurabilityPolicy.TRANSIENT_LOCAL if spec.latched
+                     else DurabilityPolicy.VOLATILE)
+
+
+IMAGE_PUB = profile('image_pub')
+IMAGE_SUB = profile('image_sub')
+IMAGE_SUB_DISPLAY = profile('image_sub_display')
+STATE = profile('state')
+CLOCK = profile('clock')
+LATCHED = profile('latched')
 
 
 def record_profile(publisher_durabilities) -> QoSProfile:
@@ -36,5 +38,5 @@ def record_profile(publisher_durabilities) -> QoSProfile:
     durabilities = list(publisher_durabilities)
     latched = bool(durabilities) and all(d == DurabilityPolicy.TRANSIENT_LOCAL
                                          for d in durabilities)
-    return _reliable(200, DurabilityPolicy.TRANSIENT_LOCAL if latched
+    return _reliable(graph.QOS['record'].depth, DurabilityPolicy.TRANSIENT_LOCAL if latched
                      else DurabilityPolicy.VOLATILE)

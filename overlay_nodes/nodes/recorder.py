@@ -20,25 +20,23 @@ import rclpy
 from overlay_msgs.msg import ReplayStatus
 from rclpy.node import Node
 
+from .. import graph
 from ..io import bagio
 from ..io.bag_segments import segment_path
 from ..launcher.restarts import INCOMPLETE_EXIT_CODE
 from . import qos
-from .common import msg_class, spin_node, steady_clock, warm_up
+from .common import declare_node_settings, msg_class, spin_node, steady_clock, warm_up
 from .diagnostics import OK, NodeDiagnostics
 
 
 class RecorderNode(Node):
     def __init__(self, **kwargs):
         super().__init__('recorder', **kwargs)
-        output = self.declare_parameter('output', '').value
-        self.topics = list(self.declare_parameter('topics', ['/registration/pose']).value)
-        self.stop_topic = self.declare_parameter('stop_topic', '').value
-        self.stop_stamp = int(self.declare_parameter('stop_after_stamp_ns', 0).value)
-        self.finish_idle_s = float(self.declare_parameter('finish_idle_s', 3.0).value)
-        segment = int(self.declare_parameter('segment', 0).value)
-        if not output:
-            raise bagio.BagError('parameter "output" (the bag to write) is empty')
+        s, = declare_node_settings(self, 'recorder')
+        output, segment = s.output, s.segment
+        self.topics = list(s.topics)
+        self.stop_topic, self.stop_stamp = s.stop_topic, s.stop_after_stamp_ns
+        self.finish_idle_s = s.finish_idle_s
         if segment:
             self.get_logger().warning(f'restarted: recording segment {segment} of {output}')
         output = segment_path(output, segment)
@@ -54,7 +52,7 @@ class RecorderNode(Node):
         self.last_stop_msg = time.monotonic()
         self._discover()
         self.create_timer(0.1, self._tick, clock=steady_clock())
-        self.create_subscription(ReplayStatus, 'ingest/replay_status', self._on_replay,
+        self.create_subscription(ReplayStatus, graph.REPLAY_STATUS.name, self._on_replay,
                                  qos.LATCHED)
         self.get_logger().info(f'recording {len(self.topics)} topics to {output}')
 
@@ -88,7 +86,7 @@ class RecorderNode(Node):
             return
         self.writer.write_raw(topic, time.time_ns(), raw)
         self.counts[topic] += 1
-        self.diag.count('messages written')
+        self.diag.count(graph.DIAG.messages_written)
         if topic == self.stop_topic and self.stop_stamp:
             self.last_stop_msg = time.monotonic()
             stamp = bagio.stamp_ns(bagio.deserialize(raw, msgtype).header.stamp)

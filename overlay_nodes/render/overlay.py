@@ -9,16 +9,18 @@ shares from a compiled loop over its pixels.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import cv2
 import numba
 import numpy as np
 
-from ..geometry import CameraModel, transform_points
+from ..geometry import CameraModel, make_pose, transform_points
 from .raster import project_pinhole, rasterize
 
-__all__ = ['OverlayModel', 'OverlayStyle', 'render_overlay', 'draw_status_bar', 'load_kernels']
+__all__ = ['OverlayModel', 'OverlayStyle', 'render_overlay', 'draw_status_bar', 'load_kernels',
+           'warm_up_overlay']
 
 _NEAR = 1e-3   # metres: vertices nearer the camera than this are not drawn
 
@@ -32,6 +34,10 @@ class OverlayStyle:
     fill_alpha_hidden: float = 0.22   # surfaces behind another structure
     outline_px: int = 2
     dim_alpha: float = 1.0            # multiplies every alpha (fading a doubtful pose)
+
+    def faded(self, alpha: float) -> 'OverlayStyle':
+        """The same style with every alpha multiplied by ``alpha`` (a doubtful pose)."""
+        return dataclasses.replace(self, dim_alpha=alpha)
 
 
 @dataclass(frozen=True)
@@ -218,3 +224,15 @@ def draw_status_bar(rgb: np.ndarray, text: str, *, ok: bool) -> None:
                 (255, 255, 255), max(1, int(round(scale * 2))), cv2.LINE_8)
     if not ok:
         cv2.rectangle(rgb, (0, 0), (w - 1, h - 1), (220, 0, 0), thickness=max(4, h // 120))
+
+
+def warm_up_overlay(model: OverlayModel, width: int = 1280, height: int = 720) -> np.ndarray:
+    """Render and annotate one HD frame, so that the first real frames are not slowed by
+    lazy set-up (first-touch buffers); returns it, for the caller's encoder to warm up on."""
+    f = 0.8 * width
+    camera = CameraModel(np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1]]),
+                         np.zeros(5), width, height)
+    T = make_pose(np.eye(3), [0, 0, 3 * float(np.ptp(model.vertices))])
+    rgb = render_overlay(np.zeros((height, width, 3), np.uint8), camera, model, T)
+    draw_status_bar(rgb, 'warm-up', ok=False)
+    return rgb

@@ -8,6 +8,7 @@ from typing import Callable
 
 import numpy as np
 
+from .. import graph
 from ..io import bagio
 from ..case import Cue, cast_cue_points, load_case, write_case
 from ..geometry import CameraModel, invert_pose, make_pose, project_points, quaternion_from_pose
@@ -159,18 +160,18 @@ def make_surgery(out_dir, spec: SurgerySpec = SurgerySpec(),
             rgb = render_frame(camera, T, objects, rng, T_cam_instrument=instrument_pose(spec, t))
             header = bagio.make_header(t_ns, spec.frame_id)
             info.header = header
-            bag.write(bagio.CAMERA_INFO_TOPIC, t_ns, info, 'sensor_msgs/msg/CameraInfo')
+            bag.write(graph.CAMERA_INFO.path, t_ns, info, 'sensor_msgs/msg/CameraInfo')
             if spec.compressed:
                 msg = types['sensor_msgs/msg/CompressedImage'](
                     header=header, format='jpeg',
                     data=np.frombuffer(encode_jpeg(rgb, spec.jpeg_quality), np.uint8))
-                bag.write(bagio.COMPRESSED_TOPIC, t_ns, msg, 'sensor_msgs/msg/CompressedImage')
+                bag.write(graph.COMPRESSED.path, t_ns, msg, 'sensor_msgs/msg/CompressedImage')
             else:
                 msg = types['sensor_msgs/msg/Image'](
                     header=header, height=spec.height, width=spec.width, encoding='rgb8',
                     is_bigendian=0, step=spec.width * 3, data=rgb.reshape(-1))
-                bag.write(bagio.IMAGE_TOPIC, t_ns, msg, 'sensor_msgs/msg/Image')
-            bag.write(bagio.GROUND_TRUTH_TOPIC, t_ns, pose_msg(header, T),
+                bag.write(graph.IMAGE.path, t_ns, msg, 'sensor_msgs/msg/Image')
+            bag.write(graph.GROUND_TRUTH.path, t_ns, pose_msg(header, T),
                       'geometry_msgs/msg/PoseStamped')
             if progress:
                 progress(i + 1, spec.num_frames)

@@ -1,10 +1,11 @@
 """A recording written by a killed recorder and its successor is joined into one bag."""
 import numpy as np
 
+from overlay_nodes import graph
 from overlay_nodes.io import bagio
 from overlay_nodes.io.bag_segments import has_segments, join_segments, segment_path
 
-TOPIC, TYPE = '/endoscope/image_raw/compressed', 'sensor_msgs/msg/CompressedImage'
+TOPIC, TYPE = graph.COMPRESSED.path, 'sensor_msgs/msg/CompressedImage'
 
 
 def _frame(i):

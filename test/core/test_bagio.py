@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+from overlay_nodes import graph
 from overlay_nodes.io import bagio
 from overlay_nodes.errors import BagError
 
@@ -15,7 +16,7 @@ def _status_bag(path, n=5):
                 keypoints=[types['overlay_msgs/msg/Keypoint2D'](
                     cue=0, index=0, u=1.5 * i, v=2.0, status=0, confidence=1.0)],
                 processing_time_ms=0.5)
-            bag.write('/tracking/keypoints', i * 1000, msg, 'overlay_msgs/msg/TrackedKeypoints')
+            bag.write(graph.KEYPOINTS.path, i * 1000, msg, 'overlay_msgs/msg/TrackedKeypoints')
 
 
 def test_own_types_round_trip(tmp_path):

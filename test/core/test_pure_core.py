@@ -37,7 +37,7 @@ def test_the_walk_finds_the_core_packages():
     names = {name for name, _ in _core_modules()}
     for expected in ('overlay_nodes.tracking.tracker', 'overlay_nodes.registration.pnp',
                      'overlay_nodes.render.overlay', 'overlay_nodes.io.bagio',
-                     'overlay_nodes.case'):
+                     'overlay_nodes.case', 'overlay_nodes.graph', 'overlay_nodes.settings'):
         assert expected in names
     assert not any(n.startswith(ROS_SHELLS) for n in names)
 

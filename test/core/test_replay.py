@@ -1,6 +1,7 @@
 """Bag replay: what ingest publishes, with which stamps and when."""
 import numpy as np
 
+from overlay_nodes import graph
 from overlay_nodes.io import bagio
 from overlay_nodes.imaging import image_to_rgb
 from overlay_nodes.io.replay import BagReplay, ReplaySettings
@@ -10,18 +11,18 @@ def test_compressed_bag_is_replayed_raw_with_stamped_camera_info(small_surgery):
     bag, _, spec = small_surgery
     replay = BagReplay(bag, ReplaySettings(rate=2.0))
     assert replay.images_total == spec.num_frames
-    assert bagio.IMAGE_TOPIC in replay.topics()
+    assert graph.IMAGE.path in replay.topics()
     images = [b for b in replay.batches() if b.image_stamp_ns is not None]
     assert len(images) == spec.num_frames
     first = images[1]
     by_topic = {m.topic: m for m in first.messages}
-    raw = bagio.deserialize(by_topic[bagio.IMAGE_TOPIC].raw, 'sensor_msgs/msg/Image')
-    info = bagio.deserialize(by_topic[bagio.CAMERA_INFO_TOPIC].raw,
+    raw = bagio.deserialize(by_topic[graph.IMAGE.path].raw, 'sensor_msgs/msg/Image')
+    info = bagio.deserialize(by_topic[graph.CAMERA_INFO.path].raw,
                              'sensor_msgs/msg/CameraInfo')
     assert bagio.stamp_ns(raw.header.stamp) == first.image_stamp_ns
     assert bagio.stamp_ns(info.header.stamp) == first.image_stamp_ns
     assert image_to_rgb(raw).shape == (spec.height, spec.width, 3)
-    assert bagio.COMPRESSED_TOPIC in by_topic              # the recorded topic too
+    assert graph.COMPRESSED.path in by_topic              # the recorded topic too
     due = np.array([b.due_s for b in images])
     assert np.allclose(np.diff(due), 1 / spec.fps / 2.0, atol=1e-6)   # rate 2
 
@@ -40,9 +41,9 @@ def test_raw_images_are_decoded_only_while_wanted(small_surgery):
         if len(kinds) == 10:
             wanted[0] = True
     assert len(kinds) == spec.num_frames
-    without = {bagio.COMPRESSED_TOPIC, bagio.CAMERA_INFO_TOPIC}
+    without = {graph.COMPRESSED.path, graph.CAMERA_INFO.path}
     assert all(k == without for k in kinds[:10])
-    assert all(k == without | {bagio.IMAGE_TOPIC} for k in kinds[10:])
+    assert all(k == without | {graph.IMAGE.path} for k in kinds[10:])
 
 
 def test_start_offset_skips_the_beginning(small_surgery):

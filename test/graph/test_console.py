@@ -41,11 +41,13 @@ def test_console_shows_live_frames_state_and_latency(small_surgery, tmp_path, br
 
         def shown():
             return int(driver.find_element('id', 'shown').text or 0)
-        # Frames and statuses come from two publishers, each matched by discovery in its
-        # own time: wait for both before sampling.
+        # Frames, statuses and the camera_info that the latency is measured from come from
+        # three publishers, each matched by discovery in its own time (later on a busy
+        # machine): wait for all three before sampling.
         wait_for(lambda: shown() >= 5 and
-                 driver.find_element('id', 'state').text != 'NO DATA', 90,
-                 'frames and a registration state in the page')
+                 driver.find_element('id', 'state').text != 'NO DATA' and
+                 driver.find_element('id', 'latency').text not in ('', '-'), 90,
+                 'frames, a registration state and a latency in the page')
         view = driver.find_element('id', 'view')
         shots, indices, states, latencies = [], [], [], []
         for _ in range(3):

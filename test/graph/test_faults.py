@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from overlay_nodes import graph
 from overlay_nodes.case import load_case
 from overlay_nodes.evaluation.metrics import target_points, tre_mm
 from overlay_nodes.evaluation.runs import INPUT_TOPICS, read_diagnostics, read_run
@@ -49,9 +50,10 @@ def _stalls(diagnostics, restart_ns: int, run=None) -> str:
     stall of every publisher that Fast DDS's shared memory can cause when a process is
     killed mid-transfer (Fast DDS issue #5469; seen twice in about 76 kills, and as pauses
     of about 0.35 s in about one kill in ten over some stretches of another evening)."""
-    seen = [(round((t - restart_ns) / 1e9, 1), v.get('images out total', '0'))
+    key = graph.total_key(graph.DIAG.images_out)
+    seen = [(round((t - restart_ns) / 1e9, 1), v.get(key, '0'))
             for t, name, v in diagnostics
-            if name == 'overlay/ingest' and -2e9 < t - restart_ns < 4e9]
+            if name == graph.status_name('ingest') and -2e9 < t - restart_ns < 4e9]
     text = f'ingest images out (s from the restart, total): {seen}'
     if run is not None:
         times = np.sort([t for f in run.frames for topic, t in f.log_ns.items()
@@ -109,12 +111,12 @@ def test_killed_node_is_restarted_and_the_graph_recovers(long_surgery, tmp_path,
     assert ready and ready[0] > restart_ns
 
     run = read_run(out)
-    overlaid = [f for f in run.frames if '/overlay/image/compressed' in f.log_ns]
-    after = [f for f in overlaid if f.log_ns['/overlay/image/compressed'] > ready[0]]
+    overlaid = [f for f in run.frames if graph.OVERLAY_COMPRESSED.path in f.log_ns]
+    after = [f for f in overlaid if f.log_ns[graph.OVERLAY_COMPRESSED.path] > ready[0]]
     recovered = [f for f in after if f.status is not None and f.status.state == REGISTERED
                  and f.T_est is not None]
     assert recovered, 'nothing was registered after the restart'
-    gap_s = (recovered[0].log_ns['/overlay/image/compressed'] - restart_ns) / 1e9
+    gap_s = (recovered[0].log_ns[graph.OVERLAY_COMPRESSED.path] - restart_ns) / 1e9
     print(f'{node}: restart to ready {(ready[0] - restart_ns) / 1e9:.2f} s, '
           f'restart to first registered overlay {gap_s:.2f} s')
     assert gap_s < 1.0, _stalls(diagnostics, restart_ns, run)

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from overlay_nodes import graph
 from overlay_nodes.case import load_case
 from overlay_nodes.evaluation.metrics import target_points, tre_mm
 from overlay_nodes.evaluation.runs import read_run
@@ -51,7 +52,8 @@ def test_a_run_leaves_nothing_in_shared_memory(graph_run):
 def test_every_frame_got_an_overlay(graph_run):
     run, _, spec = graph_run
     assert len(run.frames) == spec.num_frames
-    missing = [i for i, f in enumerate(run.frames) if '/overlay/image/compressed' not in f.log_ns]
+    missing = [i for i, f in enumerate(run.frames)
+               if graph.OVERLAY_COMPRESSED.path not in f.log_ns]
     assert missing == []
 
 
@@ -85,10 +87,10 @@ def test_a_raw_bag_runs_through_the_raw_transport(tmp_path_factory):
                    '--log-dir', str(root / 'logs'))
     assert proc.returncode == 0, proc.stderr
     run = read_run(root / 'rec')
-    assert '/endoscope/image_raw' in run.topics
-    assert '/endoscope/image_raw/compressed' not in run.topics
+    assert graph.IMAGE.path in run.topics
+    assert graph.COMPRESSED.path not in run.topics
     assert len(run.frames) == spec.num_frames
-    assert all('/overlay/image/compressed' in f.log_ns for f in run.frames)
+    assert all(graph.OVERLAY_COMPRESSED.path in f.log_ns for f in run.frames)
     targets = target_points(load_case(case).targets[0].mesh, 500)
     errors = [tre_mm(f.T_est, f.T_true, targets) for f in run.frames
               if f.T_est is not None and f.T_true is not None]
@@ -121,13 +123,13 @@ def test_simulated_time_and_rate(tmp_path):
                    '--rate', '2', '--clock', '--log-dir', str(tmp_path / 'logs'))
     assert proc.returncode == 0, proc.stderr
     run = read_run(tmp_path / 'rec')
-    overlay = run.log_times('/overlay/image/compressed')
+    overlay = run.log_times(graph.OVERLAY_COMPRESSED.path)
     assert len(overlay) == spec.num_frames
     assert np.isfinite(overlay).mean() >= 0.95, \
         (tmp_path / 'logs/compositor.log').read_text()[-2000:]
     overlay = overlay[np.isfinite(overlay)]
     assert start < overlay.min() and overlay.max() < time.time_ns()
-    replayed = run.log_times('/endoscope/image_raw/compressed')
+    replayed = run.log_times(graph.COMPRESSED.path)
     span_s = (replayed.max() - replayed.min()) / 1e9
     assert 0.4 * spec.seconds < span_s < 0.6 * spec.seconds      # played at about 2x
 
@@ -172,20 +174,19 @@ def test_recorded_bag_passes_mcap_validation_and_reads_in_rosbags(graph_run, tmp
     with AnyReader([run.path], default_typestore=bagio.typestore()) as reader:
         theirs = {c.topic: c.msgcount for c in reader.connections}
     assert counts == theirs
-    assert counts['/overlay/image/compressed'] == counts['/endoscope/image_raw/compressed']
+    assert counts[graph.OVERLAY_COMPRESSED.path] == counts[graph.COMPRESSED.path]
 
 
 def test_every_node_reports_on_diagnostics(graph_run):
     """Each node publishes its counters, stage time and state on /diagnostics."""
     from overlay_nodes.evaluation.runs import read_diagnostics
     run, _, spec = graph_run
-    last = {name: values for _, name, values in read_diagnostics(run.path)}
-    assert {'overlay/ingest', 'overlay/tracker', 'overlay/registration',
-            'overlay/compositor', 'overlay/recorder'} <= set(last)
+    last = {graph.node_of(name): values for _, name, values in read_diagnostics(run.path)}
+    assert set(graph.NODES) <= set(last)
     # Within a second of the end the counters have (nearly) caught up with the run.
-    assert int(last['overlay/ingest']['images out total']) >= spec.num_frames - 31
-    assert int(last['overlay/tracker']['images total']) >= spec.num_frames - 31
-    assert 'stage time p50 ms' in last['overlay/registration']
+    assert graph.totals(last['ingest'])[graph.DIAG.images_out] >= spec.num_frames - 31
+    assert graph.totals(last['tracker'])[graph.DIAG.images_tracked] >= spec.num_frames - 31
+    assert graph.DIAG.stage_p50_ms in last['registration']
 
 
 def test_sigint_mid_replay_leaves_a_readable_bag(small_surgery, tmp_path):
@@ -211,7 +212,7 @@ def test_sigint_mid_replay_leaves_a_readable_bag(small_surgery, tmp_path):
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert 'interrupted' in err
-    count = sum(1 for _ in bagio.iter_messages(out, ['/overlay/image/compressed']))
+    count = sum(1 for _ in bagio.iter_messages(out, [graph.OVERLAY_COMPRESSED.path]))
     assert 0 < count < spec.num_frames
 
 

@@ -11,6 +11,7 @@ from overlay_msgs.msg import RegistrationStatus  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image  # noqa: E402
 
+from overlay_nodes import graph  # noqa: E402
 from overlay_nodes.case import load_case  # noqa: E402
 from overlay_nodes.errors import ConfigError  # noqa: E402
 from overlay_nodes.imaging import encode_jpeg  # noqa: E402
@@ -31,13 +32,13 @@ def compositor(request, ros, small_surgery, spinner, camera_info):
                                                Parameter('image_transport', value=transport)])
     probe = rclpy.create_node('probe')
     out = {}
-    probe.create_subscription(Image, '/overlay/image',
+    probe.create_subscription(Image, graph.OVERLAY.path,
                               lambda m: out.__setitem__(m.header.stamp.sec, m), 10)
-    info_pub = probe.create_publisher(CameraInfo, '/endoscope/camera_info', 10)
-    image_pub = (probe.create_publisher(Image, '/endoscope/image_raw', 10)
+    info_pub = probe.create_publisher(CameraInfo, graph.CAMERA_INFO.path, 10)
+    image_pub = (probe.create_publisher(Image, graph.IMAGE.path, 10)
                  if transport == 'raw' else
-                 probe.create_publisher(CompressedImage, '/endoscope/image_raw/compressed', 10))
-    status_pub = probe.create_publisher(RegistrationStatus, 'registration/status', 10)
+                 probe.create_publisher(CompressedImage, graph.COMPRESSED.path, 10))
+    status_pub = probe.create_publisher(RegistrationStatus, graph.STATUS.name, 10)
     executor = rclpy.executors.SingleThreadedExecutor()
     executor.add_node(node)
     executor.add_node(probe)
@@ -102,9 +103,9 @@ def test_compressed_frames_are_drawn_and_a_broken_one_skipped(compositor):
     send(2, plain, cut=True)
     send(3, plain)
     spin_until(lambda: 3 in out)
-    assert 2 not in out and node.diag.totals['frames skipped'] == 1
+    assert 2 not in out and node.diag.totals[graph.DIAG.frames_skipped] == 1
     assert _drawn(out, 1, plain) > 1.0 and _drawn(out, 3, plain) > 1.0
-    assert node.diag.totals['overlays out'] == 2
+    assert node.diag.totals[graph.DIAG.overlays_out] == 2
 
 
 def test_an_unknown_image_transport_is_refused(ros, small_surgery):
@@ -125,6 +126,7 @@ def test_bad_frames_are_skipped_or_marked_and_the_node_goes_on(compositor):
     send(5, plain, pose=nan_pose)
     send(6, plain)
     spin_until(lambda: 6 in out)
-    assert 4 not in out and node.diag.totals['frames skipped'] == 1
-    assert 5 in out and node.diag.totals['bad poses'] == 1
-    assert node.diag.totals['unregistered out'] == 1 and node.diag.totals['overlays out'] == 1
+    assert 4 not in out and node.diag.totals[graph.DIAG.frames_skipped] == 1
+    assert 5 in out and node.diag.totals[graph.DIAG.bad_poses] == 1
+    assert node.diag.totals[graph.DIAG.unregistered_out] == 1
+    assert node.diag.totals[graph.DIAG.overlays_out] == 1

@@ -10,6 +10,7 @@ from overlay_msgs.msg import Keypoint2D, RegistrationStatus, TrackedKeypoints  #
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import CameraInfo  # noqa: E402
 
+from overlay_nodes import graph  # noqa: E402
 from overlay_nodes.case import cast_cue_points, load_case  # noqa: E402
 from overlay_nodes.geometry import project_points, rotation_angle_deg  # noqa: E402
 from overlay_nodes.nodes.common import msg_to_pose  # noqa: E402
@@ -32,10 +33,10 @@ def test_status_and_pose_for_good_and_bad_frames(ros, small_surgery, spinner, ca
     node = RegistrationNode(parameter_overrides=[Parameter('case', value=str(case_path))])
     probe = rclpy.create_node('probe')
     statuses, poses = [], []
-    probe.create_subscription(RegistrationStatus, '/registration/status', statuses.append, 10)
-    probe.create_subscription(PoseStamped, '/registration/pose', poses.append, 10)
-    info_pub = probe.create_publisher(CameraInfo, '/endoscope/camera_info', 10)
-    kp_pub = probe.create_publisher(TrackedKeypoints, '/tracking/keypoints', 10)
+    probe.create_subscription(RegistrationStatus, graph.STATUS.path, statuses.append, 10)
+    probe.create_subscription(PoseStamped, graph.POSE.path, poses.append, 10)
+    info_pub = probe.create_publisher(CameraInfo, graph.CAMERA_INFO.path, 10)
+    kp_pub = probe.create_publisher(TrackedKeypoints, graph.KEYPOINTS.path, 10)
     executor = rclpy.executors.SingleThreadedExecutor()
     executor.add_node(node)
     executor.add_node(probe)
@@ -45,10 +46,10 @@ def test_status_and_pose_for_good_and_bad_frames(ros, small_surgery, spinner, ca
     cam = spec.camera()
     case = load_case(case_path)
     points_3d = np.concatenate(cast_cue_points(case, cam))
-    spin_until(lambda: node.count_subscribers('/endoscope/camera_info') > 0 and
+    spin_until(lambda: node.count_subscribers(graph.CAMERA_INFO.path) > 0 and
                info_pub.get_subscription_count() > 0 and kp_pub.get_subscription_count() > 0)
     info_pub.publish(camera_info(cam))
-    spin_until(lambda: node.registrar is not None)
+    spin_until(lambda: node.session.ready)
 
     T = camera_path(spec, 0.5)
     uv, _ = project_points(cam, T, points_3d)
@@ -71,3 +72,21 @@ def test_status_and_pose_for_good_and_bad_frames(ros, small_surgery, spinner, ca
     assert [p.header.stamp.sec for p in poses] == [7]   # no pose for the failed frame
     node.destroy_node()
     probe.destroy_node()
+
+
+def test_the_node_declares_exactly_its_settings(ros, small_surgery):
+    """What overlay_nodes.settings says a node declares is what the node declares, so the
+    parameter-file check refuses only keys that no node would read."""
+    from overlay_nodes.settings import parameter_names
+    _, case_path, _ = small_surgery
+    node = RegistrationNode(parameter_overrides=[Parameter('case', value=str(case_path)),
+                                                 Parameter('pnp.min_inliers', value=5)])
+    try:
+        assert all(node.has_parameter(name) for name in parameter_names('registration'))
+        assert node.session.pnp.min_inliers == 5
+        declared = {name for name in node.list_parameters([], 0).names
+                    if not name.startswith('qos_overrides.')}
+        assert declared - set(parameter_names('registration')) <= {
+            'use_sim_time', 'start_type_description_service'}
+    finally:
+        node.destroy_node()

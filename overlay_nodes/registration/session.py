@@ -1,0 +1,106 @@
+"""The registration of one video: the cue made 3D once the camera is known, then a pose
+per frame by the configured method.
+
+What the registration node does, without ROS. The cue's rays are cast when the first
+camera arrives (key points that came before it wait in :attr:`pending`, so the key frame
+still gets its pose); the method is PnP or a silhouette method (:mod:`.frames`).
+
+Convention: pixels ``(u, v)``; ``T_cam_model`` in metres.
+"""
+from __future__ import annotations
+
+import collections
+import dataclasses
+
+import numpy as np
+
+from ..case import Case, cast_cue_points, cue_ribbon
+from ..cue_quality import cue_warnings
+from ..geometry import CameraModel
+from .frames import FrameResult, PnPRegistrar, SilhouetteRegistrar
+from .pnp import PnPSettings
+
+__all__ = ['RegistrationSession', 'method_settings']
+
+
+def method_settings(pnp: PnPSettings, silhouette) -> object:
+    """The per-frame options of every method: one sharp level from the previous pose
+    (``silhouette`` is :class:`overlay_nodes.settings.SilhouetteSettings`)."""
+    from .single import MethodSettings   # torch only where a silhouette method runs
+    base = MethodSettings()
+    level = ((silhouette.grid_px, silhouette.sigma, silhouette.iterations),)
+    return MethodSettings(
+        pnp=pnp,
+        adam=dataclasses.replace(base.adam, grid_px=silhouette.grid_px,
+                                 sigma=silhouette.sigma, steps=silhouette.adam_steps),
+        lm=dataclasses.replace(base.lm, levels=level, align_moments=False),
+        hybrid=dataclasses.replace(base.hybrid, levels=level))
+
+
+class RegistrationSession:
+    """Poses of the patient model through one video.
+
+    Args:
+        case: the loaded case.
+        settings: :class:`overlay_nodes.settings.RegistrationSettings`.
+        pnp: PnP options.
+        silhouette: :class:`overlay_nodes.settings.SilhouetteSettings` (silhouette methods).
+        pending: key points held until the camera is known, at most.
+    """
+
+    def __init__(self, case: Case, settings, pnp: PnPSettings, silhouette, *,
+                 pending: int = 30):
+        self.case = case
+        self.settings = settings
+        self.pnp = pnp
+        self.silhouette = silhouette
+        self.camera: CameraModel | None = None
+        self.registrar: PnPRegistrar | SilhouetteRegistrar | None = None
+        self.pending: collections.deque = collections.deque(maxlen=pending)
+        case.target_intersector            # build the ray-casting tree before frames come
+
+    @property
+    def method(self) -> str:
+        return self.settings.method
+
+    @property
+    def ready(self) -> bool:
+        """Whether the cue is 3D and frames can be registered."""
+        return self.registrar is not None
+
+    def set_camera(self, camera: CameraModel) -> list[str]:
+        """Make the cue 3D for this camera (the first one only) and build the registrar;
+        returns the cue warnings to report.
+
+        Raises:
+            OverlayError: a ray that misses the model, or a cue without a ribbon.
+        """
+        if self.registrar is not None:
+            return []
+        per_cue = cast_cue_points(self.case, camera)
+        points_3d = np.concatenate(per_cue)
+        warnings = [f'cue "{cue.name}": {w}' for cue, p3 in zip(self.case.cues, per_cue)
+                    for w in cue_warnings(cue.points_px, cue.closed, p3,
+                                          self.case.keyframe_T_cam_model)]
+        s = self.settings
+        if s.method == 'pnp':
+            registrar = PnPRegistrar(points_3d, self.case.keyframe_T_cam_model,
+                                     settings=self.pnp, degraded_rms_px=s.degraded_rms_px,
+                                     max_jump_m=s.max_jump_m)
+        else:
+            registrar = SilhouetteRegistrar(
+                s.method, cue_ribbon(self.case, camera), points_3d, self.case.cues,
+                self.case.keyframe_T_cam_model,
+                settings=method_settings(self.pnp, self.silhouette),
+                degraded_iou=s.degraded_iou, max_jump_m=s.max_jump_m)
+            registrar.warm_up(camera)
+        self.camera, self.registrar = camera, registrar
+        return warnings
+
+    @property
+    def num_points(self) -> int:
+        return 0 if self.registrar is None else len(self.registrar.points_3d)
+
+    def register(self, points_px: np.ndarray, visible: np.ndarray) -> FrameResult:
+        """One frame's pose from its key points (N, 2) and their visibility (N,)."""
+        return self.registrar.register(points_px, visible, self.camera)

@@ -1,0 +1,180 @@
+"""One tracking run of the cue: the key frame, the frames after it, and a resume.
+
+What the tracker node does per frame, without ROS: it recognises the key frame (by stamp,
+or by its index in a live stream), tracks the cue after it, and keeps in a state folder
+what a restarted tracker resumes from (:mod:`.resume_state`). A tracker restarted
+mid-replay, the key frame long gone, predicts the cue's view on its first frame from the
+kept camera and newest confident pose and finds the cue around that prediction.
+
+Convention: pixels ``(u, v)``; ``T_cam_model`` in metres; times in seconds (monotonic).
+"""
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..case import Case, cast_cue_points
+from ..errors import OverlayError
+from ..geometry import CameraModel, project_points
+from .resume_state import ResumeState
+from .tracker import KeypointTracker, TrackerSettings, TrackResult, homography_between
+
+__all__ = ['TrackingSession', 'TrackingState', 'FrameOutcome', 'VIEW_KEEP_PERIOD_S']
+
+# The confident pose is kept at most this often: each write costs some of the tracker's
+# frame time, and a restart takes longer than this anyway.
+VIEW_KEEP_PERIOD_S = 0.2
+
+
+class TrackingState(enum.IntEnum):
+    """As ``TrackedKeypoints.state``."""
+
+    WAITING_FOR_KEYFRAME = 0
+    TRACKING = 1
+    LOST = 2
+
+
+@dataclass(frozen=True)
+class FrameOutcome:
+    """What one frame gave: the tracked points (None before the key frame), the state and
+    a line for the logs when something is worth saying."""
+
+    result: TrackResult | None
+    state: TrackingState
+    summary: str
+    log: str = ''
+    error: str = ''
+
+
+class TrackingSession:
+    """The cue's key points through one video.
+
+    Args:
+        case: the loaded case (its cues and key-frame index).
+        settings: tracking options.
+        keyframe_stamp_ns: the key frame's stamp; 0 counts frames instead (live streams).
+        min_points: fewer visible points than this is LOST.
+        state_dir: where a restart's state is kept ('' keeps nothing).
+        warn: called with a message when the state cannot be kept or read.
+    """
+
+    def __init__(self, case: Case, settings: TrackerSettings, *, keyframe_stamp_ns: int = 0,
+                 min_points: int = 4, state_dir: str = '',
+                 warn: Callable[[str], None] = lambda message: None):
+        self.case = case
+        self.keyframe_stamp = int(keyframe_stamp_ns)
+        self.min_points = min_points
+        self.warn = warn
+        self.points_px = np.concatenate([c.points_px for c in case.cues])
+        self.state = ResumeState(state_dir, self.points_px) if state_dir else None
+        self.view_saved = -math.inf      # monotonic time the view was last kept
+        self.camera: CameraModel | None = None
+        self.confident_T: np.ndarray | None = None
+        self.resume_points_3d: np.ndarray | None = None   # the cue in 3D, for a resume
+        self.cached_key = self._read_state()
+        self.tracker = KeypointTracker(settings)
+        self.tracker.warm_up()
+        self.frame_index = -1
+
+    @property
+    def resuming(self) -> bool:
+        """Whether a kept key frame waits to be resumed from."""
+        return self.cached_key is not None
+
+    def _read_state(self) -> np.ndarray | None:
+        """The kept key frame (grey), with the camera and pose kept beside it, if any."""
+        if self.state is None:
+            return None
+        try:
+            gray = self.state.load_keyframe()
+            view = self.state.load_view() if gray is not None else None
+            if view is not None:
+                self.camera, self.confident_T = view
+                self._cue_3d()                 # cast now, not on the first frame
+        except OverlayError as exc:
+            self.warn(f'starting afresh: {exc}')
+            self.camera = self.confident_T = self.resume_points_3d = None
+            return None
+        return gray
+
+    def _cue_3d(self) -> np.ndarray:
+        """The cue's 3D key points seen by the known camera (ray casting, done once)."""
+        if self.resume_points_3d is None:
+            self.resume_points_3d = np.concatenate(cast_cue_points(self.case, self.camera))
+        return self.resume_points_3d
+
+    def _keep(self, what: str, save, *args) -> None:
+        try:
+            save(*args)
+        except OverlayError as exc:
+            self.warn(f'cannot keep the {what} for a restart: {exc}')
+
+    def set_camera(self, camera: CameraModel) -> None:
+        """The first camera is kept: a resume needs the one the pose was estimated with."""
+        if self.camera is None:
+            self.camera = camera
+
+    def set_confident_pose(self, T_cam_model: np.ndarray, now_s: float) -> None:
+        """The newest REGISTERED pose; kept for a restart at most every
+        :data:`VIEW_KEEP_PERIOD_S`."""
+        self.confident_T = T_cam_model
+        if self.state is not None and self.camera is not None and \
+                now_s - self.view_saved >= VIEW_KEEP_PERIOD_S:
+            self.view_saved = now_s
+            self._keep('last confident pose', self.state.save_view, self.camera, T_cam_model)
+
+    def _is_keyframe(self, stamp_ns: int) -> bool:
+        if self.keyframe_stamp:
+            return stamp_ns == self.keyframe_stamp
+        return self.frame_index == self.case.keyframe_index
+
+    def _resume(self, gray: np.ndarray) -> tuple[TrackResult | None, str]:
+        """Track again from the kept key frame, at the view the newest confident pose
+        predicts; no result while the pose or the camera is still unknown."""
+        if self.camera is None or self.confident_T is None:
+            return None, 'resuming: waiting for camera_info and the last confident pose'
+        predicted, _ = project_points(self.camera, self.confident_T, self._cue_3d())
+        self.tracker.resume(self.cached_key, self.points_px,
+                            homography_between(self.points_px, predicted))
+        self.cached_key = None
+        result = self.tracker.track(gray)
+        return result, (f'resumed: {int(result.visible.sum())}/{len(result.visible)} '
+                        'key points found again')
+
+    def skip(self) -> None:
+        """A frame that could not be decoded: it still counts in the stream's index."""
+        self.frame_index += 1
+
+    def process(self, gray: np.ndarray, stamp_ns: int) -> FrameOutcome:
+        """Track one frame (grey, ``(H, W)`` uint8) stamped ``stamp_ns``.
+
+        Raises:
+            TrackingError: a frame the tracker cannot take.
+        """
+        self.frame_index += 1
+        log = error = ''
+        if self._is_keyframe(stamp_ns):
+            result = self.tracker.initialise(gray, self.points_px)
+            self.cached_key = None
+            if self.state is not None:
+                self._keep('key frame', self.state.save_keyframe, gray)
+        elif self.tracker.initialised:
+            result = self.tracker.track(gray)
+        elif self.cached_key is not None:
+            result, log = self._resume(gray)
+        else:
+            result = None
+            if self.keyframe_stamp and stamp_ns > self.keyframe_stamp:
+                error = (f'the key frame (stamp {self.keyframe_stamp} ns) never arrived; '
+                         'nothing can be tracked until it is replayed')
+        if result is None:
+            return FrameOutcome(None, TrackingState.WAITING_FOR_KEYFRAME,
+                                'waiting for the key frame', log, error)
+        visible = int(result.visible.sum())
+        state = TrackingState.TRACKING if visible >= self.min_points else TrackingState.LOST
+        return FrameOutcome(result, state, f'{visible}/{len(result.visible)} points tracked',
+                            log, error)
