@@ -68,7 +68,7 @@ class Case:
 
     @functools.cached_property
     def target_intersector(self) -> trimesh.ray.ray_triangle.RayMeshIntersector:
-        """Ray caster on the targets, its search tree built once (about 40 ms)."""
+        """Ray caster on the targets, its search tree built once."""
         intersector = trimesh.ray.ray_triangle.RayMeshIntersector(self.target_mesh())
         intersector.mesh.triangles_tree  # noqa: B018 (builds the tree now)
         return intersector

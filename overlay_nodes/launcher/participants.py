@@ -3,10 +3,9 @@
 Fast DDS gives a new participant the lowest free participant id, and with it that id's
 shared-memory ports. A node restarted after a crash therefore takes the killed process's
 id and ports, and a port whose reader was killed keeps the new reader waiting for its
-first sample: measured here with a 30 Hz publisher, 0.5 to 3.5 s after a ``SIGKILL``
-(0.03 s after a clean exit, or with a fresh id; Fast DDS issues #2057 and #5053 describe
-the same). So the launcher starts each process with a profile derived from the graph's,
-with ``<participantID>`` set to an id not used before in the run whose discovery port is
+first sample for seconds after a ``SIGKILL`` (not after a clean exit, nor with a fresh
+id; Fast DDS issues #2057 and #5053 describe the same). So the launcher starts each
+process with a profile derived from the graph's, with ``<participantID>`` set to an id not used before in the run whose discovery port is
 free and whose shared-memory port no killed process left behind (a clean exit removes
 ``/dev/shm/fastrtps_port<port>``, a kill leaves it: checked here), so that a run started
 after a crash does not meet the same wait.

@@ -29,7 +29,7 @@ def graph_environment(base=None) -> dict:
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'SYSTEM_DEFAULT')
     env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
     # One BLAS/OpenMP thread per node: the nodes already share the cores, and idle BLAS
-    # worker threads spin (measured: a compositor burnt 2x its wall time in CPU).
+    # worker threads spin, burning CPU that the nodes need.
     for var in THREAD_VARS:
         env.setdefault(var, '1')
     env['PYTHONUNBUFFERED'] = '1'

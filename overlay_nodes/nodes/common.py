@@ -97,7 +97,7 @@ def spin_node(node_cls, args=None, *, executor: str = 'events') -> int:
             node.destroy_node()
         rclpy.try_shutdown()
         # Finalise the context now, not at interpreter exit: that deletes the DDS
-        # participant and its shared-memory segment (about 70 MB in /dev/shm), which a
+        # participant and its shared-memory segment in /dev/shm, which a
         # process forked from the fork server (it ends with os._exit) would leave behind.
         rclpy.utilities.get_default_context().destroy()
     return code
@@ -123,14 +123,14 @@ def msg_to_pose(msg: Pose) -> np.ndarray:
 
 def raw_image(raw: bytes, msgtype: str = 'sensor_msgs/msg/Image'):
     """Deserialize image bytes from a raw subscription with rosbags: the pixel data stays
-    a zero-copy numpy view, several milliseconds cheaper per 720p frame than rclpy's."""
+    a zero-copy numpy view, cheaper per frame than rclpy's copies."""
     return bagio.deserialize(raw, msgtype)
 
 
 def warm_up_serializers() -> None:
     """Build the rosbags typestore and its generated image (de)serializers now, not on the
-    first frame: that takes about a hundred milliseconds, during which a latest-frame-wins
-    subscription drops frames. Pure Python: the fork server does it too
+    first frame: it takes long enough for a latest-frame-wins subscription to drop
+    frames meanwhile. Pure Python: the fork server does it too
     (:mod:`overlay_nodes.nodes.preload`)."""
     types = bagio.typestore().types
     header = bagio.make_header(0, '')

@@ -10,11 +10,10 @@ redoing it:
   rclpy otherwise loads on a type's first publisher or subscription;
 - :mod:`inspect`'s index of the loaded modules. rclpy's logger looks up the source file of
   the calling frame on every call, and the first lookup in a process indexes every loaded
-  module: about 80 ms with the nodes' imports.
+  module, which is slow with the nodes' imports.
 
-Measured on a tracker restarted mid-run (fork to its ``ready`` line, the machine
-otherwise idle, five restarts each, one set after the other): 0.53–0.56 s without this
-module, 0.24–0.26 s with it.
+It roughly halves a restarted tracker's time from fork to ``ready`` (the figures are in
+the commit that added it).
 
 Nothing here starts a thread or opens a DDS participant: the fork server must stay safe
 to fork.

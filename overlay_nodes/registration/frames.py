@@ -169,8 +169,8 @@ class SilhouetteRegistrar:
 
     def warm_up(self, camera: CameraModel) -> None:
         """Register the key frame's own drawing once and forget the result: the first
-        silhouette registration sets up torch (measured at 1080p: about 170 MB and most of
-        a second), which should not fall on the first real frame."""
+        silhouette registration sets up torch (memory and most of a second), which should
+        not fall on the first real frame."""
         previous = self.previous
         self.register(self.key_points, np.ones(len(self.key_points), bool), camera)
         self.previous = previous

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from ..errors import TrackingError
+from .reacquire import relocate, roi, search_points
 
 __all__ = ['PointStatus', 'TrackerSettings', 'TrackResult', 'KeypointTracker', 'draw_cue_mask',
            'homography_between']
@@ -78,36 +79,6 @@ class TrackResult:
     @property
     def visible(self) -> np.ndarray:
         return self.status != PointStatus.LOST
-
-
-def _roi(points: np.ndarray, margin: int, shape) -> tuple[int, int, int, int]:
-    h, w = shape
-    x0, y0 = np.maximum(np.floor(points.min(0)).astype(int) - margin, 0)
-    x1, y1 = np.minimum(np.ceil(points.max(0)).astype(int) + margin + 1, [w, h])
-    return int(x0), int(y0), int(max(x1, x0 + 1)), int(max(y1, y0 + 1))
-
-
-def _best_match(image, key, H, q, half, radius, scales, centre=None):
-    """The best correlation of the key-frame patch around the prediction ``q`` (warped by
-    ``H`` into ``image``, scaled about ``q`` by each of ``scales``) within ``radius`` of
-    ``centre`` (default ``q``): ((x, y) of the patch centre, scale, score), or None where
-    the search window leaves the image."""
-    h, w = image.shape
-    c = np.round(q if centre is None else centre).astype(int)
-    x0, y0 = c - radius - half
-    x1, y1 = c + radius + half + 1
-    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
-    if x1 - x0 <= 2 * half + 1 or y1 - y0 <= 2 * half + 1:
-        return None
-    best = None
-    for k in scales:
-        crop = np.array([[k, 0, half - k * q[0]], [0, k, half - k * q[1]], [0, 0, 1]])
-        patch = cv2.warpPerspective(key, crop @ H, (2 * half + 1,) * 2)
-        score = cv2.matchTemplate(image[y0:y1, x0:x1], patch, cv2.TM_CCOEFF_NORMED)
-        _, value, _, (bx, by) = cv2.minMaxLoc(score)
-        if best is None or value > best[2]:
-            best = (x0 + bx + half, y0 + by + half), k, value
-    return best
 
 
 # Pyramid levels above the base in the anchored refinement (see KeypointTracker._anchor).
@@ -195,7 +166,7 @@ class KeypointTracker:
         good = np.zeros(n, bool)
         idx = np.flatnonzero(self._prev_visible)
         if idx.size:
-            x0, y0, x1, y1 = _roi(self._prev_points[idx], s.roi_margin_px, gray.shape)
+            x0, y0, x1, y1 = roi(self._prev_points[idx], s.roi_margin_px, gray.shape)
             # Estimates only: the RANSAC homography and the anchored refinement check them,
             # so this pass skips its own backward check.
             new, err = self._flow(self._prev_gray[y0:y1, x0:x1], gray[y0:y1, x0:x1], (x0, y0),
@@ -255,7 +226,7 @@ class KeypointTracker:
             return gray.copy()
         if around is None:
             return cv2.addWeighted(gray, 2.0, cv2.boxFilter(gray, -1, (k, k)), -2.0, 128.0)
-        x0, y0, x1, y1 = _roi(around, 2 * self.settings.roi_margin_px, gray.shape)
+        x0, y0, x1, y1 = roi(around, 2 * self.settings.roi_margin_px, gray.shape)
         # Two frames are kept and filled in turn (the previous frame's stays in use until
         # the next): a fresh megabyte a frame costs its page faults.
         if self._canvases[0].shape != gray.shape:
@@ -269,86 +240,21 @@ class KeypointTracker:
         return out
 
     def _relocate(self, raw: np.ndarray, H: np.ndarray) -> np.ndarray:
-        """``H`` corrected by the image shift that best aligns the warped key-frame cue
-        region with the (unprepared) frame ``raw``, by correlation at half resolution."""
-        s = self.settings
-        pred = cv2.perspectiveTransform(self._key_points[:self._num_cue].reshape(-1, 1, 2),
-                                        H).reshape(-1, 2)
-        x0, y0, x1, y1 = _roi(pred, s.support_margin_px, raw.shape)
-        r = s.relocate_px
-        sx0, sy0, sx1, sy1 = _roi(np.array([[x0, y0], [x1 - 1, y1 - 1]], float), r, raw.shape)
-        if x1 - x0 < 16 or y1 - y0 < 16 or sx1 - sx0 <= x1 - x0 or sy1 - sy0 <= y1 - y0:
-            return H
-        shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64)
-        template = cv2.warpPerspective(self._key_gray, shift @ H, (x1 - x0, y1 - y0))
-        search = self._prepare(raw[sy0:sy1, sx0:sx1])
-        t_small, s_small = cv2.pyrDown(template), cv2.pyrDown(search)
-        if t_small.shape[0] > s_small.shape[0] or t_small.shape[1] > s_small.shape[1]:
-            return H
-        score = cv2.matchTemplate(s_small, t_small, cv2.TM_CCOEFF_NORMED)
-        _, best, _, (bx, by) = cv2.minMaxLoc(score)
-        if best < s.relocate_ncc:
-            return H
-        dx, dy = sx0 + 2 * bx - x0, sy0 + 2 * by - y0
-        return np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1]], np.float64) @ H
+        """Find the cue region again around ``H`` (:func:`.reacquire.relocate`)."""
+        return relocate(self._key_gray, self._key_points[:self._num_cue], raw, H,
+                        self.settings, self._prepare)
 
     def _search_points(self, raw: np.ndarray, H: np.ndarray) -> np.ndarray:
-        """``H`` re-estimated from each key point found on its own: the point's key-frame
-        patch, warped by ``H`` and tried at a few scales, is searched by correlation within
-        ``resume_radius_px`` of its prediction, and a RANSAC homography is fitted to the
-        matches. Copes with the zoom of a long gap and with an instrument over part of the
-        cue. The search runs at half resolution and is then refined at full resolution
-        around the best match (:meth:`_match_point`), so that a restarted tracker is back
-        quickly: the resume frame took 42 ms at 640x360, against 118 ms searched at full
-        resolution."""
-        s = self.settings
-        pred = cv2.perspectiveTransform(self._key_points.reshape(-1, 1, 2), H).reshape(-1, 2)
-        frame = self._prepare(raw)
-        # The homography between the half-resolution images, whose pixel 2i is pixel i.
-        H_small = np.diag([0.5, 0.5, 1.0]) @ H @ np.diag([2.0, 2.0, 1.0])
-        levels = ((frame, self._key_gray, H),
-                  (cv2.pyrDown(frame), cv2.pyrDown(self._key_gray), H_small))
-        src, dst = [], []
-        for p, q in zip(self._key_points, pred):
-            where = self._match_point(levels, q)
-            if where is not None:
-                src.append(p)
-                dst.append(where)
-        if len(src) < 6:
-            return H
-        found, inliers = cv2.findHomography(np.float64(src), np.float64(dst), cv2.RANSAC,
-                                            s.max_residual_px / 2)
-        if found is None or inliers is None or int(inliers.sum()) < 6:
-            return H
-        return found
-
-    def _match_point(self, levels, q: np.ndarray):
-        """Where the key-frame patch predicted at ``q`` lies in the frame, or None.
-
-        ``levels`` holds (frame, key frame, homography between them) at full and at half
-        resolution. At half resolution the patch is tried at three scales (a zoom since
-        the pose was kept) within ``resume_radius_px`` of ``q``; at full resolution the
-        best scale is matched within two pixels of that match, and must correlate by
-        ``resume_ncc``."""
-        s = self.settings
-        (frame, key, H), (small, key_small, H_small) = levels
-        half = s.patch_px // 2
-        coarse = _best_match(small, key_small, H_small, q / 2, max(half // 2, 2),
-                             s.resume_radius_px // 2, (0.8, 1.0, 1.25))
-        if coarse is None:
-            return None
-        (cx, cy), k, _ = coarse
-        fine = _best_match(frame, key, H, q, half, 2, (k,), centre=(2 * cx, 2 * cy))
-        if fine is None or fine[2] < s.resume_ncc:
-            return None
-        return fine[0]
+        """Find each point again around ``H`` (:func:`.reacquire.search_points`)."""
+        return search_points(self._key_gray, self._key_points, self._prepare(raw), H,
+                             self.settings)
 
     def _support(self, gray: np.ndarray, cue: np.ndarray) -> np.ndarray:
         """Texture corners on the tissue inside and just around the cue (M, 2)."""
         s = self.settings
         if s.support_points == 0 or len(cue) < 3:
             return np.zeros((0, 2))
-        x0, y0, x1, y1 = _roi(cue, s.support_margin_px + 1, gray.shape)
+        x0, y0, x1, y1 = roi(cue, s.support_margin_px + 1, gray.shape)
         mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
         hull = cv2.convexHull(np.round(cue - [x0, y0]).astype(np.int32))
         cv2.fillConvexPoly(mask, hull, 255)
@@ -416,7 +322,7 @@ class KeypointTracker:
         # top of the pyramid (2**levels times its size, and the pyramid filter's border),
         # around any position between its guess and its prediction.
         reach = 2 ** _ANCHOR_LEVELS * (s.win_size // 2 + 2) + int(np.ceil(s.recover_radius_px))
-        x0, y0, x1, y1 = _roi(np.vstack([pred[inside], guess[inside]]), reach, gray.shape)
+        x0, y0, x1, y1 = roi(np.vstack([pred[inside], guess[inside]]), reach, gray.shape)
         shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64)
         warped = cv2.warpPerspective(self._key_gray, shift @ H, (x1 - x0, y1 - y0),
                                      flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
