@@ -6,9 +6,10 @@ id and ports, and a port whose reader was killed keeps the new reader waiting fo
 first sample for seconds after a ``SIGKILL`` (not after a clean exit, nor with a fresh
 id; Fast DDS issues #2057 and #5053 describe the same). So the launcher starts each
 process with a profile derived from the graph's, with ``<participantID>`` set to an id
-not used before in the run whose discovery port is free and whose shared-memory port no killed process left behind (a clean exit removes
-``/dev/shm/fastrtps_port<port>``, a kill leaves it: checked here), so that a run started
-after a crash does not meet the same wait.
+not used before in the run whose discovery port is free and whose shared-memory port no
+killed process left behind (a clean exit removes ``/dev/shm/fastrtps_port<port>``, a kill
+leaves it: checked here), so that a run started after a crash does not meet the same
+wait.
 """
 from __future__ import annotations
 
