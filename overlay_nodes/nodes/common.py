@@ -14,16 +14,19 @@ import rclpy.utilities
 from geometry_msgs.msg import Pose
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
+from sensor_msgs.msg import CompressedImage, Image
+from std_msgs.msg import Header
 
 from ..io import bagio
 from ..errors import OverlayError
 from ..geometry import pose_from_quaternion, quaternion_from_pose
-from ..imaging import encode_jpeg, frame_to_gray, frame_to_rgb
+from ..imaging import encode_jpeg, frame_to_gray, frame_to_rgb, rgb_to_image_fields
 from ..settings import NODE_PARAMETERS
+from . import qos
 
 __all__ = ['declare_settings', 'declare_node_settings', 'spin_node', 'pose_to_msg',
            'msg_to_pose', 'stamp_ns', 'raw_image', 'warm_up', 'warm_up_serializers',
-           'msg_class', 'steady_clock', 'when_spinning']
+           'msg_class', 'steady_clock', 'when_spinning', 'ImageOutputs']
 
 
 def declare_settings(node, cls, prefix: str = ''):
@@ -178,3 +181,36 @@ def when_spinning(node, start) -> None:
         start()
 
     timer = node.create_timer(0.0, once, clock=steady_clock())
+
+
+class ImageOutputs:
+    """An RGB image published raw (``rgb8``) and as JPEG, each only while subscribed, as
+    image_transport does.
+
+    Args:
+        node: the publishing node.
+        raw, jpeg: the two topics (:mod:`overlay_nodes.graph` ``Topic``).
+        quality: JPEG quality.
+        pool: a thread pool that encodes half of each JPEG (:func:`..imaging.encode_jpeg`).
+    """
+
+    def __init__(self, node, raw, jpeg, quality: int, pool=None):
+        self.raw = node.create_publisher(Image, raw.name, qos.profile(raw.qos))
+        self.jpeg = node.create_publisher(CompressedImage, jpeg.name, qos.profile(jpeg.qos))
+        self.quality, self.pool = quality, pool
+
+    def publish(self, source_header, rgb: np.ndarray) -> None:
+        """Publish ``rgb`` with the stamp and frame of ``source_header`` (any header)."""
+        header = Header(frame_id=str(source_header.frame_id))
+        header.stamp.sec, header.stamp.nanosec = (int(source_header.stamp.sec),
+                                                  int(source_header.stamp.nanosec))
+        if self.raw.get_subscription_count() > 0:
+            f = rgb_to_image_fields(rgb)
+            out = Image(header=header, height=f.height, width=f.width, encoding=f.encoding,
+                        is_bigendian=f.is_bigendian, step=f.step)
+            out.data = f.data
+            self.raw.publish(out)
+        if self.jpeg.get_subscription_count() > 0:
+            out = CompressedImage(header=header, format='jpeg')
+            out.data = encode_jpeg(rgb, self.quality, pool=self.pool)
+            self.jpeg.publish(out)

@@ -16,21 +16,20 @@ from typing import Any, NamedTuple
 import numpy as np
 from overlay_msgs.msg import RegistrationStatus
 from rclpy.node import Node
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image
-from std_msgs.msg import Header
+from sensor_msgs.msg import CameraInfo
 
 from .. import graph
 from ..case import load_case
 from ..errors import OverlayError
 from ..geometry import CameraModel
-from ..imaging import encode_jpeg, frame_to_rgb, rgb_to_image_fields
-from ..render.compose import FpsMeter, FrameStatus, present
+from ..imaging import encode_jpeg, frame_to_rgb
+from ..render.compose import FpsMeter, FrameStatus, check_size, present
 from ..render.overlay import (OverlayModel, draw_status_bar, load_kernels, render_overlay,
                               warm_up_overlay)
 from ..render.sync import DisplayQueue, StampMatcher
 from . import qos
-from .common import (declare_node_settings, msg_class, msg_to_pose, raw_image, spin_node,
-                     stamp_ns, steady_clock, warm_up, when_spinning)
+from .common import (ImageOutputs, declare_node_settings, msg_class, msg_to_pose,
+                     raw_image, spin_node, stamp_ns, steady_clock, warm_up, when_spinning)
 from .diagnostics import OK, WARN, NodeDiagnostics
 
 DIAG = graph.DIAG
@@ -63,10 +62,9 @@ class CompositorNode(Node):
         # Warm up before subscribing: once the subscriptions are visible, frames may come.
         warm_up()
         encode_jpeg(warm_up_overlay(self.model), s.jpeg_quality, pool=self.encoder)
-        self.pub = self.create_publisher(Image, graph.OVERLAY.name, qos.IMAGE_PUB)
+        self.outputs = ImageOutputs(self, graph.OVERLAY, graph.OVERLAY_COMPRESSED,
+                                    s.jpeg_quality, self.encoder)
         self.diag = NodeDiagnostics(self)
-        self.jpeg_pub = self.create_publisher(CompressedImage, graph.OVERLAY_COMPRESSED.name,
-                                              qos.IMAGE_PUB)
         self.create_subscription(CameraInfo, graph.CAMERA_INFO.name, self._on_info, qos.STATE)
         self.create_subscription(RegistrationStatus, graph.STATUS.name, self._on_status,
                                  qos.STATE)
@@ -129,9 +127,7 @@ class CompositorNode(Node):
 
     def _compose(self, image: _Frame, status: RegistrationStatus | None) -> None:
         rgb, camera = image.rgb, self.camera
-        if camera is not None and (camera.width, camera.height) != (rgb.shape[1], rgb.shape[0]):
-            raise OverlayError(f'image is {rgb.shape[1]}x{rgb.shape[0]} but camera_info says '
-                               f'{camera.width}x{camera.height}')
+        check_size(camera, rgb)
         T = None
         if status is not None and status.pose_valid:
             try:
@@ -150,23 +146,7 @@ class CompositorNode(Node):
         draw_status_bar(rgb, shown.text, ok=shown.ok)
         self.diag.count(shown.counter)
         self.diag.set_state(OK if shown.ok else WARN, shown.counter.replace(' out', ' frame'))
-        self._publish(image.header, rgb)
-
-    def _publish(self, source_header, rgb: np.ndarray) -> None:
-        """Like image_transport, each representation is made only when someone listens."""
-        header = Header(frame_id=str(source_header.frame_id))
-        header.stamp.sec, header.stamp.nanosec = (int(source_header.stamp.sec),
-                                                  int(source_header.stamp.nanosec))
-        if self.pub.get_subscription_count() > 0:
-            f = rgb_to_image_fields(rgb)
-            out = Image(header=header, height=f.height, width=f.width, encoding=f.encoding,
-                        is_bigendian=f.is_bigendian, step=f.step)
-            out.data = f.data
-            self.pub.publish(out)
-        if self.jpeg_pub.get_subscription_count() > 0:
-            jpeg = CompressedImage(header=header, format='jpeg')
-            jpeg.data = encode_jpeg(rgb, self.settings.jpeg_quality, pool=self.encoder)
-            self.jpeg_pub.publish(jpeg)
+        self.outputs.publish(image.header, rgb)
 
     def destroy_node(self):
         self.get_logger().info(f'frames: {dict(self.diag.totals)}')

@@ -10,9 +10,10 @@ import collections
 from dataclasses import dataclass
 
 from .. import graph
+from ..errors import OverlayError
 from ..registration.frames import RegistrationState
 
-__all__ = ['FrameStatus', 'Presentation', 'present', 'FpsMeter', 'state_name']
+__all__ = ['FrameStatus', 'Presentation', 'present', 'FpsMeter', 'state_name', 'check_size']
 
 
 def state_name(state: int) -> str:
@@ -92,3 +93,14 @@ class FpsMeter:
         self._times.append(now)
         t = self._times
         return (len(t) - 1) / (now - t[0]) if len(t) > 1 and now > t[0] else 0.0
+
+
+def check_size(camera, rgb) -> None:
+    """Refuse a frame whose size is not its camera's (None: no camera yet, nothing to check).
+
+    Raises:
+        OverlayError: naming both sizes.
+    """
+    if camera is not None and (camera.width, camera.height) != (rgb.shape[1], rgb.shape[0]):
+        raise OverlayError(f'image is {rgb.shape[1]}x{rgb.shape[0]} but camera_info says '
+                           f'{camera.width}x{camera.height}')

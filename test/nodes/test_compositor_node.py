@@ -46,7 +46,7 @@ def compositor(request, ros, small_surgery, spinner, camera_info):
     spin_until(lambda: image_pub.get_subscription_count() > 0 and
                status_pub.get_subscription_count() > 0 and
                info_pub.get_subscription_count() > 0 and
-               node.pub.get_subscription_count() > 0)
+               node.outputs.raw.get_subscription_count() > 0)
     info_pub.publish(camera_info(cam))
     spin_until(lambda: node.camera is not None)
 
