@@ -21,6 +21,7 @@ from .io.replay import ReplaySettings
 from .registration.methods import METHODS
 from .registration.pnp import PnPSettings
 from .render.overlay import OverlayStyle
+from .tracking.surface import SurfaceSettings
 from .tracking.tracker import TrackerSettings
 
 __all__ = ['IngestSettings', 'TrackerNodeSettings', 'RegistrationSettings',
@@ -184,7 +185,7 @@ class LauncherSettings:
 # Node name -> its parameter groups: (dataclass, prefix of its parameter names).
 NODE_PARAMETERS = {
     'ingest': ((IngestSettings, ''), (ReplaySettings, '')),
-    'tracker': ((TrackerNodeSettings, ''), (TrackerSettings, '')),
+    'tracker': ((TrackerNodeSettings, ''), (TrackerSettings, ''), (SurfaceSettings, 'surface.')),
     'registration': ((RegistrationSettings, ''), (PnPSettings, 'pnp.'),
                      (SilhouetteSettings, 'silhouette.')),
     'compositor': ((CompositorSettings, ''), (OverlayStyle, 'style.')),

@@ -25,3 +25,5 @@ float32 solution_margin      # reprojection RMS of the runner-up over the winner
 float32 tracking_time_ms     # tracker compute time, copied from the key points
 float32 registration_time_ms # registration compute time
 string message               # why the state is not REGISTERED, empty otherwise
+uint16 num_features          # surface features received
+uint16 num_feature_inliers   # surface features kept by RANSAC

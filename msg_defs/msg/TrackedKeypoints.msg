@@ -2,10 +2,11 @@
 
 uint8 STATE_WAITING_FOR_KEYFRAME=0   # the key frame has not arrived yet
 uint8 STATE_TRACKING=1
-uint8 STATE_LOST=2                   # too few points left to follow the cue
+uint8 STATE_LOST=2                   # too few cue points and no surface pose
 
 std_msgs/Header header     # stamp and frame_id of the source image, unchanged
 uint8 state
 uint32 frame_index         # count of images received by the tracker, from 0
 Keypoint2D[] keypoints     # all points of all cues, in case order
 float32 processing_time_ms # tracker compute time for this image
+SurfaceFeature[] features  # surface features that agree with the tracker's pose

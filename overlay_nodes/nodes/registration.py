@@ -108,7 +108,10 @@ class RegistrationNode(Node):
         else:
             uv = np.array([[k.u, k.v] for k in msg.keypoints], dtype=np.float64).reshape(-1, 2)
             visible = np.array([k.status != k.STATUS_LOST for k in msg.keypoints], bool)
-            _fill(status, self.session.register(uv, visible))
+            features = (np.array([[f.u, f.v] for f in msg.features]).reshape(-1, 2),
+                        np.array([[f.point.x, f.point.y, f.point.z]
+                                  for f in msg.features]).reshape(-1, 3))
+            _fill(status, self.session.register(uv, visible, features))
         status.registration_time_ms = (time.perf_counter() - t0) * 1e3
         self.status_pub.publish(status)    # first: the compositor waits for it
         if status.pose_valid:
@@ -137,6 +140,7 @@ def _fill(status: RegistrationStatus, r) -> None:
     status.num_points, status.num_visible = r.num_points, r.num_visible
     status.num_inliers, status.num_solutions = r.num_inliers, r.num_solutions
     status.solution_index, status.solution_margin = r.solution_index, float(r.solution_margin)
+    status.num_features, status.num_feature_inliers = r.num_features, r.num_feature_inliers
     status.message = r.message
 
 

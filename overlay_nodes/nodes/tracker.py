@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import time
 
-from geometry_msgs.msg import PoseStamped
-from overlay_msgs.msg import Keypoint2D, TrackedKeypoints
+from geometry_msgs.msg import Point, PoseStamped
+from overlay_msgs.msg import Keypoint2D, SurfaceFeature, TrackedKeypoints
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
 
@@ -34,7 +34,7 @@ DIAG = graph.DIAG
 class TrackerNode(Node):
     def __init__(self, **kwargs):
         super().__init__('tracker', **kwargs)
-        node, tracking = declare_node_settings(self, 'tracker')
+        node, tracking, surface = declare_node_settings(self, 'tracker')
         self.frames = graph.image_topic(node.image_transport)
         # The endpoints come first, so that the graph discovers them while the node loads
         # the case; no callback runs before the node spins.
@@ -56,7 +56,7 @@ class TrackerNode(Node):
         self.case = load_case(node.case)
         self.session = TrackingSession(
             self.case, tracking, keyframe_stamp_ns=node.keyframe_stamp_ns,
-            min_points=node.min_points, state_dir=node.state_dir,
+            min_points=node.min_points, state_dir=node.state_dir, surface=surface,
             warn=lambda m: self.get_logger().warning(m, throttle_duration_sec=5.0))
         warm_up()
         if self.session.resuming:
@@ -99,6 +99,10 @@ class TrackerNode(Node):
             outcome = self.session.process(gray, stamp_ns(msg.header.stamp))
         except OverlayError as exc:
             return self._skipped(exc)
+        except Exception as exc:  # noqa: BLE001 (a bad frame must not stop the node)
+            self.get_logger().error(f'image skipped: {exc}', throttle_duration_sec=2.0)
+            self.diag.count(DIAG.images_skipped)
+            return None
         if outcome.log:
             self.get_logger().info(outcome.log, throttle_duration_sec=1.0)
         if outcome.error:
@@ -109,6 +113,10 @@ class TrackerNode(Node):
         out.header.frame_id = str(msg.header.frame_id)
         if outcome.result is not None:
             out.keypoints = self._keypoints(outcome.result)
+        if outcome.surface is not None:
+            out.features = [SurfaceFeature(u=float(u), v=float(v), point=Point(
+                x=float(x), y=float(y), z=float(z))) for (u, v), (x, y, z) in zip(
+                outcome.surface.pixels, outcome.surface.points)]
         out.processing_time_ms = (time.perf_counter() - t0) * 1e3
         self.pub.publish(out)
         self.diag.count(DIAG.images_tracked)

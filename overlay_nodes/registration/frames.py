@@ -40,6 +40,8 @@ class FrameResult:
     solution_index: int = 0
     solution_margin: float = float('nan')
     message: str = ''
+    num_features: int = 0
+    num_feature_inliers: int = 0
 
 
 JUMP_RADIUS_M = 0.03   # lever arm turning a rotation into metres, as in PnP's continuity
@@ -93,28 +95,51 @@ class PnPRegistrar:
         self.max_jump_m = max_jump_m
         self.previous = np.asarray(keyframe_T_cam_model, dtype=np.float64)
 
-    def register(self, points_2d: np.ndarray, visible: np.ndarray,
-                 camera: CameraModel) -> FrameResult:
-        """Register one frame from its tracked key points (N, 2) and visibility (N,)."""
+    def register(self, points_2d: np.ndarray, visible: np.ndarray, camera: CameraModel,
+                 features: tuple[np.ndarray, np.ndarray] | None = None) -> FrameResult:
+        """Register one frame from its tracked key points (N, 2) and visibility (N,), and
+        the surface features' ``(pixels (M, 2), model points (M, 3))`` when there are any.
+
+        While at least half the cue is seen it is solved alone; with less, cue points and
+        features are solved together, each cue point weighted ``cue_weight`` times, and
+        enough agreeing features stand in for the hidden cue.
+        """
         n = len(self.points_3d)
         checked = _checked(points_2d, visible, n)
         if isinstance(checked, FrameResult):
             return checked
         points_2d, visible, counts = checked
+        obj, img = self.points_3d[visible], points_2d[visible]
+        k, w = len(obj), self.settings.cue_weight
+        fpx, fpts = (np.zeros((0, 2)), np.zeros((0, 3))) if features is None else (
+            np.asarray(features[0], np.float64).reshape(-1, 2),
+            np.asarray(features[1], np.float64).reshape(-1, 3))
+        counts['num_features'] = len(fpx)
+        # The cue, anchored to the key frame, is the more accurate: the features drift a
+        # little over time. They join it only when too little of it is seen.
+        m = len(fpx) if k < max(self.settings.min_inliers, n / 2) else 0
+        if m:
+            obj = np.vstack([np.tile(obj, (w, 1)), fpts])
+            img = np.vstack([np.tile(img, (w, 1)), fpx])
         try:
-            res = solve_pnp(self.points_3d[visible], points_2d[visible], camera,
-                            previous=self.previous, settings=self.settings)
+            res = solve_pnp(obj, img, camera, previous=self.previous, settings=self.settings)
         except RegistrationError as exc:
             return FrameResult(RegistrationState.LOST, None, message=str(exc), **counts)
         jump_factor, jump_message = _jump(self.previous, res.T_cam_model, self.max_jump_m)
         self.previous = res.T_cam_model
-        inliers = len(res.inliers)
-        few = res.rms_px > self.degraded_rms_px or inliers < max(4, n / 2)
+        on_cue = res.inliers[res.inliers < w * k] if m else res.inliers
+        inliers = len(np.unique(on_cue % k)) if m and k else len(on_cue)
+        feature_inliers = int(np.sum(res.inliers >= w * k)) if m else 0
+        supported = inliers >= max(4, n / 2) or \
+            feature_inliers >= self.settings.min_feature_inliers
+        few = res.rms_px > self.degraded_rms_px or not supported
         ambiguous = res.num_candidates > 1 and res.margin < self.settings.ambiguity_ratio
-        confidence = (inliers / n) * float(np.clip(1 - res.rms_px / self.settings.max_rms_px,
-                                                   0, 1)) * (0.5 if ambiguous else 1.0) \
-            * jump_factor
-        messages = [f'{inliers} of {n} points, {res.rms_px:.2f} px'] if few else []
+        share = (inliers + feature_inliers) / (n + m)
+        confidence = share * float(np.clip(1 - res.rms_px / self.settings.max_rms_px, 0, 1)) \
+            * (0.5 if ambiguous else 1.0) * jump_factor
+        features_text = f'{feature_inliers} of {m} features, ' if m else ''
+        messages = [f'{inliers} of {n} points, {features_text}{res.rms_px:.2f} px'] if few \
+            else []
         messages += [jump_message] if jump_message else []
         if ambiguous:
             messages.append(f'planar solutions {res.margin:.2f}x apart')
@@ -122,7 +147,8 @@ class PnPRegistrar:
             RegistrationState.DEGRADED if few or jump_message else RegistrationState.REGISTERED,
             res.T_cam_model, confidence=confidence, rms_px=res.rms_px, num_inliers=inliers,
             num_solutions=res.num_candidates, solution_index=res.chosen,
-            solution_margin=res.margin, message='; '.join(messages), **counts)
+            solution_margin=res.margin, message='; '.join(messages),
+            num_feature_inliers=feature_inliers, **counts)
 
 
 class SilhouetteRegistrar:

@@ -34,6 +34,8 @@ class PnPSettings:
     ambiguity_slack_px: float = 0.5  # ... or within this many pixels of it
     continuity_radius_m: float = 0.03  # lever arm turning rotation into metres
     distinct_m: float = 0.002        # candidates closer than this are the same solution
+    cue_weight: int = 3              # each cue point counts as this many surface features
+    min_feature_inliers: int = 20    # this many agreeing features stand in for the cue
 
     def __post_init__(self):
         if self.min_inliers < 4:
@@ -42,6 +44,8 @@ class PnPSettings:
             raise RegistrationError('min_points_with_prior must be in 3..min_inliers')
         if not self.ransac_threshold_px > 0 or not self.max_rms_px > 0:
             raise RegistrationError('PnP thresholds must be positive')
+        if self.cue_weight < 1 or self.min_feature_inliers < 4:
+            raise RegistrationError('cue_weight >= 1 and min_feature_inliers >= 4 are required')
 
 
 @dataclass(frozen=True)
@@ -64,7 +68,10 @@ def _rms(obj, img, T, camera) -> float:
 
 def _refine(obj, img, T, camera) -> np.ndarray | None:
     rvec, tvec = rvec_tvec_from_pose(T)
-    rvec, tvec = cv2.solvePnPRefineLM(obj, img, camera.K, camera.dist, rvec, tvec)
+    try:
+        rvec, tvec = cv2.solvePnPRefineLM(obj, img, camera.K, camera.dist, rvec, tvec)
+    except cv2.error:
+        return None
     T = pose_from_rvec_tvec(rvec, tvec)
     if not np.all(np.isfinite(T)):
         return None
@@ -128,10 +135,13 @@ def solve_pnp(points_3d: np.ndarray, points_2d: np.ndarray, camera: CameraModel,
                                     f'{settings.min_inliers}')
         return _refine_previous(obj, img, camera, previous, index, settings)
 
-    ok, rvec, tvec, inl = cv2.solvePnPRansac(
-        obj, img, camera.K, camera.dist, iterationsCount=settings.ransac_iterations,
-        reprojectionError=settings.ransac_threshold_px, confidence=settings.ransac_confidence,
-        flags=cv2.SOLVEPNP_SQPNP)
+    try:
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            obj, img, camera.K, camera.dist, iterationsCount=settings.ransac_iterations,
+            reprojectionError=settings.ransac_threshold_px,
+            confidence=settings.ransac_confidence, flags=cv2.SOLVEPNP_SQPNP)
+    except cv2.error as exc:      # degenerate points (all on a line, repeated)
+        raise RegistrationError(f'PnP-RANSAC refused the points: {exc.err}') from None
     if not ok or inl is None or len(inl) < settings.min_inliers:
         raise RegistrationError(f'PnP-RANSAC found {0 if inl is None else len(inl)} inliers, '
                                 f'needs {settings.min_inliers}')

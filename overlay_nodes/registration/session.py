@@ -101,6 +101,10 @@ class RegistrationSession:
     def num_points(self) -> int:
         return 0 if self.registrar is None else len(self.registrar.points_3d)
 
-    def register(self, points_px: np.ndarray, visible: np.ndarray) -> FrameResult:
-        """One frame's pose from its key points (N, 2) and their visibility (N,)."""
+    def register(self, points_px: np.ndarray, visible: np.ndarray,
+                 features: tuple[np.ndarray, np.ndarray] | None = None) -> FrameResult:
+        """One frame's pose from its key points (N, 2) and their visibility (N,), with
+        the surface features' ``(pixels (M, 2), model points (M, 3))`` for PnP."""
+        if isinstance(self.registrar, PnPRegistrar):
+            return self.registrar.register(points_px, visible, self.camera, features)
         return self.registrar.register(points_px, visible, self.camera)

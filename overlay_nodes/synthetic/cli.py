@@ -20,6 +20,18 @@ def _progress(done: int, total: int, start: float) -> None:
                      + end)
 
 
+def _pair(kind):
+    """An argparse type: two comma-separated numbers."""
+    def parse(text: str) -> tuple:
+        try:
+            a, b = (kind(x) for x in text.split(','))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f'expected two numbers A,B, got {text!r}') \
+                from None
+        return a, b
+    return parse
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description='Generate a synthetic prostatectomy recording: '
                                 'OUT/bag (rosbag2 mcap) and OUT/case/case.yaml.')
@@ -33,12 +45,22 @@ def main(argv=None) -> int:
     p.add_argument('--jpeg-quality', type=int, default=70)
     p.add_argument('--no-instrument', action='store_true',
                    help='no instrument sweeping over the organ')
+    p.add_argument('--motion', type=float, default=1.0,
+                   help='scale of the camera path (turns, zoom, pans); 1: the default tour')
+    p.add_argument('--cover-cue', type=_pair(float), default=(), metavar='START,END',
+                   help='an occluder over the whole cue from START to END seconds')
+    p.add_argument('--drop-frames', type=_pair(int), default=(), metavar='FIRST,END',
+                   help='frames FIRST..END-1 left out of the bag (a cut in the video)')
+    p.add_argument('--keyframe-error', type=_pair(float), default=(0.0, 0.0), metavar='MM,DEG',
+                   help="the case's key-frame pose off by MM and DEG in random directions")
     a = p.parse_args(argv)
     if a.width < 64 or a.height < 64 or a.fps <= 0 or a.seconds <= 0:
         p.error('width/height must be >= 64 and fps/seconds positive')
     spec = SurgerySpec(width=a.width, height=a.height, fps=a.fps, seconds=a.seconds,
                        seed=a.seed, compressed=not a.raw, jpeg_quality=a.jpeg_quality,
-                       instrument=not a.no_instrument)
+                       instrument=not a.no_instrument, motion=a.motion,
+                       cover_cue_s=a.cover_cue, drop_frames=a.drop_frames,
+                       keyframe_error=a.keyframe_error)
     start = time.monotonic()
     try:
         bag, case = make_surgery(a.out, spec, progress=lambda d, t: _progress(d, t, start))

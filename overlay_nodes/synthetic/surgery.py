@@ -6,11 +6,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import cv2
 import numpy as np
 
 from .. import graph
 from ..io import bagio
-from ..case import Cue, cast_cue_points, load_case, write_case
+from ..case import Cue, cast_cue_points, cast_rays, load_case, write_case
 from ..geometry import CameraModel, invert_pose, make_pose, project_points, quaternion_from_pose
 from ..imaging import encode_jpeg
 from .anatomy import make_anatomy, make_instrument
@@ -46,6 +47,10 @@ class SurgerySpec:
     jpeg_quality: int = 70
     cue_points: int = 8
     frame_id: str = 'endoscope_optical_frame'
+    # Variation a real surgery has (all off by default):
+    cover_cue_s: tuple[float, ...] = ()     # (start, end) s: an occluder over the whole cue
+    drop_frames: tuple[int, ...] = ()       # (first, end) frame index: not in the bag (a cut)
+    keyframe_error: tuple[float, float] = (0.0, 0.0)   # (mm, deg) of the case's key pose
 
     @property
     def num_frames(self) -> int:
@@ -134,7 +139,8 @@ def make_surgery(out_dir, spec: SurgerySpec = SurgerySpec(),
     T_key = camera_path(spec, 0.0)
     cue = _choose_cue(spec, camera, T_key, anatomy.structures['prostate'], rng)
     case_path = case_dir / 'case.yaml'
-    write_case(case_path, structures=entries, keyframe_index=0, T_cam_model=T_key, cues=[cue])
+    write_case(case_path, structures=entries, keyframe_index=0,
+               T_cam_model=_misaligned(T_key, spec.keyframe_error, rng), cues=[cue])
     cast_cue_points(load_case(case_path), camera)   # every ray must hit the prostate
 
     s = anatomy.structures
@@ -153,11 +159,17 @@ def make_surgery(out_dir, spec: SurgerySpec = SurgerySpec(),
         roi=types['sensor_msgs/msg/RegionOfInterest'](x_offset=0, y_offset=0, height=0,
                                                        width=0, do_rectify=False))
     with bagio.BagWriter(bag_path) as bag:
+        cover = _cover(spec, camera, T_key, cue, load_case(case_path)) \
+            if spec.cover_cue_s else None
         for i in range(spec.num_frames):
+            if len(spec.drop_frames) == 2 and spec.drop_frames[0] <= i < spec.drop_frames[1]:
+                continue
             t = i / spec.fps
             t_ns = START_NS + int(round(t * 1e9))
             T = camera_path(spec, t)
             rgb = render_frame(camera, T, objects, rng, T_cam_instrument=instrument_pose(spec, t))
+            if len(spec.cover_cue_s) == 2 and spec.cover_cue_s[0] <= t < spec.cover_cue_s[1]:
+                cover(rgb, T)
             header = bagio.make_header(t_ns, spec.frame_id)
             info.header = header
             bag.write(graph.CAMERA_INFO.path, t_ns, info, 'sensor_msgs/msg/CameraInfo')
@@ -176,6 +188,34 @@ def make_surgery(out_dir, spec: SurgerySpec = SurgerySpec(),
             if progress:
                 progress(i + 1, spec.num_frames)
     return bag_path, case_path
+
+
+def _misaligned(T: np.ndarray, error: tuple[float, float], rng) -> np.ndarray:
+    """``T`` moved by ``error[0]`` mm and turned by ``error[1]`` degrees, in random
+    directions: a key frame aligned by hand is never exact."""
+    mm, deg = error
+    if not mm and not deg:
+        return T
+    axis, shift = rng.normal(size=3), rng.normal(size=3)
+    rvec = axis / np.linalg.norm(axis) * np.radians(deg)
+    R, _ = cv2.Rodrigues(rvec)
+    return make_pose(R @ T[:3, :3], T[:3, 3] + shift / np.linalg.norm(shift) * mm * 1e-3)
+
+
+def _cover(spec: SurgerySpec, camera: CameraModel, T_key: np.ndarray, cue: Cue, case):
+    """A function that paints an occluder (a dull grey, textured instrument-like disc)
+    over the whole cue of a frame at its true pose ``T``."""
+    points = cast_rays(case.target_intersector, T_key, camera, cue.points_px)
+    texture = np.random.default_rng(spec.seed + 7).integers(60, 90, (spec.height, spec.width))
+
+    def paint(rgb: np.ndarray, T: np.ndarray) -> None:
+        uv, _ = project_points(camera, T, points)
+        centre = uv.mean(0)
+        radius = 1.35 * np.max(np.linalg.norm(uv - centre, axis=1)) + 0.02 * spec.width
+        yy, xx = np.ogrid[:spec.height, :spec.width]
+        inside = (xx - centre[0]) ** 2 + (yy - centre[1]) ** 2 <= radius ** 2
+        rgb[inside] = texture[inside, None].astype(np.uint8)
+    return paint
 
 
 def pose_msg(header, T: np.ndarray):

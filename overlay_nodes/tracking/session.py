@@ -21,13 +21,17 @@ from ..case import Case, cast_cue_points
 from ..errors import OverlayError
 from ..geometry import CameraModel, project_points
 from .resume_state import ResumeState
+from .surface import SurfaceResult, SurfaceSettings, SurfaceTracker, fit_pose, predict_pose
 from .tracker import KeypointTracker, TrackerSettings, TrackResult, homography_between
+from .views import ModelSurface
 
 __all__ = ['TrackingSession', 'TrackingState', 'FrameOutcome', 'VIEW_KEEP_PERIOD_S']
 
 # The confident pose is kept at most this often: each write costs some of the tracker's
 # frame time, and a restart takes longer than this anyway.
 VIEW_KEEP_PERIOD_S = 0.2
+# A cue whose points fit one pose this well gives the pose alone (pixels RMS).
+WELL_TRACKED_RMS_PX = 2.0
 
 
 class TrackingState(enum.IntEnum):
@@ -48,6 +52,7 @@ class FrameOutcome:
     summary: str
     log: str = ''
     error: str = ''
+    surface: SurfaceResult | None = None    # the surface features, when followed
 
 
 class TrackingSession:
@@ -64,6 +69,7 @@ class TrackingSession:
 
     def __init__(self, case: Case, settings: TrackerSettings, *, keyframe_stamp_ns: int = 0,
                  min_points: int = 4, state_dir: str = '',
+                 surface: SurfaceSettings = SurfaceSettings(),
                  warn: Callable[[str], None] = lambda message: None):
         self.case = case
         self.keyframe_stamp = int(keyframe_stamp_ns)
@@ -79,6 +85,13 @@ class TrackingSession:
         self.tracker = KeypointTracker(settings)
         self.tracker.warm_up()
         self.frame_index = -1
+        self.surface_settings = surface
+        self.model_surface = ModelSurface.from_structures(case.structures)
+        self.surface: SurfaceTracker | None = None
+        self.surface_key: tuple[np.ndarray, int] | None = None   # key frame, its stamp
+        self.cue_weak = False      # the last frame's cue did not give a pose on its own
+        if self.cached_key is not None:
+            self.surface_key = (self.cached_key, 0)
 
     @property
     def resuming(self) -> bool:
@@ -132,16 +145,19 @@ class TrackingSession:
             return stamp_ns == self.keyframe_stamp
         return self.frame_index == self.case.keyframe_index
 
-    def _resume(self, gray: np.ndarray) -> tuple[TrackResult | None, str]:
-        """Track again from the kept key frame, at the view the newest confident pose
-        predicts; no result while the pose or the camera is still unknown."""
-        if self.camera is None or self.confident_T is None:
+    def _resume(self, gray: np.ndarray, surface: SurfaceResult | None
+                ) -> tuple[TrackResult | None, str]:
+        """Track again from the kept key frame, at the view the surface features or the
+        newest confident pose predict; no result while neither is known."""
+        T = surface.T_cam_model if surface is not None else None
+        if self.camera is None or (T is None and self.confident_T is None):
             return None, 'resuming: waiting for camera_info and the last confident pose'
-        predicted, _ = project_points(self.camera, self.confident_T, self._cue_3d())
+        predicted, _ = project_points(self.camera, self.confident_T if T is None else T,
+                                      self._cue_3d())
         self.tracker.resume(self.cached_key, self.points_px,
                             homography_between(self.points_px, predicted))
         self.cached_key = None
-        result = self.tracker.track(gray)
+        result = self.tracker.track(gray, self._hint(T))
         return result, (f'resumed: {int(result.visible.sum())}/{len(result.visible)} '
                         'key points found again')
 
@@ -157,15 +173,20 @@ class TrackingSession:
         """
         self.frame_index += 1
         log = error = ''
+        surface = None
         if self._is_keyframe(stamp_ns):
             result = self.tracker.initialise(gray, self.points_px)
             self.cached_key = None
+            self.surface, self.surface_key = None, (gray, stamp_ns)
+            self._start_surface()
             if self.state is not None:
                 self._keep('key frame', self.state.save_keyframe, gray)
         elif self.tracker.initialised:
-            result = self.tracker.track(gray)
+            result, surface = self._track_both(gray, stamp_ns)
         elif self.cached_key is not None:
-            result, log = self._resume(gray)
+            surface = self._track_surface(gray, stamp_ns)
+            result, log = self._resume(gray, surface)
+            self.cue_weak = True
         else:
             result = None
             if self.keyframe_stamp and stamp_ns > self.keyframe_stamp:
@@ -175,6 +196,64 @@ class TrackingSession:
             return FrameOutcome(None, TrackingState.WAITING_FOR_KEYFRAME,
                                 'waiting for the key frame', log, error)
         visible = int(result.visible.sum())
-        state = TrackingState.TRACKING if visible >= self.min_points else TrackingState.LOST
-        return FrameOutcome(result, state, f'{visible}/{len(result.visible)} points tracked',
-                            log, error)
+        features = 0 if surface is None else len(surface.pixels)
+        posed = surface is not None and surface.T_cam_model is not None
+        state = (TrackingState.TRACKING if visible >= self.min_points or posed
+                 else TrackingState.LOST)
+        return FrameOutcome(result, state, f'{visible}/{len(result.visible)} points, '
+                            f'{features} surface features tracked', log, error, surface)
+
+    def _start_surface(self) -> None:
+        """Seed the surface features on the key frame once its camera is known."""
+        if self.surface is not None or self.surface_key is None or self.camera is None or \
+                self.surface_settings.features == 0:
+            return
+        gray, stamp = self.surface_key
+        tracker = SurfaceTracker(self.model_surface, self.camera, self.surface_settings)
+        if tracker.start(gray, stamp, self.case.keyframe_T_cam_model):
+            self.surface = tracker
+        else:
+            self.warn('the model is not seen on the key frame: no surface features')
+            self.surface_key = None
+
+    def _track_surface(self, gray: np.ndarray, stamp_ns: int) -> SurfaceResult | None:
+        self._start_surface()
+        return None if self.surface is None else self.surface.track(gray, stamp_ns)
+
+    def _track_both(self, gray: np.ndarray, stamp_ns: int):
+        """The cue, and the surface features when the cue is not enough.
+
+        While the cue is well tracked its pose places the features (no image work). When
+        it is not, the features are tracked and give the pose; the cue is then predicted,
+        from the next frame on, where that pose projects it."""
+        self._start_surface()
+        hint = None
+        if self.surface is not None and self.cue_weak:
+            hint = self._hint(predict_pose(self.surface.poses, stamp_ns))
+        result = self.tracker.track(gray, hint)
+        if self.surface is None:
+            return result, None
+        T = self._cue_pose(result)
+        self.cue_weak = T is None
+        if T is not None:
+            self.surface.follow(gray, stamp_ns, T)
+            return result, None
+        return result, self.surface.track(gray, stamp_ns)
+
+    def _cue_pose(self, result: TrackResult) -> np.ndarray | None:
+        """The pose of a well-tracked cue (most points, fitting one pose), or None."""
+        visible = result.visible
+        if visible.sum() < max(6, 0.75 * len(visible)):
+            return None
+        prior = self.surface.poses[-1][1] if self.surface.poses else None
+        return fit_pose(self._cue_3d()[visible], result.points[visible], self.camera, prior,
+                        max_rms_px=WELL_TRACKED_RMS_PX)
+
+    def _hint(self, T: np.ndarray | None) -> np.ndarray | None:
+        """The key frame's cue in a frame at pose ``T`` (a homography), or None."""
+        if T is None or self.camera is None:
+            return None
+        predicted, depth = project_points(self.camera, T, self._cue_3d())
+        if np.any(depth <= 0):
+            return None
+        return homography_between(self.points_px, predicted)

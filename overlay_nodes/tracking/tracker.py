@@ -151,8 +151,11 @@ class KeypointTracker:
         self._prev_visible[:] = False
         self._resuming = True
 
-    def track(self, gray: np.ndarray) -> TrackResult:
-        """Follow the points into the next frame ``gray``."""
+    def track(self, gray: np.ndarray, hint_H: np.ndarray | None = None) -> TrackResult:
+        """Follow the points into the next frame ``gray``.
+
+        ``hint_H``: where the key frame lies in this frame by other means (the pose of the
+        surface features); used instead of searching when the cue itself was lost."""
         if not self.initialised:
             raise TrackingError('tracker is not initialised (no key frame yet)')
         _check_gray(gray)
@@ -176,7 +179,9 @@ class KeypointTracker:
             good[idx[ok]] = True
 
         H = self._homography(estimate, good)
-        if self._resuming:
+        if hint_H is not None and (self._resuming or H is None or good.sum() < 4):
+            H = hint_H
+        elif self._resuming:
             H = self._search_points(raw, self._last_H)
         elif H is None or good.sum() < 4:
             # Lost, or a gap between frames too wide for Lucas-Kanade: find the cue again
@@ -185,7 +190,8 @@ class KeypointTracker:
         points, accept, fb, ncc = self._refine_all(gray, H, estimate, good)
         if accept.sum() < 4:
             # The frame-to-frame estimates misled the homography (e.g. after a jump).
-            H2 = self._relocate(raw, self._last_H)
+            H2 = (hint_H if hint_H is not None and H is not hint_H
+                  else self._relocate(raw, self._last_H))
             retry = self._refine_all(gray, H2, estimate, np.zeros(n, bool))
             if retry[1].sum() > accept.sum():
                 H, (points, accept, fb, ncc) = H2, retry

@@ -1,0 +1,118 @@
+"""Tracking suite: generated recordings in two splits through the whole graph, judged.
+
+Split A is for tuning, split B for reporting (other seeds: other anatomy, texture, cue,
+camera path, occluder, cut and key-frame error; see overlay_nodes/evaluation/suite.py).
+Every recording is rendered once into OUT/recordings/, replayed with overlay-launch, and
+judged against its ground truth; with --compare-without-features each is also replayed
+with the surface features off. Prints a table, writes OUT/suite_<split>.json and a plot.
+
+    python bench/tracking_suite.py --split B --out out/suite      # about 1 min a recording
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from overlay_nodes.evaluation.suite import SPLITS, judge_run, suite_spec
+from overlay_nodes.synthetic.surgery import make_surgery
+
+NO_FEATURES = 'tracker:\n  ros__parameters:\n    surface:\n      features: 0\n'
+
+
+def _replay(bag, case, out: Path, params: Path | None) -> None:
+    cmd = [sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag', str(bag), '--case',
+           str(case), '--record', str(out / 'run'), '--log-dir', str(out / 'logs')]
+    if params is not None:
+        cmd += ['--params', str(params)]
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def _fmt(v, digits=2) -> str:
+    return '-' if v is None else f'{v:.{digits}f}'
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument('--split', choices=sorted(SPLITS), default='B')
+    p.add_argument('--out', default='out/suite')
+    p.add_argument('--limit', type=int, default=0, help='first N recordings only (0: all)')
+    p.add_argument('--compare-without-features', action='store_true')
+    a = p.parse_args(argv)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    no_features = out / 'no_features.yaml'
+    no_features.write_text(NO_FEATURES)
+    variants = {'features': None}
+    if a.compare_without_features:
+        variants['cue only'] = no_features
+    seeds = list(SPLITS[a.split])[:a.limit or None]
+    results = []
+    for k, seed in enumerate(seeds):
+        spec = suite_spec(seed)
+        rec = out / 'recordings' / f'seed_{seed}'
+        if not (rec / 'case' / 'case.yaml').exists():
+            print(f'[{k + 1}/{len(seeds)}] rendering seed {seed}', file=sys.stderr, flush=True)
+            make_surgery(rec, spec)
+        for name, params in variants.items():
+            run_dir = out / 'runs' / f'seed_{seed}_{name.replace(" ", "_")}'
+            subprocess.run(['rm', '-rf', str(run_dir)], check=True)
+            print(f'[{k + 1}/{len(seeds)}] replaying seed {seed} ({name})', file=sys.stderr,
+                  flush=True)
+            _replay(rec / 'bag', rec / 'case' / 'case.yaml', run_dir, params)
+            figures = judge_run(run_dir / 'run', rec / 'case' / 'case.yaml', spec)
+            results.append({'seed': seed, 'variant': name, 'motion': spec.motion,
+                            'cover_s': spec.cover_cue_s, 'cut': spec.drop_frames,
+                            'keyframe_error': spec.keyframe_error,
+                            'cue_points': spec.cue_points, **figures})
+    header = (f"{'seed':>5} {'variant':<9} {'posed':>6} {'TRE p50':>8} {'p90':>6} "
+              f"{'key TRE':>8} {'back in':>8} {'wrong REG':>10} {'far drawn':>10}")
+    print(header)
+    for r in results:
+        print(f"{r['seed']:>5} {r['variant']:<9} {100 * r['posed']:>5.1f}% "
+              f"{_fmt(r['tre_p50']):>8} {_fmt(r['tre_p90']):>6} {_fmt(r['keyframe_tre']):>8} "
+              f"{r['recovery_frames']:>8} {100 * r['wrong_registered']:>9.1f}% "
+              f"{100 * r['drawn_far']:>9.1f}%")
+    for name in variants:
+        rs = [r for r in results if r['variant'] == name]
+        back = np.array([r['recovery_frames'] for r in rs])
+        excess = [r['tre_p50'] - r['keyframe_tre'] for r in rs if r['tre_p50'] is not None]
+        print(f"{name}: posed {100 * np.mean([r['posed'] for r in rs]):.1f}% on average, "
+              f"min {100 * min(r['posed'] for r in rs):.1f}%; back within 3 frames "
+              f"{int((back <= 3).sum())}/{len(rs)}, p95 {np.percentile(back, 95):.0f}; "
+              f"median TRE over the key frame's {np.median(excess):+.2f} mm; "
+              f"wrong REGISTERED {100 * max(r['wrong_registered'] for r in rs):.1f}% at most")
+    (out / f'suite_{a.split}.json').write_text(json.dumps(results, indent=2))
+    _plot(results, out / f'suite_{a.split}.png', a.split)
+    print(f'results: {out / f"suite_{a.split}.json"}, plot: {out / f"suite_{a.split}.png"}')
+    return 0
+
+
+def _plot(results, path: Path, split: str) -> None:
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    variants = sorted({r['variant'] for r in results})
+    seeds = sorted({r['seed'] for r in results})
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    width = 0.8 / len(variants)
+    for i, name in enumerate(variants):
+        rs = {r['seed']: r for r in results if r['variant'] == name}
+        x = np.arange(len(seeds)) + i * width
+        axes[0].bar(x, [100 * rs[s]['posed'] for s in seeds], width, label=name)
+        axes[1].bar(x, [rs[s]['tre_p50'] or 0 for s in seeds], width, label=name)
+    for ax, title in zip(axes, ('frames posed (%)', 'median TRE where posed (mm)')):
+        ax.set_xticks(np.arange(len(seeds)) + 0.4 - width / 2, [str(s) for s in seeds])
+        ax.set_xlabel('recording (seed)')
+        ax.set_title(f'split {split}: {title}')
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,416 @@
+"""Model-based tracking of texture features on the organ, and the pose they give.
+
+Beside the user's cue, many texture corners on the visible model are followed from frame
+to frame, each with its model point (:mod:`.views`). Every frame:
+1. the pose is predicted from the last two (constant velocity, scaled by the stamps);
+2. every feature is predicted by projecting its model point with that pose, and refined
+   by Lucas–Kanade from the previous frame, with a forward–backward check;
+3. PnP-RANSAC on the features (and any extra correspondences, the cue's) gives the pose
+   and drops the features that disagree; a dropped feature is kept at its projection and
+   may come back.
+When too few features agree (an instrument, smoke, a cut, a restart) the organ is found
+again anywhere by ORB matching against a bank of reference views with known poses (the
+key frame and views added while the pose was confident), verified by PnP-RANSAC. Views
+added as the camera turns also bring fresh features, so the reference stays close.
+
+Convention: pixels ``(u, v)``; ``T_cam_model`` and model points in metres; stamps in ns.
+"""
+from __future__ import annotations
+
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..geometry import (CameraModel, invert_pose, pose_from_rvec_tvec, project_points,
+                        rvec_tvec_from_pose)
+from ..errors import TrackingError
+from .reacquire import roi
+from .views import ModelSurface, ReferenceView, make_view, match_views
+
+__all__ = ['SurfaceSettings', 'SurfaceResult', 'SurfaceTracker', 'predict_pose', 'fit_pose']
+
+
+@dataclass(frozen=True)
+class SurfaceSettings:
+    """Surface-feature tracking options (``features: 0`` turns it off)."""
+
+    features: int = 160            # features followed at most
+    win_size: int = 21             # Lucas-Kanade window, pixels
+    highpass_px: int = 9           # box size of the shading removed first (0: off)
+    max_level: int = 3             # pyramid levels above the base
+    backward_check: bool = False   # Lucas-Kanade back again (else RANSAC alone rejects)
+    anchor: bool = True            # refine the features against their views (no drift)
+    anchor_px: float = 4.0         # ... which may move a feature this far at most
+    fb_threshold_px: float = 1.0   # forward-backward error above which a feature is dropped
+    ransac_px: float = 3.0         # PnP-RANSAC inlier threshold
+    min_inliers: int = 12          # fewer agreeing features: the pose is lost
+    redetect_inliers: int = 15     # a re-detection needs this many agreeing matches
+    bank_size: int = 8             # reference views kept
+    bank_turn_deg: float = 12.0    # a confident view this far from every view is added
+    bank_every: int = 15           # frames between two additions at least
+    corners: int = 160             # Lucas-Kanade corners seeded per view, on the model only
+    corner_quality: float = 0.01
+    corner_spacing_px: float = 12.0
+    edge_margin_px: int = 8        # corners keep this far inside the model's silhouette
+    max_depth_step_m: float = 0.002  # corners next to a depth edge are dropped
+    orb_features: int = 800        # ORB key points per view, for re-detection
+    match_ratio: float = 0.8       # Lowe's ratio test of a descriptor match
+
+    def __post_init__(self):
+        if self.features < 0 or self.min_inliers < 6 or self.redetect_inliers < 6:
+            raise TrackingError('surface.features >= 0, min_inliers and redetect_inliers '
+                                '>= 6 are required')
+        if self.win_size < 5 or self.win_size % 2 == 0 or not 0 <= self.max_level <= 6:
+            raise TrackingError('surface.win_size must be odd and >= 5, max_level 0..6')
+        if not self.fb_threshold_px > 0 or not self.ransac_px > 0 or self.bank_size < 1:
+            raise TrackingError('surface thresholds must be positive, bank_size >= 1')
+        if not 0 < self.match_ratio <= 1:
+            raise TrackingError('surface.match_ratio must be in (0, 1]')
+
+
+@dataclass(frozen=True)
+class SurfaceResult:
+    """The features of one frame and the pose they give (None: lost)."""
+
+    pixels: np.ndarray        # (M, 2) features that agree with the pose
+    points: np.ndarray        # (M, 3) their model points
+    T_cam_model: np.ndarray | None
+    redetected: bool = False  # the pose came from the bank, not from the last frame
+
+
+def predict_pose(poses: list[tuple[int, np.ndarray]], stamp_ns: int) -> np.ndarray | None:
+    """Constant-velocity prediction of ``T_cam_model`` at ``stamp_ns`` from the last two
+    ``(stamp, pose)`` (the last one alone: no motion); None without a pose."""
+    if not poses:
+        return None
+    t1, T1 = poses[-1]
+    if len(poses) < 2 or poses[-2][0] >= t1:
+        return T1.copy()
+    t0, T0 = poses[-2]
+    step = T1 @ invert_pose(T0)            # the camera's motion over one interval
+    k = float(np.clip((stamp_ns - t1) / (t1 - t0), 0.0, 3.0))
+    rvec, _ = cv2.Rodrigues(step[:3, :3])
+    R, _ = cv2.Rodrigues(rvec * k)
+    delta = np.eye(4)
+    delta[:3, :3], delta[:3, 3] = R, step[:3, 3] * k
+    return delta @ T1
+
+
+def _cv(call, *args, **kwargs):
+    """An OpenCV solver's result, or None when it refuses degenerate input (it raises)."""
+    try:
+        return call(*args, **kwargs)
+    except cv2.error:
+        return None
+
+
+def fit_pose(points: np.ndarray, pixels: np.ndarray, camera: CameraModel,
+             prior: np.ndarray | None, *, max_rms_px: float) -> np.ndarray | None:
+    """The pose that puts ``points`` (N >= 6, 3) at ``pixels`` (N, 2), refined from
+    ``prior`` when given; None unless every point fits within ``max_rms_px`` RMS."""
+    obj = np.ascontiguousarray(points, np.float64).reshape(-1, 3)
+    img = np.ascontiguousarray(pixels, np.float64).reshape(-1, 2)
+    if len(obj) < 6:
+        return None
+    if prior is not None:
+        rvec, tvec = rvec_tvec_from_pose(prior)
+        found = _cv(cv2.solvePnP, obj, img, camera.K, camera.dist, rvec.copy(),
+                    tvec.copy(), useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+    else:
+        found = _cv(cv2.solvePnP, obj, img, camera.K, camera.dist, flags=cv2.SOLVEPNP_SQPNP)
+    if found is None or not found[0]:
+        return None
+    _, rvec, tvec = found
+    T = pose_from_rvec_tvec(rvec, tvec)
+    uv, depth = project_points(camera, T, obj)
+    rms = float(np.sqrt(np.mean(np.sum((uv - img) ** 2, axis=1))))
+    if not np.all(np.isfinite(T)) or np.any(depth <= 0) or not rms <= max_rms_px:
+        return None
+    return T
+
+
+class SurfaceTracker:
+    """Texture features on the model through one video.
+
+    Args:
+        surface: the model's surface.
+        camera: the camera of every frame.
+        settings: options.
+    """
+
+    def __init__(self, surface: ModelSurface, camera: CameraModel,
+                 settings: SurfaceSettings = SurfaceSettings()):
+        self.surface, self.camera, self.settings = surface, camera, settings
+        self._lk = dict(winSize=(settings.win_size,) * 2, maxLevel=settings.max_level,
+                        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+        self.bank: list[ReferenceView] = []
+        self.poses: list[tuple[int, np.ndarray]] = []
+        self._points = np.zeros((0, 3))       # model points of the followed features
+        self._pixels = np.zeros((0, 2))       # where they were in the previous frame
+        self._owners: list[ReferenceView] = []   # the view each was seeded on
+        self._seeds = np.zeros((0, 2))        # and where it lies there
+        self._prev = None                     # the previous frame, prepared
+        self._prev_raw = None                 # ... or as it came (prepared when needed)
+        self._since_added = 0
+        self._executor: ThreadPoolExecutor | None = None
+        self._pending: Future | None = None   # a view being made
+
+    @property
+    def started(self) -> bool:
+        return bool(self.bank)
+
+    def _prepare(self, gray: np.ndarray) -> np.ndarray:
+        """The frame without its shading (which moves with the headlight, not with the
+        tissue, and drags Lucas-Kanade along): the texture stays."""
+        k = self.settings.highpass_px
+        if k <= 1:
+            return gray
+        return cv2.addWeighted(gray, 2.0, cv2.boxFilter(gray, -1, (k, k)), -2.0, 128.0)
+
+    def start(self, gray: np.ndarray, stamp_ns: int, T_cam_model: np.ndarray) -> bool:
+        """Seed from the key frame (or a kept one) at its pose; False when the model is
+        not seen there."""
+        gray = self._prepare(gray)
+        view = self._view(gray, T_cam_model)
+        if view is None:
+            return False
+        self.bank = [view]
+        self._points, self._pixels = view.corner_points, view.corners.copy()
+        self._owners, self._seeds = [view] * len(view.corners), view.corners.copy()
+        self._prev = view.gray
+        self.poses = [(int(stamp_ns), np.asarray(T_cam_model, np.float64))]
+        self._since_added = 0
+        self._pending = None
+        return True
+
+    def _view(self, gray, T) -> ReferenceView | None:
+        return make_view(gray, self.camera, T, self.surface, self.settings)
+
+    def follow(self, gray: np.ndarray, stamp_ns: int, T_cam_model: np.ndarray) -> None:
+        """A frame whose pose is known otherwise (the cue, well tracked): the features are
+        where that pose projects them, and no image work is done unless a view is due."""
+        self._prev, self._prev_raw = None, gray
+        self._pixels, _ = project_points(self.camera, T_cam_model, self._points)
+        self.poses = (self.poses + [(int(stamp_ns), T_cam_model)])[-2:]
+        self._maybe_add_view(None, T_cam_model, len(self._points))
+
+    def track(self, gray: np.ndarray, stamp_ns: int) -> SurfaceResult:
+        """Follow the features into ``gray`` (stamped ``stamp_ns``) and estimate its pose."""
+        if self._prev is None:
+            self._prev = self._prepare(self._prev_raw)
+        self._prev_raw = gray
+        gray = self._prepare(gray)
+        predicted = predict_pose(self.poses, stamp_ns)
+        pixels, ok = self._flow(gray, predicted)
+        T, inliers = self._pose(self._points[ok], pixels[ok], predicted)
+        if T is not None and self.settings.anchor:
+            # Frame-to-frame flow drifts; each feature is refined against the view it was
+            # seeded on, warped to this frame by the pose, and the pose solved again.
+            pixels, ok = self._anchor(gray, T, pixels, ok)
+            T, inliers = self._pose(self._points[ok], pixels[ok], T)
+        if T is None:
+            found = self._redetect(gray)
+            self._prev = gray
+            if found is None:
+                self._pixels = pixels
+                return SurfaceResult(np.zeros((0, 2)), np.zeros((0, 3)), None)
+            T, points, matched = found
+            self._reseed(T)
+            self.poses = [(int(stamp_ns), T)]
+            return SurfaceResult(matched, points, T, redetected=True)
+        self._prev = gray
+        agree = np.zeros(len(ok), bool)
+        agree[np.flatnonzero(ok)[inliers]] = True
+        projected, depth = project_points(self.camera, T, self._points)
+        # Features that disagree are kept at their projection: they may come back.
+        self._pixels = np.where(agree[:, None], pixels, projected)
+        self.poses = (self.poses + [(int(stamp_ns), T)])[-2:]
+        return SurfaceResult(pixels[agree], self._points[agree], T)
+
+    def _flow(self, gray, predicted):
+        """Lucas-Kanade from the previous frame with the prediction as the start, and the
+        backward check; (pixels, usable)."""
+        s = self.settings
+        n = len(self._points)
+        if n == 0:
+            return np.zeros((0, 2)), np.zeros(0, bool)
+        h, w = gray.shape[:2]
+        guess = self._pixels
+        if predicted is not None:
+            guess, depth = project_points(self.camera, predicted, self._points)
+            guess = np.where((depth > 0)[:, None], guess, self._pixels)
+        # Only the region the features can reach is searched: a full HD frame's pyramids
+        # cost more than the flow itself.
+        both = np.vstack([self._pixels, guess])
+        margin = 2 ** s.max_level * (s.win_size // 2 + 2)
+        x0, y0, x1, y1 = roi(both[np.all(np.isfinite(both), axis=1)], margin, (h, w))
+        off = np.array([x0, y0], np.float32)
+        a, b = self._prev[y0:y1, x0:x1], gray[y0:y1, x0:x1]
+        p0 = (self._pixels - off).astype(np.float32).reshape(-1, 1, 2)
+        p1 = (guess - off).astype(np.float32).reshape(-1, 1, 2)
+        p1, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p0, p1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                                             **self._lk)
+        ok = st.ravel() == 1
+        if s.backward_check:
+            back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, p1, p0.copy(),
+                                                    flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                                                    **self._lk)
+            fb = np.linalg.norm((back - p0).reshape(-1, 2), axis=1)
+            ok &= (st2.ravel() == 1) & (fb < s.fb_threshold_px)
+        new = p1.reshape(-1, 2).astype(np.float64) + off
+        ok &= np.all((new >= 0) & (new <= [w - 1, h - 1]), axis=1)
+        return new, ok
+
+    def _anchor(self, gray: np.ndarray, T: np.ndarray, pixels: np.ndarray, ok: np.ndarray):
+        """Refine the features from their views: each view, warped into this frame by
+        the homography that the pose ``T`` gives its features, is matched by Lucas-Kanade
+        around where the flow put them; a feature the refinement moves more than
+        ``anchor_px`` is dropped. ``(pixels, usable)``."""
+        s = self.settings
+        h, w = gray.shape
+        out, keep = pixels.copy(), ok.copy()
+        projected, depth = project_points(self.camera, T, self._points)
+        groups: dict[int, list[int]] = {}
+        for i in np.flatnonzero(ok & (depth > 0)):
+            groups.setdefault(id(self._owners[i]), []).append(i)
+        reach = 4 * (s.win_size // 2 + 2) + int(np.ceil(s.anchor_px))
+        for members in groups.values():
+            idx = np.array(members)
+            if len(idx) < 4:
+                keep[idx] = False
+                continue
+            view = self._owners[idx[0]]
+            found = _cv(cv2.findHomography, self._seeds[idx], projected[idx], 0)
+            H = None if found is None else found[0]
+            if H is None or not np.all(np.isfinite(H)):
+                keep[idx] = False
+                continue
+            x0, y0, x1, y1 = roi(np.vstack([projected[idx], pixels[idx]]), reach, (h, w))
+            shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64)
+            warped = cv2.warpPerspective(view.gray, shift @ H, (x1 - x0, y1 - y0),
+                                         flags=cv2.INTER_LINEAR,
+                                         borderMode=cv2.BORDER_REPLICATE)
+            start = cv2.perspectiveTransform(self._seeds[idx].reshape(-1, 1, 2), shift @ H)
+            guess = (pixels[idx] - [x0, y0]).astype(np.float32).reshape(-1, 1, 2)
+            new, st, _ = cv2.calcOpticalFlowPyrLK(
+                warped, gray[y0:y1, x0:x1], start.astype(np.float32), guess,
+                flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **dict(self._lk, maxLevel=2))
+            new = new.reshape(-1, 2).astype(np.float64) + [x0, y0]
+            good = (st.ravel() == 1) & (np.linalg.norm(new - pixels[idx], axis=1)
+                                        <= s.anchor_px)
+            out[idx[good]] = new[good]
+            keep[idx[~good]] = False
+        return out, keep
+
+    def _pose(self, points, pixels, prior):
+        """PnP-RANSAC on the features, refined on its inliers; ``(T or None, inlier mask
+        over the features)``."""
+        s = self.settings
+        m = len(points)
+        if m < s.min_inliers:
+            return None, np.zeros(m, bool)
+        obj = np.ascontiguousarray(points, np.float64)
+        img = np.ascontiguousarray(pixels, np.float64)
+        K, dist = self.camera.K, self.camera.dist
+        if prior is not None:
+            rvec, tvec = rvec_tvec_from_pose(prior)
+            found = _cv(
+                cv2.solvePnPRansac, obj, img, K, dist, rvec.copy(), tvec.copy(),
+                useExtrinsicGuess=True,
+                iterationsCount=100, reprojectionError=s.ransac_px, confidence=0.999,
+                flags=cv2.SOLVEPNP_ITERATIVE)
+        else:
+            found = _cv(cv2.solvePnPRansac, obj, img, K, dist, iterationsCount=300,
+                        reprojectionError=s.ransac_px, confidence=0.999,
+                        flags=cv2.SOLVEPNP_SQPNP)
+        if found is None or not found[0] or found[3] is None:
+            return None, np.zeros(m, bool)
+        _, rvec, tvec, inl = found
+        inl = inl.ravel()
+        refined = _cv(cv2.solvePnPRefineLM, obj[inl], img[inl], K, dist, rvec, tvec)
+        if refined is None:
+            return None, np.zeros(m, bool)
+        rvec, tvec = refined
+        T = pose_from_rvec_tvec(rvec, tvec)
+        proj, depth = project_points(self.camera, T, obj)
+        agree = (np.linalg.norm(proj - img, axis=1) <= s.ransac_px) & (depth > 0)
+        if not np.all(np.isfinite(T)) or agree.sum() < s.min_inliers:
+            return None, np.zeros(m, bool)
+        return T, agree
+
+    def _redetect(self, gray: np.ndarray):
+        """``(pose, model points, pixels)`` of the ORB matches against the bank that
+        agree on a pose, or None."""
+        s = self.settings
+        points, pixels = match_views(gray, self.bank, s)
+        if len(points) < s.redetect_inliers:
+            return None
+        found = _cv(cv2.solvePnPRansac, np.ascontiguousarray(points),
+                    np.ascontiguousarray(pixels), self.camera.K, self.camera.dist,
+                    iterationsCount=500, reprojectionError=2 * s.ransac_px, confidence=0.999,
+                    flags=cv2.SOLVEPNP_SQPNP)
+        if found is None or not found[0] or found[3] is None or \
+                len(found[3]) < s.redetect_inliers:
+            return None
+        _, rvec, tvec, inl = found
+        inl = inl.ravel()
+        refined = _cv(cv2.solvePnPRefineLM, points[inl], pixels[inl], self.camera.K,
+                      self.camera.dist, rvec, tvec)
+        if refined is None:
+            return None
+        rvec, tvec = refined
+        T = pose_from_rvec_tvec(rvec, tvec)
+        if not np.all(np.isfinite(T)) or T[2, 3] <= 0:
+            return None
+        return T, points[inl], pixels[inl]
+
+    def _reseed(self, T: np.ndarray) -> None:
+        """Follow the features of the view nearest ``T`` (and the key frame's)."""
+        nearest = min(self.bank, key=lambda v: v.turned_from(T))
+        views = [nearest] + ([self.bank[0]] if nearest is not self.bank[0] else [])
+        keep = self.settings.features
+        self._points = np.vstack([v.corner_points for v in views])[:keep]
+        self._pixels, _ = project_points(self.camera, T, self._points)
+        self._owners = [v for v in views for _ in v.corners][:keep]
+        self._seeds = np.vstack([v.corners for v in views])[:keep]
+
+
+    def _maybe_add_view(self, gray: np.ndarray | None, T: np.ndarray, agreeing: int) -> None:
+        """A confident view far from every view joins the bank and brings its features
+        (``gray`` prepared, or None: the raw frame is). The view is made in a helper
+        thread (rendering, corners and ORB release the GIL), so that the frame does not
+        wait for it; it joins once made, its corners placed by the pose of that frame."""
+        s = self.settings
+        self._since_added += 1
+        if self._pending is not None:
+            if self._pending.done():
+                view, self._pending = self._pending.result(), None
+                self._join(view, T)
+            return
+        if self._since_added < s.bank_every or agreeing < 2 * s.min_inliers or \
+                min(v.turned_from(T) for v in self.bank) < s.bank_turn_deg:
+            return
+        self._since_added = 0
+        frame = self._prepare(self._prev_raw) if gray is None else gray
+        self._pending = self._pool().submit(self._view, frame.copy(), T)
+
+    def _pool(self) -> ThreadPoolExecutor:
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(1, thread_name_prefix='views')
+        return self._executor
+
+    def _join(self, view: ReferenceView | None, T: np.ndarray) -> None:
+        """A made view joins the bank; its corners come first among the features."""
+        s = self.settings
+        if view is None or len(view.corners) < s.min_inliers:
+            return
+        self.bank.append(view)
+        if len(self.bank) > s.bank_size:
+            del self.bank[1]          # the oldest view but the key frame
+        pixels, _ = project_points(self.camera, T, view.corner_points)
+        self._points = np.vstack([view.corner_points, self._points])[:s.features]
+        self._pixels = np.vstack([pixels, self._pixels])[:s.features]
+        self._owners = ([view] * len(view.corners) + self._owners)[:s.features]
+        self._seeds = np.vstack([view.corners, self._seeds])[:s.features]

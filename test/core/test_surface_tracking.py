@@ -1,0 +1,97 @@
+"""Tracking that uses the model: surface features carry the pose while the whole cue is
+hidden, the cue is found again when it reappears, and the organ is found again after a
+cut in the video. The tracking and registration cores run on a rendered surgery."""
+import numpy as np
+import pytest
+
+from overlay_nodes import graph
+from overlay_nodes.case import cast_cue_points, load_case
+from overlay_nodes.evaluation.metrics import target_points, tre_mm
+from overlay_nodes.geometry import CameraModel, pose_from_quaternion
+from overlay_nodes.imaging import frame_to_gray
+from overlay_nodes.io import bagio
+from overlay_nodes.registration import PnPRegistrar
+from overlay_nodes.tracking.session import TrackingSession, TrackingState
+from overlay_nodes.tracking.surface import SurfaceSettings, predict_pose
+from overlay_nodes.tracking.tracker import TrackerSettings
+
+COVER_S = (1.0, 2.0)
+CUT = (75, 83)          # frames left out: a cut in the video
+
+
+@pytest.fixture(scope='module')
+def covered_surgery(tmp_path_factory):
+    from overlay_nodes.synthetic.surgery import SurgerySpec, make_surgery
+    spec = SurgerySpec(width=480, height=270, seconds=3.2, fps=30.0, seed=5,
+                       instrument=False, motion=1.4, cover_cue_s=COVER_S, drop_frames=CUT)
+    bag, case = make_surgery(tmp_path_factory.mktemp('covered'), spec)
+    return bag, case
+
+
+def _replay(bag, case_path, surface: SurfaceSettings):
+    """Per frame: (seconds, tracking state, visible cue points, TRE mm or None)."""
+    case = load_case(case_path)
+    frames, truth, camera = [], {}, None
+    topics = [graph.COMPRESSED.path, graph.CAMERA_INFO.path, graph.GROUND_TRUTH.path]
+    for topic, msgtype, _, raw in bagio.iter_messages(bag, topics):
+        msg = bagio.deserialize(raw, msgtype)
+        stamp = bagio.stamp_ns(msg.header.stamp)
+        if topic == graph.CAMERA_INFO.path:
+            camera = camera or CameraModel.from_fields(msg.k, msg.d, msg.width, msg.height)
+        elif topic == graph.GROUND_TRUTH.path:
+            p, q = msg.pose.position, msg.pose.orientation
+            truth[stamp] = pose_from_quaternion([p.x, p.y, p.z], [q.x, q.y, q.z, q.w])
+        else:
+            frames.append((stamp, frame_to_gray(msg)))
+    session = TrackingSession(case, TrackerSettings(), keyframe_stamp_ns=frames[0][0],
+                              surface=surface)
+    session.set_camera(camera)
+    registrar = PnPRegistrar(np.concatenate(cast_cue_points(case, camera)),
+                             case.keyframe_T_cam_model)
+    targets = target_points(case.targets[0].mesh, 300)
+    out = []
+    for stamp, gray in frames:
+        o = session.process(gray, stamp)
+        features = None
+        if o.surface is not None:
+            features = (o.surface.pixels, o.surface.points)
+        r = registrar.register(o.result.points, o.result.visible, camera, features)
+        tre = None if r.T_cam_model is None else tre_mm(r.T_cam_model, truth[stamp], targets)
+        out.append(((stamp - frames[0][0]) / 1e9, o.state, int(o.result.visible.sum()), tre))
+    return out
+
+
+def test_the_surface_carries_the_pose_while_the_cue_is_hidden(covered_surgery):
+    rows = _replay(*covered_surgery, SurfaceSettings())
+    hidden = [r for r in rows if COVER_S[0] + 0.1 <= r[0] < COVER_S[1]]
+    assert hidden and max(r[2] for r in hidden) < 4          # the cue is really gone
+    posed = [r for r in hidden if r[3] is not None]
+    assert len(posed) >= 0.95 * len(hidden)
+    assert np.median([r[3] for r in posed]) < 1.0 and max(r[3] for r in posed) < 3.0
+    assert all(r[1] == TrackingState.TRACKING for r in hidden)
+    # The cue is back within three frames of the occluder leaving.
+    after = [r for r in rows if r[0] >= COVER_S[1]]
+    assert any(r[2] >= 6 for r in after[:3]), [r[2] for r in after[:5]]
+    # Every frame after the cut has a pose, and it is right.
+    cut = [r for r in rows if r[0] > (CUT[0] - 0.5) / 30.0]
+    assert all(r[3] is not None and r[3] < 3.0 for r in cut), [r[3] for r in cut[:5]]
+
+
+def test_without_surface_features_the_hidden_cue_loses_the_pose(covered_surgery):
+    """The same recording with the features off: what the features are for."""
+    rows = _replay(*covered_surgery, SurfaceSettings(features=0))
+    hidden = [r for r in rows if COVER_S[0] + 0.1 <= r[0] < COVER_S[1]]
+    assert sum(r[3] is not None for r in hidden) < 0.2 * len(hidden)
+
+
+def test_constant_velocity_prediction():
+    from overlay_nodes.geometry import make_pose
+    import cv2
+    R, _ = cv2.Rodrigues(np.array([0.0, 0.02, 0.0]))
+    T0 = make_pose(np.eye(3), [0, 0, 0.1])
+    T1 = make_pose(R, [0.001, 0, 0.1])
+    step = T1 @ np.linalg.inv(T0)
+    assert np.allclose(predict_pose([(0, T0), (10, T1)], 20), step @ T1)
+    assert np.allclose(predict_pose([(0, T0), (10, T1)], 10), T1)     # no time, no motion
+    assert np.allclose(predict_pose([(10, T1)], 30), T1)
+    assert predict_pose([], 5) is None
