@@ -102,7 +102,7 @@ class PnPRegistrar:
 
         While at least half the cue is seen it is solved alone; with less, cue points and
         features are solved together, each cue point weighted ``cue_weight`` times, and
-        enough agreeing features stand in for the hidden cue.
+        enough agreeing features give a pose for the hidden cue, reported DEGRADED.
         """
         n = len(self.points_3d)
         checked = _checked(points_2d, visible, n)
@@ -130,9 +130,13 @@ class PnPRegistrar:
         on_cue = res.inliers[res.inliers < w * k] if m else res.inliers
         inliers = len(np.unique(on_cue % k)) if m and k else len(on_cue)
         feature_inliers = int(np.sum(res.inliers >= w * k)) if m else 0
-        supported = inliers >= max(4, n / 2) or \
+        # Without the cue the pose is the features' alone: they cover a wide area of the
+        # model, where a hand alignment that is off (or a model that does not fit the
+        # tissue) shows as the view turns. Such a pose is drawn, doubted.
+        cue_hidden = inliers < max(4, n / 2) and \
             feature_inliers >= self.settings.min_feature_inliers
-        few = res.rms_px > self.degraded_rms_px or not supported
+        few = res.rms_px > self.degraded_rms_px or (inliers < max(4, n / 2) and
+                                                    not cue_hidden)
         ambiguous = res.num_candidates > 1 and res.margin < self.settings.ambiguity_ratio
         share = (inliers + feature_inliers) / (n + m)
         confidence = share * float(np.clip(1 - res.rms_px / self.settings.max_rms_px, 0, 1)) \
@@ -140,11 +144,14 @@ class PnPRegistrar:
         features_text = f'{feature_inliers} of {m} features, ' if m else ''
         messages = [f'{inliers} of {n} points, {features_text}{res.rms_px:.2f} px'] if few \
             else []
+        if cue_hidden:
+            messages.append(f'cue hidden: pose from {feature_inliers} surface features')
         messages += [jump_message] if jump_message else []
         if ambiguous:
             messages.append(f'planar solutions {res.margin:.2f}x apart')
         return FrameResult(
-            RegistrationState.DEGRADED if few or jump_message else RegistrationState.REGISTERED,
+            RegistrationState.DEGRADED if few or cue_hidden or jump_message
+            else RegistrationState.REGISTERED,
             res.T_cam_model, confidence=confidence, rms_px=res.rms_px, num_inliers=inliers,
             num_solutions=res.num_candidates, solution_index=res.chosen,
             solution_margin=res.margin, message='; '.join(messages),

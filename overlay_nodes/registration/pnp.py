@@ -35,7 +35,7 @@ class PnPSettings:
     continuity_radius_m: float = 0.03  # lever arm turning rotation into metres
     distinct_m: float = 0.002        # candidates closer than this are the same solution
     cue_weight: int = 3              # each cue point counts as this many surface features
-    min_feature_inliers: int = 20    # this many agreeing features stand in for the cue
+    min_feature_inliers: int = 20    # this many agreeing features pose a hidden cue
 
     def __post_init__(self):
         if self.min_inliers < 4:

@@ -1,10 +1,12 @@
 """One tracking run of the cue: the key frame, the frames after it, and a resume.
 
 What the tracker node does per frame, without ROS: it recognises the key frame (by stamp,
-or by its index in a live stream), tracks the cue after it, and keeps in a state folder
-what a restarted tracker resumes from (:mod:`.resume_state`). A tracker restarted
-mid-replay, the key frame long gone, predicts the cue's view on its first frame from the
-kept camera and newest confident pose and finds the cue around that prediction.
+or by its index in a live stream), tracks the cue after it with the surface features
+beside it (:mod:`.surface`), and keeps in a state folder what a restarted tracker
+resumes from (:mod:`.resume_state`). A tracker restarted mid-replay, the key frame long
+gone, predicts the cue's view on its first frame from the surface features (found again
+against the kept key frame) or the kept camera and newest confident pose, and finds the
+cue around that prediction.
 
 Convention: pixels ``(u, v)``; ``T_cam_model`` in metres; times in seconds (monotonic).
 """
@@ -64,6 +66,7 @@ class TrackingSession:
         keyframe_stamp_ns: the key frame's stamp; 0 counts frames instead (live streams).
         min_points: fewer visible points than this is LOST.
         state_dir: where a restart's state is kept ('' keeps nothing).
+        surface: the surface features' options (:mod:`.surface`; ``features=0``: none).
         warn: called with a message when the state cannot be kept or read.
     """
 

@@ -55,7 +55,7 @@ class SurfaceSettings:
     corner_spacing_px: float = 12.0
     edge_margin_px: int = 8        # corners keep this far inside the model's silhouette
     max_depth_step_m: float = 0.002  # corners next to a depth edge are dropped
-    orb_features: int = 800        # ORB key points per view, for re-detection
+    orb_features: int = 1200       # ORB key points per view, for re-detection
     match_ratio: float = 0.8       # Lowe's ratio test of a descriptor match
 
     def __post_init__(self):
@@ -227,7 +227,33 @@ class SurfaceTracker:
         # Features that disagree are kept at their projection: they may come back.
         self._pixels = np.where(agree[:, None], pixels, projected)
         self.poses = (self.poses + [(int(stamp_ns), T)])[-2:]
-        return SurfaceResult(pixels[agree], self._points[agree], T)
+        result = SurfaceResult(pixels[agree], self._points[agree], T)
+        if agree.sum() < self.settings.features // 2:
+            self._refill(T, agree)
+        # Anchored features drift little: a pose that many of them agree on may add a
+        # view, so that the bank keeps up with a camera that turns while the cue is hidden.
+        self._maybe_add_view(gray, T, int(agree.sum()) // 2)
+        return result
+
+    def _refill(self, T: np.ndarray, agree: np.ndarray) -> None:
+        """Too few features agree (they left the view, or went under an instrument):
+        keep those that do and add the corners of the bank's view nearest ``T`` that are
+        not followed yet, placed by ``T``. Their model points come from confident views,
+        so the pose's own error does not enter them."""
+        s = self.settings
+        h, w = self.camera.height, self.camera.width
+        keep = np.flatnonzero(agree)
+        owners = [self._owners[i] for i in keep]
+        followed = {(id(o), tuple(p)) for o, p in zip(owners, self._seeds[keep])}
+        view = min(self.bank, key=lambda v: v.turned_from(T))
+        fresh = [i for i, p in enumerate(view.corners) if (id(view), tuple(p)) not in followed]
+        uv, depth = project_points(self.camera, T, view.corner_points[fresh])
+        inside = (depth > 0) & np.all((uv >= 0) & (uv <= [w - 1, h - 1]), axis=1)
+        fresh = np.array(fresh, int)[inside][:max(0, s.features - len(keep))]
+        self._points = np.vstack([self._points[keep], view.corner_points[fresh]])
+        self._pixels = np.vstack([self._pixels[keep], uv[inside][:len(fresh)]])
+        self._owners = owners + [view] * len(fresh)
+        self._seeds = np.vstack([self._seeds[keep], view.corners[fresh]])
 
     def _flow(self, gray, predicted):
         """Lucas-Kanade from the previous frame with the prediction as the start, and the

@@ -53,6 +53,8 @@ class TrackerSettings:
     relocate_ncc: float = 0.5       # correlation needed to accept a relocation
     resume_radius_px: int = 80      # per-point search radius when resuming after a restart
     resume_ncc: float = 0.6         # correlation needed for a point found that way
+    hint_px: float = 3.0            # a point this near the surface pose's prediction needs
+                                    # only relocate_ncc
 
     def __post_init__(self):
         if self.win_size < 5 or self.win_size % 2 == 0:
@@ -83,6 +85,9 @@ class TrackResult:
 
 # Pyramid levels above the base in the anchored refinement (see KeypointTracker._anchor).
 _ANCHOR_LEVELS = 2
+# While a hinted cue does not lock on, its point-by-point search runs this often (frames):
+# it costs several frames' tracking time.
+SEARCH_EVERY = 5
 
 
 class KeypointTracker:
@@ -112,6 +117,7 @@ class KeypointTracker:
         self._canvases = [np.empty((0, 0), np.uint8)] * 2   # see _prepare
         self._num_cue = 0
         self._resuming = False
+        self._hinted_misses = 0    # frames the surface pose's prediction did not lock on
 
     @property
     def initialised(self) -> bool:
@@ -187,17 +193,29 @@ class KeypointTracker:
             # Lost, or a gap between frames too wide for Lucas-Kanade: find the cue again
             # around where it was last seen, by correlation with the warped key frame.
             H = self._relocate(raw, self._last_H if H is None else H)
-        points, accept, fb, ncc = self._refine_all(gray, H, estimate, good)
+        points, accept, fb, ncc = self._refine_all(gray, H, estimate, good,
+                                                   hinted=H is hint_H)
         if accept.sum() < 4:
             # The frame-to-frame estimates misled the homography (e.g. after a jump).
             H2 = (hint_H if hint_H is not None and H is not hint_H
                   else self._relocate(raw, self._last_H))
-            retry = self._refine_all(gray, H2, estimate, np.zeros(n, bool))
+            retry = self._refine_all(gray, H2, estimate, np.zeros(n, bool),
+                                     hinted=H2 is hint_H)
             if retry[1].sum() > accept.sum():
                 H, (points, accept, fb, ncc) = H2, retry
+        if hint_H is not None and accept.sum() < 4:
+            # The pose's prediction is not close enough to lock on: every few frames,
+            # search each point around it at a few scales, as after a restart.
+            self._hinted_misses += 1
+            if self._hinted_misses % SEARCH_EVERY == 0:
+                H3 = self._search_points(raw, hint_H)
+                retry = self._refine_all(gray, H3, estimate, np.zeros(n, bool))
+                if retry[1].sum() > accept.sum():
+                    H, (points, accept, fb, ncc) = H3, retry
         if accept.sum() >= 4:
             self._last_H = H          # only a homography that the texture confirmed
             self._resuming = False
+            self._hinted_misses = 0
         status = np.full(n, PointStatus.LOST, np.uint8)
         status[accept] = np.where(self._prev_visible[accept], PointStatus.TRACKED,
                                   PointStatus.RECOVERED)
@@ -209,16 +227,24 @@ class KeypointTracker:
         k = self._num_cue
         return TrackResult(points[:k], status[:k], confidence[:k])
 
-    def _refine_all(self, gray, H, estimate, good):
+    def _refine_all(self, gray, H, estimate, good, hinted: bool = False):
         """Predict every point with ``H``, refine against the warped key frame and accept
-        those that pass the checks; (points, accepted, fb error, ncc)."""
+        those that pass the checks; (points, accepted, fb error, ncc).
+
+        ``hinted``: ``H`` comes from the surface features' pose, an independent estimate.
+        A point that lands within ``hint_px`` of where that pose puts it needs only
+        ``relocate_ncc``: after a long occlusion the view has turned and the key frame's
+        patch, warped, correlates less, while the geometry still agrees."""
         s = self.settings
         pred = cv2.perspectiveTransform(self._key_points.reshape(-1, 1, 2), H).reshape(-1, 2)
         good = good & (np.linalg.norm(estimate - pred, axis=1) <= s.max_residual_px)
         guess = np.where(good[:, None], estimate, pred)
         points, fb, ncc = self._anchor(gray, H, pred, guess)
+        moved = np.linalg.norm(points - pred, axis=1)
         accept = (fb < s.fb_threshold_px) & (ncc >= s.min_ncc)
-        accept &= good | (np.linalg.norm(points - pred, axis=1) <= s.recover_radius_px)
+        accept &= good | (moved <= s.recover_radius_px)
+        if hinted:
+            accept |= (fb < s.fb_threshold_px) & (ncc >= s.relocate_ncc) & (moved <= s.hint_px)
         return np.where(accept[:, None], points, pred), accept, fb, ncc
 
     def _prepare(self, gray: np.ndarray, around: np.ndarray | None = None) -> np.ndarray:

@@ -10,7 +10,7 @@ from overlay_nodes.evaluation.metrics import target_points, tre_mm
 from overlay_nodes.geometry import CameraModel, pose_from_quaternion
 from overlay_nodes.imaging import frame_to_gray
 from overlay_nodes.io import bagio
-from overlay_nodes.registration import PnPRegistrar
+from overlay_nodes.registration import PnPRegistrar, RegistrationState
 from overlay_nodes.tracking.session import TrackingSession, TrackingState
 from overlay_nodes.tracking.surface import SurfaceSettings, predict_pose
 from overlay_nodes.tracking.tracker import TrackerSettings
@@ -29,7 +29,8 @@ def covered_surgery(tmp_path_factory):
 
 
 def _replay(bag, case_path, surface: SurfaceSettings):
-    """Per frame: (seconds, tracking state, visible cue points, TRE mm or None)."""
+    """Per frame: (seconds, tracking state, visible cue points, TRE mm or None,
+    registration result)."""
     case = load_case(case_path)
     frames, truth, camera = [], {}, None
     topics = [graph.COMPRESSED.path, graph.CAMERA_INFO.path, graph.GROUND_TRUTH.path]
@@ -57,7 +58,8 @@ def _replay(bag, case_path, surface: SurfaceSettings):
             features = (o.surface.pixels, o.surface.points)
         r = registrar.register(o.result.points, o.result.visible, camera, features)
         tre = None if r.T_cam_model is None else tre_mm(r.T_cam_model, truth[stamp], targets)
-        out.append(((stamp - frames[0][0]) / 1e9, o.state, int(o.result.visible.sum()), tre))
+        out.append(((stamp - frames[0][0]) / 1e9, o.state, int(o.result.visible.sum()), tre,
+                    r))
     return out
 
 
@@ -69,9 +71,13 @@ def test_the_surface_carries_the_pose_while_the_cue_is_hidden(covered_surgery):
     assert len(posed) >= 0.95 * len(hidden)
     assert np.median([r[3] for r in posed]) < 1.0 and max(r[3] for r in posed) < 3.0
     assert all(r[1] == TrackingState.TRACKING for r in hidden)
-    # The cue is back within three frames of the occluder leaving.
+    # A pose from the features alone is shown doubted, and says why.
+    assert all(r[4].state == RegistrationState.DEGRADED and 'cue hidden' in r[4].message
+               for r in posed)
+    # The cue is back, REGISTERED, within three frames of the occluder leaving.
     after = [r for r in rows if r[0] >= COVER_S[1]]
-    assert any(r[2] >= 6 for r in after[:3]), [r[2] for r in after[:5]]
+    assert any(r[2] >= 6 and r[4].state == RegistrationState.REGISTERED
+               for r in after[:3]), [(r[2], r[4].state) for r in after[:5]]
     # Every frame after the cut has a pose, and it is right.
     cut = [r for r in rows if r[0] > (CUT[0] - 0.5) / 30.0]
     assert all(r[3] is not None and r[3] < 3.0 for r in cut), [r[3] for r in cut[:5]]
