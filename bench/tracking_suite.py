@@ -3,8 +3,9 @@
 Split A is for tuning, split B for reporting (other seeds: other anatomy, texture, cue,
 camera path, occluder, cut and key-frame error; see overlay_nodes/evaluation/suite.py).
 Every recording is rendered once into OUT/recordings/, replayed with overlay-launch, and
-judged against its ground truth; with --compare-without-features each is also replayed
-with the surface features off. Prints a table, writes OUT/suite_<split>.json and a plot.
+judged against its ground truth, with the surface features on (tracker
+surface.features: 160); with --compare-without-features each is also replayed with them
+off, as they are by default. Prints a table, writes OUT/suite_<split>.json and a plot.
 
     python bench/tracking_suite.py --split B --out out/suite      # about 1 min a recording
 """
@@ -21,7 +22,7 @@ import numpy as np
 from overlay_nodes.evaluation.suite import SPLITS, judge_run, suite_spec
 from overlay_nodes.synthetic.surgery import make_surgery
 
-NO_FEATURES = 'tracker:\n  ros__parameters:\n    surface:\n      features: 0\n'
+FEATURES = 'tracker:\n  ros__parameters:\n    surface:\n      features: 160\n'
 
 
 def _replay(bag, case, out: Path, params: Path | None) -> None:
@@ -45,11 +46,11 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    no_features = out / 'no_features.yaml'
-    no_features.write_text(NO_FEATURES)
-    variants = {'features': None}
+    features = out / 'features.yaml'
+    features.write_text(FEATURES)
+    variants = {'features': features}
     if a.compare_without_features:
-        variants['cue only'] = no_features
+        variants['cue only'] = None
     seeds = list(SPLITS[a.split])[:a.limit or None]
     results = []
     for k, seed in enumerate(seeds):

@@ -8,7 +8,6 @@ find_package(geometry_msgs REQUIRED)
 
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Keypoint2D.msg"
-  "msg/SurfaceFeature.msg"
   "msg/TrackedKeypoints.msg"
   "msg/RegistrationStatus.msg"
   "msg/ReplayStatus.msg"

@@ -108,9 +108,8 @@ class RegistrationNode(Node):
         else:
             uv = np.array([[k.u, k.v] for k in msg.keypoints], dtype=np.float64).reshape(-1, 2)
             visible = np.array([k.status != k.STATUS_LOST for k in msg.keypoints], bool)
-            features = (np.array([[f.u, f.v] for f in msg.features]).reshape(-1, 2),
-                        np.array([[f.point.x, f.point.y, f.point.z]
-                                  for f in msg.features]).reshape(-1, 3))
+            features = (np.asarray(msg.feature_pixels, np.float64).reshape(-1, 2),
+                        np.asarray(msg.feature_points, np.float64).reshape(-1, 3))
             _fill(status, self.session.register(uv, visible, features))
         status.registration_time_ms = (time.perf_counter() - t0) * 1e3
         self.status_pub.publish(status)    # first: the compositor waits for it

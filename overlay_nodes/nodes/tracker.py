@@ -8,10 +8,12 @@ restart's resume are :class:`overlay_nodes.tracking.session.TrackingSession`'s.
 """
 from __future__ import annotations
 
+import array
 import time
 
-from geometry_msgs.msg import Point, PoseStamped
-from overlay_msgs.msg import Keypoint2D, SurfaceFeature, TrackedKeypoints
+import numpy as np
+from geometry_msgs.msg import PoseStamped
+from overlay_msgs.msg import Keypoint2D, TrackedKeypoints
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
 
@@ -114,9 +116,10 @@ class TrackerNode(Node):
         if outcome.result is not None:
             out.keypoints = self._keypoints(outcome.result)
         if outcome.surface is not None:
-            out.features = [SurfaceFeature(u=float(u), v=float(v), point=Point(
-                x=float(x), y=float(y), z=float(z))) for (u, v), (x, y, z) in zip(
-                outcome.surface.pixels, outcome.surface.points)]
+            out.feature_pixels = array.array('f', outcome.surface.pixels.astype(
+                np.float32).tobytes())
+            out.feature_points = array.array('f', outcome.surface.points.astype(
+                np.float32).tobytes())
         out.processing_time_ms = (time.perf_counter() - t0) * 1e3
         self.pub.publish(out)
         self.diag.count(DIAG.images_tracked)

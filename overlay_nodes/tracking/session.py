@@ -198,6 +198,8 @@ class TrackingSession:
         if result is None:
             return FrameOutcome(None, TrackingState.WAITING_FOR_KEYFRAME,
                                 'waiting for the key frame', log, error)
+        if surface is not None and surface.redetected:
+            log = 'the organ was found again against the reference views'
         visible = int(result.visible.sum())
         features = 0 if surface is None else len(surface.pixels)
         posed = surface is not None and surface.T_cam_model is not None

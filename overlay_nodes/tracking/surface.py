@@ -1,17 +1,19 @@
 """Model-based tracking of texture features on the organ, and the pose they give.
 
-Beside the user's cue, many texture corners on the visible model are followed from frame
-to frame, each with its model point (:mod:`.views`). Every frame:
+Beside the user's cue, many texture corners on the visible model are followed, each with
+its model point (:mod:`.views`). While the cue gives the pose, that pose only places the
+features (:meth:`SurfaceTracker.follow`). Otherwise, every frame
+(:meth:`SurfaceTracker.track`):
 1. the pose is predicted from the last two (constant velocity, scaled by the stamps);
 2. every feature is predicted by projecting its model point with that pose, and refined
-   by Lucas–Kanade from the previous frame, with a forward–backward check;
-3. PnP-RANSAC on the features (and any extra correspondences, the cue's) gives the pose
-   and drops the features that disagree; a dropped feature is kept at its projection and
-   may come back.
+   by Lucas–Kanade from the previous frame, high-passed;
+3. PnP-RANSAC gives the pose; each feature is then refined against the view it was
+   seeded on, warped into the frame by that pose, and the pose solved again, so that the
+   features do not drift; a feature that disagrees is kept at its projection and may
+   come back, and too few agreeing brings the nearest view's corners in.
 When too few features agree (an instrument, smoke, a cut, a restart) the organ is found
 again anywhere by ORB matching against a bank of reference views with known poses (the
-key frame and views added while the pose was confident), verified by PnP-RANSAC. Views
-added as the camera turns also bring fresh features, so the reference stays close.
+key frame and views added while the pose was confident), verified by PnP-RANSAC.
 
 Convention: pixels ``(u, v)``; ``T_cam_model`` and model points in metres; stamps in ns.
 """
@@ -29,14 +31,19 @@ from ..errors import TrackingError
 from .reacquire import roi
 from .views import ModelSurface, ReferenceView, make_view, match_views
 
+# While lost, the bank is matched on every this-many-th frame (see SurfaceTracker.track).
+REDETECT_EVERY = 3
+
 __all__ = ['SurfaceSettings', 'SurfaceResult', 'SurfaceTracker', 'predict_pose', 'fit_pose']
 
 
 @dataclass(frozen=True)
 class SurfaceSettings:
-    """Surface-feature tracking options (``features: 0`` turns it off)."""
+    """Surface-feature tracking options (``features`` 0, the default: off)."""
 
-    features: int = 160            # features followed at most
+    # Features followed at most; 0 (the default) turns surface tracking off: at 1080p60 its
+    # recovery work still costs more than an overloaded tracker has (160 turns it on).
+    features: int = 0
     win_size: int = 21             # Lucas-Kanade window, pixels
     highpass_px: int = 9           # box size of the shading removed first (0: off)
     max_level: int = 3             # pyramid levels above the base
@@ -156,6 +163,7 @@ class SurfaceTracker:
         self._since_added = 0
         self._executor: ThreadPoolExecutor | None = None
         self._pending: Future | None = None   # a view being made
+        self._lost = 0                         # frames lost in a row
 
     @property
     def started(self) -> bool:
@@ -191,7 +199,7 @@ class SurfaceTracker:
     def follow(self, gray: np.ndarray, stamp_ns: int, T_cam_model: np.ndarray) -> None:
         """A frame whose pose is known otherwise (the cue, well tracked): the features are
         where that pose projects them, and no image work is done unless a view is due."""
-        self._prev, self._prev_raw = None, gray
+        self._prev, self._prev_raw, self._lost = None, gray, 0
         self._pixels, _ = project_points(self.camera, T_cam_model, self._points)
         self.poses = (self.poses + [(int(stamp_ns), T_cam_model)])[-2:]
         self._maybe_add_view(None, T_cam_model, len(self._points))
@@ -211,12 +219,16 @@ class SurfaceTracker:
             pixels, ok = self._anchor(gray, T, pixels, ok)
             T, inliers = self._pose(self._points[ok], pixels[ok], T)
         if T is None:
-            found = self._redetect(gray)
+            # Matching the whole frame against the bank costs several frames' time: while
+            # lost, it is tried on every REDETECT_EVERY-th frame.
+            self._lost += 1
+            found = self._redetect(gray) if self._lost % REDETECT_EVERY == 1 else None
             self._prev = gray
             if found is None:
                 self._pixels = pixels
                 return SurfaceResult(np.zeros((0, 2)), np.zeros((0, 3)), None)
             T, points, matched = found
+            self._lost = 0
             self._reseed(T)
             self.poses = [(int(stamp_ns), T)]
             return SurfaceResult(matched, points, T, redetected=True)
@@ -227,6 +239,7 @@ class SurfaceTracker:
         # Features that disagree are kept at their projection: they may come back.
         self._pixels = np.where(agree[:, None], pixels, projected)
         self.poses = (self.poses + [(int(stamp_ns), T)])[-2:]
+        self._lost = 0
         result = SurfaceResult(pixels[agree], self._points[agree], T)
         if agree.sum() < self.settings.features // 2:
             self._refill(T, agree)

@@ -87,7 +87,7 @@ class TrackResult:
 _ANCHOR_LEVELS = 2
 # While a hinted cue does not lock on, its point-by-point search runs this often (frames):
 # it costs several frames' tracking time.
-SEARCH_EVERY = 5
+SEARCH_EVERY = 15
 
 
 class KeypointTracker:

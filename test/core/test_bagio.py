@@ -16,9 +16,8 @@ def _status_bag(path, n=5):
                 keypoints=[types['overlay_msgs/msg/Keypoint2D'](
                     cue=0, index=0, u=1.5 * i, v=2.0, status=0, confidence=1.0)],
                 processing_time_ms=0.5,
-                features=[types['overlay_msgs/msg/SurfaceFeature'](
-                    u=3.0, v=4.0 * i, point=types['geometry_msgs/msg/Point'](
-                        x=0.01, y=0.02, z=0.001 * i))])
+                feature_pixels=np.array([3.0, 4.0 * i], np.float32),
+                feature_points=np.array([0.01, 0.02, 0.001 * i], np.float32))
             bag.write(graph.KEYPOINTS.path, i * 1000, msg, 'overlay_msgs/msg/TrackedKeypoints')
 
 
@@ -27,8 +26,8 @@ def test_own_types_round_trip(tmp_path):
     msgs = [bagio.deserialize(raw, t) for _, t, _, raw in bagio.iter_messages(tmp_path / 'bag')]
     assert [m.frame_index for m in msgs] == list(range(5))
     assert np.isclose(msgs[3].keypoints[0].u, 4.5)
-    assert np.isclose(msgs[3].features[0].v, 12.0)
-    assert np.isclose(msgs[3].features[0].point.z, 0.003)
+    assert np.isclose(msgs[3].feature_pixels[1], 12.0)
+    assert np.isclose(msgs[3].feature_points[2], 0.003)
 
 
 def test_missing_camera_topics_and_damaged_files(tmp_path):

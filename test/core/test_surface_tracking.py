@@ -64,7 +64,7 @@ def _replay(bag, case_path, surface: SurfaceSettings):
 
 
 def test_the_surface_carries_the_pose_while_the_cue_is_hidden(covered_surgery):
-    rows = _replay(*covered_surgery, SurfaceSettings())
+    rows = _replay(*covered_surgery, SurfaceSettings(features=160))
     hidden = [r for r in rows if COVER_S[0] + 0.1 <= r[0] < COVER_S[1]]
     assert hidden and max(r[2] for r in hidden) < 4          # the cue is really gone
     posed = [r for r in hidden if r[3] is not None]
