@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -61,7 +62,7 @@ def main(argv=None) -> int:
             make_surgery(rec, spec)
         for name, params in variants.items():
             run_dir = out / 'runs' / f'seed_{seed}_{name.replace(" ", "_")}'
-            subprocess.run(['rm', '-rf', str(run_dir)], check=True)
+            shutil.rmtree(run_dir, ignore_errors=True)
             print(f'[{k + 1}/{len(seeds)}] replaying seed {seed} ({name})', file=sys.stderr,
                   flush=True)
             _replay(rec / 'bag', rec / 'case' / 'case.yaml', run_dir, params)

@@ -26,7 +26,7 @@ from . import qos
 
 __all__ = ['declare_settings', 'declare_node_settings', 'spin_node', 'pose_to_msg',
            'msg_to_pose', 'stamp_ns', 'raw_image', 'warm_up', 'warm_up_serializers',
-           'msg_class', 'steady_clock', 'when_spinning', 'ImageOutputs']
+           'msg_class', 'steady_clock', 'when_spinning', 'ImageOutputs', 'image_msg']
 
 
 def declare_settings(node, cls, prefix: str = ''):
@@ -183,6 +183,15 @@ def when_spinning(node, start) -> None:
     timer = node.create_timer(0.0, once, clock=steady_clock())
 
 
+def image_msg(header, fields) -> Image:
+    """A ``sensor_msgs/Image`` of ``header`` and the fields of :mod:`..imaging`'s
+    ``*_to_image_fields``."""
+    msg = Image(header=header, height=fields.height, width=fields.width,
+                encoding=fields.encoding, is_bigendian=fields.is_bigendian, step=fields.step)
+    msg.data = fields.data
+    return msg
+
+
 class ImageOutputs:
     """An RGB image published raw (``rgb8``) and as JPEG, each only while subscribed, as
     image_transport does.
@@ -205,11 +214,7 @@ class ImageOutputs:
         header.stamp.sec, header.stamp.nanosec = (int(source_header.stamp.sec),
                                                   int(source_header.stamp.nanosec))
         if self.raw.get_subscription_count() > 0:
-            f = rgb_to_image_fields(rgb)
-            out = Image(header=header, height=f.height, width=f.width, encoding=f.encoding,
-                        is_bigendian=f.is_bigendian, step=f.step)
-            out.data = f.data
-            self.raw.publish(out)
+            self.raw.publish(image_msg(header, rgb_to_image_fields(rgb)))
         if self.jpeg.get_subscription_count() > 0:
             out = CompressedImage(header=header, format='jpeg')
             out.data = encode_jpeg(rgb, self.quality, pool=self.pool)

@@ -26,8 +26,8 @@ from ..tracking.resume_state import ResumeState
 from ..tracking.session import TrackingSession
 from ..tracking.tracker import draw_cue_mask
 from . import qos
-from .common import (declare_node_settings, msg_class, msg_to_pose, raw_image, spin_node,
-                     stamp_ns, warm_up, when_spinning)
+from .common import (declare_node_settings, image_msg, msg_class, msg_to_pose, raw_image,
+                     spin_node, stamp_ns, warm_up, when_spinning)
 from .diagnostics import OK, WARN, NodeDiagnostics
 
 DIAG = graph.DIAG
@@ -146,12 +146,8 @@ class TrackerNode(Node):
         return points
 
     def _publish_mask(self, header, shape, points) -> None:
-        fields = mono_to_image_fields(draw_cue_mask(shape, self.case.cues, points))
-        msg = Image(header=header, height=fields.height, width=fields.width,
-                    encoding=fields.encoding, is_bigendian=fields.is_bigendian,
-                    step=fields.step)
-        msg.data = fields.data
-        self.mask_pub.publish(msg)
+        self.mask_pub.publish(image_msg(header, mono_to_image_fields(
+            draw_cue_mask(shape, self.case.cues, points))))
 
 
 def main(args=None):

@@ -29,6 +29,7 @@ from ..geometry import (CameraModel, invert_pose, pose_from_rvec_tvec, project_p
                         rvec_tvec_from_pose)
 from ..errors import TrackingError
 from .reacquire import roi
+from .tracker import highpass
 from .views import ModelSurface, ReferenceView, make_view, match_views
 
 # While lost, the bank is matched on every this-many-th frame (see SurfaceTracker.track).
@@ -170,12 +171,9 @@ class SurfaceTracker:
         return bool(self.bank)
 
     def _prepare(self, gray: np.ndarray) -> np.ndarray:
-        """The frame without its shading (which moves with the headlight, not with the
-        tissue, and drags Lucas-Kanade along): the texture stays."""
+        """The frame high-passed as the cue tracker does it (:func:`.tracker.highpass`)."""
         k = self.settings.highpass_px
-        if k <= 1:
-            return gray
-        return cv2.addWeighted(gray, 2.0, cv2.boxFilter(gray, -1, (k, k)), -2.0, 128.0)
+        return gray if k <= 1 else highpass(gray, k)
 
     def start(self, gray: np.ndarray, stamp_ns: int, T_cam_model: np.ndarray) -> bool:
         """Seed from the key frame (or a kept one) at its pose; False when the model is

@@ -257,7 +257,7 @@ class KeypointTracker:
         if k <= 1:
             return gray.copy()
         if around is None:
-            return cv2.addWeighted(gray, 2.0, cv2.boxFilter(gray, -1, (k, k)), -2.0, 128.0)
+            return highpass(gray, k)
         x0, y0, x1, y1 = roi(around, 2 * self.settings.roi_margin_px, gray.shape)
         # Two frames are kept and filled in turn (the previous frame's stays in use until
         # the next): a fresh megabyte a frame costs its page faults.
@@ -266,9 +266,7 @@ class KeypointTracker:
         self._canvases.reverse()
         out = self._canvases[0]
         out.fill(128)
-        region = gray[y0:y1, x0:x1]
-        cv2.addWeighted(region, 2.0, cv2.boxFilter(region, -1, (k, k)), -2.0, 128.0,
-                        dst=out[y0:y1, x0:x1])
+        highpass(gray[y0:y1, x0:x1], k, dst=out[y0:y1, x0:x1])
         return out
 
     def _relocate(self, raw: np.ndarray, H: np.ndarray) -> np.ndarray:
@@ -368,6 +366,13 @@ class KeypointTracker:
         points[idx], fb[idx] = new, err
         ncc[idx] = _ncc(warped, pred[idx] - [x0, y0], crop, new - [x0, y0], s.patch_px // 2)
         return points, fb, ncc
+
+
+def highpass(gray: np.ndarray, k: int, dst: np.ndarray | None = None) -> np.ndarray:
+    """``gray`` without its shading (a ``k``-pixel box blur taken off, around 128): the
+    headlight's shading moves with the camera, not with the tissue, and drags
+    Lucas-Kanade along; the texture stays."""
+    return cv2.addWeighted(gray, 2.0, cv2.boxFilter(gray, -1, (k, k)), -2.0, 128.0, dst=dst)
 
 
 def homography_between(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
