@@ -24,9 +24,11 @@ from ..io import bagio
 from ..imaging import encode_jpeg, frame_to_rgb
 from ..registration.frames import RegistrationState
 
-__all__ = ['make_load_bag', 'summarise', 'format_load', 'rss_mb', 'STAGES']
+__all__ = ['make_load_bag', 'summarise', 'format_load', 'rss_mb', 'stage_counts', 'STAGES',
+           'SETTLED_OUTPUTS']
 
 STAGES = ('ingest', 'tracker', 'registration', 'compositor')   # no recorder
+SETTLED_OUTPUTS = 5       # a stage's memory is judged once it has published this many
 
 
 def make_load_bag(src_bag, src_case, out_dir, *, width: int = 1920, height: int = 1080,
@@ -102,14 +104,13 @@ def _percentiles(values) -> dict:
             for k, q in (('p50', 50), ('p95', 95), ('p99', 99), ('max', 100))}
 
 
-def summarise(method, seconds, probe, rss, start: float) -> dict:
-    t, D = probe.totals, graph.DIAG
-    get = lambda node, key: int(t.get(node, {}).get(key, 0))   # noqa: E731
-    registration_keys = [graph.DIAG.frames_in(s.name) for s in RegistrationState]
-    # in: what reached the stage; out: what it published; dropped: what its upstream
-    # published that it did not (latest frame wins at the subscriber, or skipped).
-    registered = sum(get('registration', k) for k in registration_keys)
-    stages = {
+def stage_counts(totals: dict) -> dict[str, tuple[int, int, str | None]]:
+    """Per stage, from the nodes' last ``/diagnostics`` totals: (frames in, frames out,
+    upstream stage). in: what reached the stage; out: what it published."""
+    D = graph.DIAG
+    get = lambda node, key: int(totals.get(node, {}).get(key, 0))   # noqa: E731
+    registered = sum(get('registration', D.frames_in(s.name)) for s in RegistrationState)
+    return {
         'ingest': (get('ingest', D.images_out), get('ingest', D.images_out), None),
         'tracker': (get('tracker', D.images_tracked) + get('tracker', D.images_skipped),
                     get('tracker', D.images_tracked), 'ingest'),
@@ -119,11 +120,34 @@ def summarise(method, seconds, probe, rss, start: float) -> dict:
                        sum(get('compositor', k) for k in
                            (D.overlays_out, D.doubtful_out, D.unregistered_out)), 'ingest'),
     }
+
+
+def _steady_memory(rss: list[float], outs: list[int], warm: int) -> dict:
+    """Memory growth over the second half of a stage's settled part: from the first sample
+    after the warm-up at which the stage had published :data:`SETTLED_OUTPUTS` frames (its
+    own set-up done: the silhouette registration's first fit, say, which a loaded machine
+    can push past any fixed warm-up) to the end."""
+    settled = next((i for i, n in enumerate(outs)
+                    if i >= warm and n >= SETTLED_OUTPUTS), len(rss))
+    half = settled + (len(rss) - settled) // 2
+    if len(rss) - half < 2:
+        return {'samples': 0, 'growth': None, 'frames': 0}
+    return {'samples': len(rss) - half, 'growth': round(rss[-1] - rss[half], 1),
+            'frames': int(outs[-1] - outs[half])}
+
+
+def summarise(method, seconds, probe, rss, start: float, outs=None) -> dict:
+    """The figures of one run; ``rss`` and ``outs`` per stage: its resident memory (MB)
+    and frames out, sampled together once a second."""
+    t = probe.totals
+    # dropped: what a stage's upstream published that it did not (latest frame wins at the
+    # subscriber, or skipped).
+    counts = stage_counts(t)
     stages = {name: {'in': i, 'out': o,
-                     'dropped': max(0, stages[up][1] - o) if up else 0,
+                     'dropped': max(0, counts[up][1] - o) if up else 0,
                      'compute_ms_p50': (round(float(np.median(probe.stage_ms[name])), 1)
                                         if probe.stage_ms.get(name) else None)}
-              for name, (i, o, up) in stages.items()}
+              for name, (i, o, up) in counts.items()}
     produced = stages['ingest']['out']
     warm = int(max(3.0, seconds / 10))          # seconds; memory samples are 1 s apart
     measured = probe.latency_ms()
@@ -148,8 +172,9 @@ def summarise(method, seconds, probe, rss, start: float) -> dict:
         'latency_p50_by_third_ms': thirds,
         'counters': t,                  # every node's last /diagnostics totals
         'rss_mb': {n: {'start': round(v[min(len(v) - 1, warm)], 1),
-                       'half': round(v[len(v) // 2], 1), 'end': round(v[-1], 1),
-                       'max': round(max(v), 1), 'series': [round(x, 1) for x in v]}
+                       'end': round(v[-1], 1), 'max': round(max(v), 1),
+                       'steady': _steady_memory(v, (outs or {}).get(n, [0] * len(v)), warm),
+                       'series': [round(x, 1) for x in v]}
                    for n, v in rss.items() if v},
     }
 

@@ -9,7 +9,7 @@ import dataclasses
 import time
 from pathlib import Path
 
-from ..evaluation.load import STAGES, rss_mb, summarise
+from ..evaluation.load import STAGES, rss_mb, stage_counts, summarise
 from .. import graph
 from ..io import bagio
 
@@ -89,6 +89,7 @@ def run_load(bag, case, *, method: str = 'pnp', seconds: float = 60.0, log_dir,
     running = Graph(plan, log_dir, env, nodes=STAGES)
     running.extra['ingest'] = {'loop': True}
     rss: dict[str, list[float]] = {}
+    outs: dict[str, list[int]] = {}
     try:
         running.start()
         wait_ready(node, running, 90.0)
@@ -99,8 +100,10 @@ def run_load(bag, case, *, method: str = 'pnp', seconds: float = 60.0, log_dir,
             rclpy.spin_once(node, timeout_sec=0.02)
             running.check_alive()
             if time.monotonic() >= next_sample:
+                counts = stage_counts(probe.totals)
                 for name, proc in running.procs.items():
                     rss.setdefault(name, []).append(rss_mb(proc.pid))
+                    outs.setdefault(name, []).append(counts[name][1])
                 next_sample += 1.0
         running.procs['ingest'].send_signal(2)         # stop the source, let the rest drain
         drain = time.monotonic() + 2.5
@@ -112,4 +115,4 @@ def run_load(bag, case, *, method: str = 'pnp', seconds: float = 60.0, log_dir,
         running.stop()
         node.destroy_node()
         rclpy.try_shutdown()
-    return summarise(method, seconds, probe, rss, start)
+    return summarise(method, seconds, probe, rss, start, outs)

@@ -127,14 +127,14 @@ def test_round_trip_recovers_the_pose(seed):
     assert adam.loss < adam.history[0]
 
 
-def _registrar(scene):
-    """A hybrid registrar whose key frame is ``scene`` seen from 7 cm; (registrar, pose,
+def _registrar(scene, method='hybrid'):
+    """A ``method`` registrar whose key frame is ``scene`` seen from 7 cm; (registrar, pose,
     the key frame's drawing (N, 2))."""
     T = invert_pose(_look_from(scene, 0.07))
     k3 = np.ascontiguousarray(scene.boundary[::3], dtype=np.float64)
     k2 = cv2.projectPoints(k3, cv2.Rodrigues(T[:3, :3])[0], T[:3, 3], K, None)[0]
     cue = Cue('c', k2.reshape(-1, 2), True, 8.0)
-    return SilhouetteRegistrar('hybrid', (scene.cue.vertices, scene.cue.faces), k3, [cue],
+    return SilhouetteRegistrar(method, (scene.cue.vertices, scene.cue.faces), k3, [cue],
                                T), T, k2
 
 
@@ -164,3 +164,28 @@ def test_the_warm_up_leaves_no_trace_on_the_next_frame():
     # Equal but for float32 rendering noise (measured 4e-6 m); a kept warm-up pose would
     # show as the start pose differing (asserted exactly above).
     assert pose_distance(a.T_cam_model, b.T_cam_model, radius=0.03) < 1e-5
+
+
+def _rss_mb() -> float:
+    for line in open('/proc/self/status'):
+        if line.startswith('VmRSS:'):
+            return int(line.split()[1]) / 1024
+    raise AssertionError('no VmRSS in /proc/self/status')
+
+
+@pytest.mark.parametrize('method', ['silhouette', 'lm'])
+def test_memory_stays_flat_frame_after_frame(method):
+    """The registration's memory is counted in frames, not seconds: after the first frames
+    (torch's buffers and thread pool), 16 more cost no memory that a leak would."""
+    scene = make_scene(np.random.default_rng(5))
+    reg, _, k2 = _registrar(scene, method)
+    rng = np.random.default_rng(1)
+    frames = [k2.reshape(-1, 2) + rng.normal(0, 1.0, 2) for _ in range(21)]
+    visible = np.ones(len(frames[0]), bool)
+    for points in frames[:5]:
+        reg.register(points, visible, CAMERA)
+    before = _rss_mb()
+    for points in frames[5:]:
+        assert reg.register(points, visible, CAMERA).T_cam_model is not None
+    # A leak of one 720p mask a frame would be 14 MB here.
+    assert _rss_mb() - before < 8

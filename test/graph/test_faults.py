@@ -120,12 +120,14 @@ def test_killed_node_is_restarted_and_the_graph_recovers(long_surgery, tmp_path,
     print(f'{node}: restart to ready {(ready[0] - restart_ns) / 1e9:.2f} s, '
           f'restart to first registered overlay {gap_s:.2f} s')
     assert gap_s < 1.0, _stalls(diagnostics, restart_ns, run)
-    # From the recovery on, nearly every frame is posed, and accurately.
+    # From the recovery on, nearly every frame that reached the registration is posed,
+    # and accurately. (A frame the tracker skipped while it was busy, latest frame wins, is
+    # the overload policy at work on a loaded machine, not a failed recovery. A restarted
+    # recorder may have missed the ground truth of the frames around its restart,
+    # published before it subscribed: those cannot be scored.)
     targets = target_points(load_case(case).targets[0].mesh, 500)
-    # (A restarted recorder may have missed the ground truth of the frames around its
-    # restart, published before it subscribed: those cannot be scored.)
-    later = [f for f in run.frames
-             if f.stamp_ns >= recovered[0].stamp_ns and f.T_true is not None]
+    later = [f for f in run.frames if f.stamp_ns >= recovered[0].stamp_ns
+             and f.T_true is not None and f.status is not None]
     errors = [tre_mm(f.T_est, f.T_true, targets) for f in later if f.T_est is not None]
     assert len(later) >= 30
     assert len(errors) >= 0.95 * len(later), (f'{len(later) - len(errors)} of {len(later)} '

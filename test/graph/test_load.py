@@ -32,8 +32,15 @@ def test_1080p60_stays_current_and_flat(load_bag, tmp_path, method):
     latency = result['latency_ms']
     assert latency['p99'] < 2500, latency   # a queue would grow ~1 s per second here
     assert result['latency_p50_by_third_ms'][-1] < 1000
-    # Memory over the second half: a leak grows through the run, a warm-up levels off
-    # (the silhouette registration's takes 5 s or more on a slow machine, longer than this
-    # run's 3 s warm-up). 100 MB in 5 s: more than three 6 MB frames a second.
-    for name, mem in result['rss_mb'].items():
-        assert mem['end'] - mem['half'] < 100, (name, mem)
+    # Memory over the second half of each stage's settled part (after its first frames
+    # out: the silhouette registration's set-up can take most of this run on a loaded
+    # machine): a leak grows through the run, a warm-up levels off. 100 MB in the window:
+    # more than three 6 MB frames a second. The fast stages must settle in any run; the
+    # silhouette registration's own memory per frame is tested in the core tier.
+    steady = {name: mem['steady'] for name, mem in result['rss_mb'].items()}
+    for name in ('ingest', 'tracker', 'compositor') + (('registration',) if method == 'pnp'
+                                                        else ()):
+        assert steady[name]['samples'] >= 2, (name, result['rss_mb'][name])
+    for name, mem in steady.items():
+        if mem['samples']:
+            assert mem['growth'] < 100, (name, result['rss_mb'][name])
