@@ -135,19 +135,21 @@ class CompositorSettings:
     case: str = ''
     image_transport: str = 'raw'
     jpeg_quality: int = 80
-    result_timeout_s: float = 0.5   # no result by then: the frame is shown unregistered
+    result_timeout_s: float = 0.5   # frames without a result are shown, marked, only after
+                                    # this long without a posed frame drawn
     max_pending_frames: int = 30    # frames held for their result at most
     min_confidence: float = 0.3     # below it (or DEGRADED) the model is faded, marked
     doubtful_alpha: float = 0.35    # fade of a doubtful pose (1: as a confident one)
-    max_lag_s: float = 0.25         # further behind than this: jump to the newest posed frame
+    max_frame_age_s: float = 0.0    # no frame older than this is drawn (from its arrival);
+                                    # 0: two input frame periods plus the drawing's time
 
     def __post_init__(self):
         _check_transport(self.image_transport)
         if not 1 <= self.jpeg_quality <= 100:
             raise ConfigError(f'jpeg_quality must be in 1..100, got {self.jpeg_quality}')
-        if not self.result_timeout_s > 0 or not self.max_lag_s > 0 or \
+        if not self.result_timeout_s > 0 or not self.max_frame_age_s >= 0 or \
                 self.max_pending_frames < 1:
-            raise ConfigError('result_timeout_s > 0, max_lag_s > 0 and '
+            raise ConfigError('result_timeout_s > 0, max_frame_age_s >= 0 and '
                               'max_pending_frames >= 1 are required')
         if not 0 <= self.min_confidence <= 1 or not 0 <= self.doubtful_alpha <= 1:
             raise ConfigError('min_confidence and doubtful_alpha must be in 0..1')

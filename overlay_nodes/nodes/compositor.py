@@ -3,15 +3,16 @@
 Subscribes the frames (raw or ``compressed``: ``image_transport``), camera_info and
 ``registration/status``; publishes ``overlay/image`` (rgb8, the source header) and
 ``overlay/image/compressed`` (jpeg), each only while subscribed. A frame is drawn only with
-the pose computed from it (:mod:`..render.sync`), decoded while it waits for that result;
-what is shown is :func:`..render.compose.present`'s. Drawing runs in the executor's thread
-(a worker thread's GIL hand-offs cost latency); a helper thread encodes half of each JPEG.
+the pose computed from it, and never later than a bound after its arrival
+(:mod:`..render.sync`); what is shown is :func:`..render.compose.present`'s. A frame is
+decoded while it waits for its result, unless the display is dropping frames: then only
+what is drawn is decoded. Drawing runs in the executor's thread (a worker thread's GIL
+hand-offs cost latency); a helper thread encodes half of each JPEG.
 """
 from __future__ import annotations
 
 import time
 from concurrent.futures import ThreadPoolExecutor
-from typing import Any, NamedTuple
 
 import numpy as np
 from overlay_msgs.msg import RegistrationStatus
@@ -22,10 +23,12 @@ from .. import graph
 from ..case import load_case
 from ..errors import OverlayError
 from ..geometry import CameraModel
-from ..imaging import encode_jpeg, frame_to_rgb
-from ..render.compose import FpsMeter, FrameStatus, check_size, present
+from ..imaging import encode_jpeg
+from ..render.compose import (EAGER_AFTER_S, ArrivedFrame, FpsMeter, FrameStatus,
+                              check_size, present)
 from ..render.overlay import (OverlayModel, draw_status_bar, load_kernels, render_overlay,
                               warm_up_overlay)
+from ..registration.worker import SKIPPED
 from ..render.sync import DisplayQueue, StampMatcher
 from . import qos
 from .common import (ImageOutputs, declare_node_settings, msg_class, msg_to_pose,
@@ -36,12 +39,6 @@ DIAG = graph.DIAG
 # At import, so that the launcher's fork server does it once and every compositor forked
 # from it, first or restarted, starts with the kernels ready.
 load_kernels()
-
-
-class _Frame(NamedTuple):
-    header: Any             # the message's (rosbags) header
-    rgb: np.ndarray         # possibly a read-only view of the message
-    decode_s: float
 
 
 class CompositorNode(Node):
@@ -58,7 +55,10 @@ class CompositorNode(Node):
         self.camera: CameraModel | None = None
         self.fps = FpsMeter()
         self.ready = DisplayQueue(  # (image, status) pairs
-            s.max_lag_s, has_pose=lambda pair: pair[1] is not None and pair[1].pose_valid)
+            s.max_frame_age_s, s.result_timeout_s,
+            has_pose=lambda pair: pair[1] is not None and pair[1].pose_valid,
+            has_result=lambda pair: pair[1] is not None and pair[1].message != SKIPPED)
+        self.last_drop = -np.inf
         # Warm up before subscribing: once the subscriptions are visible, frames may come.
         warm_up()
         encode_jpeg(warm_up_overlay(self.model), s.jpeg_quality, pool=self.encoder)
@@ -71,8 +71,7 @@ class CompositorNode(Node):
         when_spinning(self, lambda: self.create_subscription(
             msg_class(self.frames.msgtype), self.frames.name, self._on_image,
             qos.IMAGE_SUB_DISPLAY, raw=True))
-        self.create_timer(0.05, lambda: self._emit(self.matcher.expire(time.monotonic())),
-                          clock=steady_clock())
+        self.create_timer(0.01, self._expire, clock=steady_clock())
         self.get_logger().info(f'ready: {len(self.model.names)} structures')
 
     def _on_info(self, msg: CameraInfo) -> None:
@@ -81,16 +80,25 @@ class CompositorNode(Node):
         except OverlayError as exc:
             self.get_logger().warning(f'camera_info ignored: {exc}', throttle_duration_sec=5.0)
 
-    def _on_image(self, raw: bytes) -> None:
-        started = time.perf_counter()
+    def _expire(self) -> None:
+        self.matcher.timeout_s = self.ready.result_wait_s()
+        self._emit(self.matcher.expire(time.monotonic()))
+
+    def _on_image(self, raw: bytes, info) -> None:
+        # Its age counts from the middleware's reception (system clock), not from this
+        # callback, which waits while a frame is drawn.
+        now = time.monotonic()
+        arrived = now - max(0.0, time.time() - info['received_timestamp'] / 1e9)
         self.diag.count(DIAG.images_in)
         try:
-            msg = raw_image(raw, self.frames.msgtype)
-            frame = _Frame(msg.header, frame_to_rgb(msg), time.perf_counter() - started)
+            frame = ArrivedFrame(raw_image(raw, self.frames.msgtype), None, 0.0, arrived)
+            self.ready.saw_image(stamp_ns(frame.msg.header.stamp) / 1e9)
+            if now - self.last_drop > EAGER_AFTER_S:
+                frame = frame.decoded()
         except OverlayError as exc:
             return self._skipped(exc)
-        self._emit(self.matcher.add_image(stamp_ns(msg.header.stamp), frame,
-                                          time.monotonic()))
+        self.matcher.timeout_s = self.ready.result_wait_s()
+        self._emit(self.matcher.add_image(stamp_ns(frame.msg.header.stamp), frame, arrived))
 
     def _on_status(self, msg: RegistrationStatus) -> None:
         late = self.matcher.late_results
@@ -100,20 +108,28 @@ class CompositorNode(Node):
 
     def _emit(self, ready) -> None:
         for _, image, status in ready:
-            self.ready.put((image, status), time.monotonic())
+            self.ready.put((image, status), image.arrived)
         while len(self.ready):
-            (image, status), late, superseded = self.ready.take(time.monotonic())
+            pair, late, superseded = self.ready.take(time.monotonic())
+            if late or superseded:
+                self.last_drop = time.monotonic()
             if late:
                 self.diag.count(DIAG.dropped_late, late)
                 self.get_logger().warning(
-                    f'over {self.settings.max_lag_s:.2f} s behind: {late} frame(s) dropped '
-                    'for the newest', throttle_duration_sec=2.0)
+                    f'behind: {late} frame(s) older than {1e3 * self.ready.bound_s:.0f} ms '
+                    'or than a newer posed one dropped', throttle_duration_sec=2.0)
             if superseded:
                 self.diag.count(DIAG.dropped_superseded, superseded)
+            if pair is None:
+                continue
+            image, status = pair
             try:
                 started = time.perf_counter()
-                self._compose(image, status)
-                self.diag.stage_time(1e3 * (time.perf_counter() - started + image.decode_s))
+                earlier = image.decode_s if image.rgb is not None else 0.0
+                posed = self._compose(image.decoded(), status)
+                spent = time.perf_counter() - started
+                self.ready.drawn(spent, posed, time.monotonic())
+                self.diag.stage_time(1e3 * (spent + earlier))
             except OverlayError as exc:
                 self._skipped(exc)
             except Exception as exc:  # noqa: BLE001 (a bad frame must not stop the node)
@@ -125,7 +141,8 @@ class CompositorNode(Node):
         self.diag.count(DIAG.frames_skipped)
         self.diag.set_state(WARN, f'frame skipped: {exc}')
 
-    def _compose(self, image: _Frame, status: RegistrationStatus | None) -> None:
+    def _compose(self, image: ArrivedFrame, status: RegistrationStatus | None) -> bool:
+        """Draw and publish one frame; whether the model was drawn on it."""
         rgb, camera = image.rgb, self.camera
         check_size(camera, rgb)
         T = None
@@ -146,7 +163,8 @@ class CompositorNode(Node):
         draw_status_bar(rgb, shown.text, ok=shown.ok)
         self.diag.count(shown.counter)
         self.diag.set_state(OK if shown.ok else WARN, shown.counter.replace(' out', ' frame'))
-        self.outputs.publish(image.header, rgb)
+        self.outputs.publish(image.msg.header, rgb)
+        return shown.draw
 
     def destroy_node(self):
         self.get_logger().info(f'frames: {dict(self.diag.totals)}')

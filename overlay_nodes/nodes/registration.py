@@ -28,7 +28,7 @@ from ..errors import OverlayError
 from ..geometry import CameraModel
 from ..registration import RegistrationState
 from ..registration.session import RegistrationSession
-from ..registration.worker import LatestWorker
+from ..registration.worker import SKIPPED, LatestWorker
 from . import qos
 from .common import declare_node_settings, pose_to_msg, spin_node
 from .diagnostics import OK, WARN, NodeDiagnostics
@@ -41,8 +41,10 @@ class RegistrationNode(Node):
     def __init__(self, **kwargs):
         super().__init__('registration', **kwargs)
         self.settings, pnp, silhouette = declare_node_settings(self, 'registration')
+        # The silhouette methods' worker yields the cores to the display's stages when
+        # they are short (a third of their share), without being starved when they are not.
         self.worker = LatestWorker(self._register, lambda exc: self.get_logger().error(
-            f'frame skipped: {exc}', throttle_duration_sec=2.0))
+            f'frame skipped: {exc}', throttle_duration_sec=2.0), nice=5)
         self.pose_pub = self.create_publisher(PoseStamped, graph.POSE.name, qos.STATE)
         self.status_pub = self.create_publisher(RegistrationStatus, graph.STATUS.name,
                                                 qos.STATE)
@@ -86,7 +88,7 @@ class RegistrationNode(Node):
             if skipped is not None:
                 status = self._status(skipped)
                 status.state = RegistrationStatus.STATE_DEGRADED
-                status.message = 'skipped: registration busy with an earlier frame'
+                status.message = SKIPPED
                 self.status_pub.publish(status)
                 self.diag.count(DIAG.frames_skipped)
 

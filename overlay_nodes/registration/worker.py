@@ -6,11 +6,15 @@ replaced one is handed back to the caller to report as skipped.
 """
 from __future__ import annotations
 
+import os
 import threading
 from collections.abc import Callable
 from typing import Any
 
-__all__ = ['LatestWorker']
+__all__ = ['LatestWorker', 'SKIPPED']
+
+# The status message of a frame replaced while the worker was busy: no result, to a display.
+SKIPPED = 'skipped: registration busy with an earlier frame'
 
 
 class LatestWorker:
@@ -20,11 +24,14 @@ class LatestWorker:
         process: called in the worker's thread; an exception is passed to ``on_error``
             and the worker goes on.
         on_error: called with the exception of a failed item.
+        nice: added to the thread's scheduling niceness (Linux), so that a long
+            computation yields the cores to the stages a display waits on.
     """
 
     def __init__(self, process: Callable[[Any], None],
-                 on_error: Callable[[Exception], None] = lambda exc: None):
-        self._process, self._on_error = process, on_error
+                 on_error: Callable[[Exception], None] = lambda exc: None, *,
+                 nice: int = 0):
+        self._process, self._on_error, self._nice = process, on_error, nice
         self._mailbox: Any = None
         self._wake = threading.Condition()
         self._thread = threading.Thread(target=self._work, daemon=True)
@@ -40,6 +47,12 @@ class LatestWorker:
         return skipped
 
     def _work(self) -> None:
+        if self._nice:
+            try:    # per thread on Linux: the thread's id is its scheduling entity
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(),
+                               os.getpriority(os.PRIO_PROCESS, 0) + self._nice)
+            except (OSError, AttributeError):
+                pass
         while True:
             with self._wake:
                 while self._mailbox is None:

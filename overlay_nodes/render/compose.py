@@ -7,13 +7,41 @@ without a pose is shown plainly, marked NOT REGISTERED with the reason.
 from __future__ import annotations
 
 import collections
+import time
 from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
 
 from .. import graph
 from ..errors import OverlayError
+from ..imaging import frame_to_rgb
 from ..registration.frames import RegistrationState
 
-__all__ = ['FrameStatus', 'Presentation', 'present', 'FpsMeter', 'state_name', 'check_size']
+__all__ = ['FrameStatus', 'Presentation', 'present', 'FpsMeter', 'state_name', 'check_size',
+           'ArrivedFrame', 'EAGER_AFTER_S']
+
+EAGER_AFTER_S = 1.0   # decode frames on arrival again this long after the display's last drop
+
+
+class ArrivedFrame(NamedTuple):
+    """A frame waiting to be drawn: its message, decoded on arrival or only when drawn."""
+
+    msg: Any                # the (rosbags) message
+    rgb: np.ndarray | None  # (H, W, 3), possibly a read-only view of the message; or None
+    decode_s: float
+    arrived: float          # monotonic seconds of its reception
+
+    def decoded(self) -> 'ArrivedFrame':
+        """This frame with its pixels (decoded now if they were not).
+
+        Raises:
+            ImageError: a frame that cannot be decoded."""
+        if self.rgb is not None:
+            return self
+        started = time.perf_counter()
+        rgb = frame_to_rgb(self.msg)
+        return self._replace(rgb=rgb, decode_s=time.perf_counter() - started)
 
 
 def state_name(state: int) -> str:

@@ -5,12 +5,15 @@ released without one after a timeout, so every frame still reaches the display, 
 A stamp more than ``jump_back_s`` older than the newest released one is a jump back in time
 (a looped replay, a restarted source): the matcher starts afresh, as tf does.
 
-``DisplayQueue`` holds what the matcher released for a display that may fall behind.
+``DisplayQueue`` holds what the matcher released and decides what a display that may fall
+behind draws: nothing older than a bound, latest frame wins.
 """
 from __future__ import annotations
 
 from collections import OrderedDict, deque
 from typing import Any, Callable
+
+import numpy as np
 
 __all__ = ['DisplayQueue', 'StampMatcher']
 
@@ -94,40 +97,98 @@ class StampMatcher:
 
 
 class DisplayQueue:
-    """Frames ready to draw, oldest first, for a display slower than its stream at times.
+    """Frames ready to draw, for a display that may be slower than its stream: what it
+    draws is never older than :attr:`max_age_s` from the frame's arrival, latest frame wins.
 
-    ``take`` gives the next frame to draw and drops what the display should skip:
-    - late: the oldest frame waited more than ``max_lag_s`` and newer ones wait: every frame
-      before the newest with a pose (or the newest, when none has one) is dropped, so the
-      display jumps to the present instead of catching up frame by frame;
-    - superseded: a frame without a pose while a newer one with a pose waits (upstream
-      skipped it); drawn, it would flash "not registered" between posed frames.
-    A display that keeps up never drops: each frame is taken before the next arrives.
+    ``take`` gives the frame to draw now and drops what the display must not show:
+    - late: a frame older than the bound, or an older frame that cannot be drawn before
+      the newest one without making that one late;
+    - superseded: a frame without a pose while a newer posed one is ready, or a frame
+      that got no result at all while poses are flowing (drawn, it would flash "not
+      registered" between posed frames; after ``no_result_hold_s`` without a posed frame
+      drawn, such frames are shown, marked).
+    A display that keeps up never drops: each frame is taken before the next is ready.
+
+    The bound is ``max_age_s``, or, when that is 0, two input frame periods plus the
+    drawing's own time, both measured (:meth:`saw_image`, :meth:`drawn`): at 60 fps, a
+    frame may wait for one newer than it, not more. :meth:`result_wait_s` is how long a
+    frame can wait for its result and still be drawn in time.
+
+    Times are monotonic seconds, passed in.
     """
 
-    def __init__(self, max_lag_s: float, has_pose: Callable[[Any], bool]):
-        self.max_lag_s = max_lag_s
+    def __init__(self, max_age_s: float, no_result_hold_s: float,
+                 has_pose: Callable[[Any], bool], has_result: Callable[[Any], bool]):
+        self.max_age_s = max_age_s
+        self.no_result_hold_s = no_result_hold_s
         self.has_pose = has_pose
-        self._items: deque[tuple[float, Any]] = deque()
+        self.has_result = has_result
+        self._items: deque[tuple[float, Any]] = deque()   # (arrival, item), oldest first
+        self._period_s: float | None = None     # smoothed interval between input frames
+        self._draw_s: float | None = None       # smoothed drawing time
+        self._last_image: float | None = None
+        self._last_posed: float = -np.inf       # when a posed frame was last drawn
 
     def __len__(self) -> int:
         return len(self._items)
 
-    def put(self, item: Any, now: float) -> None:
-        self._items.append((now, item))
+    @property
+    def bound_s(self) -> float:
+        """The oldest a frame may be when its drawing starts."""
+        if self.max_age_s > 0:
+            return self.max_age_s
+        period = self._period_s if self._period_s is not None else 1 / 30
+        return 2 * period + (self._draw_s if self._draw_s is not None else period)
+
+    def result_wait_s(self) -> float:
+        """How long a frame may wait for its result and still be drawn within the bound."""
+        return max(0.005, self.bound_s - (self._draw_s or 0.0))
+
+    def saw_image(self, stamp_s: float) -> None:
+        """An input frame of this stamp arrived (for the automatic bound's frame period:
+        from the stamps, which a burst of late deliveries does not shorten)."""
+        if self._last_image is not None and 0 < stamp_s - self._last_image < 1.0:
+            self._period_s = _smoothed(self._period_s, stamp_s - self._last_image)
+        self._last_image = stamp_s
+
+    def drawn(self, seconds: float, posed: bool, now: float) -> None:
+        """A frame was drawn in ``seconds`` (for the automatic bound), with a pose or not."""
+        self._draw_s = _smoothed(self._draw_s, seconds)
+        if posed:
+            self._last_posed = now
+
+    def put(self, item: Any, arrived: float) -> None:
+        """A frame released for drawing, with the time its image arrived."""
+        self._items.append((arrived, item))
 
     def take(self, now: float) -> tuple[Any, int, int]:
-        """``(item or None when empty, dropped late, dropped superseded)``."""
-        late = 0
-        if len(self._items) > 1 and now - self._items[0][0] > self.max_lag_s:
-            posed = [k for k, (_, item) in enumerate(self._items) if self.has_pose(item)]
-            late = posed[-1] if posed else len(self._items) - 1
-            for _ in range(late):
-                self._items.popleft()
-        # Unposed frames before the oldest posed one (none when no frame has a pose).
-        superseded = next((k for k, (_, item) in enumerate(self._items)
-                           if self.has_pose(item)), 0)
-        for _ in range(superseded):
+        """``(item or None, dropped late, dropped superseded)``."""
+        late = superseded = 0
+        bound = self.bound_s
+        while self._items and now - self._items[0][0] > bound:
             self._items.popleft()
+            late += 1
+        posed = [k for k, (_, item) in enumerate(self._items) if self.has_pose(item)]
+        if posed:           # unposed frames before the newest posed one
+            kept = deque()
+            for k, (t, item) in enumerate(self._items):
+                if k >= posed[-1] or self.has_pose(item):
+                    kept.append((t, item))
+        else:               # no pose anywhere: frames without a result, while poses flow
+            flowing = now - self._last_posed < self.no_result_hold_s
+            kept = deque((t, item) for t, item in self._items
+                         if self.has_result(item) or not flowing)
+        superseded = len(self._items) - len(kept)
+        # Latest frame wins: an older frame is drawn only if the newest still makes its
+        # bound after it.
+        draw = self._draw_s or 0.0
+        while len(kept) > 1 and now + draw * len(kept) - kept[-1][0] > bound:
+            kept.popleft()
+            late += 1
+        self._items = kept
         item = self._items.popleft()[1] if self._items else None
         return item, late, superseded
+
+
+def _smoothed(previous: float | None, value: float, weight: float = 0.1) -> float:
+    return value if previous is None else (1 - weight) * previous + weight * value

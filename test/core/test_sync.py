@@ -38,37 +38,67 @@ def test_a_jump_back_in_time_starts_afresh():
     assert m.jumps == 1
 
 
-def _queue():
-    return DisplayQueue(max_lag_s=0.25, has_pose=lambda item: item.endswith('+pose'))
+def _queue(max_age_s=0.1, hold_s=0.5):
+    """Items are names: '+pose' has a pose, '-' had no result at all."""
+    return DisplayQueue(max_age_s, hold_s, has_pose=lambda item: item.endswith('+pose'),
+                        has_result=lambda item: not item.endswith('-'))
 
 
 def test_a_display_that_keeps_up_draws_every_frame_in_order():
     q = _queue()
     taken = []
-    for k in range(5):      # one frame at a time, some without a pose
-        q.put(f'{k}' + ('+pose' if k % 2 else ''), now=k * 0.03)
+    for k in range(5):      # one frame at a time, some with a result but no pose
+        q.put(f'{k}' + ('+pose' if k % 2 else ''), arrived=k * 0.03)
         taken.append(q.take(now=k * 0.03 + 0.01))
     assert taken == [('0', 0, 0), ('1+pose', 0, 0), ('2', 0, 0), ('3+pose', 0, 0),
                      ('4', 0, 0)]
     assert q.take(now=1.0) == (None, 0, 0)
 
 
-def test_behind_the_display_jumps_to_the_newest_frame():
-    q = _queue()
+def test_no_frame_older_than_the_bound_is_drawn_and_the_newest_wins_when_behind():
+    q = _queue(max_age_s=0.1)
+    q.drawn(0.04, posed=True, now=0.0)                   # drawing takes 40 ms
     for k in range(4):
-        q.put(f'{k}+pose', now=k * 0.1)
-    assert q.take(now=0.2) == ('0+pose', 0, 0)          # 0.2 s behind: still in order
-    assert q.take(now=0.4) == ('3+pose', 2, 0)          # 0.3 s behind: 1 and 2 dropped
+        q.put(f'{k}+pose', arrived=k * 0.05)
+    # At 0.21 s, frames 0 and 1 are older than 0.1 s; drawing 2 first would make 3 late.
+    assert q.take(now=0.21) == ('3+pose', 3, 0)
     assert len(q) == 0
-    for k, name in enumerate(['4', '5+pose', '6', '7']):
-        q.put(name, now=0.5 + k * 0.01)
-    assert q.take(now=0.8) == ('5+pose', 1, 0)          # behind: to the newest posed one
-    assert q.take(now=0.81) == ('7', 1, 0)              # still behind: to the newest
+    q.put('4+pose', arrived=0.3)
+    assert q.take(now=0.45) == (None, 1, 0)              # too old even alone: not drawn
+    q.put('5+pose', arrived=0.5)
+    q.put('6+pose', arrived=0.5)
+    assert q.take(now=0.5) == ('5+pose', 0, 0)           # time for both: both drawn
+    assert q.take(now=0.54) == ('6+pose', 0, 0)
 
 
 def test_an_unposed_frame_is_skipped_for_a_newer_posed_one():
     q = _queue()
-    for name in ['0', '1', '2+pose', '3']:              # the stage skipped 0 and 1
-        q.put(name, now=0.0)
+    for name in ['0', '1', '2+pose', '3']:              # 0 and 1: LOST, say
+        q.put(name, arrived=0.0)
     assert q.take(now=0.01) == ('2+pose', 0, 2)
     assert q.take(now=0.02) == ('3', 0, 0)               # nothing newer: drawn, marked
+
+
+def test_frames_without_a_result_are_shown_only_once_poses_stop():
+    q = _queue(max_age_s=0.1, hold_s=0.5)
+    q.drawn(0.01, posed=True, now=1.0)
+    q.put('5-', arrived=1.02)                            # the stage skipped it
+    assert q.take(now=1.05) == (None, 0, 1)              # poses flow: not flashed
+    q.put('6-', arrived=1.6)
+    q.put('7-', arrived=1.61)
+    assert q.take(now=1.62) == ('6-', 0, 0)              # 0.6 s without a pose: shown
+    assert q.take(now=1.63) == ('7-', 0, 0)
+
+
+def test_the_automatic_bound_follows_the_stream_and_the_drawing():
+    q = _queue(max_age_s=0.0)
+    for k in range(40):
+        q.saw_image(k / 60)
+        q.drawn(0.02, posed=True, now=k / 60)
+    assert abs(q.bound_s - (2 / 60 + 0.02)) < 1e-3
+    assert abs(q.result_wait_s() - 2 / 60) < 1e-3
+    for k in range(40):                                  # the stream slows to 30 fps
+        q.saw_image(1 + k / 30)
+    q.saw_image(1 + 40 / 30)                             # and a burst: late deliveries
+    q.saw_image(1 + 40 / 30)
+    assert abs(q.bound_s - (2 / 30 + 0.02)) < 2e-3
