@@ -26,9 +26,9 @@ from ..geometry import CameraModel
 from ..imaging import encode_jpeg
 from ..render.compose import (EAGER_AFTER_S, ArrivedFrame, FpsMeter, FrameStatus,
                               check_size, present)
+from ..registration.worker import SKIPPED
 from ..render.overlay import (OverlayModel, draw_status_bar, load_kernels, render_overlay,
                               warm_up_overlay)
-from ..registration.worker import SKIPPED
 from ..render.sync import DisplayQueue, StampMatcher
 from . import qos
 from .common import (ImageOutputs, declare_node_settings, msg_class, msg_to_pose,
@@ -116,8 +116,9 @@ class CompositorNode(Node):
             if late:
                 self.diag.count(DIAG.dropped_late, late)
                 self.get_logger().warning(
-                    f'behind: {late} frame(s) older than {1e3 * self.ready.bound_s:.0f} ms '
-                    'or than a newer posed one dropped', throttle_duration_sec=2.0)
+                    f'behind: {late} frame(s) dropped that could not be drawn within '
+                    f'{1e3 * self.ready.bound_s:.0f} ms of their arrival',
+                    throttle_duration_sec=2.0)
             if superseded:
                 self.diag.count(DIAG.dropped_superseded, superseded)
             if pair is None:
