@@ -19,11 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from overlay_nodes import graph
 from overlay_nodes.case import load_case
 from overlay_nodes.errors import OverlayError
-from overlay_nodes.evaluation.load import make_load_bag
-from overlay_nodes.geometry import CameraModel, pose_from_quaternion
+from overlay_nodes.evaluation.load import make_load_bag, read_stream
+from overlay_nodes.geometry import CameraModel, pose_from_msg
 from overlay_nodes.imaging import decode_compressed, encode_jpeg
 from overlay_nodes.io import bagio
 from overlay_nodes.render.overlay import (OverlayModel, draw_status_bar, load_kernels,
@@ -32,24 +31,10 @@ from overlay_nodes.render.overlay import (OverlayModel, draw_status_bar, load_ke
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _frames(bag):
-    images, info, truth = [], None, {}
-    for topic, msgtype, _, raw in bagio.iter_messages(bag):
-        msg = bagio.deserialize(raw, msgtype)
-        if topic == graph.CAMERA_INFO.path and info is None:
-            info = msg
-        elif topic == graph.COMPRESSED.path:
-            images.append(msg)
-        elif topic == graph.GROUND_TRUTH.path:
-            p, q = msg.pose.position, msg.pose.orientation
-            truth[bagio.stamp_ns(msg.header.stamp)] = pose_from_quaternion(
-                [p.x, p.y, p.z], [q.x, q.y, q.z, q.w])
-    return images, CameraModel.from_fields(info.k, info.d, info.width, info.height), truth
-
-
 def profile(bag, case) -> dict[str, float]:
     """Median ms per frame of each piece."""
-    images, camera, truth = _frames(bag)
+    images, info, truth = read_stream(bag)
+    camera = CameraModel.from_fields(info.k, info.d, info.width, info.height)
     model = OverlayModel.from_structures(load_case(case).structures)
     load_kernels()
     pool = ThreadPoolExecutor(1)
@@ -62,7 +47,8 @@ def profile(bag, case) -> dict[str, float]:
         return out
 
     for msg in images:
-        T = truth.get(bagio.stamp_ns(msg.header.stamp))
+        stamp = bagio.stamp_ns(msg.header.stamp)
+        T = pose_from_msg(truth[stamp].pose) if stamp in truth else None
         timed('tracker: JPEG to grey', lambda: decode_compressed(msg, gray=True))
         rgb = timed('compositor: JPEG to RGB', lambda: decode_compressed(msg)).copy()
         if T is not None:

@@ -20,8 +20,9 @@ from .errors import OverlayError
 
 __all__ = [
     'CameraModel', 'make_pose', 'invert_pose', 'transform_points', 'is_rigid', 'check_rigid',
-    'pose_from_rvec_tvec', 'rvec_tvec_from_pose', 'pose_from_quaternion',
+    'pose_from_rvec_tvec', 'rvec_tvec_from_pose', 'pose_from_quaternion', 'pose_from_msg',
     'quaternion_from_pose', 'rotation_angle_deg', 'pose_distance', 'project_points',
+    'reprojection_rms_px',
     'polyline_arc',
 ]
 
@@ -124,6 +125,16 @@ def pose_from_quaternion(position, quaternion_xyzw) -> np.ndarray:
     return make_pose(Rotation.from_quat(q / norm).as_matrix(), position)
 
 
+def pose_from_msg(pose) -> np.ndarray:
+    """4x4 pose of a ``geometry_msgs/Pose`` (rclpy's or rosbags' message: anything with
+    ``position`` and ``orientation``).
+
+    Raises:
+        OverlayError: a non-unit or non-finite quaternion, a non-finite position."""
+    p, q = pose.position, pose.orientation
+    return pose_from_quaternion([p.x, p.y, p.z], [q.x, q.y, q.z, q.w])
+
+
 def quaternion_from_pose(T: np.ndarray) -> np.ndarray:
     """Unit quaternion ``(x, y, z, w)`` of a pose's rotation, with ``w >= 0``."""
     q = Rotation.from_matrix(T[:3, :3]).as_quat()
@@ -172,6 +183,14 @@ def project_points(camera: CameraModel, T_cam_model: np.ndarray,
                               rvec, tvec, camera.K, camera.dist)
     return uv.reshape(-1, 2), depth
 
+
+
+def reprojection_rms_px(camera: CameraModel, T_cam_model: np.ndarray, points_model: np.ndarray,
+                        pixels: np.ndarray) -> float:
+    """RMS distance in pixels between ``points_model`` (N, 3) projected at ``T_cam_model``
+    and ``pixels`` (N, 2)."""
+    uv, _ = project_points(camera, T_cam_model, points_model)
+    return float(np.sqrt(np.mean(np.sum((uv - np.reshape(pixels, (-1, 2))) ** 2, axis=1))))
 
 def polyline_arc(points: np.ndarray, closed: bool) -> tuple[np.ndarray, np.ndarray]:
     """A polyline's path and the arc length at each of its vertices.

@@ -24,11 +24,32 @@ from ..io import bagio
 from ..imaging import encode_jpeg, frame_to_rgb
 from ..registration.frames import RegistrationState
 
-__all__ = ['make_load_bag', 'summarise', 'format_load', 'rss_mb', 'stage_counts', 'STAGES',
+__all__ = ['make_load_bag', 'read_stream', 'summarise', 'format_load', 'rss_mb', 'stage_counts', 'STAGES',
            'SETTLED_OUTPUTS']
 
 STAGES = ('ingest', 'tracker', 'registration', 'compositor')   # no recorder
 SETTLED_OUTPUTS = 5       # a stage's memory is judged once it has published this many
+
+
+def read_stream(bag, frames: int | None = None):
+    """``(images, camera_info, {stamp ns: ground truth message})`` of a surgery bag: the
+    first ``frames`` images (all when None), raw or compressed, and its first camera_info.
+
+    Raises:
+        BagError: no camera_info or no images."""
+    images, info, truth = [], None, {}
+    for topic, msgtype, _, raw in bagio.iter_messages(bag):
+        msg = bagio.deserialize(raw, msgtype)
+        if topic == graph.CAMERA_INFO.path and info is None:
+            info = msg
+        elif topic == graph.GROUND_TRUTH.path:
+            truth[bagio.stamp_ns(msg.header.stamp)] = msg
+        elif topic in (graph.COMPRESSED.path, graph.IMAGE.path) and \
+                (frames is None or len(images) < frames):
+            images.append(msg)
+    if info is None or not images:
+        raise bagio.BagError(f'{bag} has no camera_info or no images')
+    return images, info, truth
 
 
 def make_load_bag(src_bag, src_case, out_dir, *, width: int = 1920, height: int = 1080,
@@ -44,17 +65,7 @@ def make_load_bag(src_bag, src_case, out_dir, *, width: int = 1920, height: int 
     shutil.rmtree(out_dir, ignore_errors=True)
     shutil.copytree(Path(src_case).parent, case.parent)
     period_ns = int(round(1e9 / fps))
-    images, info, truth = [], None, {}
-    for topic, msgtype, _, raw in bagio.iter_messages(src_bag):
-        msg = bagio.deserialize(raw, msgtype)
-        if topic == graph.CAMERA_INFO.path and info is None:
-            info = msg
-        elif topic == graph.GROUND_TRUTH.path:
-            truth[bagio.stamp_ns(msg.header.stamp)] = msg
-        elif topic in (graph.COMPRESSED.path, graph.IMAGE.path) and len(images) < frames:
-            images.append(msg)
-    if info is None or not images:
-        raise bagio.BagError(f'{src_bag} has no camera_info or no images')
+    images, info, truth = read_stream(src_bag, frames)
     sx, sy = width / info.width, height / info.height
     scale = np.diag([sx, sy, 1.0])
     info.k = (scale @ np.asarray(info.k, dtype=np.float64).reshape(3, 3)).ravel()

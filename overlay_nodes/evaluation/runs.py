@@ -8,7 +8,7 @@ import numpy as np
 
 from .. import graph
 from ..io import bagio
-from ..geometry import pose_from_quaternion
+from ..geometry import pose_from_msg
 
 __all__ = ['FrameRecord', 'RecordedRun', 'read_run', 'read_diagnostics', 'INPUT_TOPICS']
 
@@ -39,11 +39,6 @@ class RecordedRun:
         return np.array([f.log_ns.get(topic, np.nan) for f in self.frames], dtype=np.float64)
 
 
-def _pose(msg) -> np.ndarray:
-    p, q = msg.position, msg.orientation
-    return pose_from_quaternion([p.x, p.y, p.z], [q.x, q.y, q.z, q.w])
-
-
 def read_run(path) -> RecordedRun:
     """Group a recorded bag by image stamp. The last pose of a stamp counts (contract)."""
     path = Path(path)
@@ -62,9 +57,9 @@ def read_run(path) -> RecordedRun:
         if topic in INPUT_TOPICS and topic == info.image_topic:
             images.append(stamp)
         elif topic == graph.POSE.path:
-            rec.T_est = _pose(msg.pose)
+            rec.T_est = pose_from_msg(msg.pose)
         elif topic == graph.GROUND_TRUTH.path:
-            rec.T_true = _pose(msg.pose)
+            rec.T_true = pose_from_msg(msg.pose)
         elif topic == graph.STATUS.path:
             rec.status = msg
         elif topic == graph.KEYPOINTS.path:

@@ -19,14 +19,15 @@ from std_msgs.msg import Header
 
 from ..io import bagio
 from ..errors import OverlayError
-from ..geometry import pose_from_quaternion, quaternion_from_pose
+from ..geometry import quaternion_from_pose
 from ..imaging import encode_jpeg, frame_to_gray, frame_to_rgb, rgb_to_image_fields
 from ..settings import NODE_PARAMETERS
 from . import qos
 
 __all__ = ['declare_settings', 'declare_node_settings', 'spin_node', 'pose_to_msg',
-           'msg_to_pose', 'stamp_ns', 'raw_image', 'warm_up', 'warm_up_serializers',
-           'msg_class', 'steady_clock', 'when_spinning', 'ImageOutputs', 'image_msg']
+           'stamp_ns', 'raw_image', 'warm_up', 'warm_up_serializers',
+           'msg_class', 'steady_clock', 'when_spinning', 'ImageOutputs', 'image_msg',
+           'ros_header']
 
 
 def declare_settings(node, cls, prefix: str = ''):
@@ -119,11 +120,6 @@ def pose_to_msg(T: np.ndarray) -> Pose:
     return msg
 
 
-def msg_to_pose(msg: Pose) -> np.ndarray:
-    p, q = msg.position, msg.orientation
-    return pose_from_quaternion([p.x, p.y, p.z], [q.x, q.y, q.z, q.w])
-
-
 def raw_image(raw: bytes, msgtype: str = 'sensor_msgs/msg/Image'):
     """Deserialize image bytes from a raw subscription with rosbags: the pixel data stays
     a zero-copy numpy view, cheaper per frame than rclpy's copies."""
@@ -183,6 +179,14 @@ def when_spinning(node, start) -> None:
     timer = node.create_timer(0.0, once, clock=steady_clock())
 
 
+def ros_header(source) -> Header:
+    """An rclpy ``std_msgs/Header`` with the stamp and frame of ``source`` (any header: a
+    rosbags message's, deserialized raw)."""
+    header = Header(frame_id=str(source.frame_id))
+    header.stamp.sec, header.stamp.nanosec = int(source.stamp.sec), int(source.stamp.nanosec)
+    return header
+
+
 def image_msg(header, fields) -> Image:
     """A ``sensor_msgs/Image`` of ``header`` and the fields of :mod:`..imaging`'s
     ``*_to_image_fields``."""
@@ -210,9 +214,7 @@ class ImageOutputs:
 
     def publish(self, source_header, rgb: np.ndarray) -> None:
         """Publish ``rgb`` with the stamp and frame of ``source_header`` (any header)."""
-        header = Header(frame_id=str(source_header.frame_id))
-        header.stamp.sec, header.stamp.nanosec = (int(source_header.stamp.sec),
-                                                  int(source_header.stamp.nanosec))
+        header = ros_header(source_header)
         if self.raw.get_subscription_count() > 0:
             self.raw.publish(image_msg(header, rgb_to_image_fields(rgb)))
         if self.jpeg.get_subscription_count() > 0:

@@ -22,7 +22,7 @@ from sensor_msgs.msg import CameraInfo
 from .. import graph
 from ..case import load_case
 from ..errors import OverlayError
-from ..geometry import CameraModel
+from ..geometry import CameraModel, pose_from_msg
 from ..imaging import encode_jpeg
 from ..render.compose import (EAGER_AFTER_S, ArrivedFrame, FpsMeter, FrameStatus,
                               check_size, present)
@@ -31,8 +31,8 @@ from ..render.overlay import (OverlayModel, draw_status_bar, load_kernels, rende
                               warm_up_overlay)
 from ..render.sync import DisplayQueue, StampMatcher
 from . import qos
-from .common import (ImageOutputs, declare_node_settings, msg_class, msg_to_pose,
-                     raw_image, spin_node, stamp_ns, steady_clock, warm_up, when_spinning)
+from .common import (ImageOutputs, declare_node_settings, msg_class, raw_image, spin_node,
+                     stamp_ns, steady_clock, warm_up, when_spinning)
 from .diagnostics import OK, WARN, NodeDiagnostics
 
 DIAG = graph.DIAG
@@ -50,8 +50,7 @@ class CompositorNode(Node):
         self.encoder = ThreadPoolExecutor(1, thread_name_prefix='jpeg')
         self.doubtful_style = self.style.faded(s.doubtful_alpha)
         self.model = OverlayModel.from_structures(load_case(s.case).structures)
-        self.matcher = StampMatcher(timeout_s=s.result_timeout_s,
-                                    max_pending=s.max_pending_frames)
+        self.matcher = StampMatcher(max_pending=s.max_pending_frames)   # timeout: per expiry
         self.camera: CameraModel | None = None
         self.fps = FpsMeter()
         self.ready = DisplayQueue(  # (image, status) pairs
@@ -81,8 +80,8 @@ class CompositorNode(Node):
             self.get_logger().warning(f'camera_info ignored: {exc}', throttle_duration_sec=5.0)
 
     def _expire(self) -> None:
-        self.matcher.timeout_s = self.ready.result_wait_s()
-        self._emit(self.matcher.expire(time.monotonic()))
+        # A frame waits for its result only as long as it can still be drawn in time.
+        self._emit(self.matcher.expire(time.monotonic(), self.ready.result_wait_s()))
 
     def _on_image(self, raw: bytes, info) -> None:
         # Its age counts from the middleware's reception (system clock), not from this
@@ -97,7 +96,6 @@ class CompositorNode(Node):
                 frame = frame.decoded()
         except OverlayError as exc:
             return self._skipped(exc)
-        self.matcher.timeout_s = self.ready.result_wait_s()
         self._emit(self.matcher.add_image(stamp_ns(frame.msg.header.stamp), frame, arrived))
 
     def _on_status(self, msg: RegistrationStatus) -> None:
@@ -149,7 +147,7 @@ class CompositorNode(Node):
         T = None
         if status is not None and status.pose_valid:
             try:
-                T = msg_to_pose(status.pose)
+                T = pose_from_msg(status.pose)
             except OverlayError as exc:     # NaN, inf or a non-unit quaternion
                 self.get_logger().warning(f'pose ignored: {exc}', throttle_duration_sec=2.0)
                 self.diag.count(DIAG.bad_poses)

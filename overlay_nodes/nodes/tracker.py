@@ -20,13 +20,13 @@ from sensor_msgs.msg import CameraInfo, Image
 from .. import graph
 from ..case import load_case
 from ..errors import OverlayError
-from ..geometry import CameraModel
+from ..geometry import CameraModel, pose_from_msg
 from ..imaging import frame_to_gray, mono_to_image_fields
 from ..tracking.resume_state import ResumeState
 from ..tracking.session import TrackingSession
 from ..tracking.tracker import draw_cue_mask
 from . import qos
-from .common import (declare_node_settings, image_msg, msg_class, msg_to_pose, raw_image,
+from .common import (declare_node_settings, image_msg, msg_class, raw_image, ros_header,
                      spin_node, stamp_ns, warm_up, when_spinning)
 from .diagnostics import OK, WARN, NodeDiagnostics
 
@@ -82,7 +82,7 @@ class TrackerNode(Node):
 
     def _on_confident_pose(self, msg: PoseStamped) -> None:
         try:
-            T = msg_to_pose(msg.pose)
+            T = pose_from_msg(msg.pose)
         except OverlayError as exc:      # NaN, inf or a non-unit quaternion
             self.get_logger().warning(f'confident pose ignored: {exc}',
                                       throttle_duration_sec=2.0)
@@ -109,10 +109,8 @@ class TrackerNode(Node):
             self.get_logger().info(outcome.log, throttle_duration_sec=1.0)
         if outcome.error:
             self.get_logger().error(outcome.error, throttle_duration_sec=5.0)
-        out = TrackedKeypoints(state=int(outcome.state), frame_index=self.session.frame_index)
-        out.header.stamp.sec, out.header.stamp.nanosec = (int(msg.header.stamp.sec),
-                                                          int(msg.header.stamp.nanosec))
-        out.header.frame_id = str(msg.header.frame_id)
+        out = TrackedKeypoints(header=ros_header(msg.header), state=int(outcome.state),
+                               frame_index=self.session.frame_index)
         if outcome.result is not None:
             out.keypoints = self._keypoints(outcome.result)
         if outcome.surface is not None:

@@ -133,10 +133,9 @@ class PnPRegistrar:
         # Without the cue the pose is the features' alone: they cover a wide area of the
         # model, where a hand alignment that is off (or a model that does not fit the
         # tissue) shows as the view turns. Such a pose is drawn, doubted.
-        cue_hidden = inliers < max(4, n / 2) and \
-            feature_inliers >= self.settings.min_feature_inliers
-        few = res.rms_px > self.degraded_rms_px or (inliers < max(4, n / 2) and
-                                                    not cue_hidden)
+        cue_short = inliers < max(4, n / 2)
+        cue_hidden = cue_short and feature_inliers >= self.settings.min_feature_inliers
+        few = res.rms_px > self.degraded_rms_px or (cue_short and not cue_hidden)
         ambiguous = res.num_candidates > 1 and res.margin < self.settings.ambiguity_ratio
         share = (inliers + feature_inliers) / (n + m)
         confidence = share * float(np.clip(1 - res.rms_px / self.settings.max_rms_px, 0, 1)) \

@@ -14,7 +14,8 @@ import cv2
 import numpy as np
 
 from ..errors import RegistrationError
-from ..geometry import CameraModel, pose_distance, pose_from_rvec_tvec, rvec_tvec_from_pose
+from ..geometry import (CameraModel, pose_distance, pose_from_rvec_tvec, reprojection_rms_px,
+                        rvec_tvec_from_pose)
 
 __all__ = ['PnPSettings', 'PnPResult', 'solve_pnp']
 
@@ -60,12 +61,6 @@ class PnPResult:
     margin: float                 # runner-up's rms over the winner's; nan if none
 
 
-def _rms(obj, img, T, camera) -> float:
-    rvec, tvec = rvec_tvec_from_pose(T)
-    proj, _ = cv2.projectPoints(obj, rvec, tvec, camera.K, camera.dist)
-    return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
-
-
 def _refine(obj, img, T, camera) -> np.ndarray | None:
     rvec, tvec = rvec_tvec_from_pose(T)
     try:
@@ -96,7 +91,7 @@ def _refine_previous(obj, img, camera, previous, index, settings) -> PnPResult:
     T = _refine(obj, img, np.asarray(previous, dtype=np.float64), camera)
     if T is None or np.any((obj @ T[:3, :3].T + T[:3, 3])[:, 2] <= 0):
         raise RegistrationError(f'{len(obj)} key points do not fit a pose near the previous')
-    rms = _rms(obj, img, T, camera)
+    rms = reprojection_rms_px(camera, T, obj, img)
     if rms > settings.max_rms_px:
         raise RegistrationError(f'{len(obj)} key points fit the previous pose with '
                                 f'{rms:.2f} px RMS (limit {settings.max_rms_px} px)')
@@ -159,7 +154,7 @@ def solve_pnp(points_3d: np.ndarray, points_2d: np.ndarray, camera: CameraModel,
             continue   # behind the camera
         if any(pose_distance(T, c, radius=r) < settings.distinct_m for c, _ in candidates):
             continue
-        candidates.append((T, _rms(o, p, T, camera)))
+        candidates.append((T, reprojection_rms_px(camera, T, o, p)))
     if not candidates:
         raise RegistrationError('no PnP candidate puts the cue in front of the camera')
 

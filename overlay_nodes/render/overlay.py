@@ -17,7 +17,7 @@ import numba
 import numpy as np
 
 from ..geometry import CameraModel, make_pose, transform_points
-from .raster import project_pinhole, rasterize
+from .raster import flatten_meshes, project_pinhole, rasterize
 
 __all__ = ['OverlayModel', 'OverlayStyle', 'render_overlay', 'draw_status_bar', 'load_kernels',
            'warm_up_overlay']
@@ -60,7 +60,7 @@ class OverlayModel:
         """Flatten the structures; meshes above ``max_faces`` are decimated for display by
         quadric simplification (registration and evaluation keep the full meshes)."""
         meshes = [s.mesh for s in structures]
-        verts, faces, layers = _flatten([_decimated(m, max_faces) for m in meshes])
+        verts, faces, layers = flatten_meshes([_decimated(m, max_faces) for m in meshes])
         return OverlayModel(tuple(s.name for s in structures),
                             np.array([s.color for s in structures], dtype=np.float64),
                             np.concatenate(verts), faces, layers,
@@ -71,18 +71,6 @@ def _decimated(mesh, max_faces: int):
     if max_faces and len(mesh.faces) > max_faces:
         return mesh.simplify_quadric_decimation(face_count=max_faces)
     return mesh
-
-
-def _flatten(meshes):
-    """Per-mesh vertex arrays, then all faces offset into their concatenation, and the
-    structure index of each face."""
-    verts, faces, layers, offset = [], [], [], 0
-    for i, mesh in enumerate(meshes):
-        verts.append(np.asarray(mesh.vertices, dtype=np.float64))
-        faces.append(np.asarray(mesh.faces, dtype=np.int64) + offset)
-        layers.append(np.full(len(mesh.faces), i))
-        offset += len(mesh.vertices)
-    return verts, np.concatenate(faces), np.concatenate(layers)
 
 
 def _roi(camera: CameraModel, uv: np.ndarray, z: np.ndarray, margin: int = 4):

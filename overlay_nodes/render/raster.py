@@ -21,7 +21,7 @@ import numpy as np
 
 from ..geometry import CameraModel
 
-__all__ = ['Fragments', 'rasterize', 'project_pinhole']
+__all__ = ['Fragments', 'rasterize', 'project_pinhole', 'flatten_meshes']
 
 
 @dataclass(frozen=True)
@@ -146,3 +146,16 @@ def _scan(verts, uv, faces, layers, cull, near, need_bary, reach, depth, face_in
                         bary[layer, py, px, 0] = w0 * iz0 / inv_depth
                         bary[layer, py, px, 1] = w1 * iz1 / inv_depth
                         bary[layer, py, px, 2] = w2 * iz2 / inv_depth
+
+
+def flatten_meshes(meshes) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """Several meshes as one, for a single rasterization: the per-mesh vertex arrays
+    (metres, float64), then all faces offset into their concatenation (int64), and the
+    mesh index of each face."""
+    verts, faces, layers, offset = [], [], [], 0
+    for i, mesh in enumerate(meshes):
+        verts.append(np.asarray(mesh.vertices, dtype=np.float64))
+        faces.append(np.asarray(mesh.faces, dtype=np.int64) + offset)
+        layers.append(np.full(len(mesh.faces), i))
+        offset += len(mesh.vertices)
+    return verts, np.concatenate(faces), np.concatenate(layers)

@@ -68,12 +68,15 @@ class StampMatcher:
             return self._release_up_to(stamp)
         return []
 
-    def expire(self, now: float) -> list[tuple[int, Any, Any]]:
-        """Release images that waited longer than the timeout, without a result."""
+    def expire(self, now: float,
+               timeout_s: float | None = None) -> list[tuple[int, Any, Any]]:
+        """Release images that waited longer than ``timeout_s`` (the matcher's own when
+        None) without a result."""
+        timeout_s = self.timeout_s if timeout_s is None else timeout_s
         out = []
         while self._images:
             s, (img, t) = next(iter(self._images.items()))
-            if now - t < self.timeout_s:
+            if now - t < timeout_s:
                 break
             self._images.popitem(last=False)
             out.append((s, img, self._results.pop(s, None)))

@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from ..geometry import (CameraModel, invert_pose, pose_from_rvec_tvec, project_points,
-                        rvec_tvec_from_pose)
+                        reprojection_rms_px, rvec_tvec_from_pose)
 from ..errors import TrackingError
 from .reacquire import roi
 from .tracker import highpass
@@ -114,6 +114,36 @@ def _cv(call, *args, **kwargs):
         return None
 
 
+def _ransac_pose(obj: np.ndarray, img: np.ndarray, camera: CameraModel,
+                 prior: np.ndarray | None, threshold_px: float, *, iterations: int,
+                 min_inliers: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
+    """PnP-RANSAC (from ``prior`` when given, else SQPnP), refined by Levenberg-Marquardt
+    on its inliers; ``(T, inlier indices)``, or None when it fails, finds fewer than
+    ``min_inliers`` or gives a non-finite pose."""
+    K, dist = camera.K, camera.dist
+    if prior is not None:
+        rvec, tvec = rvec_tvec_from_pose(prior)
+        found = _cv(cv2.solvePnPRansac, obj, img, K, dist, rvec.copy(), tvec.copy(),
+                    useExtrinsicGuess=True, iterationsCount=iterations,
+                    reprojectionError=threshold_px, confidence=0.999,
+                    flags=cv2.SOLVEPNP_ITERATIVE)
+    else:
+        found = _cv(cv2.solvePnPRansac, obj, img, K, dist, iterationsCount=iterations,
+                    reprojectionError=threshold_px, confidence=0.999,
+                    flags=cv2.SOLVEPNP_SQPNP)
+    if found is None or not found[0] or found[3] is None or len(found[3]) < min_inliers:
+        return None
+    _, rvec, tvec, inl = found
+    inl = inl.ravel()
+    refined = _cv(cv2.solvePnPRefineLM, obj[inl], img[inl], K, dist, rvec, tvec)
+    if refined is None:
+        return None
+    T = pose_from_rvec_tvec(*refined)
+    if not np.all(np.isfinite(T)):
+        return None
+    return T, inl
+
+
 def fit_pose(points: np.ndarray, pixels: np.ndarray, camera: CameraModel,
              prior: np.ndarray | None, *, max_rms_px: float) -> np.ndarray | None:
     """The pose that puts ``points`` (N >= 6, 3) at ``pixels`` (N, 2), refined from
@@ -132,8 +162,8 @@ def fit_pose(points: np.ndarray, pixels: np.ndarray, camera: CameraModel,
         return None
     _, rvec, tvec = found
     T = pose_from_rvec_tvec(rvec, tvec)
-    uv, depth = project_points(camera, T, obj)
-    rms = float(np.sqrt(np.mean(np.sum((uv - img) ** 2, axis=1))))
+    _, depth = project_points(camera, T, obj)
+    rms = reprojection_rms_px(camera, T, obj, img)
     if not np.all(np.isfinite(T)) or np.any(depth <= 0) or not rms <= max_rms_px:
         return None
     return T
@@ -233,7 +263,7 @@ class SurfaceTracker:
         self._prev = gray
         agree = np.zeros(len(ok), bool)
         agree[np.flatnonzero(ok)[inliers]] = True
-        projected, depth = project_points(self.camera, T, self._points)
+        projected, _ = project_points(self.camera, T, self._points)
         # Features that disagree are kept at their projection: they may come back.
         self._pixels = np.where(agree[:, None], pixels, projected)
         self.poses = (self.poses + [(int(stamp_ns), T)])[-2:]
@@ -350,30 +380,14 @@ class SurfaceTracker:
             return None, np.zeros(m, bool)
         obj = np.ascontiguousarray(points, np.float64)
         img = np.ascontiguousarray(pixels, np.float64)
-        K, dist = self.camera.K, self.camera.dist
-        if prior is not None:
-            rvec, tvec = rvec_tvec_from_pose(prior)
-            found = _cv(
-                cv2.solvePnPRansac, obj, img, K, dist, rvec.copy(), tvec.copy(),
-                useExtrinsicGuess=True,
-                iterationsCount=100, reprojectionError=s.ransac_px, confidence=0.999,
-                flags=cv2.SOLVEPNP_ITERATIVE)
-        else:
-            found = _cv(cv2.solvePnPRansac, obj, img, K, dist, iterationsCount=300,
-                        reprojectionError=s.ransac_px, confidence=0.999,
-                        flags=cv2.SOLVEPNP_SQPNP)
-        if found is None or not found[0] or found[3] is None:
+        found = _ransac_pose(obj, img, self.camera, prior, s.ransac_px,
+                             iterations=300 if prior is None else 100)
+        if found is None:
             return None, np.zeros(m, bool)
-        _, rvec, tvec, inl = found
-        inl = inl.ravel()
-        refined = _cv(cv2.solvePnPRefineLM, obj[inl], img[inl], K, dist, rvec, tvec)
-        if refined is None:
-            return None, np.zeros(m, bool)
-        rvec, tvec = refined
-        T = pose_from_rvec_tvec(rvec, tvec)
+        T, _ = found
         proj, depth = project_points(self.camera, T, obj)
         agree = (np.linalg.norm(proj - img, axis=1) <= s.ransac_px) & (depth > 0)
-        if not np.all(np.isfinite(T)) or agree.sum() < s.min_inliers:
+        if agree.sum() < s.min_inliers:
             return None, np.zeros(m, bool)
         return T, agree
 
@@ -384,23 +398,12 @@ class SurfaceTracker:
         points, pixels = match_views(gray, self.bank, s)
         if len(points) < s.redetect_inliers:
             return None
-        found = _cv(cv2.solvePnPRansac, np.ascontiguousarray(points),
-                    np.ascontiguousarray(pixels), self.camera.K, self.camera.dist,
-                    iterationsCount=500, reprojectionError=2 * s.ransac_px, confidence=0.999,
-                    flags=cv2.SOLVEPNP_SQPNP)
-        if found is None or not found[0] or found[3] is None or \
-                len(found[3]) < s.redetect_inliers:
+        found = _ransac_pose(np.ascontiguousarray(points), np.ascontiguousarray(pixels),
+                             self.camera, None, 2 * s.ransac_px, iterations=500,
+                             min_inliers=s.redetect_inliers)
+        if found is None or found[0][2, 3] <= 0:
             return None
-        _, rvec, tvec, inl = found
-        inl = inl.ravel()
-        refined = _cv(cv2.solvePnPRefineLM, points[inl], pixels[inl], self.camera.K,
-                      self.camera.dist, rvec, tvec)
-        if refined is None:
-            return None
-        rvec, tvec = refined
-        T = pose_from_rvec_tvec(rvec, tvec)
-        if not np.all(np.isfinite(T)) or T[2, 3] <= 0:
-            return None
+        T, inl = found
         return T, points[inl], pixels[inl]
 
     def _reseed(self, T: np.ndarray) -> None:
@@ -412,7 +415,6 @@ class SurfaceTracker:
         self._pixels, _ = project_points(self.camera, T, self._points)
         self._owners = [v for v in views for _ in v.corners][:keep]
         self._seeds = np.vstack([v.corners for v in views])[:keep]
-
 
     def _maybe_add_view(self, gray: np.ndarray | None, T: np.ndarray, agreeing: int) -> None:
         """A confident view far from every view joins the bank and brings its features

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from ..geometry import CameraModel, invert_pose, rotation_angle_deg, transform_points
-from ..render.raster import rasterize
+from ..render.raster import flatten_meshes, rasterize
 
 __all__ = ['ReferenceView', 'ModelSurface', 'make_view', 'match_views']
 
@@ -32,12 +32,8 @@ class ModelSurface:
 
     @staticmethod
     def from_structures(structures) -> 'ModelSurface':
-        verts, faces, base = [], [], 0
-        for s in structures:
-            verts.append(np.asarray(s.mesh.vertices, dtype=np.float64))
-            faces.append(np.asarray(s.mesh.faces, dtype=np.int64) + base)
-            base += len(s.mesh.vertices)
-        return ModelSurface(np.vstack(verts), np.vstack(faces))
+        verts, faces, _ = flatten_meshes([s.mesh for s in structures])
+        return ModelSurface(np.vstack(verts), faces)
 
     def depth(self, camera: CameraModel, T_cam_model: np.ndarray) -> np.ndarray:
         """(H, W) float32 camera-frame depth of the model, inf where it is not seen."""

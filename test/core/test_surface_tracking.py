@@ -4,10 +4,10 @@ cut in the video. The tracking and registration cores run on a rendered surgery.
 import numpy as np
 import pytest
 
-from overlay_nodes import graph
 from overlay_nodes.case import cast_cue_points, load_case
+from overlay_nodes.evaluation.load import read_stream
 from overlay_nodes.evaluation.metrics import target_points, tre_mm
-from overlay_nodes.geometry import CameraModel, pose_from_quaternion
+from overlay_nodes.geometry import CameraModel, pose_from_msg
 from overlay_nodes.imaging import frame_to_gray
 from overlay_nodes.io import bagio
 from overlay_nodes.registration import PnPRegistrar, RegistrationState
@@ -32,18 +32,10 @@ def _replay(bag, case_path, surface: SurfaceSettings):
     """Per frame: (seconds, tracking state, visible cue points, TRE mm or None,
     registration result)."""
     case = load_case(case_path)
-    frames, truth, camera = [], {}, None
-    topics = [graph.COMPRESSED.path, graph.CAMERA_INFO.path, graph.GROUND_TRUTH.path]
-    for topic, msgtype, _, raw in bagio.iter_messages(bag, topics):
-        msg = bagio.deserialize(raw, msgtype)
-        stamp = bagio.stamp_ns(msg.header.stamp)
-        if topic == graph.CAMERA_INFO.path:
-            camera = camera or CameraModel.from_fields(msg.k, msg.d, msg.width, msg.height)
-        elif topic == graph.GROUND_TRUTH.path:
-            p, q = msg.pose.position, msg.pose.orientation
-            truth[stamp] = pose_from_quaternion([p.x, p.y, p.z], [q.x, q.y, q.z, q.w])
-        else:
-            frames.append((stamp, frame_to_gray(msg)))
+    images, info, truth_msgs = read_stream(bag)
+    camera = CameraModel.from_fields(info.k, info.d, info.width, info.height)
+    truth = {stamp: pose_from_msg(msg.pose) for stamp, msg in truth_msgs.items()}
+    frames = [(bagio.stamp_ns(msg.header.stamp), frame_to_gray(msg)) for msg in images]
     session = TrackingSession(case, TrackerSettings(), keyframe_stamp_ns=frames[0][0],
                               surface=surface)
     session.set_camera(camera)

@@ -25,6 +25,13 @@ def test_result_before_image_and_timeout():
     assert m.pending == 0
 
 
+def test_a_timeout_given_to_one_expiry_overrides_the_matchers_own():
+    m = StampMatcher(timeout_s=0.5)
+    m.add_image(7, 'g', 0.0)
+    assert m.expire(0.03, timeout_s=0.05) == []
+    assert m.expire(0.06, timeout_s=0.05) == [(7, 'g', None)]
+
+
 def test_a_jump_back_in_time_starts_afresh():
     """A looped replay starts its stamps again: the next lap's frames are matched too."""
     m = StampMatcher(timeout_s=0.5)

@@ -13,7 +13,7 @@ from sensor_msgs.msg import CameraInfo  # noqa: E402
 from overlay_nodes import graph  # noqa: E402
 from overlay_nodes.case import cast_cue_points, load_case  # noqa: E402
 from overlay_nodes.geometry import project_points, rotation_angle_deg  # noqa: E402
-from overlay_nodes.nodes.common import msg_to_pose  # noqa: E402
+from overlay_nodes.geometry import pose_from_msg  # noqa: E402
 from overlay_nodes.nodes.registration import RegistrationNode  # noqa: E402
 from overlay_nodes.synthetic.surgery import camera_path  # noqa: E402
 
@@ -62,7 +62,7 @@ def test_status_and_pose_for_good_and_bad_frames(ros, small_surgery, spinner, ca
     good, lost = statuses
     assert good.state == RegistrationStatus.STATE_REGISTERED and good.pose_valid
     assert good.header.stamp.sec == 7 and good.num_inliers == len(points_3d)
-    T_est = msg_to_pose(good.pose)
+    T_est = pose_from_msg(good.pose)
     assert np.linalg.norm(T_est[:3, 3] - T[:3, 3]) < 1e-4
     assert rotation_angle_deg(T_est[:3, :3], T[:3, :3]) < 0.05
     assert lost.state == RegistrationStatus.STATE_LOST and not lost.pose_valid
