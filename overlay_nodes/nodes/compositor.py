@@ -91,7 +91,7 @@ class CompositorNode(Node):
         self.diag.count(DIAG.images_in)
         try:
             frame = ArrivedFrame(raw_image(raw, self.frames.msgtype), None, 0.0, arrived)
-            self.ready.saw_image(stamp_ns(frame.msg.header.stamp) / 1e9)
+            self.ready.saw_image(stamp_ns(frame.msg.header.stamp) / 1e9, arrived)
             if now - self.last_drop > EAGER_AFTER_S:
                 frame = frame.decoded()
         except OverlayError as exc:
@@ -107,7 +107,7 @@ class CompositorNode(Node):
     def _emit(self, ready) -> None:
         for _, image, status in ready:
             self.ready.put((image, status), image.arrived)
-        while len(self.ready):
+        while True:      # until nothing is to be drawn now (a frame may be held)
             pair, late, superseded = self.ready.take(time.monotonic())
             if late or superseded:
                 self.last_drop = time.monotonic()
@@ -120,7 +120,7 @@ class CompositorNode(Node):
             if superseded:
                 self.diag.count(DIAG.dropped_superseded, superseded)
             if pair is None:
-                continue
+                break
             image, status = pair
             try:
                 started = time.perf_counter()

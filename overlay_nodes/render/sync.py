@@ -103,7 +103,8 @@ class DisplayQueue:
     """Frames ready to draw, for a display that may be slower than its stream: what it
     draws is never older than :attr:`max_age_s` from the frame's arrival, latest frame wins.
 
-    ``take`` gives the frame to draw now and drops what the display must not show:
+    ``take`` gives the frame to draw now and drops what the display must not show, always
+    for a newer frame:
     - late: a frame older than the bound, or an older frame that cannot be drawn before
       the newest one without making that one late;
     - superseded: a frame without a pose while a newer posed one is ready, or a frame
@@ -131,6 +132,7 @@ class DisplayQueue:
         self._draw_s: float | None = None       # smoothed drawing time
         self._last_image: float | None = None
         self._last_posed: float = -np.inf       # when a posed frame was last drawn
+        self._newest_arrival: float = -np.inf   # when the newest frame arrived
 
     def __len__(self) -> int:
         return len(self._items)
@@ -147,9 +149,11 @@ class DisplayQueue:
         """How long a frame may wait for its result and still be drawn within the bound."""
         return max(0.005, self.bound_s - (self._draw_s or 0.0))
 
-    def saw_image(self, stamp_s: float) -> None:
-        """An input frame of this stamp arrived (for the automatic bound's frame period:
-        from the stamps, which a burst of late deliveries does not shorten)."""
+    def saw_image(self, stamp_s: float, arrived: float) -> None:
+        """An input frame of this stamp arrived at ``arrived`` (for the automatic bound's
+        frame period: from the stamps, which a burst of late deliveries does not shorten;
+        and to tell the newest frame, which is never dropped)."""
+        self._newest_arrival = max(self._newest_arrival, arrived)
         if self._last_image is not None and 0 < stamp_s - self._last_image < 1.0:
             self._period_s = _smoothed(self._period_s, stamp_s - self._last_image)
         self._last_image = stamp_s
@@ -165,22 +169,26 @@ class DisplayQueue:
         self._items.append((arrived, item))
 
     def take(self, now: float) -> tuple[Any, int, int]:
-        """``(item or None, dropped late, dropped superseded)``."""
+        """``(item or None, dropped late, dropped superseded)``. A frame is dropped only
+        for a newer one: the newest frame that arrived is drawn however old it is (a
+        stalled or ended stream shows its last frame), and, without a result while poses
+        flow, it is held until a newer frame comes or ``no_result_hold_s`` passes."""
         late = superseded = 0
         bound = self.bound_s
-        while self._items and now - self._items[0][0] > bound:
+        newest = self._newest_arrival
+        while self._items and now - self._items[0][0] > bound and self._items[0][0] < newest:
             self._items.popleft()
             late += 1
         posed = [k for k, (_, item) in enumerate(self._items) if self.has_pose(item)]
+        flowing = now - self._last_posed < self.no_result_hold_s
         if posed:           # unposed frames before the newest posed one
             kept = deque()
             for k, (t, item) in enumerate(self._items):
                 if k >= posed[-1] or self.has_pose(item):
                     kept.append((t, item))
         else:               # no pose anywhere: frames without a result, while poses flow
-            flowing = now - self._last_posed < self.no_result_hold_s
             kept = deque((t, item) for t, item in self._items
-                         if self.has_result(item) or not flowing)
+                         if self.has_result(item) or not flowing or t >= newest)
         superseded = len(self._items) - len(kept)
         # Latest frame wins: an older frame is drawn only if the newest still makes its
         # bound after it.
@@ -189,7 +197,12 @@ class DisplayQueue:
             kept.popleft()
             late += 1
         self._items = kept
-        item = self._items.popleft()[1] if self._items else None
+        if not kept:
+            return None, late, superseded
+        t, item = kept[0]
+        if not self.has_result(item) and flowing and now - t < self.no_result_hold_s:
+            return None, late, superseded       # the newest, held for a newer one
+        self._items.popleft()
         return item, late, superseded
 
 

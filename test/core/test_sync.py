@@ -51,11 +51,17 @@ def _queue(max_age_s=0.1, hold_s=0.5):
                         has_result=lambda item: not item.endswith('-'))
 
 
+def _arrive(q, name, t):
+    """A frame stamped and received at ``t``, released for drawing at once."""
+    q.saw_image(t, t)
+    q.put(name, arrived=t)
+
+
 def test_a_display_that_keeps_up_draws_every_frame_in_order():
     q = _queue()
     taken = []
     for k in range(5):      # one frame at a time, some with a result but no pose
-        q.put(f'{k}' + ('+pose' if k % 2 else ''), arrived=k * 0.03)
+        _arrive(q, f'{k}' + ('+pose' if k % 2 else ''), k * 0.03)
         taken.append(q.take(now=k * 0.03 + 0.01))
     assert taken == [('0', 0, 0), ('1+pose', 0, 0), ('2', 0, 0), ('3+pose', 0, 0),
                      ('4', 0, 0)]
@@ -66,46 +72,60 @@ def test_no_frame_older_than_the_bound_is_drawn_and_the_newest_wins_when_behind(
     q = _queue(max_age_s=0.1)
     q.drawn(0.04, posed=True, now=0.0)                   # drawing takes 40 ms
     for k in range(4):
-        q.put(f'{k}+pose', arrived=k * 0.05)
+        _arrive(q, f'{k}+pose', k * 0.05)
     # At 0.21 s, frames 0 and 1 are older than 0.1 s; drawing 2 first would make 3 late.
     assert q.take(now=0.21) == ('3+pose', 3, 0)
     assert len(q) == 0
-    q.put('4+pose', arrived=0.3)
-    assert q.take(now=0.45) == (None, 1, 0)              # too old even alone: not drawn
-    q.put('5+pose', arrived=0.5)
-    q.put('6+pose', arrived=0.5)
+    _arrive(q, '4+pose', 0.3)
+    q.saw_image(0.35, 0.35)                              # a newer frame, not yet ready
+    assert q.take(now=0.45) == (None, 1, 0)              # too old, and not the newest
+    _arrive(q, '5+pose', 0.5)
+    _arrive(q, '6+pose', 0.5)
     assert q.take(now=0.5) == ('5+pose', 0, 0)           # time for both: both drawn
     assert q.take(now=0.54) == ('6+pose', 0, 0)
+
+
+def test_the_newest_frame_is_drawn_however_old():
+    """A stalled or ended stream: nothing newer comes, so its last frame is shown."""
+    q = _queue(max_age_s=0.1)
+    _arrive(q, '0+pose', 0.0)
+    assert q.take(now=0.5) == ('0+pose', 0, 0)
 
 
 def test_an_unposed_frame_is_skipped_for_a_newer_posed_one():
     q = _queue()
     for name in ['0', '1', '2+pose', '3']:              # 0 and 1: LOST, say
-        q.put(name, arrived=0.0)
+        _arrive(q, name, 0.0)
     assert q.take(now=0.01) == ('2+pose', 0, 2)
     assert q.take(now=0.02) == ('3', 0, 0)               # nothing newer: drawn, marked
 
 
-def test_frames_without_a_result_are_shown_only_once_poses_stop():
+def test_frames_without_a_result_are_held_while_poses_flow():
     q = _queue(max_age_s=0.1, hold_s=0.5)
     q.drawn(0.01, posed=True, now=1.0)
-    q.put('5-', arrived=1.02)                            # the stage skipped it
-    assert q.take(now=1.05) == (None, 0, 1)              # poses flow: not flashed
-    q.put('6-', arrived=1.6)
-    q.put('7-', arrived=1.61)
-    assert q.take(now=1.62) == ('6-', 0, 0)              # 0.6 s without a pose: shown
-    assert q.take(now=1.63) == ('7-', 0, 0)
+    _arrive(q, '5-', 1.02)                               # the stage skipped it
+    assert q.take(now=1.03) == (None, 0, 0)              # the newest: held, not flashed
+    _arrive(q, '6+pose', 1.04)
+    assert q.take(now=1.05) == ('6+pose', 0, 1)          # a newer posed one: 5 dropped
+    q.drawn(0.01, posed=True, now=1.06)
+    _arrive(q, '7-', 1.07)
+    assert q.take(now=1.08) == (None, 0, 0)              # held ...
+    assert q.take(now=1.6) == ('7-', 0, 0)               # ... until nothing newer came
+    _arrive(q, '8-', 1.7)
+    _arrive(q, '9-', 1.71)
+    assert q.take(now=1.72) == ('8-', 0, 0)              # 0.6 s without a pose: shown
+    assert q.take(now=1.73) == ('9-', 0, 0)
 
 
 def test_the_automatic_bound_follows_the_stream_and_the_drawing():
     q = _queue(max_age_s=0.0)
     for k in range(40):
-        q.saw_image(k / 60)
+        q.saw_image(k / 60, k / 60)
         q.drawn(0.02, posed=True, now=k / 60)
     assert abs(q.bound_s - (2 / 60 + 0.02)) < 1e-3
     assert abs(q.result_wait_s() - 2 / 60) < 1e-3
     for k in range(40):                                  # the stream slows to 30 fps
-        q.saw_image(1 + k / 30)
-    q.saw_image(1 + 40 / 30)                             # and a burst: late deliveries
-    q.saw_image(1 + 40 / 30)
+        q.saw_image(1 + k / 30, 1 + k / 30)
+    q.saw_image(1 + 40 / 30, 3.0)                        # and a burst: late deliveries
+    q.saw_image(1 + 41 / 30, 3.0)
     assert abs(q.bound_s - (2 / 30 + 0.02)) < 2e-3
