@@ -14,7 +14,7 @@ import numpy as np
 if TYPE_CHECKING:
     from .tracker import TrackerSettings
 
-__all__ = ['roi', 'best_match', 'relocate', 'search_points', 'match_point']
+__all__ = ['roi', 'best_match', 'relocate', 'search_points', 'match_point', 'CueDetector']
 
 
 def roi(points: np.ndarray, margin: int, shape) -> tuple[int, int, int, int]:
@@ -23,6 +23,52 @@ def roi(points: np.ndarray, margin: int, shape) -> tuple[int, int, int, int]:
     x1, y1 = np.minimum(np.ceil(points.max(0)).astype(int) + margin + 1, [w, h])
     return int(x0), int(y0), int(max(x1, x0 + 1)), int(max(y1, y0 + 1))
 
+
+class CueDetector:
+    """The cue's region found anywhere in a frame, with no prior: ORB key points of the
+    key frame's cue region matched against the whole frame (Lowe's ratio test), and a
+    RANSAC homography over the matches. A translation search (:func:`relocate`) fails
+    once the view has turned or zoomed since the cue was last seen; descriptors do not.
+
+    Args:
+        key_gray: the key frame, prepared (high-passed) as the frames will be.
+        key_cue: (N, 2) the cue's points on it.
+        margin_px: how far around the cue's points its region reaches.
+    """
+
+    FEATURES_KEY, FEATURES_FRAME = 500, 1500
+    RATIO = 0.8             # Lowe's ratio test
+    RANSAC_PX = 3.0
+    MIN_INLIERS = 10
+
+    def __init__(self, key_gray: np.ndarray, key_cue: np.ndarray, margin_px: int):
+        self._orb_key = cv2.ORB_create(self.FEATURES_KEY)
+        self._orb = cv2.ORB_create(self.FEATURES_FRAME)
+        self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+        x0, y0, x1, y1 = roi(key_cue, margin_px, key_gray.shape)
+        mask = np.zeros(key_gray.shape, np.uint8)
+        mask[y0:y1, x0:x1] = 255
+        keys, self._descriptors = self._orb_key.detectAndCompute(key_gray, mask)
+        self._points = np.float32([k.pt for k in keys]).reshape(-1, 2)
+
+    def find(self, frame: np.ndarray) -> np.ndarray | None:
+        """The homography from the key frame into ``frame`` (prepared), or None."""
+        if self._descriptors is None or len(self._points) < self.MIN_INLIERS:
+            return None
+        keys, descriptors = self._orb.detectAndCompute(frame, None)
+        if descriptors is None or len(keys) < self.MIN_INLIERS:
+            return None
+        pairs = self._matcher.knnMatch(self._descriptors, descriptors, k=2)
+        good = [m for m, *rest in pairs if rest and m.distance < self.RATIO * rest[0].distance]
+        if len(good) < self.MIN_INLIERS:
+            return None
+        src = self._points[[m.queryIdx for m in good]]
+        dst = np.float32([keys[m.trainIdx].pt for m in good])
+        H, inliers = cv2.findHomography(src, dst, cv2.RANSAC, self.RANSAC_PX)
+        if H is None or inliers is None or int(inliers.sum()) < self.MIN_INLIERS or \
+                not np.all(np.isfinite(H)):
+            return None
+        return H
 
 
 def best_match(image, key, H, q, half, radius, scales, centre=None):

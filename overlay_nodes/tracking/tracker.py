@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from ..errors import TrackingError
-from .reacquire import relocate, roi, search_points
+from .reacquire import CueDetector, relocate, roi, search_points
 
 __all__ = ['PointStatus', 'TrackerSettings', 'TrackResult', 'KeypointTracker', 'draw_cue_mask',
            'homography_between']
@@ -88,6 +88,9 @@ _ANCHOR_LEVELS = 2
 # While a hinted cue does not lock on, its point-by-point search runs this often (frames):
 # it costs several frames' tracking time.
 SEARCH_EVERY = 15
+# While the cue is lost, its region is searched for by descriptors (CueDetector) on every
+# this-many-th frame: a whole-frame detection costs more than a tracked frame.
+REDETECT_EVERY = 3
 
 
 class KeypointTracker:
@@ -118,6 +121,8 @@ class KeypointTracker:
         self._num_cue = 0
         self._resuming = False
         self._hinted_misses = 0    # frames the surface pose's prediction did not lock on
+        self._detector: CueDetector | None = None
+        self._lost_frames = 0      # frames in a row with the cue lost
 
     @property
     def initialised(self) -> bool:
@@ -139,6 +144,8 @@ class KeypointTracker:
         self._prev_gray, self._prev_points = gray, everything.copy()
         self._prev_visible = np.ones(len(everything), bool)
         self._last_H = np.eye(3)
+        self._detector = CueDetector(gray, points, 2 * self.settings.support_margin_px)
+        self._lost_frames = 0
         return TrackResult(points.copy(), np.full(len(points), PointStatus.TRACKED, np.uint8),
                            np.ones(len(points)))
 
@@ -212,7 +219,19 @@ class KeypointTracker:
                 retry = self._refine_all(gray, H3, estimate, np.zeros(n, bool))
                 if retry[1].sum() > accept.sum():
                     H, (points, accept, fb, ncc) = H3, retry
+        if hint_H is None and accept.sum() < 4:
+            # Lost: every few frames, find the cue's region anywhere by its descriptors
+            # (the view may have turned or zoomed since it was last seen).
+            self._lost_frames += 1
+            if self._lost_frames % REDETECT_EVERY == 1:
+                full = self._prepare(raw)
+                H4 = self._detector.find(full)
+                if H4 is not None:
+                    retry = self._refine_all(full, H4, estimate, np.zeros(n, bool))
+                    if retry[1].sum() > accept.sum():
+                        H, gray, (points, accept, fb, ncc) = H4, full, retry
         if accept.sum() >= 4:
+            self._lost_frames = 0
             self._last_H = H          # only a homography that the texture confirmed
             self._resuming = False
             self._hinted_misses = 0

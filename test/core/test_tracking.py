@@ -133,3 +133,36 @@ def test_resumes_from_a_predicted_view_after_a_restart():
         homography_between(KEY_POINTS[:3], predicted[:3])
     with pytest.raises(TrackingError, match='3x3'):
         tracker.resume(base, KEY_POINTS, np.full((3, 3), np.nan))
+
+
+def test_the_cue_is_found_again_after_a_gap_in_the_video(tmp_path):
+    """A rendered surgery with a second of frames left out (a cut, a stalled stream): the
+    view has turned and zoomed meanwhile, and the cue tracker alone finds it again on the
+    first frame after the gap, where it truly is."""
+    from overlay_nodes.case import cast_cue_points, load_case
+    from overlay_nodes.evaluation.load import read_stream
+    from overlay_nodes.geometry import CameraModel, pose_from_msg, project_points
+    from overlay_nodes.imaging import frame_to_gray
+    from overlay_nodes.io import bagio
+    from overlay_nodes.synthetic.surgery import SurgerySpec, make_surgery
+    bag, case_path = make_surgery(tmp_path, SurgerySpec(width=480, height=270, seconds=3.0,
+                                                        fps=30.0, seed=4, instrument=False))
+    case = load_case(case_path)
+    images, info, truth = read_stream(bag)
+    camera = CameraModel.from_fields(info.k, info.d, info.width, info.height)
+    cue_3d = np.concatenate(cast_cue_points(case, camera))
+    tracker = KeypointTracker()
+    tracker.initialise(frame_to_gray(images[0]), np.concatenate([c.points_px for c in
+                                                                  case.cues]))
+    gap = range(30, 60)
+    errors = []
+    for i, msg in enumerate(images[1:], start=1):
+        if i in gap:
+            continue
+        result = tracker.track(frame_to_gray(msg))
+        if i >= gap.stop:
+            true, _ = project_points(camera, pose_from_msg(
+                truth[bagio.stamp_ns(msg.header.stamp)].pose), cue_3d)
+            assert result.visible.sum() >= 4, f'frame {i}: the cue is still lost'
+            errors.append(np.linalg.norm(result.points - true, axis=1)[result.visible].max())
+    assert max(errors) < 2.0
