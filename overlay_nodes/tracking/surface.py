@@ -29,11 +29,8 @@ from ..geometry import (CameraModel, invert_pose, pose_from_rvec_tvec, project_p
                         reprojection_rms_px, rvec_tvec_from_pose)
 from ..errors import TrackingError
 from .reacquire import roi
-from .tracker import highpass
+from .tracker import REDETECT_EVERY, highpass
 from .views import ModelSurface, ReferenceView, make_view, match_views
-
-# While lost, the bank is matched on every this-many-th frame (see SurfaceTracker.track).
-REDETECT_EVERY = 3
 
 __all__ = ['SurfaceSettings', 'SurfaceResult', 'SurfaceTracker', 'predict_pose', 'fit_pose']
 

@@ -88,8 +88,9 @@ _ANCHOR_LEVELS = 2
 # While a hinted cue does not lock on, its point-by-point search runs this often (frames):
 # it costs several frames' tracking time.
 SEARCH_EVERY = 15
-# While the cue is lost, its region is searched for by descriptors (CueDetector) on every
-# this-many-th frame: a whole-frame detection costs more than a tracked frame.
+# While lost, the cue's region (CueDetector) and the surface features' bank
+# (SurfaceTracker) are matched by descriptors on every this-many-th frame: a whole-frame
+# detection costs more than a tracked frame.
 REDETECT_EVERY = 3
 
 
