@@ -5,6 +5,14 @@ of Soft Rasterizer (Liu et al., ICCV 2019): triangles are projected, each pixel'
 squared distance to each triangle gives a sigmoid coverage, and the coverages are
 aggregated probabilistically, ``S = 1 - prod_j (1 - D_j)``.
 
+That aggregation makes the edge profile depend on the tessellation: a pixel just outside
+the outline collects a term from every outline edge within reach, so a finely meshed cue
+renders wider than a coarse one of the same shape, and a pose fitted to a mask is biased
+by it. The seamless renderer of this project therefore draws the silhouette's own signed
+distance profile instead, ``S = sigmoid(+-d^2 / sigma)`` with ``d`` the distance to the
+nearest outline edge and the sign from the hard union of the triangles: the same shape
+gives the same render however it is meshed.
+
 Convention:
     Poses are ``T_cam_model`` (``p_cam = R @ p_model + t``, metres, OpenCV optical frame).
     The renderer draws into a *grid*: a crop of the image resampled by ``scale``; grid
@@ -17,6 +25,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import torch
 from torch import nn
@@ -26,8 +35,8 @@ _FAR = 1e6           # squared distance standing for "no outline edge near"
 _REACH_SIGMAS = 3.0   # beyond this many sqrt(sigma) from a face, coverage < exp(-9): dropped
 
 __all__ = ['Grid', 'grid_intrinsics', 'rotation_6d_to_matrix', 'matrix_to_rotation_6d',
-           'axis_angle_to_matrix', 'project', 'coverage', 'edge_neighbours',
-           'SoftSilhouetteRenderer']
+           'axis_angle_to_matrix', 'project', 'coverage', 'outline_coverage',
+           'edge_neighbours', 'SoftSilhouetteRenderer']
 
 
 @dataclass(frozen=True)
@@ -104,9 +113,18 @@ def project(vertices: torch.Tensor, R: torch.Tensor, t: torch.Tensor,
     return uv, z
 
 
-def edge_neighbours(faces: np.ndarray) -> np.ndarray:
-    """(F, 3) the face across edge ``k`` (vertex k to k+1) of each face, -1 on a border."""
+def edge_neighbours(faces: np.ndarray, vertices: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """The face across edge ``k`` (vertex k to k+1) of each face (F, 3), -1 on a border, and
+    whether that face runs the edge the same way (F, 3): its winding disagrees.
+
+    With ``vertices``, vertices at the same position count as one, so a mesh stored with
+    unshared vertices (as STL and many exporters write it) still has neighbours.
+    """
     faces = np.asarray(faces, dtype=np.int64)
+    if vertices is not None:
+        _, weld = np.unique(np.asarray(vertices), axis=0, return_inverse=True)
+        faces = weld.reshape(-1)[faces]
     a = faces.reshape(-1)
     b = np.roll(faces, -1, axis=1).reshape(-1)
     key = np.minimum(a, b) * (int(faces.max()) + 1) + np.maximum(a, b)
@@ -115,7 +133,9 @@ def edge_neighbours(faces: np.ndarray) -> np.ndarray:
     same = key[order[1:]] == key[order[:-1]]
     first, second = order[:-1][same], order[1:][same]
     out[first], out[second] = second // 3, first // 3
-    return out.reshape(-1, 3)
+    flipped = np.zeros(len(key), bool)
+    flipped[first] = flipped[second] = a[first] == a[second]
+    return out.reshape(-1, 3), flipped.reshape(-1, 3)
 
 
 class SoftSilhouetteRenderer(nn.Module):
@@ -124,7 +144,8 @@ class SoftSilhouetteRenderer(nn.Module):
     SoftRas blurs every triangle edge, so inside a mesh each shared edge shows as a seam
     of coverage 0.75 rather than 1. With ``seamless`` (this project's default), only the
     edges on the projected outline count: a mesh border, or an edge whose two faces
-    project with opposite orientation (a fold); the silhouette is then the soft union.
+    project with opposite orientation (a fold); the silhouette is then the union of the
+    triangles with the signed distance profile of :func:`outline_coverage`.
 
     Args:
         vertices: (V, 3) model-frame vertices, metres.
@@ -139,7 +160,9 @@ class SoftSilhouetteRenderer(nn.Module):
         self.seamless = seamless
         self.register_buffer('vertices', torch.as_tensor(np.asarray(vertices), dtype=dtype))
         self.register_buffer('faces', torch.as_tensor(np.asarray(faces), dtype=torch.long))
-        self.register_buffer('neighbours', torch.as_tensor(edge_neighbours(faces)))
+        neighbours, flipped = edge_neighbours(faces, vertices)
+        self.register_buffer('neighbours', torch.as_tensor(neighbours))
+        self.register_buffer('flipped', torch.as_tensor(flipped))
 
     def forward(self, R: torch.Tensor, t: torch.Tensor, K: torch.Tensor,
                 width: int, height: int, sigma: float) -> torch.Tensor:
@@ -161,9 +184,14 @@ class SoftSilhouetteRenderer(nn.Module):
                 ab = torch.roll(tri, -1, dims=1) - tri
                 orient = torch.sign(ab[:, 0, 0] * -ab[:, 2, 1] - ab[:, 0, 1] * -ab[:, 2, 0])
                 nb = self.neighbours
-                other = torch.where(nb >= 0, orient[nb.clamp_min(0)], 0.0)
-                outline = ((nb < 0) | (other != orient[:, None]) | ~keep[nb.clamp_min(0)])[keep]
-        return coverage(uv[self.faces[keep]], width, height, sigma, outline=outline)
+                # A fold: the face across turns the other way on screen (the same way if
+                # its winding disagrees with this face's).
+                other = torch.where(self.flipped, -1.0, 1.0) * orient[nb.clamp_min(0)]
+                fold = other != orient[:, None]
+                outline = ((nb < 0) | fold | ~keep[nb.clamp_min(0)])[keep]
+        if outline is None:
+            return coverage(uv[self.faces[keep]], width, height, sigma)
+        return outline_coverage(uv[self.faces[keep]], outline, width, height, sigma)
 
 
 def _pairs(tri: torch.Tensor, width: int, height: int, reach: float):
@@ -183,17 +211,11 @@ def _pairs(tri: torch.Tensor, width: int, height: int, reach: float):
     return face, x, y
 
 
-def coverage(tri: torch.Tensor, width: int, height: int, sigma: float, *,
-             outline: torch.Tensor | None = None) -> torch.Tensor:
-    """Aggregated soft coverage (height, width) of a grid by 2D triangles (F, 3, 2).
-
-    Only pixels near a triangle are visited: beyond ``_REACH_SIGMAS`` its coverage is below
-    ``exp(-_REACH_SIGMAS**2)`` and is dropped. ``outline`` (F, 3) marks the edges whose
-    distance counts (all if None); a face with none covers its inside fully.
-    """
+def _edge_distances(tri: torch.Tensor, face: torch.Tensor, px: torch.Tensor,
+                    py: torch.Tensor):
+    """Squared distances (Q, 3) of each (face, pixel) pair to the face's three edges, and
+    whether the pixel centre is strictly inside the face (Q,)."""
     with torch.no_grad():
-        face, px, py = _pairs(tri.detach(), width, height,
-                              _REACH_SIGMAS * float(np.sqrt(sigma)))
         ab_d = torch.roll(tri.detach(), -1, dims=1) - tri.detach()
         area = ab_d[:, 0, 0] * (-ab_d[:, 2, 1]) - ab_d[:, 0, 1] * (-ab_d[:, 2, 0])
     a = tri[face]                                                       # (Q, 3, 2)
@@ -204,15 +226,75 @@ def coverage(tri: torch.Tensor, width: int, height: int, sigma: float, *,
     len2 = (abx * abx + aby * aby).clamp_min(1e-12)
     s = ((apx * abx + apy * aby) / len2).clamp(0.0, 1.0)
     dx, dy = apx - s * abx, apy - s * aby
-    d2 = dx * dx + dy * dy                                              # (Q, 3)
-    if outline is not None:
-        d2 = torch.where(outline[face], d2, torch.full_like(d2, _FAR))
-    d2 = d2.amin(-1)                                                    # (Q,)
     with torch.no_grad():
         cross = abx * apy - aby * apx                                   # (Q, 3)
         inside = ((cross * area[face, None]) > 0).all(-1)
+    return dx * dx + dy * dy, inside
+
+
+def coverage(tri: torch.Tensor, width: int, height: int, sigma: float) -> torch.Tensor:
+    """SoftRas' aggregated soft coverage (height, width) of a grid by 2D triangles
+    (F, 3, 2), every edge blurred.
+
+    Only pixels near a triangle are visited: beyond ``_REACH_SIGMAS`` its coverage is below
+    ``exp(-_REACH_SIGMAS**2)`` and is dropped.
+    """
+    with torch.no_grad():
+        face, px, py = _pairs(tri.detach(), width, height,
+                              _REACH_SIGMAS * float(np.sqrt(sigma)))
+    d2, inside = _edge_distances(tri, face, px, py)
+    d2 = d2.amin(-1)                                                    # (Q,)
     x = torch.where(inside, d2, -d2) / sigma
     # log(1 - sigmoid(x)) = -softplus(x): a product of many coverages without underflow.
     acc = torch.zeros(width * height, dtype=tri.dtype, device=tri.device).index_add(
         0, py * width + px, nn.functional.softplus(x))
     return (1.0 - torch.exp(-acc)).reshape(height, width)
+
+
+def outline_coverage(tri: torch.Tensor, outline: torch.Tensor, width: int, height: int,
+                     sigma: float) -> torch.Tensor:
+    """Soft silhouette (height, width) of the union of 2D triangles (F, 3, 2) whose edges
+    ``outline`` (F, 3) are the outline: ``sigmoid(+-d^2 / sigma)``, ``d`` the distance to
+    the nearest outline edge, positive inside the union.
+
+    Only the faces with an outline edge are paired with the pixels within reach; the union
+    itself is filled hard at pixel centres, so a face inside the silhouette costs one scan.
+    """
+    with torch.no_grad():
+        inside = torch.from_numpy(_fill_union(tri.detach().double().numpy(), width, height))
+        border = outline.any(1).nonzero().reshape(-1)
+        face, px, py = _pairs(tri.detach()[border], width, height,
+                              _REACH_SIGMAS * float(np.sqrt(sigma)))
+        face = border[face]
+    d2, _ = _edge_distances(tri, face, px, py)
+    d2 = torch.where(outline[face], d2, torch.full_like(d2, _FAR)).amin(-1)
+    nearest = torch.full((width * height,), _FAR, dtype=tri.dtype, device=tri.device)
+    nearest = nearest.scatter_reduce(0, py * width + px, d2, 'amin')
+    x = torch.where(inside.reshape(-1), nearest, -nearest) / sigma
+    return torch.sigmoid(x).reshape(height, width)
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_union(tri, width, height):
+    """(height, width) bool: pixel centres strictly inside any triangle (F, 3, 2), the
+    same test as :func:`_edge_distances`."""
+    out = np.zeros((height, width), np.bool_)
+    for f in range(tri.shape[0]):
+        x0, y0 = tri[f, 0, 0], tri[f, 0, 1]
+        x1, y1 = tri[f, 1, 0], tri[f, 1, 1]
+        x2, y2 = tri[f, 2, 0], tri[f, 2, 1]
+        area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+        if area == 0.0:
+            continue
+        xmin = max(int(np.ceil(min(x0, x1, x2))), 0)
+        xmax = min(int(np.floor(max(x0, x1, x2))), width - 1)
+        ymin = max(int(np.ceil(min(y0, y1, y2))), 0)
+        ymax = min(int(np.floor(max(y0, y1, y2))), height - 1)
+        for py in range(ymin, ymax + 1):
+            for px in range(xmin, xmax + 1):
+                c0 = (x1 - x0) * (py - y0) - (y1 - y0) * (px - x0)
+                c1 = (x2 - x1) * (py - y1) - (y2 - y1) * (px - x1)
+                c2 = (x0 - x2) * (py - y2) - (y0 - y2) * (px - x2)
+                if c0 * area > 0 and c1 * area > 0 and c2 * area > 0:
+                    out[py, px] = True
+    return out

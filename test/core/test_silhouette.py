@@ -3,6 +3,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+import trimesh
 from scipy.spatial.transform import Rotation
 
 from overlay_nodes.case import Cue
@@ -82,6 +83,49 @@ def test_soft_render_covers_what_the_rasterizer_covers():
                   torch.tensor(grid_intrinsics(K, grid), dtype=torch.float32),
                   grid.width, grid.height, 0.3)
     assert float(plain.sum()) < float(soft.sum()) - 10
+
+
+def _remeshed(mesh, how):
+    """The same surface, meshed otherwise: finer, with unshared vertices, or with the
+    winding of some faces reversed."""
+    if how == 'finer':
+        return mesh.subdivide().subdivide()
+    if how == 'unshared':
+        v = mesh.vertices[mesh.faces].reshape(-1, 3)
+        return trimesh.Trimesh(v, np.arange(len(v)).reshape(-1, 3), process=False)
+    faces = mesh.faces.copy()
+    faces[::3] = faces[::3, ::-1]
+    return trimesh.Trimesh(mesh.vertices, faces, process=False)
+
+
+@pytest.mark.parametrize('how', ['finer', 'unshared', 'reversed'])
+def test_the_silhouette_does_not_depend_on_how_the_cue_is_meshed(how):
+    scene = make_scene(np.random.default_rng(5))
+    T = invert_pose(_look_from(scene, 0.07))
+    problem = SilhouetteProblem(scene.cue.vertices, scene.cue.faces, K,
+                                np.ones((720, 1280), bool))
+    grid = problem.grid(T, 96, 0.3)
+    other = SilhouetteProblem(*(lambda m: (m.vertices, m.faces))(_remeshed(scene.cue, how)),
+                              K, np.ones((720, 1280), bool))
+    for sigma in (2.0, 0.5):
+        a, b = problem.render_at(T, grid, sigma), other.render_at(T, grid, sigma)
+        assert float((a - b).abs().max()) < 0.02, sigma
+
+
+def test_lm_recovers_the_pose_of_a_finely_meshed_cue_stored_without_shared_vertices():
+    rng = np.random.default_rng(21)
+    scene = make_scene(rng)
+    while scene is None:
+        scene = make_scene(rng)
+    cue = _remeshed(_remeshed(scene.cue, 'finer'), 'unshared')
+    T_world_cam = _look_from(scene, 0.08)
+    T_true = invert_pose(T_world_cam)
+    mask = rasterize(CAMERA, transform_points(T_true, cue.vertices), cue.faces,
+                     cull_backfaces=False).face_index[0] >= 0
+    T_init = _perturbed(T_world_cam, SPLITS['test'], rng)
+    pts = target_points(scene.organ, 100, seed=21)
+    fit = fit_lm(SilhouetteProblem(cue.vertices, cue.faces, K, mask), T_init)
+    assert tre_mm(fit.T_cam_model, T_true, pts) < min(0.5, tre_mm(T_init, T_true, pts) / 5)
 
 
 def _look_from(scene, distance):
