@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import OverlayError
+from .breakdown import breakdown, format_breakdown, read_factors
 from .cases_io import read_cases, read_results, read_truth
 from .metrics import camera_errors, tre_mm
 
@@ -104,6 +105,9 @@ def main(argv=None) -> int:
     p.add_argument('--cases', required=True)
     p.add_argument('--results', required=True, nargs='+', metavar='METHOD=RESULTS.jsonl')
     p.add_argument('--out', required=True, help='folder for summary.json and boxplot.png')
+    p.add_argument('--by', nargs='*', default=[], metavar='FACTOR',
+                   help='also break the errors down by these factors of the truth '
+                   '(generator varied: family, angle_deg, distance_mm, visible, ...)')
     a = p.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -117,9 +121,14 @@ def main(argv=None) -> int:
             report[name] = summary(errors)
             t = np.asarray(_times(path), float)
             report[name]['time_s_p50'] = round(float(np.nanmedian(t)), 4)
+        factors = read_factors(a.cases) if a.by else {}
+        tables = {name: [breakdown(e, factors, f, FAIL_TRE_MM) for f in a.by]
+                  for name, e in per_method.items()}
     except (OverlayError, json.JSONDecodeError, KeyError) as exc:
         print(f'overlay-evaluate-cases: {exc}', file=sys.stderr)
         return 2
+    for name, rows in tables.items():
+        report[name]['by'] = {r[0]['factor']: r for r in rows}
     report['paper'] = PAPER
     (out / 'summary.json').write_text(json.dumps(report, indent=2))
     _plot(per_method, out / 'boxplot.png')
@@ -136,6 +145,9 @@ def main(argv=None) -> int:
               f'{r["time_s_p50"]:>8.3f}')
     print(f'{"paper":<12}{"":>7}{4.86:>8.2f}{3.04:>8.2f}{3.66:>8.2f}{1.43:>8.2f}{"":>8}'
           f'{6.11:>8.2f}')
+    for name, rows in tables.items():
+        for r in rows:
+            print(format_breakdown(name, r))
     print(f'written: {out / "summary.json"}, {out / "boxplot.png"}')
     return 0
 

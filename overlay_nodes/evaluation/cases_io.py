@@ -93,6 +93,7 @@ def load_frame(case: CaseLine, *, need_mask: bool = True) -> FrameInput:
         raise OverlayError(f'case {cid}: {len(k3)} 3D but {len(k2)} 2D key points')
     T_init = check_rigid(_array(f, 'T_init', (4, 4), cid), f'case {cid}: T_init')
     cue = MESHES.get(case.root / str(f.get('cue_mesh', '')), cid)
+    organ = MESHES.get(case.root / str(f['organ_mesh']), cid) if f.get('organ_mesh') else None
     mask = None
     if need_mask:
         mpath = case.root / str(f.get('mask', ''))
@@ -103,7 +104,8 @@ def load_frame(case: CaseLine, *, need_mask: bool = True) -> FrameInput:
             raise OverlayError(f'case {cid}: mask is {mask.shape[1]}x{mask.shape[0]}, '
                                f'the case says {width}x{height}')
     return FrameInput(CameraModel(K, np.zeros(5), width, height), cue.vertices, cue.faces,
-                      mask, k3, k2, T_init)
+                      mask, k3, k2, T_init,
+                      occluder=None if organ is None else (organ.vertices, organ.faces))
 
 
 def read_results(path) -> dict[str, np.ndarray | None]:

@@ -16,6 +16,13 @@ six renders), coarse to fine in grid size and blur, so a few tens of renders rep
 hundreds, the wide blur of the first levels reaches a far start and the sharp last level
 keeps the edges. Tracked key points, when given, join the residuals with a robust (Huber)
 weight: they fix the cue's in-plane rotation that a symmetric silhouette cannot.
+
+The mask is only the *visible* part of the cue. The refinement compares only the pixels
+it can trust (:meth:`SilhouetteProblem.trusted`): inside the image, not behind the organ
+(when its mesh is given), and, after the first level, not where the cue should be seen
+deep inside its silhouette but the mask is empty (an instrument or another unknown
+occluder); each with a band of the blur's reach around it, where the mask's edge is the
+occluder's and not the cue's.
 """
 from __future__ import annotations
 
@@ -26,13 +33,16 @@ import numpy as np
 import torch
 
 from ..errors import RegistrationError
-from ..geometry import is_rigid, make_pose
+from ..geometry import CameraModel, is_rigid, make_pose
+from ..render.raster import rasterize
 from .soft_render import (Grid, SoftSilhouetteRenderer, axis_angle_to_matrix,
                           grid_intrinsics, matrix_to_rotation_6d, project,
                           rotation_6d_to_matrix)
 
 __all__ = ['AdamSettings', 'LMSettings', 'SilhouetteProblem', 'SilhouetteResult',
            'fit_adam', 'fit_lm']
+
+_REACH = 3.0      # the blur's reach, in sqrt(sigma): beyond it an edge does not show
 
 
 @dataclass(frozen=True)
@@ -62,6 +72,8 @@ class LMSettings:
     huber_px: float = 2.0            # key point residuals beyond this (grid px) count linearly
     damping: float = 1e-3            # initial lambda, relative to diag(J^T J)
     margin: float = 0.3
+    occlusion_px: float = 2.0        # an unexplained empty region this deep (grid px) inside
+                                     # the cue's silhouette is taken for an occluder
     min_step: float = 1e-7           # stop a level when the step is this small (rad or m)
     align_moments: bool = True       # start by matching the silhouette's centroid and area
     fd_step: float = 2e-5            # finite-difference step of the Jacobian (rad, m)
@@ -89,18 +101,24 @@ class SilhouetteProblem:
         keypoints_3d, keypoints_2d: optional (N, 3) / (N, 2) correspondences.
         seamless: render only outline edges blurred (False: plain SoftRas, as the paper's
             PyTorch3D shader).
+        occluder: optional ``(vertices, faces)`` of a closed mesh around the cue (the organ
+            it lies on, model frame): where it is nearer than the cue, the cue is hidden.
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, K: np.ndarray,
                  mask: np.ndarray, *, keypoints_3d: np.ndarray | None = None,
-                 keypoints_2d: np.ndarray | None = None, seamless: bool = True):
+                 keypoints_2d: np.ndarray | None = None, seamless: bool = True,
+                 occluder: tuple[np.ndarray, np.ndarray] | None = None):
         self.K = np.asarray(K, dtype=np.float64)
         self.mask = np.asarray(mask) > 0
         if not self.mask.any():
             raise RegistrationError('the target mask has no pixels')
         self.renderer = SoftSilhouetteRenderer(vertices, faces, seamless=seamless)
         self.vertices = np.asarray(vertices, dtype=np.float64)
+        self.faces = np.asarray(faces)
         self.centroid = self.vertices.mean(0)
+        self.occluder = None if occluder is None else (
+            np.asarray(occluder[0], np.float64), np.asarray(occluder[1]))
         self.keypoints_3d = self.keypoints_2d = None
         if keypoints_3d is not None and keypoints_2d is not None and len(keypoints_3d):
             k3 = np.asarray(keypoints_3d, np.float64).reshape(-1, 3)
@@ -159,6 +177,41 @@ class SilhouetteProblem:
                       borderValue=-1e4) * grid.scale
         return torch.sigmoid(torch.from_numpy(np.sign(d) * d * d / sigma).float())
 
+    def trusted(self, T: np.ndarray, grid: Grid, sigma: float, *,
+                unexplained: float = 0.0) -> np.ndarray:
+        """(H, W) bool: the grid pixels whose mask value says something about the pose ``T``.
+
+        Left out, each with a band of the blur's reach: pixels outside the image; pixels
+        where the occluder mesh is nearer than the cue; with ``unexplained`` > 0, pixels of
+        an empty mask region that lies more than ``unexplained`` grid px inside the cue's
+        silhouette at ``T`` (far from its outline, so not a misalignment).
+        """
+        ij = np.stack(np.meshgrid(np.arange(grid.width), np.arange(grid.height)), -1)
+        uv = grid.to_image(ij.reshape(-1, 2)).reshape(grid.height, grid.width, 2)
+        h, w = self.mask.shape
+        inside = (uv[..., 0] > -0.5) & (uv[..., 0] < w - 0.5) & (uv[..., 1] > -0.5) & \
+            (uv[..., 1] < h - 0.5)
+        bad = ~inside
+        if self.occluder is not None or unexplained > 0:
+            camera = CameraModel(grid_intrinsics(self.K, grid), np.zeros(5), grid.width,
+                                 grid.height)
+            cue = rasterize(camera, self.vertices @ T[:3, :3].T + T[:3, 3], self.faces,
+                            cull_backfaces=False)
+            covered = cue.face_index[0] >= 0
+            if self.occluder is not None:
+                v, f = self.occluder
+                organ = rasterize(camera, v @ T[:3, :3].T + T[:3, 3], f).depth[0]
+                # The cue lies on the occluder: it is hidden where the occluder's surface is
+                # clearly nearer (a tolerance for the two meshes' rounding).
+                bad |= covered & (organ < cue.depth[0] * (1 - 2e-3))
+            if unexplained > 0:
+                depth_in = cv2.distanceTransform(covered.astype(np.uint8), cv2.DIST_L2, 3)
+                empty = self.target(grid).numpy() < 0.5
+                bad |= empty & (depth_in > unexplained)
+        band = int(np.ceil(_REACH * np.sqrt(sigma))) + 1
+        bad = cv2.dilate(bad.astype(np.uint8), np.ones((2 * band + 1, 2 * band + 1), np.uint8))
+        return bad == 0
+
     def _signed_distance(self) -> np.ndarray:
         """Signed distance (image px, positive inside) to the outline, on a crop."""
         if self._sdt is None:
@@ -174,8 +227,11 @@ class SilhouetteProblem:
         return self._sdt
 
 
-def _iou(render: torch.Tensor, target: torch.Tensor) -> float:
+def _iou(render: torch.Tensor, target: torch.Tensor,
+         trusted: torch.Tensor | None = None) -> float:
     a, b = render.detach() > 0.5, target > 0.5
+    if trusted is not None:
+        a, b = a & trusted, b & trusted
     union = int((a | b).sum())
     return float((a & b).sum()) / union if union else 0.0
 
@@ -221,8 +277,11 @@ class _Residuals:
     cue's centroid in the camera frame, then translation)."""
 
     def __init__(self, problem: SilhouetteProblem, T: np.ndarray, grid: Grid, sigma: float,
-                 settings: LMSettings, T_prior: np.ndarray):
+                 settings: LMSettings, T_prior: np.ndarray, *, unexplained: float = 0.0):
         self.problem, self.grid, self.sigma = problem, grid, sigma
+        self.trusted = torch.from_numpy(problem.trusted(T, grid, sigma,
+                                                        unexplained=unexplained)).reshape(-1)
+        self.weight = self.trusted.float()
         # The start pose as a weak prior: rotation deviation (first order in the update)
         # and the displacement of the cue's centroid.
         self.prior = None
@@ -255,7 +314,7 @@ class _Residuals:
         R, t = self.pose(xi)
         render = self.problem.renderer(R, t, self.K, self.grid.width, self.grid.height,
                                        self.sigma)
-        res = render.reshape(-1) - self.target
+        res = (render.reshape(-1) - self.target) * self.weight
         if self.kp_weight is not None:
             d = project(self.k3, R, t, self.K)[0] - self.k2
             # Huber as iteratively reweighted least squares: the weight is held constant.
@@ -326,10 +385,12 @@ def align_moments(problem: SilhouetteProblem, T: np.ndarray, *, grid_px: int = 9
     The camera turns about its centre until the silhouette's centroid is on the mask's;
     the cue slides along its viewing ray until the areas agree; if both are elongated,
     it turns about that ray until the principal axes agree (the smaller of the two turns).
+    Both are measured over the pixels :meth:`SilhouetteProblem.trusted` keeps.
     """
     grid = problem.grid(T, grid_px, 0.3)
-    a_r, c_r, cov_r = _moments(problem.render_at(T, grid, sigma).numpy(), grid)
-    a_t, c_t, cov_t = _moments(problem.target(grid).numpy(), grid)
+    trusted = problem.trusted(T, grid, sigma)
+    a_r, c_r, cov_r = _moments(problem.render_at(T, grid, sigma).numpy() * trusted, grid)
+    a_t, c_t, cov_t = _moments(problem.target(grid).numpy() * trusted, grid)
     Kinv = np.linalg.inv(problem.K)
     r_r, r_t = (Kinv @ np.r_[c, 1.0] for c in (c_r, c_t))
     r_r, r_t = r_r / np.linalg.norm(r_r), r_t / np.linalg.norm(r_t)
@@ -363,16 +424,19 @@ def fit_lm(problem: SilhouetteProblem, T_init: np.ndarray,
         T = align_moments(problem, T)
         renders += 1
     grid = res = None
-    for long_side, sigma, iterations in settings.levels:
+    for level, (long_side, sigma, iterations) in enumerate(settings.levels):
         grid = problem.grid(T, long_side, settings.margin)
-        res = _Residuals(problem, T, grid, sigma, settings, T_prior)
+        # Unknown occluders are looked for once the first level has brought the cue near.
+        res = _Residuals(problem, T, grid, sigma, settings, T_prior,
+                         unexplained=settings.occlusion_px * long_side
+                         / settings.levels[0][0] if level else 0.0)
         T, cost, n = _lm_level(res, settings, iterations)
         renders += n
         history.append(cost)
         if not is_rigid(T, tol=1e-4):
             raise RegistrationError('the silhouette refinement diverged')
-    # The last level's target, at the pose it reached.
-    render = problem.render_at(T, grid, settings.levels[-1][1])
-    loss = float(torch.mean((render.reshape(-1) - res.target) ** 2))
-    return SilhouetteResult(T, loss, _iou(render, res.target.reshape(render.shape)),
-                            renders + 1, tuple(history))
+    # The last level's target, at the pose it reached, over the pixels it trusted.
+    render = problem.render_at(T, grid, settings.levels[-1][1]).reshape(-1)
+    loss = float(torch.mean(((render - res.target) * res.weight) ** 2))
+    return SilhouetteResult(T, loss, _iou(render, res.target, res.trusted), renders + 1,
+                            tuple(history))

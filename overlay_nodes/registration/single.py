@@ -37,6 +37,7 @@ class FrameInput:
     keypoints_3d: np.ndarray          # (N, 3)
     keypoints_2d: np.ndarray          # (N, 2)
     T_init: np.ndarray                # (4, 4)
+    occluder: tuple[np.ndarray, np.ndarray] | None = None   # the organ (vertices, faces)
 
 
 @dataclass(frozen=True)
@@ -71,7 +72,7 @@ def _problem(frame: FrameInput, *, keypoints: bool, seamless: bool = True
     return SilhouetteProblem(frame.cue_vertices, frame.cue_faces, frame.camera.K, frame.mask,
                              keypoints_3d=frame.keypoints_3d if keypoints else None,
                              keypoints_2d=frame.keypoints_2d if keypoints else None,
-                             seamless=seamless)
+                             seamless=seamless, occluder=frame.occluder)
 
 
 def register_frame(method: str, frame: FrameInput,

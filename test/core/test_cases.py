@@ -1,4 +1,4 @@
-"""The paper-style dataset, overlay-register-cases and the evaluator."""
+"""The paper-style and the varied datasets, overlay-register-cases and the evaluator."""
 import dataclasses
 import json
 import subprocess
@@ -7,9 +7,14 @@ import sys
 import numpy as np
 import pytest
 
+from overlay_nodes.errors import OverlayError
+from overlay_nodes.evaluation.breakdown import breakdown, read_factors
 from overlay_nodes.evaluation.cases_eval import evaluate, summary
-from overlay_nodes.evaluation.cases_io import read_cases, read_results, read_truth
+from overlay_nodes.evaluation.cases_io import load_frame, read_cases, read_results, read_truth
+from overlay_nodes.geometry import project_points, transform_points
+from overlay_nodes.render.raster import rasterize
 from overlay_nodes.synthetic.cases import SPLITS, make_cases
+from overlay_nodes.synthetic.cases_varied import FAMILIES, VARIED_SPLITS, make_varied_cases
 
 
 @pytest.fixture(scope='module')
@@ -73,3 +78,55 @@ def test_register_cases_rejects_a_missing_file_in_one_line(tmp_path):
                           '--out', str(tmp_path / 'o.jsonl')], capture_output=True, text=True)
     assert run.returncode == 2
     assert run.stderr.strip().count('\n') == 0 and 'does not exist' in run.stderr
+
+
+@pytest.fixture(scope='module')
+def varied(tmp_path_factory):
+    out = tmp_path_factory.mktemp('varied')
+    return make_varied_cases(out, dataclasses.replace(VARIED_SPLITS['param'], scenes=3,
+                                                      repeats=2))
+
+
+def test_the_varied_dataset_records_its_factors_and_masks_only_what_is_seen(varied):
+    lines = read_cases(varied)
+    truth, targets = read_truth(varied)
+    factors = read_factors(varied)
+    assert len(lines) >= 6 and set(factors) == {c.id for c in lines}
+    for case in lines:
+        frame = load_frame(case)
+        _, T = truth[case.id]
+        f = factors[case.id]
+        assert f['family'] in FAMILIES and 40 <= f['distance_mm'] <= 120
+        assert 0 <= f['angle_deg'] <= 80 and 0.5 <= f['visible'] <= 1
+        # The mask lies inside the cue's silhouette at the truth and covers the share of it
+        # the factors say (the rest is hidden or outside the image).
+        whole = rasterize(frame.camera, transform_points(T, frame.cue_vertices),
+                          frame.cue_faces, cull_backfaces=False).face_index[0] >= 0
+        mask = frame.mask > 0
+        assert (mask & ~whole).sum() <= 0.01 * mask.sum()
+        assert mask.sum() <= whole.sum() + 1
+        assert frame.occluder is not None and len(frame.keypoints_3d) >= 3
+        if not f['noisy_keypoints']:
+            uv = project_points(frame.camera, T, frame.keypoints_3d)[0]
+            np.testing.assert_allclose(uv, frame.keypoints_2d, atol=0.01)
+
+
+def test_errors_break_down_by_factor(varied, tmp_path):
+    truth, _ = read_truth(varied)
+    results = tmp_path / 'r.jsonl'
+    results.write_text(''.join(json.dumps({'id': i, 'T_est': T.tolist() if n % 2 else None})
+                               + '\n' for n, (i, (_, T)) in enumerate(truth.items())))
+    errors = evaluate(varied, read_results(results))
+    factors = read_factors(varied)
+    rows = breakdown(errors, factors, 'noisy_keypoints', 10.0)
+    assert [r['group'] for r in rows] == ['False', 'True']
+    assert sum(r['cases'] for r in rows) == len(truth)
+    numeric = breakdown(errors, factors, 'distance_mm', 10.0)
+    assert sum(r['cases'] for r in numeric) == len(truth) and len(numeric) >= 2
+    for table in (rows, numeric):
+        # every second case has no pose (a failure); the others are exact
+        failed = sum(round(r['failure_rate'] * r['cases']) for r in table)
+        assert failed == len(truth) // 2
+        assert all(r['tre_p50'] is None or r['tre_p50'] < 1e-3 for r in table)
+    with pytest.raises(OverlayError, match='factor'):
+        breakdown(errors, factors, 'no_such_factor', 10.0)

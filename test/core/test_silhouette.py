@@ -10,7 +10,7 @@ from overlay_nodes.case import Cue
 from overlay_nodes.errors import RegistrationError
 from overlay_nodes.evaluation.metrics import target_points, tre_mm
 from overlay_nodes.geometry import (CameraModel, invert_pose, make_pose, pose_distance,
-                                    transform_points)
+                                    project_points, transform_points)
 from overlay_nodes.render.raster import rasterize
 from overlay_nodes.registration import RegistrationState, SilhouetteRegistrar
 from overlay_nodes.registration.silhouette import (AdamSettings, SilhouetteProblem, fit_adam,
@@ -233,3 +233,53 @@ def test_memory_stays_flat_frame_after_frame(method):
         assert reg.register(points, visible, CAMERA).T_cam_model is not None
     # A leak of one 720p mask a frame would be 14 MB here.
     assert _rss_mb() - before < 8
+
+
+def _scene_view(seed, distance=0.08):
+    rng = np.random.default_rng(seed)
+    scene = make_scene(rng)
+    while scene is None:
+        scene = make_scene(rng)
+    T_world_cam = _look_from(scene, distance)
+    return rng, scene, T_world_cam, invert_pose(T_world_cam)
+
+
+def test_lm_fits_the_visible_part_when_the_occluder_is_known():
+    rng, scene, T_world_cam, T_true = _scene_view(31)
+    cue = scene.cue
+    # A ball between the camera and one side of the cue hides part of it.
+    centre = cue.vertices.mean(0)
+    side = cue.vertices[np.argmax(cue.vertices @ T_world_cam[:3, 0])]
+    ball = trimesh.creation.icosphere(3, radius=0.35 * np.ptp(cue.vertices, 0).max())
+    toward = T_world_cam[:3, 3] - centre
+    ball.apply_translation(side + 0.02 * toward / np.linalg.norm(toward))
+    whole = rasterize(CAMERA, transform_points(T_true, cue.vertices), cue.faces,
+                      cull_backfaces=False)
+    front = rasterize(CAMERA, transform_points(T_true, ball.vertices), ball.faces).depth[0]
+    mask = (whole.face_index[0] >= 0) & ~(front < whole.depth[0])
+    hidden = 1 - mask.sum() / (whole.face_index[0] >= 0).sum()
+    assert 0.15 < hidden < 0.5
+    T_init = _perturbed(T_world_cam, SPLITS['test'], rng)
+    pts = target_points(scene.organ, 100, seed=31)
+    known = fit_lm(SilhouetteProblem(cue.vertices, cue.faces, K, mask,
+                                     occluder=(ball.vertices, ball.faces)), T_init)
+    assert tre_mm(known.T_cam_model, T_true, pts) < 0.5
+    assert known.iou > 0.9       # over the pixels it could trust
+
+
+def test_lm_leaves_out_what_lies_beyond_the_image_border():
+    rng, scene, T_world_cam, T_true = _scene_view(32, 0.06)
+    cue = scene.cue
+    uv = project_points(CAMERA, T_true, cue.vertices)[0]
+    # Move the principal point so that the image border cuts about a third of the cue.
+    shift = uv[:, 0].min() + 0.35 * np.ptp(uv[:, 0])
+    Kc = K.copy()
+    Kc[0, 2] -= shift
+    camera = CameraModel(Kc, np.zeros(5), 1280, 720)
+    mask = rasterize(camera, transform_points(T_true, cue.vertices), cue.faces,
+                     cull_backfaces=False).face_index[0] >= 0
+    assert mask[:, 0].any()
+    T_init = _perturbed(T_world_cam, SPLITS['test'], rng)
+    pts = target_points(scene.organ, 100, seed=32)
+    fit = fit_lm(SilhouetteProblem(cue.vertices, cue.faces, Kc, mask), T_init)
+    assert tre_mm(fit.T_cam_model, T_true, pts) < 0.5
