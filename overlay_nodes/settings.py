@@ -101,6 +101,8 @@ class RegistrationSettings:
     degraded_rms_px: float = 1.5    # PnP: above this RMS (or < half the points inliers)
     degraded_iou: float = 0.6       # silhouette methods: below this IoU
     max_jump_m: float = 0.01        # a pose that moved more than this from the previous
+    reject_jump_m: float = 0.03     # ... more than this: not shown until a frame confirms it
+    reject_iou: float = 0.2         # silhouette methods: below this IoU, not shown
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -110,6 +112,10 @@ class RegistrationSettings:
                 not self.max_jump_m > 0:
             raise ConfigError('degraded_rms_px > 0, degraded_iou in 0..1 and max_jump_m > 0 '
                               'are required')
+        if not self.reject_jump_m >= self.max_jump_m or \
+                not 0 <= self.reject_iou <= self.degraded_iou:
+            raise ConfigError('reject_jump_m >= max_jump_m and 0 <= reject_iou <= '
+                              'degraded_iou are required')
 
 
 @dataclass(frozen=True)

@@ -47,13 +47,36 @@ class FrameResult:
 JUMP_RADIUS_M = 0.03   # lever arm turning a rotation into metres, as in PnP's continuity
 
 
-def _jump(previous: np.ndarray, T: np.ndarray, max_jump_m: float) -> tuple[float, str]:
-    """(confidence factor, message) for the motion from the previous pose: a pose that
-    moved more than ``max_jump_m`` (points 3 cm from the model origin) is doubted."""
-    jump = pose_distance(previous, T, radius=JUMP_RADIUS_M)
-    if jump > max_jump_m:
-        return 0.5, f'jumped {jump * 1e3:.1f} mm from the previous pose'
-    return 1.0, ''
+class _Continuity:
+    """The previous pose and the judgement of a new one against it (points 3 cm from the
+    model origin measure the motion).
+
+    A pose that moved more than ``max_jump_m`` is doubted. One that moved more than
+    ``reject_jump_m`` is far off and not shown at all, unless the next frame's pose agrees
+    with it within ``max_jump_m``: then the view really changed (a cut in the video, a cue
+    found again elsewhere), and that pose is shown, doubted.
+    """
+
+    def __init__(self, T: np.ndarray, max_jump_m: float, reject_jump_m: float):
+        self.previous = np.asarray(T, dtype=np.float64)
+        self.max_jump_m, self.reject_jump_m = max_jump_m, reject_jump_m
+        self.candidate: np.ndarray | None = None
+
+    def judge(self, T: np.ndarray) -> tuple[float, str, bool]:
+        """(confidence factor, message, rejected) of pose ``T``; a pose not rejected
+        becomes the previous one."""
+        jump = pose_distance(self.previous, T, radius=JUMP_RADIUS_M)
+        message = f'jumped {jump * 1e3:.1f} mm from the previous pose'
+        if jump > self.reject_jump_m:
+            confirmed = self.candidate is not None and pose_distance(
+                self.candidate, T, radius=JUMP_RADIUS_M) <= self.max_jump_m
+            self.candidate = None if confirmed else T
+            if not confirmed:
+                return 0.0, f'pose not shown: {message}', True
+            message += ', confirmed by two frames'
+        self.candidate = None
+        self.previous = T
+        return (0.5, message, False) if jump > self.max_jump_m else (1.0, '', False)
 
 
 def _checked(points_2d, visible, n: int):
@@ -78,6 +101,8 @@ class PnPRegistrar:
         degraded_rms_px: above this RMS (or with fewer than half the points as inliers) a
             pose is reported DEGRADED rather than REGISTERED.
         max_jump_m: a pose that moved more than this from the previous one is DEGRADED.
+        reject_jump_m: a pose that moved more than this is not shown (LOST) until a second
+            frame confirms it.
 
     Confidence: the inlier fraction, times ``1 - rms / max_rms_px``, halved when the two
     planar solutions fit within ``ambiguity_ratio`` of each other (continuity chose) and
@@ -88,12 +113,11 @@ class PnPRegistrar:
 
     def __init__(self, points_3d: np.ndarray, keyframe_T_cam_model: np.ndarray, *,
                  settings: PnPSettings = PnPSettings(), degraded_rms_px: float = 1.5,
-                 max_jump_m: float = 0.01):
+                 max_jump_m: float = 0.01, reject_jump_m: float = 0.03):
         self.points_3d = np.asarray(points_3d, dtype=np.float64).reshape(-1, 3)
         self.settings = settings
         self.degraded_rms_px = degraded_rms_px
-        self.max_jump_m = max_jump_m
-        self.previous = np.asarray(keyframe_T_cam_model, dtype=np.float64)
+        self.continuity = _Continuity(keyframe_T_cam_model, max_jump_m, reject_jump_m)
 
     def register(self, points_2d: np.ndarray, visible: np.ndarray, camera: CameraModel,
                  features: tuple[np.ndarray, np.ndarray] | None = None) -> FrameResult:
@@ -122,11 +146,14 @@ class PnPRegistrar:
             obj = np.vstack([np.tile(obj, (w, 1)), fpts])
             img = np.vstack([np.tile(img, (w, 1)), fpx])
         try:
-            res = solve_pnp(obj, img, camera, previous=self.previous, settings=self.settings)
+            res = solve_pnp(obj, img, camera, previous=self.continuity.previous,
+                            settings=self.settings)
         except RegistrationError as exc:
             return FrameResult(RegistrationState.LOST, None, message=str(exc), **counts)
-        jump_factor, jump_message = _jump(self.previous, res.T_cam_model, self.max_jump_m)
-        self.previous = res.T_cam_model
+        jump_factor, jump_message, rejected = self.continuity.judge(res.T_cam_model)
+        if rejected:
+            return FrameResult(RegistrationState.LOST, None, message=jump_message,
+                               rms_px=res.rms_px, **counts)
         on_cue = res.inliers[res.inliers < w * k] if m else res.inliers
         inliers = len(np.unique(on_cue % k)) if m and k else len(on_cue)
         feature_inliers = int(np.sum(res.inliers >= w * k)) if m else 0
@@ -172,22 +199,26 @@ class SilhouetteRegistrar:
         keyframe_T_cam_model: the first start pose.
         degraded_iou: below this silhouette IoU a pose is DEGRADED.
         max_jump_m: a pose that moved more than this from the previous one is DEGRADED.
+        reject_jump_m: a pose that moved more than this is not shown (LOST) until a second
+            frame confirms it.
+        reject_iou: a pose whose silhouette IoU is below this is not shown (LOST) and is not
+            the next frame's start.
 
     Confidence: the silhouette IoU, halved on a jump.
     """
 
     def __init__(self, method: str, ribbon, points_3d: np.ndarray, cues,
                  keyframe_T_cam_model: np.ndarray, *, settings=None,
-                 degraded_iou: float = 0.6, max_jump_m: float = 0.01):
+                 degraded_iou: float = 0.6, max_jump_m: float = 0.01,
+                 reject_jump_m: float = 0.03, reject_iou: float = 0.2):
         from .single import MethodSettings   # torch only where a silhouette method runs
         self.method = method
         self.vertices, self.faces = ribbon
         self.points_3d = np.asarray(points_3d, dtype=np.float64).reshape(-1, 3)
         self.cues = tuple(cues)
         self.settings = settings or MethodSettings()
-        self.degraded_iou = degraded_iou
-        self.max_jump_m = max_jump_m
-        self.previous = np.asarray(keyframe_T_cam_model, dtype=np.float64)
+        self.degraded_iou, self.reject_iou = degraded_iou, reject_iou
+        self.continuity = _Continuity(keyframe_T_cam_model, max_jump_m, reject_jump_m)
         self.key_points = np.vstack([c.points_px for c in self.cues])   # the drawing
         self.key_length = self._length(self.key_points)
 
@@ -203,9 +234,9 @@ class SilhouetteRegistrar:
         """Register the key frame's own drawing once and forget the result: the first
         silhouette registration sets up torch (memory and most of a second), which should
         not fall on the first real frame."""
-        previous = self.previous
+        previous = self.continuity.previous
         self.register(self.key_points, np.ones(len(self.key_points), bool), camera)
-        self.previous = previous
+        self.continuity.previous = previous
 
     def register(self, points_2d: np.ndarray, visible: np.ndarray,
                  camera: CameraModel) -> FrameResult:
@@ -222,13 +253,18 @@ class SilhouetteRegistrar:
         cues = [dataclasses.replace(c, width_px=c.width_px * zoom) for c in self.cues]
         mask = draw_cue_mask((camera.height, camera.width), cues, points_2d)
         frame = FrameInput(camera, self.vertices, self.faces, mask, self.points_3d[visible],
-                           points_2d[visible], self.previous)
+                           points_2d[visible], self.continuity.previous)
         try:
             res = register_frame(self.method, frame, self.settings)
         except RegistrationError as exc:
             return FrameResult(RegistrationState.LOST, None, message=str(exc), **counts)
-        jump_factor, jump_message = _jump(self.previous, res.T_cam_model, self.max_jump_m)
-        self.previous = res.T_cam_model
+        if not res.iou >= self.reject_iou:
+            return FrameResult(RegistrationState.LOST, None, loss=res.loss, message=(
+                f'pose not shown: silhouette IoU {res.iou:.2f}'), **counts)
+        jump_factor, jump_message, rejected = self.continuity.judge(res.T_cam_model)
+        if rejected:
+            return FrameResult(RegistrationState.LOST, None, loss=res.loss,
+                               message=jump_message, **counts)
         low = not res.iou >= self.degraded_iou
         messages = ([f'silhouette IoU {res.iou:.2f}'] if low else []) + \
             ([jump_message] if jump_message else [])

@@ -86,13 +86,14 @@ class RegistrationSession:
         if s.method == 'pnp':
             registrar = PnPRegistrar(points_3d, self.case.keyframe_T_cam_model,
                                      settings=self.pnp, degraded_rms_px=s.degraded_rms_px,
-                                     max_jump_m=s.max_jump_m)
+                                     max_jump_m=s.max_jump_m, reject_jump_m=s.reject_jump_m)
         else:
             registrar = SilhouetteRegistrar(
                 s.method, cue_ribbon(self.case, camera), points_3d, self.case.cues,
                 self.case.keyframe_T_cam_model,
                 settings=method_settings(self.pnp, self.silhouette),
-                degraded_iou=s.degraded_iou, max_jump_m=s.max_jump_m)
+                degraded_iou=s.degraded_iou, max_jump_m=s.max_jump_m,
+                reject_jump_m=s.reject_jump_m, reject_iou=s.reject_iou)
             registrar.warm_up(camera)
         self.camera, self.registrar = camera, registrar
         return warnings

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from overlay_nodes.errors import RegistrationError
-from overlay_nodes.geometry import (CameraModel, pose_from_rvec_tvec, project_points,
+from overlay_nodes.geometry import (CameraModel, make_pose, pose_from_rvec_tvec, project_points,
                                     rotation_angle_deg)
 from overlay_nodes.registration import PnPRegistrar, RegistrationState, solve_pnp
 
@@ -127,3 +127,30 @@ def test_a_jump_or_a_close_planar_call_lowers_the_confidence():
              if r.num_solutions > 1 and r.solution_margin < 2.0]
     assert close and all(r.confidence <= 0.5 and 'planar solutions' in r.message
                          for r in close)
+
+
+def test_a_far_off_pose_is_not_shown_until_a_second_frame_confirms_it():
+    rng = np.random.default_rng(7)
+    pts = rng.uniform(-0.01, 0.01, (8, 3))
+    T0 = make_pose(np.eye(3), [0, 0, 0.08])
+    camera = CameraModel(np.array([[900.0, 0, 639.5], [0, 900, 359.5], [0, 0, 1]]),
+                         np.zeros(5), 1280, 720)
+    reg = PnPRegistrar(pts, T0)
+
+    def frame(T):
+        uv = project_points(camera, T, pts)[0]
+        return reg.register(uv, np.ones(len(pts), bool), camera)
+
+    assert frame(T0).state == RegistrationState.REGISTERED
+    far = make_pose(np.eye(3), [0.04, 0, 0.09])            # 41 mm away in one frame
+    first = frame(far)
+    assert first.state == RegistrationState.LOST and first.T_cam_model is None
+    assert 'not shown' in first.message
+    # The next frame agrees with it: the view really moved; shown, doubted.
+    second = frame(far)
+    assert second.state == RegistrationState.DEGRADED and 'confirmed' in second.message
+    np.testing.assert_allclose(second.T_cam_model, far, atol=1e-6)
+    # A lone outlier between good frames is dropped and the track goes on from before it.
+    assert frame(far).state == RegistrationState.REGISTERED
+    assert frame(T0).state == RegistrationState.LOST
+    assert frame(far).state == RegistrationState.REGISTERED

@@ -173,13 +173,14 @@ def test_round_trip_recovers_the_pose(seed):
 
 def _registrar(scene, method='hybrid'):
     """A ``method`` registrar whose key frame is ``scene`` seen from 7 cm; (registrar, pose,
-    the key frame's drawing (N, 2))."""
+    the key frame's drawing (N, 2)). Its mask is the drawn ring, its mesh the whole patch:
+    they overlap little by construction, so no pose is rejected for its IoU."""
     T = invert_pose(_look_from(scene, 0.07))
     k3 = np.ascontiguousarray(scene.boundary[::3], dtype=np.float64)
     k2 = cv2.projectPoints(k3, cv2.Rodrigues(T[:3, :3])[0], T[:3, 3], K, None)[0]
     cue = Cue('c', k2.reshape(-1, 2), True, 8.0)
     return SilhouetteRegistrar(method, (scene.cue.vertices, scene.cue.faces), k3, [cue],
-                               T), T, k2
+                               T, reject_iou=0.0), T, k2
 
 
 def test_an_empty_mask_and_nan_key_points_are_named_not_fatal():
@@ -200,7 +201,7 @@ def test_the_warm_up_leaves_no_trace_on_the_next_frame():
     scene = make_scene(np.random.default_rng(5))
     warmed, T, k2 = _registrar(scene)
     warmed.warm_up(CAMERA)
-    assert np.array_equal(warmed.previous, T)
+    assert np.array_equal(warmed.continuity.previous, T)
     fresh, _, _ = _registrar(scene)
     frame = (k2.reshape(-1, 2) + [1.5, -1.0], np.ones(len(k2), bool), CAMERA)
     a, b = warmed.register(*frame), fresh.register(*frame)
