@@ -18,7 +18,7 @@ import yaml
 from . import graph
 from .errors import ConfigError
 from .io.replay import ReplaySettings
-from .registration.methods import METHODS
+from .registration.methods import GRAPH_METHODS
 from .registration.pnp import PnPSettings
 from .render.overlay import OverlayStyle
 from .tracking.surface import SurfaceSettings
@@ -105,9 +105,9 @@ class RegistrationSettings:
     reject_iou: float = 0.2         # silhouette methods: below this IoU, not shown
 
     def __post_init__(self):
-        if self.method not in METHODS:
+        if self.method not in GRAPH_METHODS:
             raise ConfigError(f'unknown registration method {self.method!r} '
-                              f'(available: {", ".join(METHODS)})')
+                              f'(available: {", ".join(GRAPH_METHODS)})')
         if not self.degraded_rms_px > 0 or not 0 <= self.degraded_iou <= 1 or \
                 not self.max_jump_m > 0:
             raise ConfigError('degraded_rms_px > 0, degraded_iou in 0..1 and max_jump_m > 0 '

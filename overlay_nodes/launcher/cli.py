@@ -19,7 +19,7 @@ from pathlib import Path
 
 from ..errors import BagError, CaseError, ConfigError, LaunchError, OverlayError
 from ..io.bag_segments import has_segments, join_segments
-from ..registration.methods import METHODS
+from ..registration.methods import GRAPH_METHODS
 from .plan import GraphPlan, plan_graph
 from .processes import Graph, join_graph, last_line, wait_ready
 from .restarts import INCOMPLETE_EXIT_CODE, describe_exit
@@ -97,7 +97,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog='overlay-launch', description=__doc__.splitlines()[0])
     p.add_argument('--bag', required=True, help='rosbag2 folder or .mcap file to replay')
     p.add_argument('--case', required=True, help='case file (YAML)')
-    p.add_argument('--method', default='pnp', help=f'registration method ({", ".join(METHODS)})')
+    p.add_argument('--method', default='pnp',
+                   help=f'registration method ({", ".join(GRAPH_METHODS)})')
     p.add_argument('--record', help='output bag (rosbag2 mcap); default runs/overlay_<time>')
     p.add_argument('--rate', type=float, default=1.0, help='replay rate (1 = recorded speed)')
     p.add_argument('--params', help='extra ROS parameter file, applied after config/graph.yaml')

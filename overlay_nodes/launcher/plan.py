@@ -14,7 +14,7 @@ from ..case import MIN_PNP_POINTS, cast_cue_points, load_case
 from ..errors import CaseError, ConfigError, OverlayError
 from ..geometry import CameraModel
 from ..io import bagio
-from ..registration.methods import METHODS
+from ..registration.methods import GRAPH_METHODS
 from ..resources import config_dir
 from ..settings import (NODE_PARAMETERS, LauncherSettings, RecorderSettings, build,
                         check_parameter_file, section_overrides)
@@ -58,8 +58,9 @@ class GraphPlan:
 def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
                sim_time=False) -> GraphPlan:
     """Validate the inputs and decide the run; raises the project's errors on bad input."""
-    if method not in METHODS:
-        raise ConfigError(f'unknown --method {method!r} (available: {", ".join(METHODS)})')
+    if method not in GRAPH_METHODS:
+        raise ConfigError(f'unknown --method {method!r} '
+                          f'(available: {", ".join(GRAPH_METHODS)})')
     if not 0 < rate <= 100:
         raise ConfigError(f'--rate must be in (0, 100], got {rate}')
     bag, case = Path(bag), Path(case)

@@ -7,9 +7,11 @@ frame, with the pose inside when there is one, and, latched,
 tracker resumes. The registration is
 :class:`overlay_nodes.registration.session.RegistrationSession`'s.
 
-PnP runs in the subscription callback. A silhouette method (tens of milliseconds) runs in
-a worker thread on the newest key points only (:class:`..registration.worker.
-LatestWorker`): a replaced frame gets a status that says it was skipped, without a pose.
+PnP runs in the subscription callback, and so does ``async_hybrid`` (PnP, with the
+refinement in its own worker behind it: :mod:`..registration.async_hybrid`). A silhouette
+method (tens of milliseconds) runs in a worker thread on the newest key points only
+(:class:`..registration.worker.LatestWorker`): a replaced frame gets a status that says it
+was skipped, without a pose.
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ from ..case import load_case
 from ..errors import OverlayError
 from ..geometry import CameraModel
 from ..registration import RegistrationState
+from ..registration.methods import INLINE_METHODS
 from ..registration.session import RegistrationSession
 from ..registration.worker import SKIPPED, LatestWorker
 from . import qos
@@ -56,8 +59,10 @@ class RegistrationNode(Node):
                                  qos.STATE)
         # After the endpoints, so that the graph discovers them meanwhile; no callback runs
         # before the node spins, and the subscriptions keep 30 messages each.
-        self.session = RegistrationSession(load_case(self.settings.case), self.settings, pnp,
-                                           silhouette)
+        self.session = RegistrationSession(
+            load_case(self.settings.case), self.settings, pnp, silhouette,
+            on_error=lambda exc: self.get_logger().error(
+                f'refinement failed: {exc}', throttle_duration_sec=2.0))
         self.get_logger().info(f'ready: method {self.settings.method}')
 
     def _on_info(self, msg: CameraInfo) -> None:
@@ -72,7 +77,7 @@ class RegistrationNode(Node):
             return
         for warning in warnings:
             self.get_logger().warning(warning)
-        if self.settings.method != 'pnp':
+        if self.settings.method not in INLINE_METHODS:
             self.worker.start()
         self.get_logger().info(f'cue initialised: {self.session.num_points} 3D key points')
         while self.session.pending:   # in order, none skipped: the key frame is among them
@@ -81,7 +86,7 @@ class RegistrationNode(Node):
     def _on_keypoints(self, msg: TrackedKeypoints) -> None:
         if not self.session.ready and msg.state != WAITING:
             self.session.pending.append(msg)
-        elif self.settings.method == 'pnp' or not self.session.ready:
+        elif self.settings.method in INLINE_METHODS or not self.session.ready:
             self._register(msg)
         else:
             skipped = self.worker.submit(msg)

@@ -251,7 +251,9 @@ class SilhouetteRegistrar:
                                **counts)
         zoom = self._length(points_2d) / max(self.key_length, 1e-9)
         cues = [dataclasses.replace(c, width_px=c.width_px * zoom) for c in self.cues]
-        mask = draw_cue_mask((camera.height, camera.width), cues, points_2d)
+        # The stroke's edge is where the anti-aliased line covers half a pixel: its faint
+        # fringe is not the cue (a silhouette fit would widen the ribbon to cover it).
+        mask = draw_cue_mask((camera.height, camera.width), cues, points_2d) >= 128
         frame = FrameInput(camera, self.vertices, self.faces, mask, self.points_3d[visible],
                            points_2d[visible], self.continuity.previous)
         try:

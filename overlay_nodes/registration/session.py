@@ -17,7 +17,9 @@ import numpy as np
 from ..case import Case, cast_cue_points, cue_ribbon
 from ..cue_quality import cue_warnings
 from ..geometry import CameraModel
+from .async_hybrid import AsyncHybridRegistrar
 from .frames import FrameResult, PnPRegistrar, SilhouetteRegistrar
+from .methods import INLINE_METHODS
 from .pnp import PnPSettings
 
 __all__ = ['RegistrationSession', 'method_settings']
@@ -46,11 +48,14 @@ class RegistrationSession:
         pnp: PnP options.
         silhouette: :class:`overlay_nodes.settings.SilhouetteSettings` (silhouette methods).
         pending: key points held until the camera is known, at most.
+        on_error: called with the exception of a failed background refinement
+            (``async_hybrid``).
     """
 
     def __init__(self, case: Case, settings, pnp: PnPSettings, silhouette, *,
-                 pending: int = 30):
+                 pending: int = 30, on_error=lambda exc: None):
         self.case = case
+        self.on_error = on_error           # a failure of a background refinement
         self.settings = settings
         self.pnp = pnp
         self.silhouette = silhouette
@@ -83,18 +88,22 @@ class RegistrationSession:
                     for w in cue_warnings(cue.points_px, cue.closed, p3,
                                           self.case.keyframe_T_cam_model)]
         s = self.settings
-        if s.method == 'pnp':
-            registrar = PnPRegistrar(points_3d, self.case.keyframe_T_cam_model,
-                                     settings=self.pnp, degraded_rms_px=s.degraded_rms_px,
-                                     max_jump_m=s.max_jump_m, reject_jump_m=s.reject_jump_m)
-        else:
+        registrar = pnp = None
+        if s.method in INLINE_METHODS:
+            registrar = pnp = PnPRegistrar(
+                points_3d, self.case.keyframe_T_cam_model, settings=self.pnp,
+                degraded_rms_px=s.degraded_rms_px, max_jump_m=s.max_jump_m,
+                reject_jump_m=s.reject_jump_m)
+        if s.method != 'pnp':
             registrar = SilhouetteRegistrar(
-                s.method, cue_ribbon(self.case, camera), points_3d, self.case.cues,
-                self.case.keyframe_T_cam_model,
+                'hybrid' if pnp else s.method, cue_ribbon(self.case, camera), points_3d,
+                self.case.cues, self.case.keyframe_T_cam_model,
                 settings=method_settings(self.pnp, self.silhouette),
                 degraded_iou=s.degraded_iou, max_jump_m=s.max_jump_m,
                 reject_jump_m=s.reject_jump_m, reject_iou=s.reject_iou)
             registrar.warm_up(camera)
+            if pnp:
+                registrar = AsyncHybridRegistrar(pnp, registrar, on_error=self.on_error)
         self.camera, self.registrar = camera, registrar
         return warnings
 
@@ -106,6 +115,6 @@ class RegistrationSession:
                  features: tuple[np.ndarray, np.ndarray] | None = None) -> FrameResult:
         """One frame's pose from its key points (N, 2) and their visibility (N,), with
         the surface features' ``(pixels (M, 2), model points (M, 3))`` for PnP."""
-        if isinstance(self.registrar, PnPRegistrar):
+        if isinstance(self.registrar, (PnPRegistrar, AsyncHybridRegistrar)):
             return self.registrar.register(points_px, visible, self.camera, features)
         return self.registrar.register(points_px, visible, self.camera)

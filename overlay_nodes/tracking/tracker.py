@@ -455,6 +455,7 @@ def draw_cue_mask(shape: tuple[int, int], cues, points: np.ndarray) -> np.ndarra
             continue
         shift = 4   # sub-pixel drawing with 4 fractional bits
         poly = np.round(pts * (1 << shift)).astype(np.int32).reshape(-1, 1, 2)
+        # OpenCV draws a line of thickness t about t + 1 pixels wide.
         cv2.polylines(mask, [poly], bool(cue.closed), 255,
-                      max(1, int(round(cue.width_px))), cv2.LINE_AA, shift)
+                      max(1, int(round(cue.width_px)) - 1), cv2.LINE_AA, shift)
     return mask

@@ -6,13 +6,18 @@ import torch
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from overlay_nodes.case import Cue
+from overlay_nodes.case import Cue, load_case
 from overlay_nodes.errors import RegistrationError
 from overlay_nodes.evaluation.metrics import target_points, tre_mm
 from overlay_nodes.geometry import (CameraModel, invert_pose, make_pose, pose_distance,
                                     project_points, transform_points)
 from overlay_nodes.render.raster import rasterize
-from overlay_nodes.registration import RegistrationState, SilhouetteRegistrar
+from overlay_nodes.registration import PnPRegistrar, RegistrationState, SilhouetteRegistrar
+from overlay_nodes.registration.async_hybrid import AsyncHybridRegistrar
+from overlay_nodes.registration.pnp import PnPSettings
+from overlay_nodes.registration.session import RegistrationSession
+from overlay_nodes.settings import RegistrationSettings, SilhouetteSettings
+from overlay_nodes.synthetic.surgery import camera_path
 from overlay_nodes.registration.silhouette import (AdamSettings, SilhouetteProblem, fit_adam,
                                                    fit_lm)
 from overlay_nodes.registration.single import FrameInput, register_frame
@@ -284,3 +289,63 @@ def test_lm_leaves_out_what_lies_beyond_the_image_border():
     pts = target_points(scene.organ, 100, seed=32)
     fit = fit_lm(SilhouetteProblem(cue.vertices, cue.faces, Kc, mask), T_init)
     assert tre_mm(fit.T_cam_model, T_true, pts) < 0.5
+
+
+def test_the_async_hybrid_poses_every_frame_and_carries_the_refinement_forward(
+        small_surgery):
+    _, case_path, spec = small_surgery
+    camera = spec.camera()
+
+    def session():
+        s = RegistrationSession(load_case(case_path),
+                                RegistrationSettings(method='async_hybrid'), PnPSettings(),
+                                SilhouetteSettings())
+        s.set_camera(camera)
+        return s
+
+    reg = session()
+    assert isinstance(reg.registrar, AsyncHybridRegistrar)
+    points_3d = reg.registrar.points_3d
+    rng = np.random.default_rng(3)
+    frames = []
+    for t in (0.3, 0.35, 0.4):
+        uv = project_points(camera, camera_path(spec, t), points_3d)[0]
+        frames.append(uv + rng.normal(scale=0.8, size=uv.shape))
+    visible = np.ones(len(points_3d), bool)
+    first = reg.register(frames[0], visible)
+    # The first frame is PnP's own: no refinement has finished yet.
+    pnp_alone = session().registrar.pnp
+    np.testing.assert_allclose(first.T_cam_model, pnp_alone.register(
+        frames[0], visible, camera).T_cam_model, atol=1e-9)
+    assert reg.registrar.wait_idle(60) and reg.registrar.refined == 1
+    # The same refinement, done again from the same start, gives the correction.
+    again = session().registrar.refiner
+    again.continuity.previous = first.T_cam_model
+    D = invert_pose(first.T_cam_model) @ again.register(frames[0], visible,
+                                                        camera).T_cam_model
+    assert pose_distance(np.eye(4), D, radius=0.03) > 1e-6      # it corrected something
+    np.testing.assert_allclose(reg.registrar.correction, D, atol=1e-5)
+    # The next frames: PnP at once, corrected by the newest refinement.
+    for uv in frames[1:]:
+        D = reg.registrar.correction
+        pnp = pnp_alone.register(uv, visible, camera).T_cam_model
+        shown = reg.register(uv, visible)
+        assert shown.state == RegistrationState.REGISTERED
+        np.testing.assert_allclose(shown.T_cam_model, pnp @ D, atol=1e-5)
+        assert reg.registrar.wait_idle(60)
+    assert reg.registrar.refined == 3
+
+
+def test_the_async_hybrid_drops_a_correction_larger_than_its_bound():
+    scene = make_scene(np.random.default_rng(5))
+    refiner, T, k2 = _registrar(scene)
+    async_reg = AsyncHybridRegistrar(PnPRegistrar(refiner.points_3d, T), refiner,
+                                     max_correction_m=0.0)
+    frame = (k2.reshape(-1, 2) + 0.5, np.ones(len(refiner.points_3d), bool), CAMERA)
+    for _ in range(3):
+        pose = async_reg.register(*frame).T_cam_model
+        assert async_reg.wait_idle(60)
+    assert async_reg.refined == 0 and async_reg.dropped == 3
+    np.testing.assert_allclose(async_reg.correction, np.eye(4))
+    np.testing.assert_allclose(pose, PnPRegistrar(refiner.points_3d, T).register(
+        *frame).T_cam_model, atol=1e-9)
