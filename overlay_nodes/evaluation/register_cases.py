@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import sys
 import time
 from pathlib import Path
@@ -24,10 +25,18 @@ def main(argv=None) -> int:
     p.add_argument('--method', required=True, choices=METHODS)
     p.add_argument('--out', required=True)
     p.add_argument('--limit', type=int, default=0, help='only the first N cases (0: all)')
-    p.add_argument('--threads', type=int, default=0, help='torch threads (0: default)')
+    p.add_argument('--threads', type=int, default=0,
+                   help='torch threads per process (0: default; 1 with --jobs)')
+    p.add_argument('--jobs', type=int, default=1,
+                   help='spread the cases over this many processes (results stay in order)')
     a = p.parse_args(argv)
-    if a.threads:
-        torch.set_num_threads(a.threads)
+    if a.jobs < 1 or a.threads < 0:
+        print('overlay-register-cases: --jobs must be >= 1 and --threads >= 0',
+              file=sys.stderr)
+        return 2
+    threads = a.threads or (1 if a.jobs > 1 else 0)
+    if threads:
+        torch.set_num_threads(threads)
     try:
         cases = read_cases(a.cases)
     except OverlayError as exc:
@@ -38,21 +47,42 @@ def main(argv=None) -> int:
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     failed = 0
-    with open(out, 'w') as f:
-        for case in tqdm(cases, desc=f'{a.method}', unit='case', file=sys.stderr,
-                         mininterval=2.0):
-            start = time.perf_counter()
-            line = {'id': case.id}
-            try:
-                frame = load_frame(case, need_mask=a.method != 'pnp')
-                line['T_est'] = register_frame(a.method, frame).T_cam_model.tolist()
-            except OverlayError as exc:
-                line.update(T_est=None, error=str(exc))
-                failed += 1
-            line['time_s'] = round(time.perf_counter() - start, 5)
-            f.write(json.dumps(line) + '\n')
+    pool = None
+    if a.jobs > 1:
+        pool = multiprocessing.get_context('spawn').Pool(a.jobs, _start_worker, (threads,))
+        lines = pool.imap(_register, [(c, a.method) for c in cases], chunksize=4)
+    else:
+        lines = (_register((c, a.method)) for c in cases)
+    try:
+        with open(out, 'w') as f:
+            for line in tqdm(lines, total=len(cases), desc=f'{a.method}', unit='case',
+                             file=sys.stderr, mininterval=2.0):
+                failed += line['T_est'] is None
+                f.write(json.dumps(line) + '\n')
+    finally:
+        if pool is not None:
+            pool.terminate()
     print(f'{len(cases)} cases, {failed} without a pose: {out}', file=sys.stderr)
     return 0
+
+
+def _start_worker(threads: int) -> None:
+    if threads:
+        torch.set_num_threads(threads)
+
+
+def _register(job) -> dict:
+    """One case's result line (in whichever process runs it)."""
+    case, method = job
+    start = time.perf_counter()
+    line = {'id': case.id}
+    try:
+        frame = load_frame(case, need_mask=method != 'pnp')
+        line['T_est'] = register_frame(method, frame).T_cam_model.tolist()
+    except OverlayError as exc:
+        line.update(T_est=None, error=str(exc))
+    line['time_s'] = round(time.perf_counter() - start, 5)
+    return line
 
 
 if __name__ == '__main__':

@@ -130,3 +130,19 @@ def test_errors_break_down_by_factor(varied, tmp_path):
         assert all(r['tre_p50'] is None or r['tre_p50'] < 1e-3 for r in table)
     with pytest.raises(OverlayError, match='factor'):
         breakdown(errors, factors, 'no_such_factor', 10.0)
+
+
+def test_register_cases_over_several_processes_gives_the_same_lines_in_order(cases, tmp_path):
+    rows = {}
+    for jobs in (1, 2):
+        out = tmp_path / f'j{jobs}.jsonl'
+        run = subprocess.run([sys.executable, '-m', 'overlay_nodes.evaluation.register_cases',
+                              '--cases', str(cases), '--method', 'hybrid', '--limit', '10',
+                              '--threads', '1', '--jobs', str(jobs), '--out', str(out)],
+                             capture_output=True, text=True)
+        assert run.returncode == 0, run.stderr
+        rows[jobs] = [json.loads(x) for x in out.read_text().splitlines()]
+    assert [r['id'] for r in rows[1]] == [r['id'] for r in rows[2]] == \
+        [c.id for c in read_cases(cases)[:10]]
+    for a, b in zip(rows[1], rows[2]):
+        np.testing.assert_allclose(a['T_est'], b['T_est'], atol=1e-9)
