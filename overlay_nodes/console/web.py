@@ -11,6 +11,7 @@ import asyncio
 
 from aiohttp import web
 
+from ..webguard import guard
 from .state import ConsoleState
 
 __all__ = ['make_app', 'PAGE']
@@ -70,9 +71,11 @@ frames(); status();
 """
 
 
-def make_app(state: ConsoleState, *, wait_s: float = 2.0) -> web.Application:
-    """The aiohttp application serving ``state``; create it inside the running loop."""
-    app = web.Application()
+def make_app(state: ConsoleState, *, wait_s: float = 2.0,
+             host: str = '127.0.0.1') -> web.Application:
+    """The aiohttp application serving ``state`` on ``host``, refusing other sites'
+    requests (:mod:`..webguard`); create it inside the running loop."""
+    app = web.Application(middlewares=[guard(host)])
     loop = asyncio.get_running_loop()
     changed = asyncio.Condition()
 

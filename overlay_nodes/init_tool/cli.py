@@ -34,7 +34,7 @@ def main(argv=None) -> int:
         return 2
 
     async def app():
-        return make_app(session)
+        return make_app(session, host=a.host)
     try:
         web.run_app(app(), host=a.host, port=a.port,
                     print=lambda *_: print(f'overlay-init: http://{a.host}:{a.port}/',

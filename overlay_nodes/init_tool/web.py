@@ -14,6 +14,7 @@ import cv2
 from aiohttp import web
 
 from ..errors import OverlayError
+from ..webguard import guard
 from .session import InitSession
 
 __all__ = ['make_app', 'PAGE']
@@ -130,9 +131,10 @@ _OPS = {
 }
 
 
-def make_app(session: InitSession) -> web.Application:
-    """The aiohttp application driving ``session`` (operations run one at a time)."""
-    app = web.Application()
+def make_app(session: InitSession, *, host: str = '127.0.0.1') -> web.Application:
+    """The aiohttp application driving ``session`` (operations run one at a time), served
+    on ``host`` and refusing other sites' requests (:mod:`..webguard`)."""
+    app = web.Application(middlewares=[guard(host)])
     lock = asyncio.Lock()
 
     async def page(_request):

@@ -72,7 +72,7 @@ def main(argv=None) -> int:
     spinner.start()
 
     async def app():
-        return make_app(state)
+        return make_app(state, host=args.host)
     code = 0
     try:
         web.run_app(app(), host=args.host, port=args.port, print=lambda *_: node.get_logger()
