@@ -11,10 +11,12 @@ import csv
 import dataclasses
 import json
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
 import optuna
+import sqlalchemy
 import torch
 
 from ..errors import OverlayError
@@ -76,6 +78,10 @@ def main(argv=None) -> int:
     p.add_argument('--limit', type=int, default=0, help='first N cases only (0: all)')
     p.add_argument('--out', required=True, help='folder for trials.csv, best.json, plot')
     p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--storage', default='',
+                   help='Optuna RDB storage URL shared by the workers of one study '
+                   '(default: sqlite:///OUT/study.db; postgresql://... for many machines)')
+    p.add_argument('--study', default='', help='study name (default: the method)')
     a = p.parse_args(argv)
     try:
         cases = read_cases(a.cases)[:a.limit or None]
@@ -98,29 +104,59 @@ def main(argv=None) -> int:
         return float(np.mean(losses))
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    study = optuna.create_study(direction='minimize',
-                                sampler=optuna.samplers.TPESampler(seed=a.seed))
-    study.enqueue_trial(_defaults(a.method))   # the current defaults first: the reference
-    study.optimize(cost, n_trials=a.trials, show_progress_bar=sys.stderr.isatty())
-    names = sorted({k for t in study.trials for k in t.params})
+    try:
+        study = _study(a, out)
+    except (ValueError, ImportError, sqlalchemy.exc.SQLAlchemyError) as exc:
+        print(f'overlay-tune: cannot open the study at {a.storage or "the default storage"} '
+              f'({str(exc).splitlines()[0]})', file=sys.stderr)
+        return 2
+    # The current defaults first (once per study, whichever worker comes first): the
+    # reference every trial is compared with.
+    study.enqueue_trial(_defaults(a.method), skip_if_exists=True)
+    study.optimize(cost, n_trials=a.trials, show_progress_bar=sys.stderr.isatty(),
+                   catch=(OverlayError,))
+    done = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+    names = sorted({k for t in done for k in t.params})
     with open(out / 'trials.csv', 'w', newline='') as f:
         writer = csv.writer(f)
         writer.writerow(['trial', 'cost'] + names)
-        for t in study.trials:
+        for t in done:
             writer.writerow([t.number, t.value] + [t.params.get(k, '') for k in names])
-    best = {'method': a.method, 'cost': study.best_value, 'params': study.best_params,
-            'default_cost': study.trials[0].value, 'cases': len(frames)}
+    defaults = next((t.value for t in done if t.params == _defaults(a.method)), None)
+    best = {'method': a.method, 'study': study.study_name, 'trials': len(done),
+            'cost': study.best_value, 'params': study.best_params,
+            'default_cost': defaults, 'cases': len(frames)}
     (out / 'best.json').write_text(json.dumps(best, indent=2))
     _plot(study, out / 'history.png', a.method)
     print(json.dumps(best))
     return 0
 
 
+def _study(a, out: Path) -> optuna.Study:
+    """The study in its RDB storage, created by the first worker and joined by the others.
+
+    Each finished trial is committed at once, so a killed worker loses only the trial it
+    was running; its heartbeat stops, and another worker marks that trial failed and runs
+    it again.
+    """
+    url = a.storage or f'sqlite:///{(out / "study.db").resolve()}'
+    with warnings.catch_warnings():     # the heartbeat is marked experimental: it is used
+        warnings.simplefilter('ignore', optuna.exceptions.ExperimentalWarning)
+        storage = optuna.storages.RDBStorage(
+            url, heartbeat_interval=30, grace_period=120,
+            heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(
+                max_retry=2))
+    return optuna.create_study(study_name=a.study or a.method, storage=storage,
+                               direction='minimize', load_if_exists=True,
+                               sampler=optuna.samplers.TPESampler(seed=a.seed))
+
+
 def _plot(study: optuna.Study, path: Path, method: str) -> None:
     import matplotlib
     matplotlib.use('Agg')
     import matplotlib.pyplot as plt
-    values = [t.value for t in study.trials if t.value is not None]
+    values = [t.value for t in study.get_trials(
+        deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))]
     fig, ax = plt.subplots(figsize=(6, 3.5))
     ax.plot(values, 'o', label='trial')
     ax.plot(np.minimum.accumulate(values), '-', label='best so far')
