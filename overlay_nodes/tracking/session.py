@@ -12,6 +12,7 @@ Convention: pixels ``(u, v)``; ``T_cam_model`` in metres; times in seconds (mono
 """
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from collections.abc import Callable
@@ -21,7 +22,7 @@ import numpy as np
 
 from ..case import Case, cast_cue_points
 from ..errors import OverlayError
-from ..geometry import CameraModel, project_points
+from ..geometry import CameraModel, invert_pose, pose_distance, project_points, transform_points
 from .resume_state import ResumeState
 from .surface import SurfaceResult, SurfaceSettings, SurfaceTracker, fit_pose, predict_pose
 from .tracker import KeypointTracker, TrackerSettings, TrackResult, homography_between
@@ -34,6 +35,11 @@ __all__ = ['TrackingSession', 'TrackingState', 'FrameOutcome', 'VIEW_KEEP_PERIOD
 VIEW_KEEP_PERIOD_S = 0.2
 # A cue whose points fit one pose this well gives the pose alone (pixels RMS).
 WELL_TRACKED_RMS_PX = 2.0
+# The features' frame is corrected into the cue's by at most this much (points 3 cm from
+# the model origin, as the registration's jumps are measured): more means one of the two
+# poses was wrong when they were compared.
+MAX_CORRECTION_M = 0.005
+CORRECTION_RADIUS_M = 0.03
 
 
 class TrackingState(enum.IntEnum):
@@ -93,6 +99,9 @@ class TrackingSession:
         self.surface: SurfaceTracker | None = None
         self.surface_key: tuple[np.ndarray, int] | None = None   # key frame, its stamp
         self.cue_weak = False      # the last frame's cue did not give a pose on its own
+        # The features' pose into the cue's, in the model frame (see _track_both); None
+        # while the cue gives the pose, or when the two were never compared.
+        self.correction: np.ndarray | None = None
         if self.cached_key is not None:
             self.surface_key = (self.cached_key, 0)
 
@@ -230,20 +239,50 @@ class TrackingSession:
 
         While the cue is well tracked its pose places the features (no image work). When
         it is not, the features are tracked and give the pose; the cue is then predicted,
-        from the next frame on, where that pose projects it."""
+        from the next frame on, where that pose projects it.
+
+        The two poses differ where the model is aligned by hand: the features span much
+        more of the organ than the cue, and a model that is off by millimetres fits them
+        at another pose than it fits the cue. On the frame the cue turns weak both are
+        known (the cue's predicted from its last two), and the difference is kept in the
+        model frame, ``D = inv(T_features) @ T_cue``: the features' pose and their model
+        points are carried into the cue's frame while the cue is weak, so that the cue is
+        predicted where it reappears and the pose shown does not jump."""
         self._start_surface()
         hint = None
         if self.surface is not None and self.cue_weak:
-            hint = self._hint(predict_pose(self.surface.poses, stamp_ns))
+            hint = self._hint(self._corrected(predict_pose(self.surface.poses, stamp_ns)))
         result = self.tracker.track(gray, hint)
         if self.surface is None:
             return result, None
         T = self._cue_pose(result)
-        self.cue_weak = T is None
+        was_weak, self.cue_weak = self.cue_weak, T is None
         if T is not None:
             self.surface.follow(gray, stamp_ns, T)
+            self.correction = None
             return result, None
-        return result, self.surface.track(gray, stamp_ns)
+        T_cue = None if was_weak else predict_pose(self.surface.poses, stamp_ns)
+        surface = self.surface.track(gray, stamp_ns)
+        if T_cue is not None and surface.T_cam_model is not None:
+            D = invert_pose(surface.T_cam_model) @ T_cue
+            far = pose_distance(np.eye(4), D, radius=CORRECTION_RADIUS_M) > MAX_CORRECTION_M
+            self.correction = None if far else D
+        if surface.redetected:
+            self.correction = None       # found again from the bank: another frame
+        return result, self._correct(surface)
+
+    def _corrected(self, T: np.ndarray | None) -> np.ndarray | None:
+        """The features' pose ``T`` in the cue's frame."""
+        return T if T is None or self.correction is None else T @ self.correction
+
+    def _correct(self, surface: SurfaceResult) -> SurfaceResult:
+        """The features with their model points in the cue's frame: PnP on them gives
+        ``T_features @ D``."""
+        if self.correction is None:
+            return surface
+        points = transform_points(invert_pose(self.correction), surface.points)
+        return dataclasses.replace(surface, points=points,
+                                   T_cam_model=self._corrected(surface.T_cam_model))
 
     def _cue_pose(self, result: TrackResult) -> np.ndarray | None:
         """The pose of a well-tracked cue (most points, fitting one pose), or None."""

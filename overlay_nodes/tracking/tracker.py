@@ -9,6 +9,13 @@ frame's texture, so frame-to-frame drift does not accumulate, and a lost point i
 again once its texture reappears near its prediction (checked by forward-backward error and
 normalised cross-correlation with the warped key-frame patch).
 
+The key frame's texture stops correlating once the view has turned far from it (the
+perspective, the light and the specular highlights have changed): a few recent views of
+the cue, kept while it was tracked, are the other templates. A point that the key frame
+does not confirm may be confirmed by the newest view that holds it, warped into the frame
+in the same way; the positions kept with a view are the tracked ones, so a point drifts
+only by what each renewal adds, and not at all while the key frame confirms it.
+
 Convention: points are (N, 2) float pixels ``(u, v)``; images are (H, W) uint8 grey.
 """
 from __future__ import annotations
@@ -88,6 +95,12 @@ _ANCHOR_LEVELS = 2
 # While a hinted cue does not lock on, its point-by-point search runs this often (frames):
 # it costs several frames' tracking time.
 SEARCH_EVERY = 15
+# A recent view of the cue is kept at most this often (frames), from a frame where at
+# least this share of the cue was confirmed, and so many are kept: each renewal can add a
+# little drift, and a point lost in the newest view may still be held by an older one.
+RECENT_EVERY = 10
+RECENT_SHARE = 0.5
+RECENT_VIEWS = 3
 # While lost, the cue's region (CueDetector) and the surface features' bank
 # (SurfaceTracker) are matched by descriptors on every this-many-th frame: a whole-frame
 # detection costs more than a tracked frame.
@@ -124,6 +137,8 @@ class KeypointTracker:
         self._hinted_misses = 0    # frames the surface pose's prediction did not lock on
         self._detector: CueDetector | None = None
         self._lost_frames = 0      # frames in a row with the cue lost
+        self._recent: list[_View] = []   # the cue's recent views, newest first
+        self._since_recent = 0
 
     @property
     def initialised(self) -> bool:
@@ -147,6 +162,7 @@ class KeypointTracker:
         self._last_H = np.eye(3)
         self._detector = CueDetector(gray, points, 2 * self.settings.support_margin_px)
         self._lost_frames = 0
+        self._recent, self._since_recent = [], 0
         return TrackResult(points.copy(), np.full(len(points), PointStatus.TRACKED, np.uint8),
                            np.ones(len(points)))
 
@@ -203,6 +219,13 @@ class KeypointTracker:
             H = self._relocate(raw, self._last_H if H is None else H)
         points, accept, fb, ncc = self._refine_all(gray, H, estimate, good,
                                                    hinted=H is hint_H)
+        k = self._num_cue
+        if hint_H is not None and H is not hint_H and not accept[:k].all():
+            # A homography from the few points still tracked extrapolates poorly to the
+            # others; the pose's prediction may place them better.
+            retry = self._refine_all(gray, hint_H, estimate, good, hinted=True)
+            if retry[1][:k].sum() > accept[:k].sum():
+                H, (points, accept, fb, ncc) = hint_H, retry
         if accept.sum() < 4:
             # The frame-to-frame estimates misled the homography (e.g. after a jump).
             H2 = (hint_H if hint_H is not None and H is not hint_H
@@ -236,6 +259,7 @@ class KeypointTracker:
             self._last_H = H          # only a homography that the texture confirmed
             self._resuming = False
             self._hinted_misses = 0
+        self._keep_recent(gray, H, points, accept)
         status = np.full(n, PointStatus.LOST, np.uint8)
         status[accept] = np.where(self._prev_visible[accept], PointStatus.TRACKED,
                                   PointStatus.RECOVERED)
@@ -244,7 +268,6 @@ class KeypointTracker:
             np.clip(1 - fb[accept] / s.fb_threshold_px, 0, 1) * 0.5 + 0.5
         self._prev_gray, self._prev_points = gray, points.copy()
         self._prev_visible = status != PointStatus.LOST
-        k = self._num_cue
         return TrackResult(points[:k], status[:k], confidence[:k])
 
     def _refine_all(self, gray, H, estimate, good, hinted: bool = False):
@@ -260,12 +283,44 @@ class KeypointTracker:
         good = good & (np.linalg.norm(estimate - pred, axis=1) <= s.max_residual_px)
         guess = np.where(good[:, None], estimate, pred)
         points, fb, ncc = self._anchor(gray, H, pred, guess)
+        accept = self._passes(points, fb, ncc, pred, good, hinted)
+        # A cue point the key frame does not confirm is tried against the newest recent
+        # view that holds it (the support corners against the key frame only: they only
+        # steady the homography, and each try costs a Lucas-Kanade pass).
+        untried = np.zeros(len(pred), bool)
+        untried[:self._num_cue] = ~accept[:self._num_cue]
+        for view in self._recent:
+            wanted = untried & view.confirmed
+            if not wanted.any():
+                continue
+            untried &= ~view.confirmed
+            other = self._anchor(gray, H, pred, guess, view, wanted=wanted)
+            better = self._passes(other[0], *other[1:], pred, good, hinted) & ~accept
+            for mine, theirs in zip((points, fb, ncc), other):
+                mine[better] = theirs[better]
+            accept |= better
+        return np.where(accept[:, None], points, pred), accept, fb, ncc
+
+    def _passes(self, points, fb, ncc, pred, good, hinted) -> np.ndarray:
+        """The points that a refinement confirms (see :meth:`_refine_all`)."""
+        s = self.settings
         moved = np.linalg.norm(points - pred, axis=1)
         accept = (fb < s.fb_threshold_px) & (ncc >= s.min_ncc)
         accept &= good | (moved <= s.recover_radius_px)
         if hinted:
             accept |= (fb < s.fb_threshold_px) & (ncc >= s.relocate_ncc) & (moved <= s.hint_px)
-        return np.where(accept[:, None], points, pred), accept, fb, ncc
+        return accept
+
+    def _keep_recent(self, gray, H, points, accept) -> None:
+        """Keep this frame (prepared) as a recent view when enough of the cue was
+        confirmed in it and the last one is :data:`RECENT_EVERY` frames old."""
+        self._since_recent += 1
+        k = self._num_cue
+        if self._since_recent < RECENT_EVERY or accept[:k].sum() < max(4, RECENT_SHARE * k):
+            return
+        self._since_recent = 0
+        view = _View(gray.copy(), points.copy(), accept.copy(), np.linalg.inv(H))
+        self._recent = [view] + self._recent[:RECENT_VIEWS - 1]
 
     def _prepare(self, gray: np.ndarray, around: np.ndarray | None = None) -> np.ndarray:
         """High-pass the frame: the headlight's shading moves with the camera, not with the
@@ -358,13 +413,24 @@ class KeypointTracker:
         shift = np.median(estimate[good] - self._key_points[good], axis=0)
         return np.array([[1, 0, shift[0]], [0, 1, shift[1]], [0, 0, 1]], np.float64)
 
-    def _anchor(self, gray, H, pred, guess):
-        """Refine from the key frame warped into this view; (points, fb error, ncc)."""
+    def _anchor(self, gray, H, pred, guess, view: _View | None = None, wanted=None):
+        """Refine from the key frame (or ``view``) warped into this frame by ``H`` (from
+        the key frame); (points, fb error, ncc). ``wanted``: the points to refine (all)."""
         s = self.settings
         n = len(pred)
         fb, ncc = np.full(n, np.inf), np.full(n, -1.0)
         h, w = gray.shape
+        template, start = self._key_gray, pred
+        if view is not None:
+            # The view's own positions, carried by the same motion: where its texture lies
+            # once warped.
+            template, H = view.gray, H @ view.to_key
+            start = cv2.perspectiveTransform(view.points.reshape(-1, 1, 2), H).reshape(-1, 2)
         inside = np.all((pred >= 0) & (pred <= [w - 1, h - 1]), axis=1)
+        if wanted is not None:
+            inside &= wanted
+        if view is not None:
+            inside &= np.all((start >= 0) & (start <= [w - 1, h - 1]), axis=1)
         points = guess.copy()
         if not inside.any():
             return points, fb, ncc
@@ -374,18 +440,32 @@ class KeypointTracker:
         reach = 2 ** _ANCHOR_LEVELS * (s.win_size // 2 + 2) + int(np.ceil(s.recover_radius_px))
         x0, y0, x1, y1 = roi(np.vstack([pred[inside], guess[inside]]), reach, gray.shape)
         shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64)
-        warped = cv2.warpPerspective(self._key_gray, shift @ H, (x1 - x0, y1 - y0),
+        warped = cv2.warpPerspective(template, shift @ H, (x1 - x0, y1 - y0),
                                      flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         idx = np.flatnonzero(inside)
+        if not idx.size:
+            return points, fb, ncc
         # The guess is within a few pixels, a recovered point's within recover_radius_px:
         # two pyramid levels above the base. With one, the default bag's instrument
         # occlusion left 3 of 8 points in three frames (4 or more with two).
         crop = gray[y0:y1, x0:x1]
-        new, err = self._flow(warped, crop, (x0, y0), pred[idx], guess[idx],
+        new, err = self._flow(warped, crop, (x0, y0), start[idx], guess[idx],
                               max_level=_ANCHOR_LEVELS)
         points[idx], fb[idx] = new, err
-        ncc[idx] = _ncc(warped, pred[idx] - [x0, y0], crop, new - [x0, y0], s.patch_px // 2)
+        ncc[idx] = _ncc(warped, start[idx] - [x0, y0], crop, new - [x0, y0], s.patch_px // 2)
         return points, fb, ncc
+
+
+@dataclass(frozen=True)
+class _View:
+    """A recent frame of the cue (prepared), where its points were (all of them, the
+    support corners too), which of them it confirmed, and the homography from it back
+    into the key frame."""
+
+    gray: np.ndarray
+    points: np.ndarray
+    confirmed: np.ndarray
+    to_key: np.ndarray
 
 
 def highpass(gray: np.ndarray, k: int, dst: np.ndarray | None = None) -> np.ndarray:

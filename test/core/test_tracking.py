@@ -166,3 +166,40 @@ def test_the_cue_is_found_again_after_a_gap_in_the_video(tmp_path):
             assert result.visible.sum() >= 4, f'frame {i}: the cue is still lost'
             errors.append(np.linalg.norm(result.points - true, axis=1)[result.visible].max())
     assert max(errors) < 2.0
+
+
+def test_the_cue_is_held_while_the_view_turns_far_from_the_key_frame(tmp_path):
+    """A fast, wide camera path: after a second the key frame's texture, warped, no longer
+    correlates with most of the cue (with the key frame as the only template, fewer than
+    half its points were held in more than half of the frames). The recent views keep it,
+    where it truly is."""
+    import dataclasses
+
+    from overlay_nodes.case import cast_cue_points, load_case
+    from overlay_nodes.evaluation.load import read_stream
+    from overlay_nodes.geometry import CameraModel, pose_from_msg, project_points
+    from overlay_nodes.imaging import frame_to_gray
+    from overlay_nodes.io import bagio
+    from overlay_nodes.synthetic.surgery import SurgerySpec, make_surgery
+    from overlay_nodes.tracking.session import TrackingSession
+    from overlay_nodes.tracking.tracker import TrackerSettings
+    bag, case_path = make_surgery(tmp_path, SurgerySpec(width=480, height=270, seconds=4.0,
+                                                        fps=30.0, seed=21, motion=1.8,
+                                                        instrument=False))
+    case = load_case(case_path)
+    images, info, truth = read_stream(bag)
+    camera = CameraModel.from_fields(info.k, info.d, info.width, info.height)
+    stamps = [bagio.stamp_ns(m.header.stamp) for m in images]
+    # Where the cue truly is: its key-frame pixels cast with the true key-frame pose.
+    true_key = pose_from_msg(truth[stamps[0]].pose)
+    cue_3d = np.concatenate(cast_cue_points(
+        dataclasses.replace(case, keyframe_T_cam_model=true_key), camera))
+    session = TrackingSession(case, TrackerSettings(), keyframe_stamp_ns=stamps[0])
+    held, errors = [], []
+    for stamp, msg in zip(stamps, images):
+        result = session.process(frame_to_gray(msg), stamp).result
+        true, _ = project_points(camera, pose_from_msg(truth[stamp].pose), cue_3d)
+        held.append(result.visible.mean() >= 0.5)
+        errors.extend(np.linalg.norm(result.points - true, axis=1)[result.visible])
+    assert np.mean(held) >= 0.95, np.mean(held)
+    assert np.median(errors) < 1.0 and np.percentile(errors, 95) < 2.0
