@@ -6,8 +6,12 @@ Every recording is rendered once into OUT/recordings/, replayed with overlay-lau
 judged against its ground truth, with the surface features on (tracker
 surface.features: 160); with --compare-without-features each is also replayed with them
 off, as they are by default. Prints a table, writes OUT/suite_<split>.json and a plot.
+With --cores the recordings are tracked and registered by the cores in this process,
+every frame in turn: the method's figures, whatever the machine's speed (through the
+graph a busy tracker skips frames).
 
     python bench/tracking_suite.py --split B --out out/suite      # about 1 min a recording
+    python bench/tracking_suite.py --split B --out out/suite --cores
 """
 from __future__ import annotations
 
@@ -20,10 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
-from overlay_nodes.evaluation.suite import SPLITS, judge_run, suite_spec
+from overlay_nodes.evaluation.suite import SPLITS, judge_run, replay_cores, suite_spec
 from overlay_nodes.synthetic.surgery import make_surgery
 
-FEATURES = 'tracker:\n  ros__parameters:\n    surface:\n      features: 160\n'
+FEATURES_ON = 160
+FEATURES = f'tracker:\n  ros__parameters:\n    surface:\n      features: {FEATURES_ON}\n'
 
 
 def _replay(bag, case, out: Path, params: Path | None) -> None:
@@ -44,6 +49,8 @@ def main(argv=None) -> int:
     p.add_argument('--out', default='out/suite')
     p.add_argument('--limit', type=int, default=0, help='first N recordings only (0: all)')
     p.add_argument('--compare-without-features', action='store_true')
+    p.add_argument('--cores', action='store_true',
+                   help='track and register in this process, every frame (no graph)')
     a = p.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -62,11 +69,14 @@ def main(argv=None) -> int:
             make_surgery(rec, spec)
         for name, params in variants.items():
             run_dir = out / 'runs' / f'seed_{seed}_{name.replace(" ", "_")}'
-            shutil.rmtree(run_dir, ignore_errors=True)
             print(f'[{k + 1}/{len(seeds)}] replaying seed {seed} ({name})', file=sys.stderr,
                   flush=True)
-            _replay(rec / 'bag', rec / 'case' / 'case.yaml', run_dir, params)
-            figures = judge_run(run_dir / 'run', rec / 'case' / 'case.yaml', spec)
+            if a.cores:
+                figures = replay_cores(rec, spec, features=0 if params is None else FEATURES_ON)
+            else:
+                shutil.rmtree(run_dir, ignore_errors=True)
+                _replay(rec / 'bag', rec / 'case' / 'case.yaml', run_dir, params)
+                figures = judge_run(run_dir / 'run', rec / 'case' / 'case.yaml', spec)
             results.append({'seed': seed, 'variant': name, 'motion': spec.motion,
                             'cover_s': spec.cover_cue_s, 'cut': spec.drop_frames,
                             'keyframe_error': spec.keyframe_error,
@@ -88,9 +98,10 @@ def main(argv=None) -> int:
               f"{int((back <= 3).sum())}/{len(rs)}, p95 {np.percentile(back, 95):.0f}; "
               f"median TRE over the key frame's {np.median(excess):+.2f} mm; "
               f"wrong REGISTERED {100 * max(r['wrong_registered'] for r in rs):.1f}% at most")
-    (out / f'suite_{a.split}.json').write_text(json.dumps(results, indent=2))
-    _plot(results, out / f'suite_{a.split}.png', a.split)
-    print(f'results: {out / f"suite_{a.split}.json"}, plot: {out / f"suite_{a.split}.png"}')
+    stem = f'suite_{a.split}' + ('_cores' if a.cores else '')
+    (out / f'{stem}.json').write_text(json.dumps(results, indent=2))
+    _plot(results, out / f'{stem}.png', a.split)
+    print(f'results: {out / f"{stem}.json"}, plot: {out / f"{stem}.png"}')
     return 0
 
 

@@ -34,6 +34,10 @@ from .views import ModelSurface, ReferenceView, make_view, match_views
 
 __all__ = ['SurfaceSettings', 'SurfaceResult', 'SurfaceTracker', 'predict_pose', 'fit_pose']
 
+# The first refinement of features placed by another pose may move them this many times
+# anchor_px.
+PLACED_REACH = 3
+
 
 @dataclass(frozen=True)
 class SurfaceSettings:
@@ -192,6 +196,7 @@ class SurfaceTracker:
         self._executor: ThreadPoolExecutor | None = None
         self._pending: Future | None = None   # a view being made
         self._lost = 0                         # frames lost in a row
+        self._placed = False                   # the features were placed by a pose
 
     @property
     def started(self) -> bool:
@@ -226,6 +231,7 @@ class SurfaceTracker:
         where that pose projects them, and no image work is done unless a view is due."""
         self._prev, self._prev_raw, self._lost = None, gray, 0
         self._pixels, _ = project_points(self.camera, T_cam_model, self._points)
+        self._placed = True
         self.poses = (self.poses + [(int(stamp_ns), T_cam_model)])[-2:]
         self._maybe_add_view(None, T_cam_model, len(self._points))
 
@@ -241,8 +247,13 @@ class SurfaceTracker:
         if T is not None and self.settings.anchor:
             # Frame-to-frame flow drifts; each feature is refined against the view it was
             # seeded on, warped to this frame by the pose, and the pose solved again.
-            pixels, ok = self._anchor(gray, T, pixels, ok)
+            # Features placed by another pose (the cue's) start where the model, aligned
+            # by hand, puts them, not on their texture: the first refinement may move
+            # them further.
+            reach = self.settings.anchor_px * (PLACED_REACH if self._placed else 1)
+            pixels, ok = self._anchor(gray, T, pixels, ok, reach)
             T, inliers = self._pose(self._points[ok], pixels[ok], T)
+        self._placed = False
         if T is None:
             # Matching the whole frame against the bank costs several frames' time: while
             # lost, it is tried on every REDETECT_EVERY-th frame.
@@ -327,7 +338,8 @@ class SurfaceTracker:
         ok &= np.all((new >= 0) & (new <= [w - 1, h - 1]), axis=1)
         return new, ok
 
-    def _anchor(self, gray: np.ndarray, T: np.ndarray, pixels: np.ndarray, ok: np.ndarray):
+    def _anchor(self, gray: np.ndarray, T: np.ndarray, pixels: np.ndarray, ok: np.ndarray,
+                anchor_px: float):
         """Refine the features from their views: each view, warped into this frame by
         the homography that the pose ``T`` gives its features, is matched by Lucas-Kanade
         around where the flow put them; a feature the refinement moves more than
@@ -339,7 +351,7 @@ class SurfaceTracker:
         groups: dict[int, list[int]] = {}
         for i in np.flatnonzero(ok & (depth > 0)):
             groups.setdefault(id(self._owners[i]), []).append(i)
-        reach = 4 * (s.win_size // 2 + 2) + int(np.ceil(s.anchor_px))
+        reach = 4 * (s.win_size // 2 + 2) + int(np.ceil(anchor_px))
         for members in groups.values():
             idx = np.array(members)
             if len(idx) < 4:
@@ -363,7 +375,7 @@ class SurfaceTracker:
                 flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **dict(self._lk, maxLevel=2))
             new = new.reshape(-1, 2).astype(np.float64) + [x0, y0]
             good = (st.ravel() == 1) & (np.linalg.norm(new - pixels[idx], axis=1)
-                                        <= s.anchor_px)
+                                        <= anchor_px)
             out[idx[good]] = new[good]
             keep[idx[~good]] = False
         return out, keep

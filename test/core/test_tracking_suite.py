@@ -1,0 +1,42 @@
+"""A short version of the tracking suite (bench/tracking_suite.py): one recording drawn
+by the suite's generator — a fast camera path, an occluder over the whole cue, a key
+frame aligned by hand that is off — tracked and registered by the cores, every frame,
+and held to the suite's targets."""
+import dataclasses
+
+import pytest
+
+from overlay_nodes.evaluation.suite import SPLITS, replay_cores, suite_spec
+from overlay_nodes.synthetic.surgery import make_surgery
+
+SEED = 5      # split A: the tuning split
+
+
+@pytest.fixture(scope='module')
+def recording(tmp_path_factory):
+    spec = suite_spec(SEED, width=480, height=270, seconds=4.0)
+    out = tmp_path_factory.mktemp('suite')
+    make_surgery(out, spec)
+    return out, spec
+
+
+def test_the_seed_is_in_the_tuning_split():
+    assert SEED in SPLITS['A'] and SEED not in SPLITS['B']
+
+
+def test_a_suite_recording_meets_the_tracking_targets(recording):
+    out, spec = recording
+    assert spec.cover_cue_s and spec.keyframe_error[0] > 1.0    # the case is a hard one
+    figures = replay_cores(out, spec)
+    assert figures['posed'] >= 0.98, figures
+    assert figures['recovery_frames'] <= 3, figures
+    assert figures['tre_p50'] <= figures['keyframe_tre'] + 0.3, figures
+    assert figures['wrong_registered'] == 0 and figures['drawn_far'] == 0, figures
+
+
+def test_without_surface_features_the_occluded_cue_loses_the_pose(recording):
+    """What the features are for: the cue alone has no pose while it is covered."""
+    out, spec = recording
+    figures = replay_cores(out, dataclasses.replace(spec), features=0)
+    hidden = (spec.cover_cue_s[1] - spec.cover_cue_s[0]) / spec.seconds
+    assert figures['posed'] <= 1 - 0.8 * hidden, figures
