@@ -11,6 +11,7 @@ import csv
 import dataclasses
 import json
 import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -27,6 +28,7 @@ from .cases_io import load_frame, read_cases
 __all__ = ['reference_loss', 'main']
 
 TUNABLE = ('silhouette', 'lm', 'hybrid')
+STORAGE_TRIES = 5       # opening the study, when workers start together
 
 
 def reference_loss(frame, T: np.ndarray) -> float:
@@ -139,6 +141,18 @@ def _study(a, out: Path) -> optuna.Study:
     was running; its heartbeat stops, and another worker marks that trial failed and runs
     it again.
     """
+    for attempt in range(STORAGE_TRIES):
+        try:
+            return _open_study(a, out)
+        except sqlalchemy.exc.IntegrityError:
+            # Workers started together race to create the storage's tables; the one that
+            # loses finds them made on its next try.
+            if attempt == STORAGE_TRIES - 1:
+                raise
+            time.sleep(0.5 * (attempt + 1))
+
+
+def _open_study(a, out: Path) -> optuna.Study:
     url = a.storage or f'sqlite:///{(out / "study.db").resolve()}'
     with warnings.catch_warnings():     # the heartbeat is marked experimental: it is used
         warnings.simplefilter('ignore', optuna.exceptions.ExperimentalWarning)

@@ -36,7 +36,11 @@ def run(plan: GraphPlan, *, log_dir: Path, connect_timeout_s: float = 60.0,
     """
     env = join_graph()
     import rclpy
-    rclpy.init(args=[])
+    from rclpy.signals import SignalHandlerOptions
+    # SIGINT and SIGTERM raise KeyboardInterrupt here (see main), wherever they land: with
+    # rclpy's own handler, one landing in spin_once shut the context down instead, and the
+    # launcher ended with an uncaught ExternalShutdownException, not as interrupted.
+    rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node('overlay_launch')
     graph = Graph(plan, log_dir, env)
     supervisor = Supervisor(node, graph, progress)

@@ -44,6 +44,11 @@ class RegistrationNode(Node):
     def __init__(self, **kwargs):
         super().__init__('registration', **kwargs)
         self.settings, pnp, silhouette = declare_node_settings(self, 'registration')
+        if self.settings.method != 'pnp':
+            # Before the endpoints: the launcher starts the replay once they are found, and
+            # torch's imports (seconds) would otherwise delay the first frames' poses.
+            from ..registration.silhouette import preload
+            preload()
         # The silhouette methods' worker yields the cores to the display's stages when
         # they are short (a third of their share), without being starved when they are not.
         self.worker = LatestWorker(self._register, lambda exc: self.get_logger().error(

@@ -39,7 +39,7 @@ from .soft_render import (Grid, SoftSilhouetteRenderer, axis_angle_to_matrix,
                           grid_intrinsics, matrix_to_rotation_6d, project,
                           rotation_6d_to_matrix)
 
-__all__ = ['AdamSettings', 'LMSettings', 'SilhouetteProblem', 'SilhouetteResult',
+__all__ = ['AdamSettings', 'LMSettings', 'SilhouetteProblem', 'SilhouetteResult', 'preload',
            'fit_adam', 'fit_lm']
 
 _REACH = 3.0      # the blur's reach, in sqrt(sigma): beyond it an edge does not show
@@ -238,6 +238,12 @@ def _iou(render: torch.Tensor, target: torch.Tensor,
 
 def _pose(R: torch.Tensor, t: torch.Tensor) -> np.ndarray:
     return make_pose(R.detach().double().numpy(), t.detach().double().numpy())
+
+
+def preload() -> None:
+    """Load what the first fit would: building the first optimiser imports
+    ``torch._dynamo``, seconds of imports that should not fall on a frame."""
+    torch.optim.Adam([torch.zeros(1, requires_grad=True)])
 
 
 def fit_adam(problem: SilhouetteProblem, T_init: np.ndarray,
