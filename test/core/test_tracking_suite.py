@@ -2,8 +2,6 @@
 by the suite's generator — a fast camera path, an occluder over the whole cue, a key
 frame aligned by hand that is off — tracked and registered by the cores, every frame,
 and held to the suite's targets."""
-import dataclasses
-
 import pytest
 
 from overlay_nodes.evaluation.suite import SPLITS, replay_cores, suite_spec
@@ -37,6 +35,6 @@ def test_a_suite_recording_meets_the_tracking_targets(recording):
 def test_without_surface_features_the_occluded_cue_loses_the_pose(recording):
     """What the features are for: the cue alone has no pose while it is covered."""
     out, spec = recording
-    figures = replay_cores(out, dataclasses.replace(spec), features=0)
+    figures = replay_cores(out, spec, features=0)
     hidden = (spec.cover_cue_s[1] - spec.cover_cue_s[0]) / spec.seconds
     assert figures['posed'] <= 1 - 0.8 * hidden, figures

@@ -206,14 +206,14 @@ def test_sigint_mid_replay_leaves_a_readable_bag(small_surgery, tmp_path):
                              '--case', str(case), '--record', str(out), '--rate', '0.3',
                              '--log-dir', str(tmp_path / 'logs')],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    ingest_log = tmp_path / 'logs' / 'ingest.log'
-    end = time.monotonic() + 60
-    while time.monotonic() < end and not (ingest_log.exists()
-                                          and 'ready' in ingest_log.read_text()):
-        time.sleep(0.3)
-    time.sleep(6.0)                  # into the replay, which takes 10 s at 0.3x
+    # The launcher says 'replaying' as it starts the replay (10 s at 0.3x); a node's own
+    # 'ready' comes before the graph has connected, by a time that varies with the load.
+    first = proc.stderr.readline()
+    assert 'replaying' in first, first
+    time.sleep(3.0)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
+    err = first + err
     assert proc.returncode == 130, err
     assert 'interrupted' in err
     count = sum(1 for _ in bagio.iter_messages(out, [graph.OVERLAY_COMPRESSED.path]))
