@@ -113,6 +113,9 @@ def main(argv=None) -> int:
     stamp = datetime.now().strftime('overlay_%Y%m%d_%H%M%S')
     log_dir = Path(a.log_dir) if a.log_dir else \
         Path(os.environ.get('ROS_LOG_DIR', Path.home() / '.ros' / 'log')) / stamp
+    # Also SIGINT: a launcher started in the background of a script inherits it ignored,
+    # and would then run on after Ctrl-C or a supervisor's SIGINT.
+    signal.signal(signal.SIGINT, _interrupt)
     signal.signal(signal.SIGTERM, _interrupt)
     try:
         plan = plan_graph(a.bag, a.case, method=a.method, record=a.record, rate=a.rate,
