@@ -34,7 +34,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def profile(bag, case) -> dict[str, float]:
     """Median ms per frame of each piece."""
     images, info, truth = read_stream(bag)
-    camera = CameraModel.from_fields(info.k, info.d, info.width, info.height)
+    camera = CameraModel.from_info(info)
     model = OverlayModel.from_structures(load_case(case).structures)
     load_kernels()
     pool = ThreadPoolExecutor(1)

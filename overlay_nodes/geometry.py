@@ -5,7 +5,10 @@ Convention:
     optical frame (x right, y down, z forward): ``p_cam = R @ p_model + t``, exactly what
     ``cv2.solvePnP`` returns as ``rvec``/``tvec``. Lengths are metres. Pixels are
     ``(u, v)``, u right, v down, pixel centres at integer coordinates. ``K`` is the
-    row-major 3x3 intrinsic matrix; ``dist`` are OpenCV plumb_bob coefficients.
+    row-major 3x3 intrinsic matrix; ``dist`` are OpenCV's coefficients of the raw image
+    (``plumb_bob``: 5, ``rational_polynomial``: 8, in ``sensor_msgs/CameraInfo`` order).
+    "Ideal" pixels are where a point would appear through the same ``K`` without
+    distortion: rendering happens there, and :mod:`.render.lens` maps it to raw pixels.
     Quaternions are ``(x, y, z, w)`` as in ``geometry_msgs/Quaternion``.
 """
 from __future__ import annotations
@@ -19,7 +22,8 @@ from scipy.spatial.transform import Rotation
 from .errors import OverlayError
 
 __all__ = [
-    'CameraModel', 'make_pose', 'invert_pose', 'transform_points', 'is_rigid', 'check_rigid',
+    'CameraModel', 'DISTORTION_MODELS', 'make_pose', 'invert_pose',
+    'transform_points', 'is_rigid', 'check_rigid',
     'pose_from_rvec_tvec', 'rvec_tvec_from_pose', 'pose_from_quaternion', 'pose_from_msg',
     'quaternion_from_pose', 'rotation_angle_deg', 'pose_distance', 'project_points',
     'reprojection_rms_px',
@@ -27,9 +31,17 @@ __all__ = [
 ]
 
 
+# Inverting the distortion is iterative; OpenCV's default of 5 steps leaves pixels of
+# error near the corners of a strongly distorted endoscope image.
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
+
+# sensor_msgs/CameraInfo distortion models OpenCV projects with, and their lengths.
+DISTORTION_MODELS = {'plumb_bob': (0, 4, 5), 'rational_polynomial': (8,)}
+
+
 @dataclass(frozen=True)
 class CameraModel:
-    """A calibrated pinhole camera (``sensor_msgs/CameraInfo`` plumb_bob)."""
+    """A calibrated camera: pinhole ``K`` and the lens distortion of the raw image."""
 
     K: np.ndarray          # (3, 3)
     dist: np.ndarray       # (N,), N in {0, 4, 5, 8, ...}
@@ -37,14 +49,64 @@ class CameraModel:
     height: int
 
     @staticmethod
-    def from_fields(k, d, width: int, height: int) -> 'CameraModel':
-        """Build from CameraInfo fields (``k`` row-major 9 values, ``d`` coefficients)."""
+    def from_fields(k, d, width: int, height: int, *, distortion_model: str = '',
+                    p=None, rectified: bool = False) -> 'CameraModel':
+        """Build from CameraInfo fields (``k`` row-major 9 values, ``d`` coefficients).
+
+        ``distortion_model`` names ``d`` (empty, as older drivers leave it: by its
+        length); another model than those OpenCV projects with is refused. ``rectified``: the
+        image is already rectified (``image_rect``), so the camera is ``p``'s left 3x3
+        with no distortion, as camera_info's semantics have it.
+        """
+        if rectified:
+            P = np.asarray(p if p is not None else [], dtype=np.float64).ravel()
+            if len(P) != 12 or not P[0] > 0:
+                raise OverlayError('a rectified image needs camera_info.p (3x4); it has '
+                                   f'{len(P)} values')
+            k, d = P.reshape(3, 4)[:, :3], ()
         K = np.asarray(k, dtype=np.float64).reshape(3, 3)
         if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise OverlayError(f'camera_info has no valid intrinsics: K={K.tolist()}')
         if int(width) <= 0 or int(height) <= 0:
             raise OverlayError(f'camera_info has no image size: {width}x{height}')
-        return CameraModel(K, np.asarray(d, dtype=np.float64).ravel(), int(width), int(height))
+        dist = np.asarray(d, dtype=np.float64).ravel()
+        model = distortion_model or ('rational_polynomial' if len(dist) == 8 else 'plumb_bob')
+        if not rectified and np.any(dist):
+            if model not in DISTORTION_MODELS:
+                raise OverlayError(f'camera_info distortion_model {model!r} is not supported '
+                                   f'(supported: {", ".join(DISTORTION_MODELS)}; or give '
+                                   'rectified images)')
+            if len(dist) not in DISTORTION_MODELS[model]:
+                raise OverlayError(f'camera_info {model} needs '
+                                   f'{" or ".join(map(str, DISTORTION_MODELS[model]))} '
+                                   f'coefficients, d has {len(dist)}')
+            if not np.all(np.isfinite(dist)):
+                raise OverlayError(f'camera_info d is not finite: {dist.tolist()}')
+        return CameraModel(K, dist if np.any(dist) else np.zeros(5), int(width), int(height))
+
+    @staticmethod
+    def from_info(info, *, rectified: bool = False) -> 'CameraModel':
+        """Build from a ``sensor_msgs/CameraInfo`` (an rclpy or a rosbags message)."""
+        return CameraModel.from_fields(info.k, info.d, info.width, info.height,
+                                       distortion_model=info.distortion_model, p=info.p,
+                                       rectified=rectified)
+
+    @property
+    def distorted(self) -> bool:
+        """Whether the raw image has lens distortion."""
+        return bool(np.any(self.dist))
+
+    def pinhole(self) -> 'CameraModel':
+        """The same ``K`` and size without distortion: the camera of ideal pixels."""
+        return CameraModel(self.K, np.zeros(5), self.width, self.height)
+
+    def ideal_pixels(self, points_px: np.ndarray) -> np.ndarray:
+        """Raw pixels (N, 2) as ideal pixels (N, 2): where they appear without distortion."""
+        pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
+        if not self.distorted or not len(pts):
+            return pts.copy()
+        return cv2.undistortPointsIter(pts.reshape(-1, 1, 2), self.K, self.dist, None,
+                                       self.K, _UNDISTORT_CRITERIA).reshape(-1, 2)
 
     def scaled(self, factor: float) -> 'CameraModel':
         """The same camera for an image resized by ``factor`` (pixel-centre convention)."""
@@ -56,7 +118,8 @@ class CameraModel:
     def pixel_rays(self, points_px: np.ndarray) -> np.ndarray:
         """Unit ray directions (N, 3) in the camera frame through pixels (N, 2)."""
         pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 1, 2)
-        normalized = cv2.undistortPoints(pts, self.K, self.dist).reshape(-1, 2)
+        normalized = cv2.undistortPointsIter(pts, self.K, self.dist, None, None,
+                                             _UNDISTORT_CRITERIA).reshape(-1, 2)
         rays = np.column_stack([normalized, np.ones(len(normalized))])
         return rays / np.linalg.norm(rays, axis=1, keepdims=True)
 
@@ -163,7 +226,7 @@ def project_points(camera: CameraModel, T_cam_model: np.ndarray,
     """Project model points into the image.
 
     Args:
-        camera: the pinhole camera.
+        camera: the camera (its distortion included).
         T_cam_model: 4x4 pose.
         points_model: (N, 3) points in the model frame, metres.
 

@@ -25,7 +25,8 @@ from .tracking.surface import SurfaceSettings
 from .tracking.tracker import TrackerSettings
 
 __all__ = ['IngestSettings', 'TrackerNodeSettings', 'RegistrationSettings',
-           'SilhouetteSettings', 'CompositorSettings', 'RecorderSettings', 'LauncherSettings',
+           'SilhouetteSettings', 'CameraSettings', 'CompositorSettings', 'RecorderSettings',
+           'LauncherSettings',
            'NODE_PARAMETERS', 'ROS_PARAMETERS', 'parameter_names', 'check_parameter_file',
            'section_overrides']
 
@@ -119,6 +120,15 @@ class RegistrationSettings:
 
 
 @dataclass(frozen=True)
+class CameraSettings:
+    """How a node reads ``camera_info`` (every node that projects into the image)."""
+
+    # The images are already rectified (a driver's ``image_rect``): the camera is
+    # camera_info's ``P`` and ``d`` is not applied again (camera_info's semantics).
+    rectified: bool = False
+
+
+@dataclass(frozen=True)
 class SilhouetteSettings:
     """Per-frame options of the silhouette methods (silhouette, lm, hybrid)."""
 
@@ -193,10 +203,12 @@ class LauncherSettings:
 # Node name -> its parameter groups: (dataclass, prefix of its parameter names).
 NODE_PARAMETERS = {
     'ingest': ((IngestSettings, ''), (ReplaySettings, '')),
-    'tracker': ((TrackerNodeSettings, ''), (TrackerSettings, ''), (SurfaceSettings, 'surface.')),
+    'tracker': ((TrackerNodeSettings, ''), (TrackerSettings, ''), (SurfaceSettings, 'surface.'),
+                (CameraSettings, 'camera.')),
     'registration': ((RegistrationSettings, ''), (PnPSettings, 'pnp.'),
-                     (SilhouetteSettings, 'silhouette.')),
-    'compositor': ((CompositorSettings, ''), (OverlayStyle, 'style.')),
+                     (SilhouetteSettings, 'silhouette.'), (CameraSettings, 'camera.')),
+    'compositor': ((CompositorSettings, ''), (OverlayStyle, 'style.'),
+                   (CameraSettings, 'camera.')),
     'recorder': ((RecorderSettings, ''),),
     'overlay_launch': ((LauncherSettings, ''),),
 }

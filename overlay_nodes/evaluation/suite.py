@@ -90,7 +90,7 @@ def replay_cores(recording_dir, spec: SurgerySpec, *, features: int = 160) -> di
     recording = Path(recording_dir)
     case = load_case(recording / 'case' / 'case.yaml')
     images, info, truth = read_stream(recording / 'bag')
-    camera = CameraModel.from_fields(info.k, info.d, info.width, info.height)
+    camera = CameraModel.from_info(info)
     targets = target_points(case.targets[0].mesh, 500)
     stamps = [bagio.stamp_ns(m.header.stamp) for m in images]
     session = TrackingSession(case, TrackerSettings(), keyframe_stamp_ns=stamps[0],

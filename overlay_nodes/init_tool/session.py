@@ -43,7 +43,7 @@ def load_keyframe(bag, index: int) -> tuple[np.ndarray, CameraModel]:
                                                              graph.CAMERA_INFO.path]):
         msg = bagio.deserialize(raw, msgtype)
         if topic == graph.CAMERA_INFO.path:
-            camera = CameraModel.from_fields(msg.k, msg.d, msg.width, msg.height)
+            camera = CameraModel.from_info(msg)
             continue
         n += 1
         if n == index:
@@ -52,7 +52,7 @@ def load_keyframe(bag, index: int) -> tuple[np.ndarray, CameraModel]:
     if camera is None:   # camera_info recorded after the image: take the first one
         for _, msgtype, _, raw in bagio.iter_messages(bag, [graph.CAMERA_INFO.path]):
             msg = bagio.deserialize(raw, msgtype)
-            camera = CameraModel.from_fields(msg.k, msg.d, msg.width, msg.height)
+            camera = CameraModel.from_info(msg)
             break
     if rgb.shape[:2] != (camera.height, camera.width):
         raise OverlayError(f'image {index} is {rgb.shape[1]}x{rgb.shape[0]} but camera_info '

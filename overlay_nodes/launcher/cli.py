@@ -108,6 +108,9 @@ def main(argv=None) -> int:
     p.add_argument('--params', help='extra ROS parameter file, applied after config/graph.yaml')
     p.add_argument('--clock', action='store_true',
                    help='publish /clock from the bag and run every node with use_sim_time')
+    p.add_argument('--image-rect', action='store_true',
+                   help="the images are already rectified: use camera_info's P and do not "
+                        'apply its distortion d again')
     p.add_argument('--log-dir', help='node logs (default ~/.ros/log/overlay_<time>)')
     a = p.parse_args(argv)
     stamp = datetime.now().strftime('overlay_%Y%m%d_%H%M%S')
@@ -119,7 +122,7 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, _interrupt)
     try:
         plan = plan_graph(a.bag, a.case, method=a.method, record=a.record, rate=a.rate,
-                          params=a.params, sim_time=a.clock)
+                          params=a.params, sim_time=a.clock, rectified=a.image_rect)
         images = run(plan, log_dir=log_dir, progress=lambda m: print(m, file=sys.stderr))
     except (BagError, CaseError, ConfigError) as exc:
         print(f'overlay-launch: {exc}', file=sys.stderr)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from .. import graph
 from ..case import MIN_PNP_POINTS, cast_cue_points, load_case
-from ..errors import CaseError, ConfigError, OverlayError
+from ..errors import BagError, CaseError, ConfigError, OverlayError
 from ..geometry import CameraModel
 from ..io import bagio
 from ..registration.methods import GRAPH_METHODS
@@ -43,6 +43,7 @@ class GraphPlan:
     restart: str = 'on-failure'
     max_restarts: int = 3
     prefork: bool = True
+    rectified: bool = False
 
     @property
     def image_transport(self) -> str:
@@ -56,7 +57,7 @@ class GraphPlan:
 
 
 def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
-               sim_time=False) -> GraphPlan:
+               sim_time=False, rectified=False) -> GraphPlan:
     """Validate the inputs and decide the run; raises the project's errors on bad input."""
     if method not in GRAPH_METHODS:
         raise ConfigError(f'unknown --method {method!r} '
@@ -75,7 +76,10 @@ def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
         msg = bagio.deserialize(raw, msgtype)
         if topic == graph.CAMERA_INFO.path:
             if camera is None:
-                camera = CameraModel.from_fields(msg.k, msg.d, msg.width, msg.height)
+                try:
+                    camera = CameraModel.from_info(msg, rectified=rectified)
+                except OverlayError as exc:
+                    raise BagError(f'{bag}: {exc}') from None
         else:
             stamps.append(bagio.stamp_ns(msg.header.stamp))
     if case_obj.keyframe_index >= len(stamps):
@@ -101,7 +105,7 @@ def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
     plan = GraphPlan(bag, case, method, record, float(rate), files, info.image_topic,
                      len(stamps), stamps[case_obj.keyframe_index], max(stamps),
                      info.duration_s, tuple(topics), stop_topic, bool(sim_time),
-                     policy.mode, policy.max_restarts, launcher.prefork)
+                     policy.mode, policy.max_restarts, launcher.prefork, bool(rectified))
     for name in graph.NODES:      # every node's settings as it will build them
         values = {**section_overrides(files, name), **node_values(plan, name)}
         for cls, prefix in NODE_PARAMETERS[name]:
@@ -134,9 +138,12 @@ def node_values(plan: GraphPlan, name: str) -> dict:
                    'expected_subscribers': [f'{t}={n}' for t, n in
                                             _ingest_subscribers(plan).items()]},
         'tracker': {'case': str(plan.case), 'keyframe_stamp_ns': plan.keyframe_stamp_ns,
-                    'image_transport': plan.image_transport},
-        'registration': {'case': str(plan.case), 'method': plan.method},
-        'compositor': {'case': str(plan.case), 'image_transport': plan.image_transport},
+                    'image_transport': plan.image_transport,
+                    'camera.rectified': plan.rectified},
+        'registration': {'case': str(plan.case), 'method': plan.method,
+                         'camera.rectified': plan.rectified},
+        'compositor': {'case': str(plan.case), 'image_transport': plan.image_transport,
+                       'camera.rectified': plan.rectified},
         'recorder': {'output': str(plan.record), 'stop_topic': plan.stop_topic,
                      'stop_after_stamp_ns': plan.last_stamp_ns,
                      'topics': list(plan.record_topics)},

@@ -27,6 +27,7 @@ from ..imaging import encode_jpeg
 from ..render.compose import (EAGER_AFTER_S, ArrivedFrame, FpsMeter, FrameStatus,
                               check_size, present)
 from ..registration.worker import SKIPPED
+from ..render.lens import lens_map
 from ..render.overlay import (OverlayModel, draw_status_bar, load_kernels, render_overlay,
                               warm_up_overlay)
 from ..render.sync import DisplayQueue, StampMatcher
@@ -44,7 +45,7 @@ load_kernels()
 class CompositorNode(Node):
     def __init__(self, **kwargs):
         super().__init__('compositor', **kwargs)
-        self.settings, self.style = declare_node_settings(self, 'compositor')
+        self.settings, self.style, self.camera_settings = declare_node_settings(self, 'compositor')
         s = self.settings
         self.frames = graph.image_topic(s.image_transport)
         self.encoder = ThreadPoolExecutor(1, thread_name_prefix='jpeg')
@@ -64,18 +65,21 @@ class CompositorNode(Node):
         self.outputs = ImageOutputs(self, graph.OVERLAY, graph.OVERLAY_COMPRESSED,
                                     s.jpeg_quality, self.encoder)
         self.diag = NodeDiagnostics(self)
-        self.create_subscription(CameraInfo, graph.CAMERA_INFO.name, self._on_info, qos.STATE)
+        qos.camera_subscription(self, CameraInfo, graph.CAMERA_INFO.name, self._on_info,
+                                qos.STATE)
         self.create_subscription(RegistrationStatus, graph.STATUS.name, self._on_status,
                                  qos.STATE)
-        when_spinning(self, lambda: self.create_subscription(
-            msg_class(self.frames.msgtype), self.frames.name, self._on_image,
+        when_spinning(self, lambda: qos.camera_subscription(
+            self, msg_class(self.frames.msgtype), self.frames.name, self._on_image,
             qos.IMAGE_SUB_DISPLAY, raw=True))
         self.create_timer(0.01, self._expire, clock=steady_clock())
         self.get_logger().info(f'ready: {len(self.model.names)} structures')
 
     def _on_info(self, msg: CameraInfo) -> None:
         try:
-            self.camera = CameraModel.from_fields(msg.k, msg.d, msg.width, msg.height)
+            self.camera = CameraModel.from_info(msg, rectified=self.camera_settings.rectified)
+            if self.camera.distorted:   # computed once, here rather than on a frame
+                lens_map(self.camera)
         except OverlayError as exc:
             self.get_logger().warning(f'camera_info ignored: {exc}', throttle_duration_sec=5.0)
 

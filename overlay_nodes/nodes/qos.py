@@ -2,13 +2,20 @@
 
 Images are RELIABLE (Fast DDS drops large BEST_EFFORT samples) with a short history: a
 slow subscriber keeps only the newest frames, so latest frame wins and nothing queues.
+
+The camera's topics (image, camera_info) come from a driver in a live graph, which often
+publishes best effort (``qos_profile_sensor_data``): their subscriptions take ROS's QoS
+overrides (``qos_overrides.<topic>.subscription.reliability``, ``.depth``, ``.history``,
+topic fully resolved) and say once, in one line, when a publisher's QoS cannot match.
 """
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos_overriding_options import QoSOverridingOptions
 
 from .. import graph
 
 __all__ = ['profile', 'IMAGE_PUB', 'IMAGE_SUB', 'IMAGE_SUB_DISPLAY', 'STATE', 'CLOCK',
-           'LATCHED', 'record_profile']
+           'LATCHED', 'record_profile', 'camera_subscription']
 
 
 def _reliable(depth: int, durability=DurabilityPolicy.VOLATILE) -> QoSProfile:
@@ -40,3 +47,29 @@ def record_profile(publisher_durabilities) -> QoSProfile:
                                          for d in durabilities)
     return _reliable(graph.QOS['record'].depth, DurabilityPolicy.TRANSIENT_LOCAL if latched
                      else DurabilityPolicy.VOLATILE)
+
+
+def camera_subscription(node, msg_type, topic: str, callback, qos_profile: QoSProfile,
+                        **options):
+    """A subscription to one of the camera's topics, with QoS overrides declared and an
+    incompatible publisher reported once (rclpy's default repeats a warning per
+    publisher without saying what to do); the node's ``qos_problems`` maps the topic to
+    the policy at fault."""
+    problems = node.__dict__.setdefault('qos_problems', {})
+
+    def incompatible(event) -> None:
+        name = sub.topic_name
+        if name in problems:
+            return
+        policy = event.last_policy_kind.name.lower().removeprefix('rmw_qos_policy_')
+        problems[name] = policy
+        hint = ' (best_effort for a sensor-data camera)' if policy == 'reliability' else ''
+        node.get_logger().error(
+            f'{name}: a publisher offers QoS that this subscription cannot match '
+            f'({policy}); no message will arrive. Set the parameter '
+            f'qos_overrides.{name}.subscription.{policy}{hint}')
+    sub = node.create_subscription(
+        msg_type, topic, callback, qos_profile,
+        qos_overriding_options=QoSOverridingOptions.with_default_policies(),
+        event_callbacks=SubscriptionEventCallbacks(incompatible_qos=incompatible), **options)
+    return sub

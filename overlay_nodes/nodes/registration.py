@@ -43,7 +43,8 @@ WAITING = TrackedKeypoints.STATE_WAITING_FOR_KEYFRAME
 class RegistrationNode(Node):
     def __init__(self, **kwargs):
         super().__init__('registration', **kwargs)
-        self.settings, pnp, silhouette = declare_node_settings(self, 'registration')
+        self.settings, pnp, silhouette, self.camera_settings = declare_node_settings(
+            self, 'registration')
         if self.settings.method != 'pnp':
             # Before the endpoints: the launcher starts the replay once they are found, and
             # torch's imports (seconds) would otherwise delay the first frames' poses.
@@ -59,7 +60,8 @@ class RegistrationNode(Node):
         self.confident_pub = self.create_publisher(PoseStamped, graph.CONFIDENT_POSE.name,
                                                    qos.LATCHED)
         self.diag = NodeDiagnostics(self)
-        self.create_subscription(CameraInfo, graph.CAMERA_INFO.name, self._on_info, qos.STATE)
+        qos.camera_subscription(self, CameraInfo, graph.CAMERA_INFO.name, self._on_info,
+                                qos.STATE)
         self.create_subscription(TrackedKeypoints, graph.KEYPOINTS.name, self._on_keypoints,
                                  qos.STATE)
         # After the endpoints, so that the graph discovers them meanwhile; no callback runs
@@ -75,7 +77,7 @@ class RegistrationNode(Node):
             return
         try:
             warnings = self.session.set_camera(
-                CameraModel.from_fields(msg.k, msg.d, msg.width, msg.height))
+                CameraModel.from_info(msg, rectified=self.camera_settings.rectified))
         except OverlayError as exc:
             self.get_logger().error(f'cannot initialise the cue: {exc}',
                                     throttle_duration_sec=5.0)

@@ -36,7 +36,7 @@ DIAG = graph.DIAG
 class TrackerNode(Node):
     def __init__(self, **kwargs):
         super().__init__('tracker', **kwargs)
-        node, tracking, surface = declare_node_settings(self, 'tracker')
+        node, tracking, surface, self.camera_settings = declare_node_settings(self, 'tracker')
         self.frames = graph.image_topic(node.image_transport)
         # The endpoints come first, so that the graph discovers them while the node loads
         # the case; no callback runs before the node spins.
@@ -45,7 +45,8 @@ class TrackerNode(Node):
         self.diag = NodeDiagnostics(self)
         self.mask_pub = self.create_publisher(Image, graph.CUE_MASK.name,
                                               qos.profile(graph.CUE_MASK.qos))
-        self.create_subscription(CameraInfo, graph.CAMERA_INFO.name, self._on_info, qos.STATE)
+        qos.camera_subscription(self, CameraInfo, graph.CAMERA_INFO.name, self._on_info,
+                                qos.STATE)
         self.create_subscription(PoseStamped, graph.CONFIDENT_POSE.name,
                                  self._on_confident_pose, qos.LATCHED)
         # At the graph's start the replay begins once it sees this subscription, so the
@@ -70,13 +71,13 @@ class TrackerNode(Node):
                                f'{len(self.case.cues)} cue(s)')
 
     def _subscribe_images(self) -> None:
-        self.create_subscription(msg_class(self.frames.msgtype), self.frames.name,
-                                 self._on_image, qos.IMAGE_SUB, raw=True)
+        qos.camera_subscription(self, msg_class(self.frames.msgtype), self.frames.name,
+                                self._on_image, qos.IMAGE_SUB, raw=True)
 
     def _on_info(self, msg: CameraInfo) -> None:
         try:
-            self.session.set_camera(CameraModel.from_fields(msg.k, msg.d, msg.width,
-                                                            msg.height))
+            self.session.set_camera(CameraModel.from_info(
+                msg, rectified=self.camera_settings.rectified))
         except OverlayError as exc:
             self.get_logger().warning(f'camera_info skipped: {exc}', throttle_duration_sec=2.0)
 

@@ -249,6 +249,8 @@ class SilhouetteRegistrar:
         if not np.all(np.isfinite(points_2d)):
             return FrameResult(RegistrationState.LOST, None, message='key points hold NaN',
                                **counts)
+        if camera.distorted:   # the silhouette methods render through K alone
+            points_2d, camera = camera.ideal_pixels(points_2d), camera.pinhole()
         zoom = self._length(points_2d) / max(self.key_length, 1e-9)
         cues = [dataclasses.replace(c, width_px=c.width_px * zoom) for c in self.cues]
         # The stroke's edge is where the anti-aliased line covers half a pixel: its faint

@@ -5,7 +5,8 @@ tumour in the prostate, still shows) and a z-buffer per structure decides which 
 front at each pixel: surfaces seen directly are filled more strongly than surfaces hidden
 behind another structure. Outlines are the silhouettes of each structure. The silhouettes
 and depths come from one rasterization at reduced resolution (:mod:`.raster`), the fill
-shares from a compiled loop over its pixels.
+shares from a compiled loop over its pixels. A distorted camera's image is drawn
+through its lens (:mod:`.lens`).
 """
 from __future__ import annotations
 
@@ -17,12 +18,18 @@ import numba
 import numpy as np
 
 from ..geometry import CameraModel, make_pose, transform_points
+from .lens import ideal_canvas, lens_map, to_canvas
 from .raster import flatten_meshes, project_pinhole, rasterize
 
 __all__ = ['OverlayModel', 'OverlayStyle', 'render_overlay', 'draw_status_bar', 'load_kernels',
            'warm_up_overlay']
 
 _NEAR = 1e-3   # metres: vertices nearer the camera than this are not drawn
+_SUBPIXEL_BITS = 4   # outlines are drawn at sub-pixel positions (OpenCV's ``shift``)
+_SUBPIXEL = 1 << _SUBPIXEL_BITS
+# Canvas pixels between the points of an outline carried through the lens: short enough
+# that the lens's bending between two of them is far below a pixel.
+_BEND_STEP_PX = 4.0
 
 
 @dataclass(frozen=True)
@@ -126,14 +133,6 @@ def _blend(region: np.ndarray, keep: np.ndarray, tint: np.ndarray) -> None:
     cv2.add(region, cv2.resize(tint, size, interpolation=cv2.INTER_LINEAR), dst=region)
 
 
-def _outline(out, mask, scale, offset, color, width: int) -> None:
-    """Draw the outer contour of a low-resolution ``mask`` on ``out`` (anti-aliased)."""
-    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    lines = [np.round((cv2.approxPolyDP(c, 0.6, True).reshape(-1, 2) + 0.5) * scale - 0.5
-                      + offset).astype(np.int32) for c in contours]
-    cv2.polylines(out, lines, True, tuple(int(255 * c) for c in color), width, cv2.LINE_AA)
-
-
 def load_kernels() -> None:
     """Compile the rendering's kernels now, or load them from numba's cache: the first
     call in a process takes about 0.4 s (seconds on a machine without the cache), which
@@ -152,7 +151,8 @@ def render_overlay(rgb: np.ndarray, camera: CameraModel, model: OverlayModel,
 
     Each structure's silhouette and z-buffer are rasterized at ``render_scale`` within the
     model's bounding box; the fill is enlarged from there. Outlines are drawn at full
-    resolution.
+    resolution. On a distorted camera the model is rasterized in ideal pixels and
+    resampled at the raw pixels (:mod:`.lens`), and the outlines bend with the lens.
 
     Args:
         rgb: (H, W, 3) uint8 frame; not modified unless ``in_place``.
@@ -168,37 +168,142 @@ def render_overlay(rgb: np.ndarray, camera: CameraModel, model: OverlayModel,
     out = rgb if in_place else rgb.copy()
     verts_cam = transform_points(T_cam_model, model.vertices)
     z = verts_cam[:, 2]
-    roi = _roi(camera, project_pinhole(camera, verts_cam), z)
-    if roi is None:
+    layout = (_distorted_layout if camera.distorted else _pinhole_layout)(
+        camera, model, verts_cam, style)
+    if layout is None:
         return out
-    x0, y0, x1, y1 = roi
-    # A camera for the ROI at reduced resolution: shift the principal point, then scale.
-    K = camera.K.copy()
-    K[0, 2] -= x0
-    K[1, 2] -= y0
-    roi_cam = CameraModel(K, camera.dist, x1 - x0, y1 - y0)
-    sub = roi_cam.scaled(style.render_scale)
-    depth = rasterize(sub, verts_cam, model.faces, layers=model.layers,
-                      num_layers=len(model.names), near=_NEAR, conservative=True).depth
+    (x0, y0, x1, y1), depth, outlines = layout
     s0 = model.vertex_start
     order = np.argsort([float(np.mean(z[s0[i]:s0[i + 1]])) for i in range(len(model.names))])
-    keep = np.empty((sub.height, sub.width), np.uint8)
-    tint = np.empty((sub.height, sub.width, 3), np.uint8)
+    h, w = depth.shape[1:]
+    keep = np.empty((h, w), np.uint8)
+    tint = np.empty((h, w, 3), np.uint8)
     _fill_shares(depth, order, model.colors, style.fill_alpha_visible * style.dim_alpha,
                  style.fill_alpha_hidden * style.dim_alpha, keep, tint)
     region = out[y0:y1, x0:x1]
     _blend(region, keep, tint)
     # Silhouette outlines at full resolution; a dimmed model gets translucent outlines.
-    scale = np.array([(x1 - x0) / sub.width, (y1 - y0) / sub.height])
     under = region.copy() if style.dim_alpha < 1 else None
     for i in order:
-        mask = np.isfinite(depth[i]).view(np.uint8)
-        if mask.any():
-            _outline(out, mask, scale, (x0, y0), model.colors[i], style.outline_px)
+        color = tuple(int(255 * c) for c in model.colors[i])
+        for closed, lines in zip((True, False), outlines(i)):
+            if lines:
+                cv2.polylines(out, [np.round(p * _SUBPIXEL).astype(np.int32) for p in lines],
+                              closed, color, style.outline_px, cv2.LINE_AA,
+                              shift=_SUBPIXEL_BITS)
     if under is not None:
         d = float(np.clip(style.dim_alpha, 0.0, 1.0))
         region[:] = cv2.addWeighted(region, d, under, 1 - d, 0)
     return out
+
+
+def _rasterize_layers(camera: CameraModel, model: OverlayModel, verts_cam: np.ndarray):
+    return rasterize(camera, verts_cam, model.faces, layers=model.layers,
+                     num_layers=len(model.names), near=_NEAR, conservative=True).depth
+
+
+def _contours(mask: np.ndarray, mode=cv2.CHAIN_APPROX_SIMPLE) -> list[np.ndarray]:
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, mode)
+    return [c.reshape(-1, 2).astype(np.float64) for c in contours]
+
+
+def _pinhole_layout(camera, model, verts_cam, style):
+    """The raw ROI, each structure's z-buffer over it at ``render_scale``, and a function
+    giving a structure's outlines in full-resolution pixels (closed ones, open ones)."""
+    roi = _roi(camera, project_pinhole(camera, verts_cam), verts_cam[:, 2])
+    if roi is None:
+        return None
+    x0, y0, x1, y1 = roi
+    sub = ideal_canvas(camera, roi, style.render_scale)
+    depth = _rasterize_layers(sub, model, verts_cam)
+    scale = np.array([(x1 - x0) / sub.width, (y1 - y0) / sub.height])
+
+    def outlines(i):
+        mask = np.isfinite(depth[i]).view(np.uint8)
+        return [(cv2.approxPolyDP(c.astype(np.int32), 0.6, True).reshape(-1, 2) + 0.5)
+                * scale - 0.5 + (x0, y0) for c in _contours(mask)] if mask.any() else [], []
+    return roi, depth, outlines
+
+
+def _distorted_layout(camera, model, verts_cam, style):
+    """As :func:`_pinhole_layout` on a distorted camera: the z-buffers are rasterized on
+    an ideal-pixel canvas around the model, then sampled at the raw ROI's grid; the
+    outlines are the canvas's contours carried through the lens."""
+    lens = lens_map(camera)
+    z = verts_cam[:, 2]
+    ideal = project_pinhole(camera, verts_cam[z > _NEAR])
+    if not len(ideal):
+        return None
+    roi = lens.raw_bounds(ideal)
+    if roi is None:
+        return None
+    x0, y0, x1, y1 = roi
+    sub = ideal_canvas(camera, roi, style.render_scale)
+    gx, gy = lens.grid(roi, (sub.width, sub.height))
+    seen = np.isfinite(gx) & np.isfinite(gy)
+    if not seen.any():
+        return None
+    lo = np.maximum(np.floor([gx[seen].min(), gy[seen].min()]), ideal.min(0) - 2)
+    hi = np.minimum(np.ceil([gx[seen].max(), gy[seen].max()]), ideal.max(0) + 2) + 1
+    if np.any(hi <= lo):
+        return None
+    box = tuple(int(v) for v in (*lo, *hi))
+    # The canvas takes the grid's resolution, bounded where the lens magnifies the ideal
+    # region (the corners of a barrel-distorted image) so that it costs what the pinhole
+    # path does within a small factor.
+    area = (box[2] - box[0]) * (box[3] - box[1]) * style.render_scale ** 2
+    scale = style.render_scale * min(1.0, np.sqrt(2.0 * sub.width * sub.height / area))
+    canvas = ideal_canvas(camera, box, scale)
+    ideal_depth = _rasterize_layers(canvas, model, verts_cam)
+    mx, my = to_canvas(lens, gx, gy, box, scale)
+    mx, my = np.nan_to_num(mx, nan=-1e6), np.nan_to_num(my, nan=-1e6)
+    depth = np.stack([cv2.remap(layer, mx, my, cv2.INTER_NEAREST,
+                                borderMode=cv2.BORDER_CONSTANT, borderValue=np.inf)
+                      for layer in ideal_depth])
+
+    def outlines(i):
+        mask = np.isfinite(ideal_depth[i]).view(np.uint8)
+        closed, cut = [], []
+        for c in _contours(mask) if mask.any() else []:
+            ideal_px = (_densified(cv2.approxPolyDP(c.astype(np.int32), 0.6, True)) + 0.5) \
+                / scale - 0.5 + box[:2]
+            raw, ok = lens.distort(ideal_px)
+            if ok.all():
+                closed.append(raw)
+            else:
+                cut += _runs(raw, ok)
+        return closed, cut
+    return roi, depth, outlines
+
+
+def _densified(polygon: np.ndarray, step: float = _BEND_STEP_PX) -> np.ndarray:
+    """The closed polygon (N, 1, 2) with points inserted so that no side is longer than
+    ``step``: a straight side in ideal pixels is a curve in raw ones."""
+    pts = polygon.reshape(-1, 2).astype(np.float64)
+    ends = np.roll(pts, -1, axis=0)
+    counts = np.maximum(1, np.ceil(np.linalg.norm(ends - pts, axis=1) / step)).astype(int)
+    first = np.repeat(np.cumsum(counts) - counts, counts)
+    t = (np.arange(counts.sum()) - first) / np.repeat(counts, counts)
+    start = np.repeat(pts, counts, axis=0)
+    return start + (np.repeat(ends, counts, axis=0) - start) * t[:, None]
+
+
+def _runs(points: np.ndarray, ok: np.ndarray) -> list[np.ndarray]:
+    """The closed polyline ``points`` (some not ``ok``) as the open runs of consecutive
+    points that are."""
+    pts = points
+    cut = np.flatnonzero(~ok)
+    rolled = np.roll(np.arange(len(pts)), -int(cut[0]) - 1)   # start just after a gap
+    runs, run = [], []
+    for j in rolled:
+        if ok[j]:
+            run.append(j)
+        elif run:
+            runs.append(pts[run])
+            run = []
+    if run:
+        runs.append(pts[run])
+    return [r for r in runs if len(r) > 1]
 
 
 def draw_status_bar(rgb: np.ndarray, text: str, *, ok: bool) -> None:

@@ -32,6 +32,17 @@ def _pair(kind):
     return parse
 
 
+def _coefficients(text: str) -> tuple[float, ...]:
+    """An argparse type: plumb_bob's five comma-separated coefficients."""
+    try:
+        values = tuple(float(x) for x in text.split(','))
+    except ValueError:
+        values = ()
+    if len(values) != 5:
+        raise argparse.ArgumentTypeError(f'expected k1,k2,p1,p2,k3, got {text!r}')
+    return values
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description='Generate a synthetic prostatectomy recording: '
                                 'OUT/bag (rosbag2 mcap) and OUT/case/case.yaml.')
@@ -53,14 +64,22 @@ def main(argv=None) -> int:
                    help='frames FIRST..END-1 left out of the bag (a cut in the video)')
     p.add_argument('--keyframe-error', type=_pair(float), default=(0.0, 0.0), metavar='MM,DEG',
                    help="the case's key-frame pose off by MM and DEG in random directions")
+    p.add_argument('--distortion', type=_coefficients, default=(), metavar='K1,K2,P1,P2,K3',
+                   help='lens distortion (plumb_bob) of the images and their camera_info')
+    p.add_argument('--rectified', action='store_true',
+                   help='with --distortion: write rectified images (as image_rect) with '
+                        'the distorted camera_info; replay with overlay-launch --image-rect')
     a = p.parse_args(argv)
+    if a.rectified and not any(a.distortion):
+        p.error('--rectified needs --distortion')
     if a.width < 64 or a.height < 64 or a.fps <= 0 or a.seconds <= 0:
         p.error('width/height must be >= 64 and fps/seconds positive')
     spec = SurgerySpec(width=a.width, height=a.height, fps=a.fps, seconds=a.seconds,
                        seed=a.seed, compressed=not a.raw, jpeg_quality=a.jpeg_quality,
                        instrument=not a.no_instrument, motion=a.motion,
                        cover_cue_s=a.cover_cue, drop_frames=a.drop_frames,
-                       keyframe_error=a.keyframe_error)
+                       keyframe_error=a.keyframe_error, distortion=a.distortion,
+                       rectified=a.rectified)
     start = time.monotonic()
     try:
         bag, case = make_surgery(a.out, spec, progress=lambda d, t: _progress(d, t, start))

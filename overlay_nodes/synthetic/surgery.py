@@ -14,6 +14,7 @@ from ..io import bagio
 from ..case import Cue, cast_cue_points, cast_rays, load_case, write_case
 from ..geometry import CameraModel, invert_pose, make_pose, project_points, quaternion_from_pose
 from ..imaging import encode_jpeg
+from ..render.lens import ideal_canvas, lens_map, to_canvas
 from .anatomy import make_anatomy, make_instrument
 from .endoscope import SceneObject, render_frame
 from .texture import make_tissues
@@ -51,15 +52,27 @@ class SurgerySpec:
     cover_cue_s: tuple[float, ...] = ()     # (start, end) s: an occluder over the whole cue
     drop_frames: tuple[int, ...] = ()       # (first, end) frame index: not in the bag (a cut)
     keyframe_error: tuple[float, float] = (0.0, 0.0)   # (mm, deg) of the case's key pose
+    # The lens: plumb_bob k1, k2, p1, p2, k3 of the raw images. ``rectified``: the images
+    # are rendered without it (a driver's image_rect) while camera_info still gives it.
+    distortion: tuple[float, ...] = ()
+    rectified: bool = False
 
     @property
     def num_frames(self) -> int:
         return int(round(self.seconds * self.fps))
 
     def camera(self) -> CameraModel:
+        """The camera of the images as they are written (distorted unless rectified)."""
         f = self.focal_px or 0.82 * self.width
         K = np.array([[f, 0, (self.width - 1) / 2], [0, f, (self.height - 1) / 2], [0, 0, 1]])
-        return CameraModel(K, np.zeros(5), self.width, self.height)
+        dist = np.zeros(5) if self.rectified or not any(self.distortion) \
+            else np.asarray(self.distortion, np.float64)
+        return CameraModel(K, dist, self.width, self.height)
+
+    def lens(self) -> np.ndarray:
+        """camera_info's ``d``: the lens, also of rectified images."""
+        return np.asarray(self.distortion, np.float64) if any(self.distortion) \
+            else np.zeros(5)
 
 
 def _look_at(eye: np.ndarray, target: np.ndarray, roll: float) -> np.ndarray:
@@ -153,11 +166,12 @@ def make_surgery(out_dir, spec: SurgerySpec = SurgerySpec(),
     types = bagio.typestore().types
     info = types['sensor_msgs/msg/CameraInfo'](
         header=bagio.make_header(START_NS, spec.frame_id), height=spec.height, width=spec.width,
-        distortion_model='plumb_bob', d=camera.dist.copy(), k=camera.K.ravel().copy(),
+        distortion_model='plumb_bob', d=spec.lens(), k=camera.K.ravel().copy(),
         r=np.eye(3).ravel(), p=np.column_stack([camera.K, np.zeros(3)]).ravel(),
         binning_x=0, binning_y=0,
         roi=types['sensor_msgs/msg/RegionOfInterest'](x_offset=0, y_offset=0, height=0,
                                                        width=0, do_rectify=False))
+    draw = _drawing(camera, objects, rng)
     with bagio.BagWriter(bag_path) as bag:
         cover = _cover(spec, camera, T_key, cue, load_case(case_path)) \
             if spec.cover_cue_s else None
@@ -167,7 +181,7 @@ def make_surgery(out_dir, spec: SurgerySpec = SurgerySpec(),
             t = i / spec.fps
             t_ns = START_NS + int(round(t * 1e9))
             T = camera_path(spec, t)
-            rgb = render_frame(camera, T, objects, rng, T_cam_instrument=instrument_pose(spec, t))
+            rgb = draw(T, instrument_pose(spec, t))
             if len(spec.cover_cue_s) == 2 and spec.cover_cue_s[0] <= t < spec.cover_cue_s[1]:
                 cover(rgb, T)
             header = bagio.make_header(t_ns, spec.frame_id)
@@ -188,6 +202,24 @@ def make_surgery(out_dir, spec: SurgerySpec = SurgerySpec(),
             if progress:
                 progress(i + 1, spec.num_frames)
     return bag_path, case_path
+
+
+def _drawing(camera: CameraModel, objects, rng):
+    """A function that renders the frame at ``T`` through ``camera``: on a distorted
+    camera, the ideal region its image shows is rendered and resampled through the lens
+    (bilinear), as the optics would bend the scene."""
+    if not camera.distorted:
+        return lambda T, T_instrument: render_frame(camera, T, objects, rng,
+                                                     T_cam_instrument=T_instrument)
+    lens = lens_map(camera)
+    canvas = ideal_canvas(camera, lens.box)
+    mx, my = to_canvas(lens, lens.ideal_x, lens.ideal_y, lens.box, 1.0)
+    mx, my = np.nan_to_num(mx, nan=-1e6), np.nan_to_num(my, nan=-1e6)
+
+    def draw(T, T_instrument):
+        ideal = render_frame(canvas, T, objects, rng, T_cam_instrument=T_instrument)
+        return cv2.remap(ideal, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    return draw
 
 
 def _misaligned(T: np.ndarray, error: tuple[float, float], rng) -> np.ndarray:

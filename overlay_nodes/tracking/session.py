@@ -23,6 +23,7 @@ import numpy as np
 from ..case import Case, cast_cue_points
 from ..errors import OverlayError
 from ..geometry import CameraModel, invert_pose, pose_distance, project_points, transform_points
+from ..render.lens import lens_map
 from .resume_state import ResumeState
 from .surface import SurfaceResult, SurfaceSettings, SurfaceTracker, fit_pose, predict_pose
 from .tracker import KeypointTracker, TrackerSettings, TrackResult, homography_between
@@ -142,6 +143,8 @@ class TrackingSession:
         """The first camera is kept: a resume needs the one the pose was estimated with."""
         if self.camera is None:
             self.camera = camera
+            if camera.distorted:   # the lens map, before the key frame needs it
+                lens_map(camera)
 
     def set_confident_pose(self, T_cam_model: np.ndarray, now_s: float) -> None:
         """The newest REGISTERED pose; kept for a restart at most every

@@ -18,7 +18,8 @@ import cv2
 import numpy as np
 
 from ..geometry import CameraModel, invert_pose, rotation_angle_deg, transform_points
-from ..render.raster import flatten_meshes, rasterize
+from ..render.lens import rasterize_raw
+from ..render.raster import flatten_meshes
 
 __all__ = ['ReferenceView', 'ModelSurface', 'make_view', 'match_views']
 
@@ -36,9 +37,10 @@ class ModelSurface:
         return ModelSurface(np.vstack(verts), faces)
 
     def depth(self, camera: CameraModel, T_cam_model: np.ndarray) -> np.ndarray:
-        """(H, W) float32 camera-frame depth of the model, inf where it is not seen."""
+        """(H, W) float32 camera-frame depth of the model at each raw pixel, inf where it
+        is not seen."""
         verts = transform_points(T_cam_model, self.vertices)
-        return rasterize(camera, verts, self.faces).depth[0]
+        return rasterize_raw(camera, verts, self.faces).depth[0]
 
 
 @dataclass(frozen=True)
@@ -64,8 +66,9 @@ def _model_points(camera: CameraModel, T_cam_model: np.ndarray, depth: np.ndarra
     ij = np.clip(np.round(pixels).astype(int), 0, [w - 1, h - 1])
     z = depth[ij[:, 1], ij[:, 0]].astype(np.float64)
     K = camera.K
-    x = (pixels[:, 0] - K[0, 2]) / K[0, 0] * z
-    y = (pixels[:, 1] - K[1, 2]) / K[1, 1] * z
+    ideal = camera.ideal_pixels(pixels)
+    x = (ideal[:, 0] - K[0, 2]) / K[0, 0] * z
+    y = (ideal[:, 1] - K[1, 2]) / K[1, 1] * z
     return transform_points(invert_pose(T_cam_model), np.column_stack([x, y, z]))
 
 

@@ -33,7 +33,7 @@ def _replay(bag, case_path, surface: SurfaceSettings):
     registration result)."""
     case = load_case(case_path)
     images, info, truth_msgs = read_stream(bag)
-    camera = CameraModel.from_fields(info.k, info.d, info.width, info.height)
+    camera = CameraModel.from_info(info)
     truth = {stamp: pose_from_msg(msg.pose) for stamp, msg in truth_msgs.items()}
     frames = [(bagio.stamp_ns(msg.header.stamp), frame_to_gray(msg)) for msg in images]
     session = TrackingSession(case, TrackerSettings(), keyframe_stamp_ns=frames[0][0],

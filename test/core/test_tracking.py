@@ -149,7 +149,7 @@ def test_the_cue_is_found_again_after_a_gap_in_the_video(tmp_path):
                                                         fps=30.0, seed=4, instrument=False))
     case = load_case(case_path)
     images, info, truth = read_stream(bag)
-    camera = CameraModel.from_fields(info.k, info.d, info.width, info.height)
+    camera = CameraModel.from_info(info)
     cue_3d = np.concatenate(cast_cue_points(case, camera))
     tracker = KeypointTracker()
     tracker.initialise(frame_to_gray(images[0]), np.concatenate([c.points_px for c in
@@ -188,7 +188,7 @@ def test_the_cue_is_held_while_the_view_turns_far_from_the_key_frame(tmp_path):
                                                         instrument=False))
     case = load_case(case_path)
     images, info, truth = read_stream(bag)
-    camera = CameraModel.from_fields(info.k, info.d, info.width, info.height)
+    camera = CameraModel.from_info(info)
     stamps = [bagio.stamp_ns(m.header.stamp) for m in images]
     # Where the cue truly is: its key-frame pixels cast with the true key-frame pose.
     true_key = pose_from_msg(truth[stamps[0]].pose)

@@ -1,0 +1,94 @@
+"""A distorted endoscope through the whole graph: posed, accurate, and drawn where the lens
+puts the model; and the same surgery already rectified, replayed with ``--image-rect``."""
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from overlay_nodes import graph
+from overlay_nodes.case import load_case
+from overlay_nodes.evaluation.metrics import target_points, tre_mm
+from overlay_nodes.evaluation.runs import read_run
+from overlay_nodes.imaging import frame_to_rgb
+from overlay_nodes.io import bagio
+
+pytestmark = pytest.mark.graph
+
+BARREL = (-0.35, 0.12, 0.0, 0.0, 0.0)
+
+
+def _surgery(root, **lens):
+    from overlay_nodes.synthetic.surgery import SurgerySpec, make_surgery
+    # Nearer the organ than by default, so that it spans enough of the field for the lens
+    # to move its outline by several pixels (near the image's centre it hardly moves).
+    spec = SurgerySpec(width=640, height=360, seconds=2.0, fps=30.0, seed=4,
+                       distance_m=0.075, instrument=False, distortion=BARREL, **lens)
+    bag, case = make_surgery(root, spec)
+    return bag, case, spec
+
+
+def _replay(bag, case, out, *args):
+    proc = subprocess.run([sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag',
+                           str(bag), '--case', str(case), '--record', str(out / 'rec'),
+                           '--log-dir', str(out / 'logs'), *args],
+                          capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr
+    return read_run(out / 'rec')
+
+
+def _posed_and_tre(run, case):
+    targets = target_points(load_case(case).targets[0].mesh, 500)
+    errors = [tre_mm(f.T_est, f.T_true, targets) for f in run.frames
+              if f.T_est is not None and f.T_true is not None]
+    return len(errors) / len(run.frames), float(np.median(errors))
+
+
+def _changed_box(bag, rec, index):
+    """The box of the pixels that the overlay changed in image ``index`` (below the
+    status bar)."""
+    def image(path, topic):
+        for i, (_, msgtype, _, raw) in enumerate(bagio.iter_messages(path, [topic])):
+            if i == index:
+                return frame_to_rgb(bagio.deserialize(raw, msgtype)).astype(int)
+    before = image(bag, graph.COMPRESSED.path)
+    after = image(rec, graph.OVERLAY_COMPRESSED.path)
+    changed = np.abs(after - before).max(axis=2) > 40
+    changed[:30] = False
+    ys, xs = np.nonzero(changed)
+    return np.array([xs.min(), ys.min(), xs.max(), ys.max()])
+
+
+def test_a_distorted_surgery_is_posed_and_drawn_through_its_lens(tmp_path):
+    bag, case, spec = _surgery(tmp_path / 'surgery')
+    run = _replay(bag, case, tmp_path)
+    posed, median = _posed_and_tre(run, case)
+    assert posed >= 0.98 and median <= 1.0, (posed, median)
+    # The drawn model's extent is where OpenCV's projection of its pose puts it.
+    index = len(run.frames) // 2
+    T = run.frames[index].T_est
+    assert T is not None
+    verts = np.vstack([s.mesh.vertices for s in load_case(case).structures])
+    camera = spec.camera()
+    drawn = _changed_box(bag, tmp_path / 'rec', index)
+    through_lens, pinhole = (_box(verts, T, camera.K, d, spec) for d in (camera.dist, None))
+    # Within the reach of the outline (2 px wide) and of the reduced-resolution raster.
+    assert np.abs(drawn - through_lens).max() <= 4, (drawn, through_lens)
+    assert np.abs(pinhole - through_lens).max() > 7, pinhole   # the check tells them apart
+
+
+def _box(verts, T, K, dist, spec):
+    """The box of the projected vertices inside the image, below the status bar."""
+    rvec, _ = cv2.Rodrigues(T[:3, :3])
+    uv, _ = cv2.projectPoints(verts, rvec, T[:3, 3], K, dist)
+    uv = uv.reshape(-1, 2)
+    uv = uv[(uv[:, 0] >= 0) & (uv[:, 0] < spec.width) & (uv[:, 1] >= 30)
+            & (uv[:, 1] < spec.height)]
+    return np.array([*uv.min(0), *uv.max(0)])
+
+
+def test_a_rectified_surgery_with_its_raw_camera_info_runs_with_image_rect(tmp_path):
+    bag, case, _ = _surgery(tmp_path / 'surgery', rectified=True)
+    posed, median = _posed_and_tre(_replay(bag, case, tmp_path, '--image-rect'), case)
+    assert posed >= 0.98 and median <= 1.0, (posed, median)
