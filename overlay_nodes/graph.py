@@ -18,7 +18,8 @@ __all__ = ['QosSpec', 'QOS', 'Topic', 'Edge', 'NODES', 'IMAGE', 'COMPRESSED', 'C
            'REPLAY_STATUS', 'OVERLAY', 'OVERLAY_COMPRESSED', 'DIAGNOSTICS', 'CLOCK',
            'START_SERVICE', 'IMAGE_TRANSPORTS', 'RECORDED', 'STOP_TOPIC', 'subscriptions',
            'edges_before_replay', 'image_topic', 'DIAG', 'status_name', 'total_key',
-           'rate_key', 'node_of', 'totals']
+           'rate_key', 'node_of', 'totals', 'CAMERA_NAMES', 'check_namespace', 'resolve',
+           'interface_path', 'remap_arguments']
 
 
 @dataclass(frozen=True)
@@ -139,13 +140,71 @@ def subscriptions(transport: str = 'raw') -> tuple[Edge, ...]:
     )
 
 
-def edges_before_replay(transport: str = 'raw') -> dict[str, tuple[str, ...]]:
-    """Absolute topic -> the nodes whose subscription must match before the replay."""
+def edges_before_replay(transport: str = 'raw', namespace: str = ''
+                        ) -> dict[str, tuple[str, ...]]:
+    """Topic (fully qualified under ``namespace``) -> the nodes whose subscription must
+    match before the replay."""
     out: dict[str, tuple[str, ...]] = {}
     for edge in subscriptions(transport):
         if edge.before_replay:
-            out[edge.topic.path] = out.get(edge.topic.path, ()) + (edge.node,)
+            name = resolve(edge.topic.path, namespace)
+            out[name] = out.get(name, ()) + (edge.node,)
     return out
+
+
+# Under a camera namespace the camera's own topics take a camera driver's names
+# (image_pipeline's convention: NS/image_raw, NS/camera_info); the graph's other topics
+# are under NS as they are under the root, and the ROS-wide ones stay global.
+CAMERA_NAMES = {'endoscope/image_raw': 'image_raw',
+                'endoscope/image_raw/compressed': 'image_raw/compressed',
+                'endoscope/camera_info': 'camera_info'}
+_GLOBAL = ('/diagnostics', '/clock')
+
+
+def check_namespace(namespace: str) -> str:
+    """``namespace`` as an absolute ROS namespace without a trailing slash ('' for the
+    root); ValueError naming the problem otherwise."""
+    ns = namespace.strip()
+    if ns in ('', '/'):
+        return ''
+    if not ns.startswith('/'):
+        ns = '/' + ns
+    ns = ns.rstrip('/')
+    for token in ns[1:].split('/'):
+        if not token or not (token[0].isalpha() or token[0] == '_') or \
+                not all(c.isalnum() or c == '_' for c in token):
+            raise ValueError(f'{namespace!r} is not a ROS namespace (tokens of letters, '
+                             'digits and underscores, not starting with a digit)')
+    return ns
+
+
+def resolve(path: str, namespace: str = '') -> str:
+    """The fully qualified name of an interface topic (its :attr:`Topic.path`, or a
+    bag's topic) when the graph runs under ``namespace``."""
+    if not namespace or path in _GLOBAL:
+        return path
+    name = path.lstrip('/')
+    return f'{namespace}/{CAMERA_NAMES.get(name, name)}'
+
+
+def interface_path(name: str, namespace: str = '') -> str:
+    """:func:`resolve` undone: the interface's name of a topic seen under ``namespace``."""
+    if not namespace or not name.startswith(namespace + '/'):
+        return name
+    rest = name[len(namespace) + 1:]
+    camera = {v: k for k, v in CAMERA_NAMES.items()}
+    return '/' + camera.get(rest, rest)
+
+
+def remap_arguments(namespace: str) -> list[str]:
+    """The ``--ros-args`` rules that place a node under ``namespace`` with the camera's
+    topics renamed (none for the root namespace)."""
+    if not namespace:
+        return []
+    args = ['-r', f'__ns:={namespace}']
+    for interface, driver in CAMERA_NAMES.items():
+        args += ['-r', f'{interface}:={driver}']
+    return args
 
 
 @dataclass(frozen=True)

@@ -198,6 +198,11 @@ class LauncherSettings:
     # Fork every node from a server that imported their code once (false: start each with
     # python -m, paying its imports).
     prefork: bool = True
+    camera_wait_s: float = 30.0     # --live: how long to wait for the camera's first topic
+
+    def __post_init__(self):
+        if not self.camera_wait_s > 0:
+            raise ConfigError(f'camera_wait_s must be > 0, got {self.camera_wait_s}')
 
 
 # Node name -> its parameter groups: (dataclass, prefix of its parameter names).

@@ -10,7 +10,8 @@ from .. import graph
 from ..io import bagio
 from ..geometry import pose_from_msg
 
-__all__ = ['FrameRecord', 'RecordedRun', 'read_run', 'read_diagnostics', 'INPUT_TOPICS']
+__all__ = ['FrameRecord', 'RecordedRun', 'read_run', 'read_diagnostics', 'INPUT_TOPICS',
+           'recorded_namespace']
 
 INPUT_TOPICS = (graph.IMAGE.path, graph.COMPRESSED.path)
 OVERLAY_TOPICS = (graph.OVERLAY.path, graph.OVERLAY_COMPRESSED.path)
@@ -39,13 +40,30 @@ class RecordedRun:
         return np.array([f.log_ns.get(topic, np.nan) for f in self.frames], dtype=np.float64)
 
 
+def recorded_namespace(topics) -> str:
+    """The camera namespace a run was recorded under (``overlay-launch --camera-ns``), by
+    where its poses are; '' for the root."""
+    for topic in topics:
+        if topic.endswith('/' + graph.POSE.name) and topic != graph.POSE.path:
+            return topic[:-len(graph.POSE.name) - 1]
+    return ''
+
+
 def read_run(path) -> RecordedRun:
-    """Group a recorded bag by image stamp. The last pose of a stamp counts (contract)."""
+    """Group a recorded bag by image stamp. The last pose of a stamp counts (contract).
+    A run recorded under a camera namespace is read by the interface's names."""
     path = Path(path)
     info = bagio.inspect_bag(path, require_camera=False)
+    ns = recorded_namespace(info.topics)
+    counts: dict[str, int] = {}
+    for topic, (_, count) in info.topics.items():
+        name = graph.interface_path(topic, ns)
+        counts[name] = counts.get(name, 0) + count
+    image_topic = next((t for t in INPUT_TOPICS if counts.get(t)), '')
     by_stamp: dict[int, FrameRecord] = {}
     images: list[int] = []
     for topic, msgtype, log_ns, raw in bagio.iter_messages(path):
+        topic = graph.interface_path(topic, ns)
         if topic == graph.CAMERA_INFO.path:
             continue
         msg = bagio.deserialize(raw, msgtype)
@@ -54,7 +72,7 @@ def read_run(path) -> RecordedRun:
             continue
         rec = by_stamp.setdefault(stamp, FrameRecord(stamp))
         rec.log_ns.setdefault(topic, log_ns)
-        if topic in INPUT_TOPICS and topic == info.image_topic:
+        if topic == image_topic:
             images.append(stamp)
         elif topic == graph.POSE.path:
             rec.T_est = pose_from_msg(msg.pose)
@@ -65,7 +83,7 @@ def read_run(path) -> RecordedRun:
         elif topic == graph.KEYPOINTS.path:
             rec.keypoints = msg
     frames = [by_stamp[s] for s in sorted(set(images))]
-    return RecordedRun(path, frames, {t: c for t, (_, c) in info.topics.items()})
+    return RecordedRun(path, frames, counts)
 
 
 def read_diagnostics(path) -> list[tuple[int, str, dict]]:
@@ -73,6 +91,7 @@ def read_diagnostics(path) -> list[tuple[int, str, dict]]:
     status, in log order."""
     out = []
     for _, msgtype, log_ns, raw in bagio.iter_messages(path, [graph.DIAGNOSTICS.path]):
+        # /diagnostics is global, under a camera namespace too
         for status in bagio.deserialize(raw, msgtype).status:
             out.append((log_ns, status.name, {kv.key: kv.value for kv in status.values}))
     return out

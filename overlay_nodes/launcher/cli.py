@@ -1,4 +1,4 @@
-"""``overlay-launch``: the whole node graph, headless, on one recorded surgery.
+"""``overlay-launch``: the whole node graph, headless, on one recorded surgery or a live camera.
 
 launch_ros is not on PyPI, so this is a small launcher of its own: it checks the inputs,
 starts each node as its own process with its parameters from ``config/``, waits until
@@ -20,7 +20,8 @@ from pathlib import Path
 from ..errors import BagError, CaseError, ConfigError, LaunchError, OverlayError
 from ..io.bag_segments import has_segments, join_segments
 from ..registration.methods import GRAPH_METHODS
-from .plan import GraphPlan, plan_graph
+from .live import camera_topic, recorded_images, with_camera_transport
+from .plan import GraphPlan, plan_graph, plan_live
 from .processes import Graph, join_graph, last_line, wait_ready
 from .restarts import INCOMPLETE_EXIT_CODE, describe_exit
 from .supervisor import Supervisor
@@ -30,7 +31,8 @@ __all__ = ['main', 'run']
 
 def run(plan: GraphPlan, *, log_dir: Path, connect_timeout_s: float = 60.0,
         progress=print) -> int:
-    """Run the graph to the end of the bag; returns the number of recorded images.
+    """Run the graph to the end of the bag (live: until stopped); returns the number of
+    recorded images.
 
     Writes ``cpu.json`` (CPU seconds per node over the replay) into ``log_dir``.
     """
@@ -41,33 +43,27 @@ def run(plan: GraphPlan, *, log_dir: Path, connect_timeout_s: float = 60.0,
     # rclpy's own handler, one landing in spin_once shut the context down instead, and the
     # launcher ended with an uncaught ExternalShutdownException, not as interrupted.
     rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
-    node = rclpy.create_node('overlay_launch')
+    # In the graph's namespace: the supervisor's relative names are the graph's.
+    node = rclpy.create_node('overlay_launch', namespace=plan.namespace or '/')
+    if plan.live:
+        try:
+            plan = with_camera_transport(node, plan, plan.camera_wait_s, progress)
+        except BaseException:
+            node.destroy_node()
+            rclpy.try_shutdown()
+            raise
     graph = Graph(plan, log_dir, env)
     supervisor = Supervisor(node, graph, progress)
     cpu_at_start, started = {}, None
     try:
         graph.start()
         wait_ready(node, graph, connect_timeout_s)
-        progress(f'replaying {plan.images} images from {plan.bag} (logs: {log_dir})')
         graph.sample_cpu()
         cpu_at_start, started = dict(graph.cpu_s), time.monotonic()
-        deadline = started + plan.duration_s / plan.rate + 60.0
-        while True:
-            graph.sample_cpu()
-            supervisor.check()
-            if graph.procs['recorder'].poll() is not None:
-                break
-            if time.monotonic() > deadline + 10.0 * len(supervisor.events):
-                raise LaunchError('the last frame did not reach the recorder in time '
-                                  f'(see {log_dir})')
-            rclpy.spin_once(node, timeout_sec=0.1)
-        recorder = graph.procs['recorder']
-        if recorder.returncode == INCOMPLETE_EXIT_CODE:
-            raise LaunchError(f'the replay ended but the last frame never reached '
-                              f'{plan.stop_topic} (see {log_dir}); {plan.record} holds the rest')
-        if recorder.returncode != 0:
-            raise LaunchError(f'recorder {describe_exit(recorder.returncode)}: '
-                              f'{last_line(log_dir / "recorder.log")}')
+        if plan.live:
+            _run_live(plan, node, graph, supervisor, log_dir, progress)
+        else:
+            _run_replay(plan, node, graph, supervisor, started, log_dir, progress)
     finally:
         graph.stop()
         node.destroy_node()
@@ -80,7 +76,47 @@ def run(plan: GraphPlan, *, log_dir: Path, connect_timeout_s: float = 60.0,
                 indent=2))
         if has_segments(plan.record):       # the recorder was restarted (on SIGINT too)
             _join_recording(plan.record, progress)
-    return plan.images
+    return recorded_images(plan) if plan.live else plan.images
+
+
+def _run_replay(plan, node, graph, supervisor, started, log_dir, progress) -> None:
+    """Until the recorder has the last frame (it then exits); LaunchError when it does
+    not come."""
+    import rclpy
+    progress(f'replaying {plan.images} images from {plan.bag} (logs: {log_dir})')
+    deadline = started + plan.duration_s / plan.rate + 60.0
+    while True:
+        graph.sample_cpu()
+        supervisor.check()
+        if graph.procs['recorder'].poll() is not None:
+            break
+        if time.monotonic() > deadline + 10.0 * len(supervisor.events):
+            raise LaunchError(f'the last frame did not reach the recorder in time '
+                              f'(see {log_dir})')
+        rclpy.spin_once(node, timeout_sec=0.1)
+    recorder = graph.procs['recorder']
+    if recorder.returncode == INCOMPLETE_EXIT_CODE:
+        raise LaunchError(f'the replay ended but the last frame never reached '
+                          f'{plan.stop_topic} (see {log_dir}); {plan.record} holds the rest')
+    if recorder.returncode != 0:
+        raise LaunchError(f'recorder {describe_exit(recorder.returncode)}: '
+                          f'{last_line(log_dir / "recorder.log")}')
+
+
+def _run_live(plan, node, graph, supervisor, log_dir, progress) -> None:
+    """Until SIGINT / SIGTERM or ``plan.duration_s`` (0: no end); the graph is then
+    stopped by the caller, which ends the recording."""
+    import rclpy
+    end = time.monotonic() + plan.duration_s if plan.duration_s else float('inf')
+    progress(f'live on {camera_topic(plan)} (logs: {log_dir}); '
+             + (f'for {plan.duration_s:g} s' if plan.duration_s else 'until interrupted'))
+    try:
+        while time.monotonic() < end:
+            graph.sample_cpu()
+            supervisor.check()
+            rclpy.spin_once(node, timeout_sec=0.1)
+    except KeyboardInterrupt:       # the normal end of a live run
+        progress('stopping: interrupted')
 
 
 def _join_recording(record: Path, progress) -> None:
@@ -99,7 +135,11 @@ def _interrupt(signum, frame):
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog='overlay-launch', description=__doc__.splitlines()[0])
-    p.add_argument('--bag', required=True, help='rosbag2 folder or .mcap file to replay')
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument('--bag', help='rosbag2 folder or .mcap file to replay')
+    source.add_argument('--live', action='store_true',
+                        help="no bag: run on a camera driver's topics (see --camera-ns) "
+                             'until SIGINT / SIGTERM or --seconds')
     p.add_argument('--case', required=True, help='case file (YAML)')
     p.add_argument('--method', default='pnp',
                    help=f'registration method ({", ".join(GRAPH_METHODS)})')
@@ -111,6 +151,12 @@ def main(argv=None) -> int:
     p.add_argument('--image-rect', action='store_true',
                    help="the images are already rectified: use camera_info's P and do not "
                         'apply its distortion d again')
+    p.add_argument('--camera-ns', default='',
+                   help='run the graph under this namespace, on a camera driver\'s '
+                        'NS/image_raw[/compressed] and NS/camera_info (default: the root, '
+                        'with the interface\'s names)')
+    p.add_argument('--seconds', type=float, default=0.0,
+                   help='with --live: stop after this many seconds (0: until interrupted)')
     p.add_argument('--log-dir', help='node logs (default ~/.ros/log/overlay_<time>)')
     a = p.parse_args(argv)
     stamp = datetime.now().strftime('overlay_%Y%m%d_%H%M%S')
@@ -121,8 +167,18 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGINT, _interrupt)
     signal.signal(signal.SIGTERM, _interrupt)
     try:
-        plan = plan_graph(a.bag, a.case, method=a.method, record=a.record, rate=a.rate,
-                          params=a.params, sim_time=a.clock, rectified=a.image_rect)
+        if a.live:
+            if a.clock or a.rate != 1.0:
+                raise ConfigError('--clock and --rate are for a replay, not --live')
+            plan = plan_live(a.case, method=a.method, record=a.record, params=a.params,
+                             rectified=a.image_rect, camera_ns=a.camera_ns,
+                             seconds=a.seconds)
+        else:
+            if a.seconds:
+                raise ConfigError('--seconds is for --live; a replay ends with its bag')
+            plan = plan_graph(a.bag, a.case, method=a.method, record=a.record, rate=a.rate,
+                              params=a.params, sim_time=a.clock, rectified=a.image_rect,
+                              camera_ns=a.camera_ns)
         images = run(plan, log_dir=log_dir, progress=lambda m: print(m, file=sys.stderr))
     except (BagError, CaseError, ConfigError) as exc:
         print(f'overlay-launch: {exc}', file=sys.stderr)
@@ -134,8 +190,8 @@ def main(argv=None) -> int:
         print('overlay-launch: interrupted; nodes stopped, the bag holds what was recorded',
               file=sys.stderr)
         return 130
-    print(f'overlay-launch: {images} images replayed; recorded to {plan.record}',
-          file=sys.stderr)
+    print(f'overlay-launch: {images} images {"recorded" if a.live else "replayed"}; '
+          f'recorded to {plan.record}', file=sys.stderr)
     return 0
 
 

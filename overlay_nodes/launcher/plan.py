@@ -5,6 +5,7 @@ Pure: no ROS. :func:`plan_graph` raises the project's errors on bad input, so th
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -20,13 +21,13 @@ from ..settings import (NODE_PARAMETERS, LauncherSettings, RecorderSettings, bui
                         check_parameter_file, section_overrides)
 from .restarts import RestartPolicy
 
-__all__ = ['GraphPlan', 'plan_graph', 'node_values', 'node_arguments']
+__all__ = ['GraphPlan', 'plan_graph', 'plan_live', 'node_values', 'node_arguments']
 
 @dataclass(frozen=True)
 class GraphPlan:
     """Everything decided before any process starts."""
 
-    bag: Path
+    bag: Path | None
     case: Path
     method: str
     record: Path
@@ -44,6 +45,14 @@ class GraphPlan:
     max_restarts: int = 3
     prefork: bool = True
     rectified: bool = False
+    namespace: str = ''           # the camera namespace ('' for the root)
+    live: bool = False            # a camera, not a bag: no ingest; duration_s 0: no end
+    camera_wait_s: float = 30.0
+
+    @property
+    def nodes(self) -> tuple[str, ...]:
+        """The nodes this run starts, in start order."""
+        return tuple(n for n in graph.NODES if not (self.live and n == 'ingest'))
 
     @property
     def image_transport(self) -> str:
@@ -52,24 +61,24 @@ class GraphPlan:
         return 'compressed' if self.image_topic == graph.COMPRESSED.path else 'raw'
 
     def edges(self) -> dict[str, tuple[str, ...]]:
-        """Every subscription of the graph that must match before the replay."""
-        return graph.edges_before_replay(self.image_transport)
+        """Every subscription of the graph that must match before the replay, by fully
+        qualified topic."""
+        return graph.edges_before_replay(self.image_transport, self.namespace)
 
 
 def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
-               sim_time=False, rectified=False) -> GraphPlan:
-    """Validate the inputs and decide the run; raises the project's errors on bad input."""
-    if method not in GRAPH_METHODS:
-        raise ConfigError(f'unknown --method {method!r} '
-                          f'(available: {", ".join(GRAPH_METHODS)})')
+               sim_time=False, rectified=False, camera_ns='') -> GraphPlan:
+    """Validate the inputs and decide the run; raises the project's errors on bad input.
+
+    ``image_topic``, ``record_topics`` and ``stop_topic`` of the plan are the bag's names
+    (the interface's); under ``camera_ns`` the nodes see them by :func:`graph.resolve`."""
+    namespace = _namespace(camera_ns)
+    _check_method(method)
     if not 0 < rate <= 100:
         raise ConfigError(f'--rate must be in (0, 100], got {rate}')
     bag, case = Path(bag), Path(case)
     info = bagio.inspect_bag(bag)
-    case_obj = load_case(case)
-    if case_obj.num_points < MIN_PNP_POINTS:
-        raise CaseError(f'the cues have {case_obj.num_points} key points; PnP needs '
-                        f'at least {MIN_PNP_POINTS}')
+    case_obj = _case(case)
     stamps, camera = [], None
     for topic, msgtype, _, raw in bagio.iter_messages(bag, [info.image_topic,
                                                             graph.CAMERA_INFO.path]):
@@ -86,11 +95,61 @@ def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
         raise CaseError(f'keyframe.index {case_obj.keyframe_index} but the bag holds '
                         f'{len(stamps)} images')
     cast_cue_points(case_obj, camera)      # every cue ray must hit the model
+    return _planned(GraphPlan(bag, case, method, _record(record), float(rate), (),
+                              info.image_topic, len(stamps), stamps[case_obj.keyframe_index],
+                              max(stamps), info.duration_s, (), '', bool(sim_time),
+                              rectified=bool(rectified), namespace=namespace), params)
+
+
+def plan_live(case, *, transport='compressed', method='pnp', record=None, params=None,
+              rectified=False, camera_ns='', seconds=0.0) -> GraphPlan:
+    """The plan of a run on a live camera (no bag, no ingest): until stopped, or
+    ``seconds``. The key frame is the case's ``keyframe.index``-th image received; the
+    cue's rays are cast when camera_info arrives."""
+    namespace = _namespace(camera_ns)
+    _check_method(method)
+    if not seconds >= 0:
+        raise ConfigError(f'--seconds must be >= 0, got {seconds}')
+    case = Path(case)
+    _case(case)
+    return _planned(GraphPlan(None, case, method, _record(record), 1.0, (),
+                              graph.image_topic(transport).path, 0, 0, 0, float(seconds),
+                              (), '', rectified=bool(rectified), namespace=namespace,
+                              live=True), params)
+
+
+def _namespace(camera_ns: str) -> str:
+    try:
+        return graph.check_namespace(camera_ns)
+    except ValueError as exc:
+        raise ConfigError(f'--camera-ns: {exc}') from None
+
+
+def _check_method(method: str) -> None:
+    if method not in GRAPH_METHODS:
+        raise ConfigError(f'unknown --method {method!r} '
+                          f'(available: {", ".join(GRAPH_METHODS)})')
+
+
+def _case(case: Path):
+    case_obj = load_case(case)
+    if case_obj.num_points < MIN_PNP_POINTS:
+        raise CaseError(f'the cues have {case_obj.num_points} key points; PnP needs '
+                        f'at least {MIN_PNP_POINTS}')
+    return case_obj
+
+
+def _record(record) -> Path:
     if record is None:
         record = Path('runs') / datetime.now().strftime('overlay_%Y%m%d_%H%M%S')
     record = Path(record)
     if record.exists():
         raise ConfigError(f'--record {record} exists already; choose a new path')
+    return record
+
+
+def _planned(plan: GraphPlan, params) -> GraphPlan:
+    """The plan completed from the parameter files, every node's settings checked."""
     files = (config_dir() / 'graph.yaml',) + ((Path(params),) if params else ())
     for f in files:
         check_parameter_file(f)
@@ -98,15 +157,15 @@ def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
     launcher = build(LauncherSettings, section_overrides(files, 'overlay_launch'))
     policy = RestartPolicy(launcher.restart, launcher.max_restarts)
     recorded = rec.get('topics', RecorderSettings.topics)
-    topics = [info.image_topic] + [t for t in recorded if t != info.image_topic]
+    topics = [plan.image_topic] + [t for t in recorded if t != plan.image_topic]
     stop_topic = rec.get('stop_topic') or graph.STOP_TOPIC.path
     if stop_topic not in topics:
         topics.append(stop_topic)
-    plan = GraphPlan(bag, case, method, record, float(rate), files, info.image_topic,
-                     len(stamps), stamps[case_obj.keyframe_index], max(stamps),
-                     info.duration_s, tuple(topics), stop_topic, bool(sim_time),
-                     policy.mode, policy.max_restarts, launcher.prefork, bool(rectified))
-    for name in graph.NODES:      # every node's settings as it will build them
+    plan = dataclasses.replace(plan, params_files=files, record_topics=tuple(topics),
+                               stop_topic=stop_topic, restart=policy.mode,
+                               max_restarts=policy.max_restarts, prefork=launcher.prefork,
+                               camera_wait_s=launcher.camera_wait_s)
+    for name in plan.nodes:      # every node's settings as it will build them
         values = {**section_overrides(files, name), **node_values(plan, name)}
         for cls, prefix in NODE_PARAMETERS[name]:
             try:
@@ -122,8 +181,9 @@ def _ingest_subscribers(plan: GraphPlan) -> dict[str, int]:
     """How many subscriptions each topic the ingest publishes will have in this graph."""
     published = {t.path for t in (graph.IMAGE, graph.COMPRESSED, graph.CAMERA_INFO,
                                   graph.GROUND_TRUTH)}
-    counts = {topic: len(nodes) for topic, nodes in plan.edges().items()
-              if topic in published}
+    counts = {graph.interface_path(topic, plan.namespace): len(nodes)
+              for topic, nodes in plan.edges().items()}
+    counts = {topic: n for topic, n in counts.items() if topic in published}
     for topic in plan.record_topics:
         if topic in published:
             counts[topic] = counts.get(topic, 0) + 1
@@ -144,19 +204,41 @@ def node_values(plan: GraphPlan, name: str) -> dict:
                          'camera.rectified': plan.rectified},
         'compositor': {'case': str(plan.case), 'image_transport': plan.image_transport,
                        'camera.rectified': plan.rectified},
-        'recorder': {'output': str(plan.record), 'stop_topic': plan.stop_topic,
+        'recorder': {'output': str(plan.record),
+                     'stop_topic': graph.resolve(plan.stop_topic, plan.namespace),
                      'stop_after_stamp_ns': plan.last_stamp_ns,
-                     'topics': list(plan.record_topics)},
+                     'topics': [graph.resolve(t, plan.namespace) for t in plan.record_topics]},
     }[name]
     if plan.sim_time and name != 'ingest':
         values['use_sim_time'] = True      # the nodes' clocks follow the bag's /clock
+    if plan.live:
+        # A camera driver often publishes best effort, which a reliable subscription
+        # refuses; a best-effort one takes either. A parameter file's override wins.
+        mine = section_overrides(plan.params_files, name)
+        for topic in _CAMERA_SUBSCRIPTIONS.get(name, ()):
+            key = f'qos_overrides.{graph.resolve(topic(plan), plan.namespace)}' \
+                '.subscription.reliability'
+            if key not in mine:
+                values[key] = 'best_effort'
     return values
+
+
+def _frames(plan: GraphPlan) -> str:
+    return plan.image_topic
+
+
+def _info(plan: GraphPlan) -> str:
+    return graph.CAMERA_INFO.path
+
+
+_CAMERA_SUBSCRIPTIONS = {'tracker': (_frames, _info), 'registration': (_info,),
+                         'compositor': (_frames, _info)}
 
 
 def node_arguments(plan: GraphPlan, name: str, extra: dict | None = None) -> list[str]:
     """The ``--ros-args`` of node ``name``: the parameter files, then its per-run values
     and ``extra`` (a restart's)."""
-    args = ['--ros-args', '-r', f'__node:={name}']
+    args = ['--ros-args', '-r', f'__node:={name}', *graph.remap_arguments(plan.namespace)]
     for f in plan.params_files:
         args += ['--params-file', str(f)]
     for key, value in {**node_values(plan, name), **(extra or {})}.items():

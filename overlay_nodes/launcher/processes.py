@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from ..graph import NODES, START_SERVICE
+from ..graph import START_SERVICE, resolve
 from ..errors import LaunchError
 from ..resources import config_dir
 from .participants import ParticipantIds
@@ -51,8 +51,9 @@ def join_graph() -> dict:
 class Graph:
     """The node processes of one run."""
 
-    def __init__(self, plan: GraphPlan, log_dir: Path, env: dict, nodes=NODES):
-        self.plan, self.log_dir, self.env, self.nodes = plan, log_dir, env, tuple(nodes)
+    def __init__(self, plan: GraphPlan, log_dir: Path, env: dict, nodes=None):
+        self.plan, self.log_dir, self.env = plan, log_dir, env
+        self.nodes = tuple(plan.nodes if nodes is None else nodes)
         self.procs: dict[str, subprocess.Popen] = {}
         self.cpu_s: dict[str, float] = {}     # last seen CPU time (user + system) per node
         self.cpu_before: dict[str, float] = {}   # CPU time of the processes replaced
@@ -148,7 +149,8 @@ def wait_ready(node, graph: Graph, timeout_s: float) -> None:
     import rclpy
     from std_srvs.srv import Trigger
     deadline = time.monotonic() + timeout_s
-    client = node.create_client(Trigger, f'/ingest/{START_SERVICE}')
+    ns = graph.plan.namespace
+    client = node.create_client(Trigger, f'{ns}/ingest/{START_SERVICE}')
     while True:
         graph.check_alive()
         rclpy.spin_once(node, timeout_sec=0.1)
@@ -157,17 +159,19 @@ def wait_ready(node, graph: Graph, timeout_s: float) -> None:
             have = {i.node_name for i in node.get_subscriptions_info_by_topic(topic)}
             missing += [f'{n} on {topic}' for n in subscribers if n not in have]
         published = {t for t, _ in node.get_topic_names_and_types()}
-        for topic in graph.plan.record_topics:
+        for topic in (resolve(t, ns) for t in graph.plan.record_topics):
             if topic in published:
                 have = {i.node_name for i in node.get_subscriptions_info_by_topic(topic)}
                 if 'recorder' not in have:
                     missing.append(f'recorder on {topic}')
-        if not missing and client.service_is_ready():
+        if not missing and (graph.plan.live or client.service_is_ready()):
             break
         if time.monotonic() > deadline:
             raise LaunchError('the graph did not connect in time; still missing: '
                               + ', '.join(missing or ['the ingest start service']))
     time.sleep(0.5)   # let the last matches settle on the publisher side
+    if graph.plan.live:
+        return
     future = client.call_async(Trigger.Request())
     rclpy.spin_until_future_complete(node, future, timeout_sec=5.0)
     if not future.done() or not future.result().success:

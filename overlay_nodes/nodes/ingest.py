@@ -40,8 +40,10 @@ class IngestNode(Node):
         else:
             self.source = VideoReplay(video, src.camera_info_url.removeprefix('file://'),
                                       settings=self.settings, frame_id=src.frame_id)
+        # Keyed by the bag's names; published relative, so that a namespace applies.
         self.pubs = {topic: self.create_publisher(
-            msg_class(msgtype), topic, qos.IMAGE_PUB if msgtype in _IMAGE_TYPES else qos.STATE)
+            msg_class(msgtype), topic.lstrip('/'),
+            qos.IMAGE_PUB if msgtype in _IMAGE_TYPES else qos.STATE)
             for topic, msgtype in self.source.topics().items()}
         self.clock_pub = (self.create_publisher(Clock, graph.CLOCK.name, qos.CLOCK)
                           if self.settings.publish_clock else None)

@@ -38,15 +38,19 @@ CLOCK = profile('clock')
 LATCHED = profile('latched')
 
 
-def record_profile(publisher_durabilities) -> QoSProfile:
-    """The recorder's profile for a topic: deep and reliable, transient local only when
-    every publisher offers it (a transient-local request does not match a volatile
-    publisher), as ``ros2 bag record`` adapts to what is offered."""
-    durabilities = list(publisher_durabilities)
-    latched = bool(durabilities) and all(d == DurabilityPolicy.TRANSIENT_LOCAL
-                                         for d in durabilities)
-    return _reliable(graph.QOS['record'].depth, DurabilityPolicy.TRANSIENT_LOCAL if latched
-                     else DurabilityPolicy.VOLATILE)
+def record_profile(publisher_profiles) -> QoSProfile:
+    """The recorder's profile for a topic, given its publishers' profiles: deep; transient
+    local only when every publisher offers it (a transient-local request does not match a
+    volatile publisher) and best effort when any publisher is (a camera driver's sensor
+    data), as ``ros2 bag record`` adapts to what is offered."""
+    profiles = list(publisher_profiles)
+    latched = bool(profiles) and all(p.durability == DurabilityPolicy.TRANSIENT_LOCAL
+                                     for p in profiles)
+    profile = _reliable(graph.QOS['record'].depth, DurabilityPolicy.TRANSIENT_LOCAL if latched
+                        else DurabilityPolicy.VOLATILE)
+    if any(p.reliability == ReliabilityPolicy.BEST_EFFORT for p in profiles):
+        profile.reliability = ReliabilityPolicy.BEST_EFFORT
+    return profile
 
 
 def camera_subscription(node, msg_type, topic: str, callback, qos_profile: QoSProfile,

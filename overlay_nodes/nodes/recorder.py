@@ -74,7 +74,7 @@ class RecorderNode(Node):
             if topic in self.topics and topic not in self.subscribed and types:
                 msgtype = types[0]
                 self.writer.add_topic(topic, msgtype)
-                profile = qos.record_profile(i.qos_profile.durability for i in
+                profile = qos.record_profile(i.qos_profile for i in
                                              self.get_publishers_info_by_topic(topic))
                 self.create_subscription(msg_class(msgtype), topic,
                                          lambda raw, t=topic, m=msgtype: self._on_msg(t, m, raw),

@@ -1,0 +1,126 @@
+"""A live camera: a driver-like publisher (sensor-data QoS, best effort) sends a surgery on
+``/left/image_raw/compressed`` and ``/left/camera_info``; ``overlay-launch --live
+--camera-ns /left`` poses it, records it under ``/left`` and stops on SIGINT with exit 0.
+A namespaced replay keeps the interface's names under the namespace."""
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from overlay_nodes import graph
+from overlay_nodes.case import load_case
+from overlay_nodes.evaluation.metrics import target_points, tre_mm
+from overlay_nodes.evaluation.runs import read_run
+from overlay_nodes.io import bagio
+
+pytestmark = pytest.mark.graph
+
+# The camera: the bag's frames at their rate, best effort, once the graph's camera
+# subscriptions (tracker, compositor and recorder; camera_info also the registration)
+# have matched, so that the key frame is the first image the tracker receives.
+CAMERA = textwrap.dedent('''
+    import sys, time
+    from overlay_nodes.launcher.processes import join_graph
+    join_graph()
+    import rclpy
+    from rclpy.qos import qos_profile_sensor_data
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import CameraInfo, CompressedImage
+    from overlay_nodes.io import bagio
+    bag, ns = sys.argv[1], sys.argv[2]
+    rclpy.init()
+    node = rclpy.create_node('camera_driver', namespace=ns)
+    pubs = {'/endoscope/image_raw/compressed': node.create_publisher(
+                CompressedImage, 'image_raw/compressed', qos_profile_sensor_data),
+            '/endoscope/camera_info': node.create_publisher(
+                CameraInfo, 'camera_info', qos_profile_sensor_data),
+            '/ground_truth/pose': node.create_publisher(PoseStamped, 'ground_truth/pose', 30)}
+    types = {'/endoscope/image_raw/compressed': CompressedImage,
+             '/endoscope/camera_info': CameraInfo, '/ground_truth/pose': PoseStamped}
+    deadline = time.monotonic() + 90
+    while (pubs['/endoscope/image_raw/compressed'].get_subscription_count() < 3 or
+           pubs['/endoscope/camera_info'].get_subscription_count() < 4):
+        rclpy.spin_once(node, timeout_sec=0.1)
+        if time.monotonic() > deadline:
+            sys.exit('the graph never subscribed')
+    time.sleep(1.0)
+    start, first = time.monotonic(), None
+    for topic, _, t_ns, raw in bagio.iter_messages(bag, list(pubs)):
+        first = t_ns if first is None else first
+        wait = start + (t_ns - first) / 1e9 - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        elif wait < -0.01:     # behind (the first publish sets up): a camera never bursts
+            start -= wait
+        pubs[topic].publish(deserialize_message(raw, types[topic]))
+    time.sleep(1.0)
+    node.destroy_node()
+    rclpy.shutdown()
+''')
+
+
+def _tre(run, case):
+    targets = target_points(load_case(case).targets[0].mesh, 500)
+    errors = [tre_mm(f.T_est, f.T_true, targets) for f in run.frames
+              if f.T_est is not None and f.T_true is not None]
+    return len(errors) / max(len(run.frames), 1), float(np.median(errors))
+
+
+def test_a_live_best_effort_camera_under_a_namespace_is_posed(small_surgery, tmp_path):
+    bag, case, spec = small_surgery
+    camera = subprocess.Popen([sys.executable, '-c', CAMERA, str(bag), '/left'],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    launch = subprocess.Popen(
+        [sys.executable, '-m', 'overlay_nodes.launcher.cli', '--live', '--camera-ns',
+         '/left', '--case', str(case), '--record', str(tmp_path / 'rec'), '--log-dir',
+         str(tmp_path / 'logs')], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _, camera_err = camera.communicate(timeout=180)
+        assert camera.returncode == 0, camera_err
+        time.sleep(2.0)
+        launch.send_signal(signal.SIGINT)
+        _, err = launch.communicate(timeout=60)
+    finally:
+        for proc in (camera, launch):
+            if proc.poll() is None:
+                proc.kill()
+    assert launch.returncode == 0, err
+    assert 'live on /left/image_raw/compressed' in err
+    topics = bagio.inspect_bag(tmp_path / 'rec', require_camera=False).topics
+    assert '/left/registration/pose' in topics and '/left/overlay/image/compressed' in topics
+    run = read_run(tmp_path / 'rec')
+    assert len(run.frames) >= 0.95 * spec.num_frames
+    posed, median = _tre(run, case)
+    assert posed >= 0.95 and median <= 1.0, (posed, median)
+
+
+def test_a_live_run_without_a_camera_says_so(small_surgery, tmp_path):
+    _, case, _ = small_surgery
+    params = tmp_path / 'params.yaml'
+    params.write_text('overlay_launch:\n  ros__parameters:\n    camera_wait_s: 3.0\n')
+    proc = subprocess.run(
+        [sys.executable, '-m', 'overlay_nodes.launcher.cli', '--live', '--camera-ns',
+         '/nobody', '--case', str(case), '--record', str(tmp_path / 'rec'), '--log-dir',
+         str(tmp_path / 'logs'), '--params', str(params)],
+        capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert 'no camera publishes on /nobody/image_raw/compressed or /nobody/image_raw' in \
+        proc.stderr.strip().splitlines()[-1]
+
+
+def test_bad_namespaces_and_options_are_one_line_and_exit_2(small_surgery, tmp_path):
+    bag, case, _ = small_surgery
+    for args, expected in ((['--bag', str(bag), '--camera-ns', '/9left'], 'not a ROS namespace'),
+                           (['--live', '--rate', '2'], 'for a replay'),
+                           (['--bag', str(bag), '--seconds', '3'], 'is for --live')):
+        proc = subprocess.run([sys.executable, '-m', 'overlay_nodes.launcher.cli', *args,
+                               '--case', str(case), '--record', str(tmp_path / 'r')],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2 and expected in proc.stderr, proc.stderr
+        assert proc.stderr.strip().count('\n') == 0 and 'Traceback' not in proc.stderr
+    assert graph.resolve(graph.POSE.path, '/left') == '/left/registration/pose'
