@@ -43,7 +43,8 @@ class IngestSettings:
 
     bag: str = ''                   # a rosbag2 folder or .mcap file ...
     video: str = ''                 # ... or a video file or V4L2 device: exactly one
-    camera_info_url: str = ''       # calibration YAML for a video source
+    camera_info_url: str = ''       # a video source's calibration: path, file:// or
+    #                                 package:// URL; YAML, or INI by its extension
     autostart: bool = True          # false: wait for the ``~/start`` service
     # 'topic=count' entries: before the first message, wait (up to wait_timeout_s) until
     # each of these publishers has matched that many subscriptions, so that no subscriber

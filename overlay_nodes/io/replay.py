@@ -17,7 +17,7 @@ import numpy as np
 
 from .. import graph
 from . import bagio
-from .calibration import load_camera_yaml
+from .calibration import load_camera_info_url
 from ..errors import BagError, ConfigError, OverlayError
 from ..imaging import decode_compressed
 
@@ -160,7 +160,7 @@ class BagReplay:
 class VideoReplay:
     """A video file as a live-like source: frames at the file's rate, stamped on publish."""
 
-    def __init__(self, path, camera_yaml, *, settings: ReplaySettings = ReplaySettings(),
+    def __init__(self, path, camera_info_url, *, settings: ReplaySettings = ReplaySettings(),
                  frame_id: str = 'endoscope_optical_frame', fps: float = 0.0):
         self.path = Path(path)
         # A V4L2 device (/dev/videoN, or its number) is read live: every frame is
@@ -168,7 +168,7 @@ class VideoReplay:
         self.device = str(path).startswith('/dev/video') or str(path).isdigit()
         if not self.device and not self.path.is_file():
             raise OverlayError(f'video file {self.path} does not exist')
-        self.camera = load_camera_yaml(camera_yaml)
+        self.camera = load_camera_info_url(str(camera_info_url))
         self.settings = settings
         self.frame_id = frame_id
         cap = self._open()

@@ -53,9 +53,18 @@ def main(argv=None) -> int:
                                 description='Serve the live overlay on a local web page.')
     p.add_argument('--host', default='127.0.0.1')
     p.add_argument('--port', type=int, default=8080)
+    p.add_argument('--camera-ns', default='',
+                   help='the namespace of a graph started with overlay-launch --camera-ns')
     args, ros_args = p.parse_known_args(sys.argv[1:] if argv is None else argv)
     if not 0 < args.port < 65536:
         p.error('--port must be in 1..65535')
+    try:
+        namespace = graph.check_namespace(args.camera_ns)
+    except ValueError as exc:
+        p.error(f'--camera-ns: {exc}')
+    if namespace:
+        ros_args = [*ros_args, *(['--ros-args'] if '--ros-args' not in ros_args else []),
+                    *graph.remap_arguments(namespace)]
     rclpy.init(args=['overlay-console', *ros_args])
     state = ConsoleState()
     node = ConsoleNode(state)

@@ -38,7 +38,7 @@ class IngestNode(Node):
         if bag:
             self.source = BagReplay(bag, self.settings, want_raw=self._raw_wanted)
         else:
-            self.source = VideoReplay(video, src.camera_info_url.removeprefix('file://'),
+            self.source = VideoReplay(video, src.camera_info_url,
                                       settings=self.settings, frame_id=src.frame_id)
         # Keyed by the bag's names; published relative, so that a namespace applies.
         self.pubs = {topic: self.create_publisher(

@@ -56,3 +56,62 @@ def test_a_video_device_that_cannot_be_opened_is_named(video):
     _, calib = video
     with pytest.raises(OverlayError, match='video device /dev/video97 cannot be opened'):
         VideoReplay('/dev/video97', calib)
+
+
+INI = """# oST version 5.0 parameters
+
+[image]
+
+width
+320
+
+height
+240
+
+[narrow_stereo]
+
+camera matrix
+300.0 0.0 159.5
+0.0 300.0 119.5
+0.0 0.0 1.0
+
+distortion
+-0.1 0.01 0.0 0.0 0.0
+
+rectification
+1 0 0
+0 1 0
+0 0 1
+
+projection
+300.0 0.0 159.5 0.0
+0.0 300.0 119.5 0.0
+0.0 0.0 1.0 0.0
+"""
+
+
+def test_camera_info_urls_take_file_and_package_urls_and_the_ini_format(tmp_path,
+                                                                       monkeypatch):
+    from overlay_nodes.io.calibration import load_camera_info_url
+    (tmp_path / 'cam.ini').write_text(INI)
+    (tmp_path / 'cam.yaml').write_text(camera_yaml_text(CAM))
+    for url in (str(tmp_path / 'cam.ini'), f'file://{tmp_path}/cam.yaml'):
+        cam = load_camera_info_url(url)
+        assert np.allclose(cam.K, CAM.K) and np.allclose(cam.dist, CAM.dist)
+        assert (cam.width, cam.height) == (320, 240)
+    # package://: the package's share directory, found through the ament index.
+    prefix = tmp_path / 'install'
+    (prefix / 'share/ament_index/resource_index/packages').mkdir(parents=True)
+    (prefix / 'share/ament_index/resource_index/packages/endoscope_calib').write_text('')
+    (prefix / 'share/endoscope_calib/calib').mkdir(parents=True)
+    (prefix / 'share/endoscope_calib/calib/left.ini').write_text(INI)
+    monkeypatch.setenv('AMENT_PREFIX_PATH', str(prefix))
+    assert np.allclose(load_camera_info_url('package://endoscope_calib/calib/left.ini').K,
+                       CAM.K)
+    with pytest.raises(OverlayError, match="no package 'nowhere'"):
+        load_camera_info_url('package://nowhere/left.ini')
+    with pytest.raises(OverlayError, match='unsupported URL scheme'):
+        load_camera_info_url('http://example.org/left.yaml')
+    (tmp_path / 'bad.ini').write_text('[image]\nwidth\n320\n')
+    with pytest.raises(OverlayError, match='malformed'):
+        load_camera_info_url(str(tmp_path / 'bad.ini'))
