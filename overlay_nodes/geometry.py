@@ -26,7 +26,7 @@ __all__ = [
     'transform_points', 'is_rigid', 'check_rigid',
     'pose_from_rvec_tvec', 'rvec_tvec_from_pose', 'pose_from_quaternion', 'pose_from_msg',
     'quaternion_from_pose', 'rotation_angle_deg', 'pose_distance', 'project_points',
-    'reprojection_rms_px',
+    'reprojection_rms_px', 'stereo_transform',
     'polyline_arc',
 ]
 
@@ -246,6 +246,25 @@ def project_points(camera: CameraModel, T_cam_model: np.ndarray,
                               rvec, tvec, camera.K, camera.dist)
     return uv.reshape(-1, 2), depth
 
+
+
+def stereo_transform(left_r, right_r, right_p) -> np.ndarray:
+    """``T_right_left`` of a calibrated stereo pair: left camera frame to right camera frame,
+    from camera_info's ``R`` of both eyes (raw to rectified) and the right eye's ``P``,
+    whose ``P[0, 3] = -fx * baseline`` (and ``P[1, 3]`` for a vertical pair) place it in
+    the left's rectified frame, as ROS's stereo convention has it."""
+    R_l = np.asarray(left_r, np.float64).reshape(3, 3)
+    R_r = np.asarray(right_r, np.float64).reshape(3, 3)
+    P = np.asarray(right_p, np.float64).reshape(3, 4)
+    if not P[0, 0] > 0 or not P[1, 1] > 0:
+        raise OverlayError(f'the right camera_info has no projection P: {P.tolist()}')
+    if not (np.allclose(R_l @ R_l.T, np.eye(3), atol=1e-6) and
+            np.allclose(R_r @ R_r.T, np.eye(3), atol=1e-6)):
+        raise OverlayError('a camera_info R is not a rotation (all zeros: not a stereo '
+                           'calibration)')
+    offset = np.array([P[0, 3] / P[0, 0], P[1, 3] / P[1, 1], 0.0])
+    return make_pose(R_r.T, np.zeros(3)) @ make_pose(np.eye(3), offset) @ \
+        make_pose(R_l, np.zeros(3))
 
 
 def reprojection_rms_px(camera: CameraModel, T_cam_model: np.ndarray, points_model: np.ndarray,

@@ -19,7 +19,7 @@ __all__ = ['QosSpec', 'QOS', 'Topic', 'Edge', 'NODES', 'IMAGE', 'COMPRESSED', 'C
            'START_SERVICE', 'IMAGE_TRANSPORTS', 'RECORDED', 'STOP_TOPIC', 'subscriptions',
            'edges_before_replay', 'image_topic', 'DIAG', 'status_name', 'total_key',
            'rate_key', 'node_of', 'totals', 'CAMERA_NAMES', 'check_namespace', 'resolve',
-           'interface_path', 'remap_arguments']
+           'interface_path', 'remap_arguments', 'SECOND_EYE', 'node_kind']
 
 
 @dataclass(frozen=True)
@@ -68,6 +68,14 @@ class Topic:
 
 # Start order: the sinks first, so that they are subscribed when frames begin.
 NODES = ('recorder', 'registration', 'compositor', 'tracker', 'ingest')
+# The compositor of a stereo scope's second eye (``overlay-launch --stereo NS``): the
+# compositor's code, under the second eye's namespace.
+SECOND_EYE = 'compositor_right'
+
+
+def node_kind(name: str) -> str:
+    """The node (module) a process of the graph runs: ``compositor`` for the second eye's."""
+    return 'compositor' if name == SECOND_EYE else name
 
 IMAGE = Topic('endoscope/image_raw', 'sensor_msgs/msg/Image', 'image_pub', 'ingest')
 COMPRESSED = Topic('endoscope/image_raw/compressed', 'sensor_msgs/msg/CompressedImage',

@@ -159,6 +159,10 @@ class CompositorSettings:
     doubtful_alpha: float = 0.35    # fade of a doubtful pose (1: as a confident one)
     max_frame_age_s: float = 0.0    # no frame older than this is drawn (from its arrival);
                                     # 0: two input frame periods plus the drawing's time
+    # A second eye's compositor: the namespace of the eye that registers ('/' for the
+    # root); its poses are carried to this eye through both eyes' camera_info. Empty:
+    # this compositor's own eye registers.
+    stereo_of: str = ''
 
     def __post_init__(self):
         _check_transport(self.image_transport)
@@ -170,6 +174,11 @@ class CompositorSettings:
                               'max_pending_frames >= 1 are required')
         if not 0 <= self.min_confidence <= 1 or not 0 <= self.doubtful_alpha <= 1:
             raise ConfigError('min_confidence and doubtful_alpha must be in 0..1')
+        if self.stereo_of:
+            try:
+                graph.check_namespace(self.stereo_of)
+            except ValueError as exc:
+                raise ConfigError(f'stereo_of: {exc}') from None
 
 
 @dataclass(frozen=True)
@@ -215,6 +224,8 @@ NODE_PARAMETERS = {
                      (SilhouetteSettings, 'silhouette.'), (CameraSettings, 'camera.')),
     'compositor': ((CompositorSettings, ''), (OverlayStyle, 'style.'),
                    (CameraSettings, 'camera.')),
+    graph.SECOND_EYE: ((CompositorSettings, ''), (OverlayStyle, 'style.'),
+                       (CameraSettings, 'camera.')),
     'recorder': ((RecorderSettings, ''),),
     'overlay_launch': ((LauncherSettings, ''),),
 }

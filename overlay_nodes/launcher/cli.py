@@ -155,6 +155,9 @@ def main(argv=None) -> int:
                    help='run the graph under this namespace, on a camera driver\'s '
                         'NS/image_raw[/compressed] and NS/camera_info (default: the root, '
                         'with the interface\'s names)')
+    p.add_argument('--stereo', default='', metavar='NS',
+                   help="a stereo scope's second eye: also draw it, on NS/image_raw"
+                        '[/compressed] and NS/camera_info, from the first eye\'s pose')
     p.add_argument('--seconds', type=float, default=0.0,
                    help='with --live: stop after this many seconds (0: until interrupted)')
     p.add_argument('--log-dir', help='node logs (default ~/.ros/log/overlay_<time>)')
@@ -172,13 +175,13 @@ def main(argv=None) -> int:
                 raise ConfigError('--clock and --rate are for a replay, not --live')
             plan = plan_live(a.case, method=a.method, record=a.record, params=a.params,
                              rectified=a.image_rect, camera_ns=a.camera_ns,
-                             seconds=a.seconds)
+                             seconds=a.seconds, stereo=a.stereo)
         else:
             if a.seconds:
                 raise ConfigError('--seconds is for --live; a replay ends with its bag')
             plan = plan_graph(a.bag, a.case, method=a.method, record=a.record, rate=a.rate,
                               params=a.params, sim_time=a.clock, rectified=a.image_rect,
-                              camera_ns=a.camera_ns)
+                              camera_ns=a.camera_ns, stereo=a.stereo)
         images = run(plan, log_dir=log_dir, progress=lambda m: print(m, file=sys.stderr))
     except (BagError, CaseError, ConfigError) as exc:
         print(f'overlay-launch: {exc}', file=sys.stderr)

@@ -48,11 +48,22 @@ class GraphPlan:
     namespace: str = ''           # the camera namespace ('' for the root)
     live: bool = False            # a camera, not a bag: no ingest; duration_s 0: no end
     camera_wait_s: float = 30.0
+    stereo: str = ''              # the second eye's namespace, drawn too ('': none)
 
     @property
     def nodes(self) -> tuple[str, ...]:
         """The nodes this run starts, in start order."""
-        return tuple(n for n in graph.NODES if not (self.live and n == 'ingest'))
+        nodes = []
+        for n in graph.NODES:
+            if not (self.live and n == 'ingest'):
+                nodes.append(n)
+            if n == 'compositor' and self.stereo:
+                nodes.append(graph.SECOND_EYE)
+        return tuple(nodes)
+
+    def second_eye(self, topic: graph.Topic) -> str:
+        """A topic of the second eye's compositor, fully qualified."""
+        return graph.resolve(topic.path, self.stereo)
 
     @property
     def image_transport(self) -> str:
@@ -63,11 +74,18 @@ class GraphPlan:
     def edges(self) -> dict[str, tuple[str, ...]]:
         """Every subscription of the graph that must match before the replay, by fully
         qualified topic."""
-        return graph.edges_before_replay(self.image_transport, self.namespace)
+        edges = graph.edges_before_replay(self.image_transport, self.namespace)
+        if self.stereo:
+            for name in (self.second_eye(graph.image_topic(self.image_transport)),
+                         self.second_eye(graph.CAMERA_INFO),
+                         graph.resolve(graph.STATUS.path, self.namespace),
+                         graph.resolve(graph.CAMERA_INFO.path, self.namespace)):
+                edges[name] = edges.get(name, ()) + (graph.SECOND_EYE,)
+        return edges
 
 
 def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
-               sim_time=False, rectified=False, camera_ns='') -> GraphPlan:
+               sim_time=False, rectified=False, camera_ns='', stereo='') -> GraphPlan:
     """Validate the inputs and decide the run; raises the project's errors on bad input.
 
     ``image_topic``, ``record_topics`` and ``stop_topic`` of the plan are the bag's names
@@ -95,14 +113,21 @@ def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
         raise CaseError(f'keyframe.index {case_obj.keyframe_index} but the bag holds '
                         f'{len(stamps)} images')
     cast_cue_points(case_obj, camera)      # every cue ray must hit the model
+    second = _second_eye(stereo, namespace)
+    if second:
+        wanted = [graph.resolve(t, second) for t in (info.image_topic, graph.CAMERA_INFO.path)]
+        missing = [t for t in wanted if not info.topics.get(t, (0, 0))[1]]
+        if missing:
+            raise BagError(f'--stereo {second}: bag {bag} has no {" or ".join(missing)}')
     return _planned(GraphPlan(bag, case, method, _record(record), float(rate), (),
                               info.image_topic, len(stamps), stamps[case_obj.keyframe_index],
                               max(stamps), info.duration_s, (), '', bool(sim_time),
-                              rectified=bool(rectified), namespace=namespace), params)
+                              rectified=bool(rectified), namespace=namespace,
+                              stereo=second), params)
 
 
 def plan_live(case, *, transport='compressed', method='pnp', record=None, params=None,
-              rectified=False, camera_ns='', seconds=0.0) -> GraphPlan:
+              rectified=False, camera_ns='', seconds=0.0, stereo='') -> GraphPlan:
     """The plan of a run on a live camera (no bag, no ingest): until stopped, or
     ``seconds``. The key frame is the case's ``keyframe.index``-th image received; the
     cue's rays are cast when camera_info arrives."""
@@ -115,7 +140,7 @@ def plan_live(case, *, transport='compressed', method='pnp', record=None, params
     return _planned(GraphPlan(None, case, method, _record(record), 1.0, (),
                               graph.image_topic(transport).path, 0, 0, 0, float(seconds),
                               (), '', rectified=bool(rectified), namespace=namespace,
-                              live=True), params)
+                              live=True, stereo=_second_eye(stereo, namespace)), params)
 
 
 def _namespace(camera_ns: str) -> str:
@@ -123,6 +148,18 @@ def _namespace(camera_ns: str) -> str:
         return graph.check_namespace(camera_ns)
     except ValueError as exc:
         raise ConfigError(f'--camera-ns: {exc}') from None
+
+
+def _second_eye(stereo: str, namespace: str) -> str:
+    if not stereo:
+        return ''
+    try:
+        second = graph.check_namespace(stereo)
+    except ValueError as exc:
+        raise ConfigError(f'--stereo: {exc}') from None
+    if second == namespace:
+        raise ConfigError(f'--stereo {stereo}: the second eye needs its own namespace')
+    return second
 
 
 def _check_method(method: str) -> None:
@@ -207,7 +244,12 @@ def node_values(plan: GraphPlan, name: str) -> dict:
         'recorder': {'output': str(plan.record),
                      'stop_topic': graph.resolve(plan.stop_topic, plan.namespace),
                      'stop_after_stamp_ns': plan.last_stamp_ns,
-                     'topics': [graph.resolve(t, plan.namespace) for t in plan.record_topics]},
+                     'topics': [graph.resolve(t, plan.namespace) for t in plan.record_topics]
+                     + ([plan.second_eye(graph.OVERLAY_COMPRESSED),
+                         plan.second_eye(graph.CAMERA_INFO)] if plan.stereo else [])},
+        graph.SECOND_EYE: {'case': str(plan.case), 'image_transport': plan.image_transport,
+                           'camera.rectified': plan.rectified,
+                           'stereo_of': plan.namespace or '/'},
     }[name]
     if plan.sim_time and name != 'ingest':
         values['use_sim_time'] = True      # the nodes' clocks follow the bag's /clock
@@ -215,30 +257,28 @@ def node_values(plan: GraphPlan, name: str) -> dict:
         # A camera driver often publishes best effort, which a reliable subscription
         # refuses; a best-effort one takes either. A parameter file's override wins.
         mine = section_overrides(plan.params_files, name)
-        for topic in _CAMERA_SUBSCRIPTIONS.get(name, ()):
-            key = f'qos_overrides.{graph.resolve(topic(plan), plan.namespace)}' \
-                '.subscription.reliability'
+        for topic in _camera_topics(plan, name):
+            key = f'qos_overrides.{topic}.subscription.reliability'
             if key not in mine:
                 values[key] = 'best_effort'
     return values
 
 
-def _frames(plan: GraphPlan) -> str:
-    return plan.image_topic
-
-
-def _info(plan: GraphPlan) -> str:
-    return graph.CAMERA_INFO.path
-
-
-_CAMERA_SUBSCRIPTIONS = {'tracker': (_frames, _info), 'registration': (_info,),
-                         'compositor': (_frames, _info)}
+def _camera_topics(plan: GraphPlan, name: str) -> list[str]:
+    """The camera topics node ``name`` subscribes to, fully qualified."""
+    own = plan.stereo if name == graph.SECOND_EYE else plan.namespace
+    frames = graph.resolve(plan.image_topic, own)
+    info = graph.resolve(graph.CAMERA_INFO.path, own)
+    return {'tracker': [frames, info], 'registration': [info], 'compositor': [frames, info],
+            graph.SECOND_EYE: [frames, info, graph.resolve(graph.CAMERA_INFO.path,
+                                                          plan.namespace)]}.get(name, [])
 
 
 def node_arguments(plan: GraphPlan, name: str, extra: dict | None = None) -> list[str]:
     """The ``--ros-args`` of node ``name``: the parameter files, then its per-run values
     and ``extra`` (a restart's)."""
-    args = ['--ros-args', '-r', f'__node:={name}', *graph.remap_arguments(plan.namespace)]
+    namespace = plan.stereo if name == graph.SECOND_EYE else plan.namespace
+    args = ['--ros-args', '-r', f'__node:={name}', *graph.remap_arguments(namespace)]
     for f in plan.params_files:
         args += ['--params-file', str(f)]
     for key, value in {**node_values(plan, name), **(extra or {})}.items():

@@ -30,11 +30,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+from .. import graph
+
 __all__ = ['NodeProcess', 'start_fork_server', 'node_module']
 
 
 def node_module(name: str) -> str:
-    return f'overlay_nodes.nodes.{name}'
+    return f'overlay_nodes.nodes.{graph.node_kind(name)}'
 
 
 def start_fork_server(modules: list[str]):

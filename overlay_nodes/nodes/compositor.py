@@ -22,7 +22,7 @@ from sensor_msgs.msg import CameraInfo
 from .. import graph
 from ..case import load_case
 from ..errors import OverlayError
-from ..geometry import CameraModel, pose_from_msg
+from ..geometry import CameraModel, pose_from_msg, stereo_transform
 from ..imaging import encode_jpeg
 from ..render.compose import (EAGER_AFTER_S, ArrivedFrame, FpsMeter, FrameStatus,
                               check_size, present)
@@ -67,8 +67,16 @@ class CompositorNode(Node):
         self.diag = NodeDiagnostics(self)
         qos.camera_subscription(self, CameraInfo, graph.CAMERA_INFO.name, self._on_info,
                                 qos.STATE)
-        self.create_subscription(RegistrationStatus, graph.STATUS.name, self._on_status,
-                                 qos.STATE)
+        self.right_from_left = None     # a second eye: T_this_registering
+        self.infos: dict[str, CameraInfo] = {}
+        status_topic = graph.STATUS.name
+        if s.stereo_of:       # a second eye: the registering eye's results and camera
+            eye = graph.check_namespace(s.stereo_of)
+            status_topic = graph.resolve(graph.STATUS.path, eye)
+            qos.camera_subscription(self, CameraInfo, graph.resolve(graph.CAMERA_INFO.path, eye),
+                                    lambda m: self._on_stereo_info('registering', m),
+                                    qos.STATE)
+        self.create_subscription(RegistrationStatus, status_topic, self._on_status, qos.STATE)
         when_spinning(self, lambda: qos.camera_subscription(
             self, msg_class(self.frames.msgtype), self.frames.name, self._on_image,
             qos.IMAGE_SUB_DISPLAY, raw=True))
@@ -80,8 +88,22 @@ class CompositorNode(Node):
             self.camera = CameraModel.from_info(msg, rectified=self.camera_settings.rectified)
             if self.camera.distorted:   # computed once, here rather than on a frame
                 lens_map(self.camera)
+            if self.settings.stereo_of:
+                self._on_stereo_info('this', msg)
         except OverlayError as exc:
             self.get_logger().warning(f'camera_info ignored: {exc}', throttle_duration_sec=5.0)
+
+    def _on_stereo_info(self, eye: str, msg: CameraInfo) -> None:
+        """Both eyes' camera_info give the transform from the registering eye to this one."""
+        self.infos[eye] = msg
+        if len(self.infos) == 2:
+            try:
+                self.right_from_left = stereo_transform(
+                    self.infos['registering'].r, self.infos['this'].r, self.infos['this'].p)
+            except OverlayError as exc:
+                self.right_from_left = None
+                self.get_logger().error(f'no stereo calibration: {exc}',
+                                        throttle_duration_sec=5.0)
 
     def _expire(self) -> None:
         # A frame waits for its result only as long as it can still be drawn in time.
@@ -155,6 +177,8 @@ class CompositorNode(Node):
             except OverlayError as exc:     # NaN, inf or a non-unit quaternion
                 self.get_logger().warning(f'pose ignored: {exc}', throttle_duration_sec=2.0)
                 self.diag.count(DIAG.bad_poses)
+            if T is not None and self.settings.stereo_of:     # seen from this eye
+                T = None if self.right_from_left is None else self.right_from_left @ T
         shown = present(FrameStatus.of(status), posed=T is not None and camera is not None,
                         min_confidence=self.settings.min_confidence,
                         fps=self.fps.tick(time.monotonic()))

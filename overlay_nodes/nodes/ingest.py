@@ -28,6 +28,10 @@ from .diagnostics import ERROR, OK, NodeDiagnostics
 _IMAGE_TYPES = {'sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage'}
 
 
+_INTERFACE = {t.path for t in (graph.IMAGE, graph.COMPRESSED, graph.CAMERA_INFO,
+                               graph.GROUND_TRUTH)}
+
+
 class IngestNode(Node):
     def __init__(self, **kwargs):
         super().__init__('ingest', **kwargs)
@@ -40,9 +44,10 @@ class IngestNode(Node):
         else:
             self.source = VideoReplay(video, src.camera_info_url,
                                       settings=self.settings, frame_id=src.frame_id)
-        # Keyed by the bag's names; published relative, so that a namespace applies.
+        # Keyed by the bag's names. The interface's topics are published relative, so that
+        # a camera namespace applies; others (a second eye's /right/...) as recorded.
         self.pubs = {topic: self.create_publisher(
-            msg_class(msgtype), topic.lstrip('/'),
+            msg_class(msgtype), topic.lstrip('/') if topic in _INTERFACE else topic,
             qos.IMAGE_PUB if msgtype in _IMAGE_TYPES else qos.STATE)
             for topic, msgtype in self.source.topics().items()}
         self.clock_pub = (self.create_publisher(Clock, graph.CLOCK.name, qos.CLOCK)

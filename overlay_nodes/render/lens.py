@@ -29,6 +29,9 @@ __all__ = ['LensMap', 'lens_map', 'rasterize_raw', 'ideal_canvas']
 _GRID_STEP = 8
 # An inversion that does not reproduce its raw pixel this closely is beyond the fold.
 _FOLD_TOL_PX = 0.05
+# Points per side of a box carried through the lens to bound its raw image: the lens
+# bends a side between two of them by far less than the box's margin.
+_BORDER_SAMPLES = 24
 
 
 @dataclass(frozen=True)
@@ -72,12 +75,29 @@ class LensMap:
 
     def raw_bounds(self, ideal_px: np.ndarray, margin: int = 4):
         """The raw pixel box ``(x0, y0, x1, y1)`` holding the raw images of ideal points
-        (N, 2), clipped to the image, or None when none is in it. A point beyond the
-        lens model's region could be anywhere outside: the box then reaches the border."""
-        cam = self.camera
-        raw, ok = self.distort(ideal_px)
-        if not ok.all():
-            return 0, 0, cam.width, cam.height
+        (N, 2), clipped to the image, or None when none is in it.
+
+        The lens maps a region's border to its image's border, so the raw images of the
+        border of the points' ideal box bound them all: that border is carried through
+        the lens, not every point. A part of it beyond the region the lens model
+        describes is off the image; it is pulled in to that region's edge, which puts it
+        at the image's border in its direction.
+        """
+        cam, K = self.camera, self.camera.K
+        pts = np.asarray(ideal_px, dtype=np.float64).reshape(-1, 2)
+        (ax, ay), (bx, by) = pts.min(0), pts.max(0)
+        t = np.linspace(0.0, 1.0, _BORDER_SAMPLES)
+        border = np.concatenate([np.column_stack([ax + (bx - ax) * t, np.full_like(t, ay)]),
+                                 np.column_stack([ax + (bx - ax) * t, np.full_like(t, by)]),
+                                 np.column_stack([np.full_like(t, ax), ay + (by - ay) * t]),
+                                 np.column_stack([np.full_like(t, bx), ay + (by - ay) * t])])
+        xy = (border - K[:2, 2]) / np.diag(K)[:2]
+        r = np.hypot(xy[:, 0], xy[:, 1])
+        far = r > self.max_radius
+        xy[far] *= (self.max_radius / r[far])[:, None]
+        raw, _ = cv2.projectPoints(np.column_stack([xy, np.ones(len(xy))]), np.zeros(3),
+                                   np.zeros(3), K, self.camera.dist)
+        raw = raw.reshape(-1, 2)
         lo = np.floor(raw.min(0)).astype(int) - margin
         hi = np.ceil(raw.max(0)).astype(int) + margin
         x0, y0 = max(lo[0], 0), max(lo[1], 0)
@@ -154,14 +174,32 @@ def to_canvas(lens: LensMap, gx: np.ndarray, gy: np.ndarray, box, scale: float):
         ((gy - box[1] + 0.5) * scale - 0.5).astype(np.float32)
 
 
-def rasterize_raw(camera: CameraModel, vertices_cam: np.ndarray, faces: np.ndarray,
-                  **options) -> Fragments:
-    """:func:`.raster.rasterize` in the camera's raw pixels: on a distorted camera, the
-    ideal region the image shows is rasterized and each raw pixel takes its nearest
-    ideal pixel's face, depth and barycentrics."""
+def rasterize_raw(camera: CameraModel, vertices_cam: np.ndarray, faces: np.ndarray, *,
+                  exact: bool = True, **options) -> Fragments:
+    """:func:`.raster.rasterize` in the camera's raw pixels.
+
+    On a distorted camera, ``exact``: the ideal region the image shows is rasterized and
+    each raw pixel takes its nearest ideal pixel's face, depth and barycentrics. Else the
+    vertices go through the lens and the triangles between them stay straight: as fast as
+    a pinhole camera, off by the lens's bending across one triangle (far below a pixel
+    for a display mesh's triangles), and faces with a vertex beyond the region the lens
+    model describes are left out (they are at the image's border or off it)."""
     if not camera.distorted:
         return rasterize(camera, vertices_cam, faces, **options)
     lens = lens_map(camera)
+    if not exact:
+        verts = np.asarray(vertices_cam, np.float64).reshape(-1, 3)
+        z = verts[:, 2]
+        with np.errstate(divide='ignore', invalid='ignore'):
+            ideal = verts[:, :2] / z[:, None] @ camera.K[:2, :2].T + camera.K[:2, 2]
+        front = z > 0
+        raw = np.full((len(verts), 2), np.nan)
+        if front.any():
+            raw[front], ok = lens.distort(ideal[front])
+            front[np.flatnonzero(front)[~ok]] = False
+        verts = verts.copy()
+        verts[~front, 2] = -1.0     # behind the near plane: its faces are dropped
+        return rasterize(camera, verts, faces, pixels=np.nan_to_num(raw), **options)
     frags = rasterize(ideal_canvas(camera, lens.box), vertices_cam, faces, **options)
     mx, my = to_canvas(lens, lens.ideal_x, lens.ideal_y, lens.box, 1.0)
     mx, my = np.nan_to_num(mx, nan=-1e6), np.nan_to_num(my, nan=-1e6)

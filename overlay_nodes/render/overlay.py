@@ -240,11 +240,13 @@ def _distorted_layout(camera, model, verts_cam, style):
     x0, y0, x1, y1 = roi
     sub = ideal_canvas(camera, roi, style.render_scale)
     gx, gy = lens.grid(roi, (sub.width, sub.height))
-    seen = np.isfinite(gx) & np.isfinite(gy)
-    if not seen.any():
+    with np.errstate(all='ignore'):       # a grid all beyond the fold is all NaN
+        seen_lo, seen_hi = np.array([np.nanmin(gx), np.nanmin(gy)]), \
+            np.array([np.nanmax(gx), np.nanmax(gy)])
+    if not np.all(np.isfinite(seen_lo)):
         return None
-    lo = np.maximum(np.floor([gx[seen].min(), gy[seen].min()]), ideal.min(0) - 2)
-    hi = np.minimum(np.ceil([gx[seen].max(), gy[seen].max()]), ideal.max(0) + 2) + 1
+    lo = np.maximum(np.floor(seen_lo), ideal.min(0) - 2)
+    hi = np.minimum(np.ceil(seen_hi), ideal.max(0) + 2) + 1
     if np.any(hi <= lo):
         return None
     box = tuple(int(v) for v in (*lo, *hi))
@@ -261,18 +263,23 @@ def _distorted_layout(camera, model, verts_cam, style):
                                 borderMode=cv2.BORDER_CONSTANT, borderValue=np.inf)
                       for layer in ideal_depth])
 
-    def outlines(i):
-        mask = np.isfinite(ideal_depth[i]).view(np.uint8)
-        closed, cut = [], []
-        for c in _contours(mask) if mask.any() else []:
-            ideal_px = (_densified(cv2.approxPolyDP(c.astype(np.int32), 0.6, True)) + 0.5) \
-                / scale - 0.5 + box[:2]
-            raw, ok = lens.distort(ideal_px)
-            if ok.all():
-                closed.append(raw)
+    # Every structure's contours through the lens at once (one projection, not one each).
+    chains = [(i, (_densified(cv2.approxPolyDP(c.astype(np.int32), 0.6, True)) + 0.5)
+               / scale - 0.5 + box[:2])
+              for i in range(len(ideal_depth))
+              for c in _contours(np.isfinite(ideal_depth[i]).view(np.uint8))]
+    lines: dict[int, tuple[list, list]] = {i: ([], []) for i in range(len(ideal_depth))}
+    if chains:
+        raw, ok = lens.distort(np.vstack([c for _, c in chains]))
+        ends = np.cumsum([len(c) for _, c in chains])
+        for (i, _), r, k in zip(chains, np.split(raw, ends[:-1]), np.split(ok, ends[:-1])):
+            if k.all():
+                lines[i][0].append(r)
             else:
-                cut += _runs(raw, ok)
-        return closed, cut
+                lines[i][1].extend(_runs(r, k))
+
+    def outlines(i):
+        return lines[i]
     return roi, depth, outlines
 
 

@@ -51,7 +51,8 @@ def project_pinhole(camera: CameraModel, vertices_cam: np.ndarray) -> np.ndarray
 def rasterize(camera: CameraModel, vertices_cam: np.ndarray, faces: np.ndarray, *,
               layers: np.ndarray | None = None, num_layers: int = 1,
               cull_backfaces: bool = True, need_bary: bool = False,
-              near: float = 1e-3, conservative: bool = False) -> Fragments:
+              near: float = 1e-3, conservative: bool = False,
+              pixels: np.ndarray | None = None) -> Fragments:
     """Rasterize triangles with a z-buffer per layer.
 
     Args:
@@ -68,6 +69,8 @@ def rasterize(camera: CameraModel, vertices_cam: np.ndarray, faces: np.ndarray, 
             whose centre it contains: on a coarse grid, the centres of a silhouette's
             outermost pixels then lie on the true silhouette, not up to a pixel inside it
             (depth and barycentrics are extrapolated to those pixels).
+        pixels: (V, 2) the vertices' pixels, when they are not ``camera``'s pinhole
+            projection (a lens's, :func:`.lens.rasterize_raw`); edges stay straight.
 
     Returns:
         The fragments, one z-buffer per layer.
@@ -86,7 +89,9 @@ def rasterize(camera: CameraModel, vertices_cam: np.ndarray, faces: np.ndarray, 
     depth = np.full((num_layers, H, W), np.inf, np.float32)
     face_index = np.full((num_layers, H, W), -1, np.int32)
     bary = np.zeros((num_layers, H, W, 3) if need_bary else (1, 1, 1, 3), np.float32)
-    _scan(verts, project_pinhole(camera, verts), faces, layers, bool(cull_backfaces),
+    uv = project_pinhole(camera, verts) if pixels is None else \
+        np.ascontiguousarray(pixels, dtype=np.float64).reshape(-1, 2)
+    _scan(verts, uv, faces, layers, bool(cull_backfaces),
           float(near), bool(need_bary), 0.5 if conservative else 0.0, depth, face_index, bary)
     return Fragments(face_index, depth, bary if need_bary else None)
 

@@ -69,7 +69,12 @@ def main(argv=None) -> int:
     p.add_argument('--rectified', action='store_true',
                    help='with --distortion: write rectified images (as image_rect) with '
                         'the distorted camera_info; replay with overlay-launch --image-rect')
+    p.add_argument('--stereo', type=float, default=0.0, metavar='BASELINE_MM',
+                   help='also render a right eye this far to the right, on /right/image_raw'
+                        '[/compressed] and /right/camera_info (a rectified pair)')
     a = p.parse_args(argv)
+    if a.stereo < 0:
+        p.error('--stereo needs a positive baseline in millimetres')
     if a.rectified and not any(a.distortion):
         p.error('--rectified needs --distortion')
     if a.width < 64 or a.height < 64 or a.fps <= 0 or a.seconds <= 0:
@@ -79,7 +84,7 @@ def main(argv=None) -> int:
                        instrument=not a.no_instrument, motion=a.motion,
                        cover_cue_s=a.cover_cue, drop_frames=a.drop_frames,
                        keyframe_error=a.keyframe_error, distortion=a.distortion,
-                       rectified=a.rectified)
+                       rectified=a.rectified, stereo_baseline_mm=a.stereo)
     start = time.monotonic()
     try:
         bag, case = make_surgery(a.out, spec, progress=lambda d, t: _progress(d, t, start))

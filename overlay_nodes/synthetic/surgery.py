@@ -29,6 +29,7 @@ STRUCTURE_COLORS = {
     'tumour': [0.9, 0.1, 0.6],
 }
 START_NS = 1_700_000_000 * 1_000_000_000
+RIGHT_EYE_NS = '/right'     # the second eye's topics: a driver's names under it
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,9 @@ class SurgerySpec:
     # are rendered without it (a driver's image_rect) while camera_info still gives it.
     distortion: tuple[float, ...] = ()
     rectified: bool = False
+    # A second eye this far (mm) to the right of the first, on RIGHT_EYE_NS (0: none): a
+    # rectified stereo pair (R = I), the right camera_info's P[0, 3] = -fx * baseline.
+    stereo_baseline_mm: float = 0.0
 
     @property
     def num_frames(self) -> int:
@@ -68,6 +72,10 @@ class SurgerySpec:
         dist = np.zeros(5) if self.rectified or not any(self.distortion) \
             else np.asarray(self.distortion, np.float64)
         return CameraModel(K, dist, self.width, self.height)
+
+    def right_from_left(self) -> np.ndarray:
+        """``T_right_left`` of the stereo pair."""
+        return make_pose(np.eye(3), [-self.stereo_baseline_mm * 1e-3, 0.0, 0.0])
 
     def lens(self) -> np.ndarray:
         """camera_info's ``d``: the lens, also of rectified images."""
@@ -163,15 +171,12 @@ def make_surgery(out_dir, spec: SurgerySpec = SurgerySpec(),
                SceneObject(s['nvb_right'], tissues['nvb']),
                SceneObject(s['seminal_vesicles'], tissues['vesicle']),
                SceneObject(make_instrument(), tissues['instrument'], in_camera_frame=True)]
-    types = bagio.typestore().types
-    info = types['sensor_msgs/msg/CameraInfo'](
-        header=bagio.make_header(START_NS, spec.frame_id), height=spec.height, width=spec.width,
-        distortion_model='plumb_bob', d=spec.lens(), k=camera.K.ravel().copy(),
-        r=np.eye(3).ravel(), p=np.column_stack([camera.K, np.zeros(3)]).ravel(),
-        binning_x=0, binning_y=0,
-        roi=types['sensor_msgs/msg/RegionOfInterest'](x_offset=0, y_offset=0, height=0,
-                                                       width=0, do_rectify=False))
+    info = _camera_info(spec, camera, 0.0)
+    right_info = _camera_info(spec, camera, -camera.K[0, 0] * spec.stereo_baseline_mm * 1e-3)
     draw = _drawing(camera, objects, rng)
+    stereo = spec.stereo_baseline_mm > 0
+    right_names = {t: graph.resolve(t.path, RIGHT_EYE_NS)
+                   for t in (graph.CAMERA_INFO, graph.COMPRESSED, graph.IMAGE)}
     with bagio.BagWriter(bag_path) as bag:
         cover = _cover(spec, camera, T_key, cue, load_case(case_path)) \
             if spec.cover_cue_s else None
@@ -181,27 +186,54 @@ def make_surgery(out_dir, spec: SurgerySpec = SurgerySpec(),
             t = i / spec.fps
             t_ns = START_NS + int(round(t * 1e9))
             T = camera_path(spec, t)
-            rgb = draw(T, instrument_pose(spec, t))
-            if len(spec.cover_cue_s) == 2 and spec.cover_cue_s[0] <= t < spec.cover_cue_s[1]:
-                cover(rgb, T)
             header = bagio.make_header(t_ns, spec.frame_id)
-            info.header = header
-            bag.write(graph.CAMERA_INFO.path, t_ns, info, 'sensor_msgs/msg/CameraInfo')
-            if spec.compressed:
-                msg = types['sensor_msgs/msg/CompressedImage'](
-                    header=header, format='jpeg',
-                    data=np.frombuffer(encode_jpeg(rgb, spec.jpeg_quality), np.uint8))
-                bag.write(graph.COMPRESSED.path, t_ns, msg, 'sensor_msgs/msg/CompressedImage')
-            else:
-                msg = types['sensor_msgs/msg/Image'](
-                    header=header, height=spec.height, width=spec.width, encoding='rgb8',
-                    is_bigendian=0, step=spec.width * 3, data=rgb.reshape(-1))
-                bag.write(graph.IMAGE.path, t_ns, msg, 'sensor_msgs/msg/Image')
+            tool = instrument_pose(spec, t)
+            eyes = [(T, tool, header, info, {x: x.path for x in right_names})]
+            if stereo:     # the same instant through the right eye
+                T_rl = spec.right_from_left()
+                eyes.append((T_rl @ T, None if tool is None else T_rl @ tool,
+                             bagio.make_header(t_ns, f'{spec.frame_id}_right'), right_info,
+                             right_names))
+            for T_eye, tool_eye, eye_header, eye_info, names in eyes:
+                rgb = draw(T_eye, tool_eye)
+                if len(spec.cover_cue_s) == 2 and spec.cover_cue_s[0] <= t < spec.cover_cue_s[1]:
+                    cover(rgb, T_eye)
+                _write_frame(bag, spec, t_ns, eye_header, rgb, eye_info, names)
             bag.write(graph.GROUND_TRUTH.path, t_ns, pose_msg(header, T),
                       'geometry_msgs/msg/PoseStamped')
             if progress:
                 progress(i + 1, spec.num_frames)
     return bag_path, case_path
+
+
+def _camera_info(spec: SurgerySpec, camera: CameraModel, tx: float):
+    """The camera_info of an eye; ``tx``: its ``P[0, 3]`` (0 for the first eye)."""
+    types = bagio.typestore().types
+    P = np.column_stack([camera.K, [tx, 0.0, 0.0]])
+    return types['sensor_msgs/msg/CameraInfo'](
+        header=bagio.make_header(START_NS, spec.frame_id), height=spec.height, width=spec.width,
+        distortion_model='plumb_bob', d=spec.lens(), k=camera.K.ravel().copy(),
+        r=np.eye(3).ravel(), p=P.ravel(), binning_x=0, binning_y=0,
+        roi=types['sensor_msgs/msg/RegionOfInterest'](x_offset=0, y_offset=0, height=0,
+                                                       width=0, do_rectify=False))
+
+
+def _write_frame(bag, spec: SurgerySpec, t_ns: int, header, rgb, info, names) -> None:
+    """One eye's camera_info and image at ``t_ns``, on ``names`` (interface topic to the
+    name it is written under)."""
+    types = bagio.typestore().types
+    info.header = header
+    bag.write(names[graph.CAMERA_INFO], t_ns, info, 'sensor_msgs/msg/CameraInfo')
+    if spec.compressed:
+        msg = types['sensor_msgs/msg/CompressedImage'](
+            header=header, format='jpeg',
+            data=np.frombuffer(encode_jpeg(rgb, spec.jpeg_quality), np.uint8))
+        bag.write(names[graph.COMPRESSED], t_ns, msg, 'sensor_msgs/msg/CompressedImage')
+    else:
+        msg = types['sensor_msgs/msg/Image'](
+            header=header, height=spec.height, width=spec.width, encoding='rgb8',
+            is_bigendian=0, step=spec.width * 3, data=rgb.reshape(-1))
+        bag.write(names[graph.IMAGE], t_ns, msg, 'sensor_msgs/msg/Image')
 
 
 def _drawing(camera: CameraModel, objects, rng):

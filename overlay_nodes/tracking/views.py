@@ -40,7 +40,7 @@ class ModelSurface:
         """(H, W) float32 camera-frame depth of the model at each raw pixel, inf where it
         is not seen."""
         verts = transform_points(T_cam_model, self.vertices)
-        return rasterize_raw(camera, verts, self.faces).depth[0]
+        return rasterize_raw(camera, verts, self.faces, exact=False).depth[0]
 
 
 @dataclass(frozen=True)

@@ -125,16 +125,19 @@ def test_the_fill_lands_where_the_lens_puts_the_model():
     assert iou > 0.95
 
 
-def test_raw_fragments_hold_the_depth_seen_at_each_raw_pixel():
+@pytest.mark.parametrize('exact', [True, False])
+def test_raw_fragments_hold_the_depth_seen_at_each_raw_pixel(exact):
     plane = trimesh.Trimesh([[-1, -1, 0.2], [1, -1, 0.2], [1, 1, 0.2], [-1, 1, 0.2]],
                             [[0, 2, 1], [0, 3, 2]], process=False)
-    frags = rasterize_raw(CAMERA, plane.vertices, plane.faces, cull_backfaces=False)
-    assert np.isfinite(frags.depth[0]).all()           # the plane fills the raw image
-    assert np.allclose(frags.depth[0], 0.2, atol=1e-6)
+    if exact:      # two triangles: only the exact path bends their edges with the lens
+        frags = rasterize_raw(CAMERA, plane.vertices, plane.faces, cull_backfaces=False)
+        assert np.isfinite(frags.depth[0]).all()           # the plane fills the raw image
+        assert np.allclose(frags.depth[0], 0.2, atol=1e-6)
     # A disc that the lens moves: raw pixels see it where OpenCV projects its rim.
     disc = trimesh.creation.cylinder(radius=0.004, height=1e-4, sections=256)
     disc.apply_translation([0.04, 0.022, 0.1])
-    frags = rasterize_raw(CAMERA, disc.vertices, disc.faces, cull_backfaces=False)
+    frags = rasterize_raw(CAMERA, disc.vertices, disc.faces, cull_backfaces=False,
+                          exact=exact)
     rim = _projected(disc.vertices[np.abs(disc.vertices[:, 2] - 0.1 + 5e-5) < 1e-9])
     inside = cv2.fillPoly(np.zeros((H, W), np.uint8), [np.round(rim).astype(np.int32)], 1)
     seen = frags.face_index[0] >= 0

@@ -1,5 +1,6 @@
-"""A distorted endoscope through the whole graph: posed, accurate, and drawn where the lens
-puts the model; and the same surgery already rectified, replayed with ``--image-rect``."""
+"""Cameras as they come through the whole graph: a distorted endoscope posed, accurate and
+drawn where the lens puts the model; the same surgery already rectified, replayed with
+``--image-rect``; a stereo pair whose second eye is drawn from the first eye's pose."""
 import subprocess
 import sys
 
@@ -45,15 +46,19 @@ def _posed_and_tre(run, case):
     return len(errors) / len(run.frames), float(np.median(errors))
 
 
-def _changed_box(bag, rec, index):
+def _changed_box(bag, rec, index, eye=''):
     """The box of the pixels that the overlay changed in image ``index`` (below the
-    status bar)."""
+    status bar) of the eye under namespace ``eye`` (the first: '')."""
     def image(path, topic):
-        for i, (_, msgtype, _, raw) in enumerate(bagio.iter_messages(path, [topic])):
-            if i == index:
-                return frame_to_rgb(bagio.deserialize(raw, msgtype)).astype(int)
-    before = image(bag, graph.COMPRESSED.path)
-    after = image(rec, graph.OVERLAY_COMPRESSED.path)
+        stamp = stamps[index]
+        for _, msgtype, _, raw in bagio.iter_messages(path, [topic]):
+            msg = bagio.deserialize(raw, msgtype)
+            if bagio.stamp_ns(msg.header.stamp) == stamp:
+                return frame_to_rgb(msg).astype(int)
+    stamps = [bagio.stamp_ns(bagio.deserialize(raw, t).header.stamp) for _, t, _, raw in
+              bagio.iter_messages(bag, [graph.COMPRESSED.path])]
+    before = image(bag, graph.resolve(graph.COMPRESSED.path, eye))
+    after = image(rec, graph.resolve(graph.OVERLAY_COMPRESSED.path, eye))
     changed = np.abs(after - before).max(axis=2) > 40
     changed[:30] = False
     ys, xs = np.nonzero(changed)
@@ -92,3 +97,25 @@ def test_a_rectified_surgery_with_its_raw_camera_info_runs_with_image_rect(tmp_p
     bag, case, _ = _surgery(tmp_path / 'surgery', rectified=True)
     posed, median = _posed_and_tre(_replay(bag, case, tmp_path, '--image-rect'), case)
     assert posed >= 0.98 and median <= 1.0, (posed, median)
+
+
+def test_a_stereo_pairs_second_eye_is_drawn_from_the_first_eyes_pose(tmp_path):
+    from overlay_nodes.synthetic.surgery import RIGHT_EYE_NS, SurgerySpec, make_surgery
+    spec = SurgerySpec(width=640, height=360, seconds=1.5, fps=30.0, seed=2,
+                       instrument=False, stereo_baseline_mm=5.0)
+    bag, case = make_surgery(tmp_path / 'surgery', spec)
+    run = _replay(bag, case, tmp_path, '--stereo', RIGHT_EYE_NS)
+    right = run.log_times(graph.resolve(graph.OVERLAY_COMPRESSED.path, RIGHT_EYE_NS))
+    # A third drawing process on two cores drops frames when the machine is busy; how
+    # many it keeps is the load benchmark's question, that it draws them right is this.
+    assert np.isfinite(right).mean() >= 0.5
+    index = len(run.frames) // 2
+    T = run.frames[index].T_est
+    assert T is not None
+    verts = np.vstack([s.mesh.vertices for s in load_case(case).structures])
+    camera = spec.camera()
+    drawn = _changed_box(bag, tmp_path / 'rec', index, RIGHT_EYE_NS)
+    right_eye = _box(verts, spec.right_from_left() @ T, camera.K, None, spec)
+    assert np.abs(drawn - right_eye).max() <= 4, (drawn, right_eye)
+    # The first eye's pose drawn unchanged would be off by the disparity.
+    assert np.abs(_box(verts, T, camera.K, None, spec) - right_eye).max() > 20
