@@ -32,7 +32,7 @@ from pathlib import Path
 
 from .. import graph
 
-__all__ = ['NodeProcess', 'start_fork_server', 'node_module']
+__all__ = ['NodeProcess', 'start_fork_server', 'node_module', 'die_with_parent']
 
 
 def node_module(name: str) -> str:
@@ -54,8 +54,30 @@ def start_fork_server(modules: list[str]):
     return ctx
 
 
+def die_with_parent() -> None:
+    """Have the kernel send this process SIGTERM when its parent dies (Linux; nothing
+    elsewhere): a launcher killed outright (SIGKILL, a crash) leaves no node running on,
+    and each node still ends as on SIGTERM, its bag closed. The fork server does this for
+    itself (:mod:`overlay_nodes.nodes.preload`), each node for the fork server."""
+    if not sys.platform.startswith('linux'):
+        return
+    import ctypes
+    parent = os.getppid()
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:     # it died before the request took effect
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+_PR_SET_PDEATHSIG = 1     # <linux/prctl.h>
+
+
 def _run_node(name: str, args: list[str], log_path: str, env: dict) -> None:
     """The child: retitle, detach, log to the file, take the graph's environment, run."""
+    die_with_parent()
     module = node_module(name)
     try:      # before the environment changes: setproctitle reuses its memory
         import setproctitle

@@ -14,7 +14,7 @@ from ..errors import LaunchError
 from ..resources import config_dir
 from .participants import ParticipantIds
 from .plan import GraphPlan, node_arguments
-from .prefork import NodeProcess, node_module, start_fork_server
+from .prefork import NodeProcess, die_with_parent, node_module, start_fork_server
 
 __all__ = ['Graph', 'graph_environment', 'join_graph', 'wait_ready', 'last_line']
 
@@ -108,7 +108,8 @@ class Graph:
         with open(log, 'a') as f:
             self.procs[name] = subprocess.Popen(
                 [sys.executable, '-m', node_module(name), *args], stdout=f,
-                stderr=subprocess.STDOUT, env=env, start_new_session=True)
+                stderr=subprocess.STDOUT, env=env, start_new_session=True,
+                preexec_fn=die_with_parent)
 
     def cpu_total(self) -> dict[str, float]:
         """CPU seconds per node over the run, restarted processes included."""

@@ -25,6 +25,7 @@ import sys
 
 from rclpy.type_support import check_for_type_support
 
+from ..launcher.prefork import die_with_parent
 from .common import warm_up_serializers
 
 __all__ = ['preload']
@@ -44,6 +45,7 @@ def _interface_classes():
 
 
 def preload() -> None:
+    die_with_parent()       # the fork server ends with the launcher, and its nodes after it
     warm_up_serializers()
     for cls in _interface_classes():
         check_for_type_support(cls)

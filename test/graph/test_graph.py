@@ -196,11 +196,15 @@ def test_every_node_reports_on_diagnostics(graph_run):
 def test_sigint_mid_replay_leaves_a_readable_bag(small_surgery, tmp_path):
     """Stopping the graph half-way (SIGINT to the launcher) stops every node and leaves a
     bag that rosbags reads to its last message."""
+    import shutil
     import signal
     import time
 
     from overlay_nodes.io import bagio
     bag, case, spec = small_surgery
+    # Copies, so that every node's command line names this test's folder.
+    bag = Path(shutil.copytree(bag, tmp_path / 'bag'))
+    case = Path(shutil.copytree(case.parent, tmp_path / 'case')) / case.name
     out = tmp_path / 'rec'
     proc = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag', str(bag),
                              '--case', str(case), '--record', str(out), '--rate', '0.3',
@@ -218,6 +222,58 @@ def test_sigint_mid_replay_leaves_a_readable_bag(small_surgery, tmp_path):
     assert 'interrupted' in err
     count = sum(1 for _ in bagio.iter_messages(out, [graph.OVERLAY_COMPRESSED.path]))
     assert 0 < count < spec.num_frames
+
+
+def test_a_launcher_killed_outright_leaves_no_node_and_a_readable_bag(small_surgery,
+                                                                    tmp_path):
+    """SIGKILL gives the launcher no chance to stop its nodes: the kernel does (each node
+    and the fork server asked to be sent SIGTERM when their parent dies), and the
+    recorder still closes its bag."""
+    import shutil
+    import signal
+    import time
+
+    from overlay_nodes.io import bagio
+    bag, case, spec = small_surgery
+    # Copies, so that every node's command line names this test's folder.
+    bag = Path(shutil.copytree(bag, tmp_path / 'bag'))
+    case = Path(shutil.copytree(case.parent, tmp_path / 'case')) / case.name
+    out = tmp_path / 'rec'
+    proc = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag', str(bag),
+                             '--case', str(case), '--record', str(out), '--rate', '0.3',
+                             '--log-dir', str(tmp_path / 'logs')],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert 'replaying' in proc.stderr.readline()
+        time.sleep(2.0)
+        assert len(_running(str(tmp_path))) >= 5
+    finally:
+        proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and _running(str(tmp_path)):
+        time.sleep(0.2)
+    assert not _running(str(tmp_path)), 'nodes still run after their launcher was killed'
+    count = sum(1 for _ in bagio.iter_messages(out, [graph.OVERLAY_COMPRESSED.path]))
+    assert 0 < count < spec.num_frames
+
+
+def _running(marker: str) -> list[str]:
+    """The pids of live processes other than this one whose command line names
+    ``marker``."""
+    import os
+    out = []
+    for proc in Path('/proc').iterdir():
+        if not proc.name.isdigit() or int(proc.name) == os.getpid():
+            continue
+        try:
+            cmd = (proc / 'cmdline').read_bytes().replace(b'\0', b' ').decode(errors='replace')
+            state = (proc / 'stat').read_text().split(')')[-1].split()[0]
+        except OSError:
+            continue
+        if marker in cmd and state != 'Z':
+            out.append(proc.name)
+    return out
 
 
 @pytest.mark.parametrize('problem, expected', [
