@@ -10,7 +10,7 @@ import dataclasses
 import time
 
 from .. import graph
-from ..errors import ConfigError
+from ..errors import ConfigError, OverlayError
 from .plan import GraphPlan
 
 __all__ = ['with_camera_transport', 'camera_topic', 'recorded_images']
@@ -47,6 +47,6 @@ def recorded_images(plan: GraphPlan) -> int:
     from ..io import bagio
     try:
         info = bagio.inspect_bag(plan.record, require_camera=False)
-    except Exception:       # nothing recorded: the bag was never written
+    except OverlayError:       # nothing recorded: the bag was never written
         return 0
     return info.topics.get(graph.resolve(plan.image_topic, plan.namespace), ('', 0))[1]

@@ -97,9 +97,12 @@ class CompositorNode(Node):
         """Both eyes' camera_info give the transform from the registering eye to this one."""
         self.infos[eye] = msg
         if len(self.infos) == 2:
+            # Rectified images (image_rect) are already in the rectified frames: no R.
+            r = None if self.camera_settings.rectified else \
+                (self.infos['registering'].r, self.infos['this'].r)
             try:
                 self.right_from_left = stereo_transform(
-                    self.infos['registering'].r, self.infos['this'].r, self.infos['this'].p)
+                    *(r or (np.eye(3), np.eye(3))), self.infos['this'].p)
             except OverlayError as exc:
                 self.right_from_left = None
                 self.get_logger().error(f'no stereo calibration: {exc}',

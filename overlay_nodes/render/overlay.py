@@ -240,11 +240,10 @@ def _distorted_layout(camera, model, verts_cam, style):
     x0, y0, x1, y1 = roi
     sub = ideal_canvas(camera, roi, style.render_scale)
     gx, gy = lens.grid(roi, (sub.width, sub.height))
-    with np.errstate(all='ignore'):       # a grid all beyond the fold is all NaN
-        seen_lo, seen_hi = np.array([np.nanmin(gx), np.nanmin(gy)]), \
-            np.array([np.nanmax(gx), np.nanmax(gy)])
-    if not np.all(np.isfinite(seen_lo)):
+    if not np.isfinite(gx).any():        # the ROI is all beyond the lens model's fold
         return None
+    seen_lo = np.array([np.nanmin(gx), np.nanmin(gy)])
+    seen_hi = np.array([np.nanmax(gx), np.nanmax(gy)])
     lo = np.maximum(np.floor(seen_lo), ideal.min(0) - 2)
     hi = np.minimum(np.ceil(seen_hi), ideal.max(0) + 2) + 1
     if np.any(hi <= lo):
