@@ -8,6 +8,8 @@ publishes best effort (``qos_profile_sensor_data``): their subscriptions take RO
 overrides (``qos_overrides.<topic>.subscription.reliability``, ``.depth``, ``.history``,
 topic fully resolved) and say once, in one line, when a publisher's QoS cannot match.
 """
+import copy
+
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
@@ -72,8 +74,10 @@ def camera_subscription(node, msg_type, topic: str, callback, qos_profile: QoSPr
             f'{name}: a publisher offers QoS that this subscription cannot match '
             f'({policy}); no message will arrive. Set the parameter '
             f'qos_overrides.{name}.subscription.{policy}{hint}')
+    # A copy: rclpy writes the overrides into the profile it is given, and the module's
+    # profiles are shared by every endpoint of the process.
     sub = node.create_subscription(
-        msg_type, topic, callback, qos_profile,
+        msg_type, topic, callback, copy.copy(qos_profile),
         qos_overriding_options=QoSOverridingOptions.with_default_policies(),
         event_callbacks=SubscriptionEventCallbacks(incompatible_qos=incompatible), **options)
     return sub

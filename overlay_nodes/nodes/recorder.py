@@ -69,13 +69,17 @@ class RecorderNode(Node):
             self._discover()
 
     def _discover(self) -> None:
-        """Subscribe to each wanted topic once a publisher shows its type."""
+        """Subscribe to each wanted topic once a publisher shows its type and QoS (a
+        topic is also seen through the graph's own subscriptions to it, before any
+        publisher: a camera's, best effort, would then not match)."""
         for topic, types in self.get_topic_names_and_types():
             if topic in self.topics and topic not in self.subscribed and types:
+                publishers = self.get_publishers_info_by_topic(topic)
+                if not publishers:
+                    continue
                 msgtype = types[0]
                 self.writer.add_topic(topic, msgtype)
-                profile = qos.record_profile(i.qos_profile for i in
-                                             self.get_publishers_info_by_topic(topic))
+                profile = qos.record_profile(i.qos_profile for i in publishers)
                 self.create_subscription(msg_class(msgtype), topic,
                                          lambda raw, t=topic, m=msgtype: self._on_msg(t, m, raw),
                                          profile, raw=True)

@@ -23,7 +23,7 @@ def test_the_shipped_graph_yaml_declares_only_known_keys():
 
 
 def test_every_node_of_the_graph_has_its_parameters():
-    assert set(graph.NODES) | {'overlay_launch'} == set(NODE_PARAMETERS)
+    assert set(graph.NODES) | {graph.SECOND_EYE, 'overlay_launch'} == set(NODE_PARAMETERS)
     names = parameter_names('registration')
     assert 'pnp.ransac_threshold_px' in names and 'silhouette.grid_px' in names
     assert len(names) == len(set(names))      # no two groups declare the same name

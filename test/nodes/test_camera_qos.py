@@ -92,3 +92,19 @@ def test_with_the_override_a_best_effort_camera_is_drawn(ros, small_surgery, spi
         assert out[0].height == handles[1].camera.height
     finally:
         _close(*handles)
+
+
+def test_an_override_leaves_the_nodes_other_endpoints_as_they_were(ros, small_surgery,
+                                                                  spinner, camera_info):
+    """rclpy writes a QoS override into the profile it is given: the graph's shared
+    profiles must not take it (the status a later node publishes stays reliable)."""
+    from overlay_nodes.nodes import qos
+    from rclpy.qos import ReliabilityPolicy
+    overrides = [Parameter(f'qos_overrides.{graph.CAMERA_INFO.path}.subscription.reliability',
+                           value='best_effort')]
+    node, _, _, _, handles = _run(small_surgery, spinner, camera_info, overrides)
+    try:
+        assert qos.STATE.reliability == ReliabilityPolicy.RELIABLE
+        assert qos.IMAGE_SUB_DISPLAY.reliability == ReliabilityPolicy.RELIABLE
+    finally:
+        _close(*handles)
