@@ -56,6 +56,9 @@ class Case:
     keyframe_T_cam_model: np.ndarray  # (4, 4), metres
     cues: tuple[Cue, ...]
     extra: dict = field(default_factory=dict)
+    # The key frame itself, when it was frozen from a live stream (``keyframe.image``):
+    # tracking starts from it instead of from the keyframe.index-th image received.
+    keyframe_image: Path | None = None
 
     @property
     def targets(self) -> tuple[Structure, ...]:
@@ -192,6 +195,15 @@ def load_case(path, *, allow_outside: bool = False) -> Case:
         raise CaseError(str(exc)) from None
     T = T.copy()
     T[:3, 3] *= scale
+    image = keyframe.get('image')
+    image_path = None
+    if image is not None:
+        image_path = path.parent / str(image)
+        folder = path.parent.resolve()
+        if not allow_outside and not image_path.resolve().is_relative_to(folder):
+            raise CaseError(f'keyframe.image {image} lies outside the case folder {path.parent}')
+        if not image_path.is_file():
+            raise CaseError(f'keyframe.image {image_path} does not exist')
 
     cues_raw = _require(raw, 'cues', str(path))
     if not isinstance(cues_raw, list) or not cues_raw:
@@ -199,7 +211,7 @@ def load_case(path, *, allow_outside: bool = False) -> Case:
     cues = tuple(_parse_cue(c, i) for i, c in enumerate(cues_raw))
     known = {'case_format', 'units', 'model', 'keyframe', 'cues'}
     return Case(path, tuple(structures), index, T, cues,
-                {k: v for k, v in raw.items() if k not in known})
+                {k: v for k, v in raw.items() if k not in known}, image_path)
 
 
 def write_case(path, *, structures: list[dict], keyframe_index: int, T_cam_model: np.ndarray,

@@ -1,4 +1,5 @@
-"""``overlay-init``: the key-frame initialisation page for a bag and a case."""
+"""``overlay-init``: the key-frame initialisation page for a bag (or a live camera) and a
+case."""
 from __future__ import annotations
 
 import argparse
@@ -15,7 +16,12 @@ from .web import make_app
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog='overlay-init', description='Align the model on a key '
                                 'frame by hand, draw cues, and save the case.')
-    p.add_argument('--bag', required=True)
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument('--bag')
+    source.add_argument('--live', action='store_true',
+                        help="freeze the next frame of a camera driver's topics (see "
+                             '--camera-ns); it is saved beside the case as its key frame')
+    p.add_argument('--camera-ns', default='', help='with --live: the camera\'s namespace')
     p.add_argument('--frame', type=int, default=0, help='index of the key frame (default 0)')
     p.add_argument('--case', required=True, help='the case to update, or to create with '
                    '--model')
@@ -27,8 +33,14 @@ def main(argv=None) -> int:
         if a.model is None and not Path(a.case).is_file():
             raise OverlayError(f'case file {a.case} does not exist; to create it, give '
                                '--model CASE_WITH_THE_MODEL')
-        rgb, camera = load_keyframe(a.bag, a.frame)
-        session = InitSession(rgb, camera, a.frame, a.case, model_from=a.model)
+        if a.live:
+            from ..nodes.capture import capture_frame     # rclpy only for a live camera
+            print('overlay-init: waiting for a frame of the camera', file=sys.stderr)
+            rgb, camera = capture_frame(a.camera_ns)
+        else:
+            rgb, camera = load_keyframe(a.bag, a.frame)
+        session = InitSession(rgb, camera, 0 if a.live else a.frame, a.case,
+                              model_from=a.model, save_image=a.live)
     except OverlayError as exc:
         print(f'overlay-init: {exc}', file=sys.stderr)
         return 2

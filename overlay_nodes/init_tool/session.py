@@ -60,6 +60,10 @@ def load_keyframe(bag, index: int) -> tuple[np.ndarray, CameraModel]:
     return rgb, camera
 
 
+# The key frame frozen from a live stream, beside the case (PNG: lossless).
+KEYFRAME_IMAGE = 'keyframe.png'
+
+
 class InitSession:
     """The state of one initialisation.
 
@@ -70,11 +74,15 @@ class InitSession:
         model_from: a case whose model (meshes, colours, targets) a new case starts from;
             its key-frame pose is the starting pose; its meshes are copied beside the new
             case when it is saved (a case keeps its meshes in its own folder).
+        save_image: the frame was frozen from a live stream: save it beside the case
+            (:data:`KEYFRAME_IMAGE`) as ``keyframe.image``, so that tracking starts from
+            it.
     """
 
     def __init__(self, rgb: np.ndarray, camera: CameraModel, frame_index: int, case_path,
-                 *, model_from=None):
+                 *, model_from=None, save_image: bool = False):
         self.rgb, self.camera, self.frame_index = rgb, camera, int(frame_index)
+        self.save_image = save_image
         self.case_path = Path(case_path)
         source = self.case_path if model_from is None else Path(model_from)
         self.case: Case = load_case(source)
@@ -235,6 +243,8 @@ class InitSession:
         T[:3, 3] /= self.units
         doc = dict(self.raw)
         doc['keyframe'] = {'index': self.frame_index, 'T_cam_model': np.round(T, 9).tolist()}
+        if self.save_image:
+            doc['keyframe']['image'] = KEYFRAME_IMAGE
         doc['cues'] = [{'name': c.name, 'points_px': np.round(c.points_px, 3).tolist(),
                         'closed': c.closed, 'width_px': c.width_px} for c in cues]
         self.case_path.parent.mkdir(parents=True, exist_ok=True)
@@ -242,6 +252,12 @@ class InitSession:
             dest = self.case_path.parent / name
             if not dest.exists():
                 shutil.copy2(src, dest)
+        if self.save_image:
+            image = self.case_path.parent / KEYFRAME_IMAGE
+            if not cv2.imwrite(str(image.with_suffix('.tmp.png')),
+                               cv2.cvtColor(self.rgb, cv2.COLOR_RGB2BGR)):
+                raise OverlayError(f'cannot write the key frame to {image}')
+            os.replace(image.with_suffix('.tmp.png'), image)
         tmp = self.case_path.with_name(self.case_path.name + '.tmp')
         tmp.write_text(yaml.safe_dump(doc, sort_keys=False, default_flow_style=None))
         os.replace(tmp, self.case_path)          # never a half-written case

@@ -62,7 +62,10 @@ class TrackerNode(Node):
             min_points=node.min_points, state_dir=node.state_dir, surface=surface,
             warn=lambda m: self.get_logger().warning(m, throttle_duration_sec=5.0))
         warm_up()
-        if self.session.resuming:
+        if self.session.from_key_image:
+            self.get_logger().info(
+                f'starting from the key-frame image {self.case.keyframe_image}')
+        elif self.session.resuming:
             self.get_logger().warning(
                 f'restarted: resuming from the key frame in {node.state_dir}'
                 + (' and the last confident pose kept there'

@@ -18,6 +18,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from ..case import Case, cast_cue_points
@@ -64,6 +65,14 @@ class FrameOutcome:
     surface: SurfaceResult | None = None    # the surface features, when followed
 
 
+def _gray_image(path) -> np.ndarray:
+    """The case's key-frame image, grey; OverlayError when it cannot be read."""
+    gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if gray is None:
+        raise OverlayError(f'keyframe.image {path} cannot be read as an image')
+    return gray
+
+
 class TrackingSession:
     """The cue's key points through one video.
 
@@ -103,6 +112,12 @@ class TrackingSession:
         # The features' pose into the cue's, in the model frame (see _track_both); None
         # while the cue gives the pose, or when the two were never compared.
         self.correction: np.ndarray | None = None
+        self.from_key_image = self.cached_key is None and case.keyframe_image is not None
+        if self.from_key_image:
+            # A key frame frozen from a live stream: tracking starts from that image, as a
+            # restart resumes from its kept one, at the view the features find (or, until
+            # they do, at the key frame's own: the camera has not moved far since).
+            self.cached_key = _gray_image(case.keyframe_image)
         if self.cached_key is not None:
             self.surface_key = (self.cached_key, 0)
 
@@ -156,6 +171,8 @@ class TrackingSession:
             self._keep('last confident pose', self.state.save_view, self.camera, T_cam_model)
 
     def _is_keyframe(self, stamp_ns: int) -> bool:
+        if self.case.keyframe_image is not None:     # the key frame is not in the stream
+            return False
         if self.keyframe_stamp:
             return stamp_ns == self.keyframe_stamp
         return self.frame_index == self.case.keyframe_index
@@ -163,16 +180,19 @@ class TrackingSession:
     def _resume(self, gray: np.ndarray, surface: SurfaceResult | None
                 ) -> tuple[TrackResult | None, str]:
         """Track again from the kept key frame, at the view the surface features or the
-        newest confident pose predict; no result while neither is known."""
-        T = surface.T_cam_model if surface is not None else None
-        if self.camera is None or (T is None and self.confident_T is None):
+        newest confident pose predict (a key-frame image: else at its own view); no
+        result while none is known."""
+        seen = surface.T_cam_model if surface is not None else None
+        T = seen if seen is not None else self.confident_T
+        if T is None and self.from_key_image:
+            T = self.case.keyframe_T_cam_model
+        if self.camera is None or T is None:
             return None, 'resuming: waiting for camera_info and the last confident pose'
-        predicted, _ = project_points(self.camera, self.confident_T if T is None else T,
-                                      self._cue_3d())
+        predicted, _ = project_points(self.camera, T, self._cue_3d())
         self.tracker.resume(self.cached_key, self.points_px,
                             homography_between(self.points_px, predicted))
         self.cached_key = None
-        result = self.tracker.track(gray, self._hint(T))
+        result = self.tracker.track(gray, self._hint(seen))
         return result, (f'resumed: {int(result.visible.sum())}/{len(result.visible)} '
                         'key points found again')
 

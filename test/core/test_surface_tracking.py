@@ -1,6 +1,8 @@
 """Tracking that uses the model: surface features carry the pose while the whole cue is
 hidden, the cue is found again when it reappears, and the organ is found again after a
 cut in the video. The tracking and registration cores run on a rendered surgery."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -93,3 +95,47 @@ def test_constant_velocity_prediction():
     assert np.allclose(predict_pose([(0, T0), (10, T1)], 10), T1)     # no time, no motion
     assert np.allclose(predict_pose([(10, T1)], 30), T1)
     assert predict_pose([], 5) is None
+
+
+def test_tracking_starts_from_a_key_frame_image_the_stream_never_shows(covered_surgery,
+                                                                      tmp_path):
+    """A key frame frozen from a live stream (``keyframe.image``): the stream starts 20
+    frames later and the key frame never arrives; tracking starts from the image."""
+    import shutil
+
+    import cv2
+    import yaml
+
+    from overlay_nodes.imaging import frame_to_rgb
+    bag, case_path = covered_surgery
+    folder = Path(shutil.copytree(case_path.parent, tmp_path / 'case'))
+    images, info, truth_msgs = read_stream(bag)
+    cv2.imwrite(str(folder / 'keyframe.png'), cv2.cvtColor(frame_to_rgb(images[0]),
+                                                            cv2.COLOR_RGB2BGR))
+    doc = yaml.safe_load((folder / case_path.name).read_text())
+    doc['keyframe']['image'] = 'keyframe.png'
+    (folder / case_path.name).write_text(yaml.safe_dump(doc, sort_keys=False))
+    case = load_case(folder / case_path.name)
+    assert case.keyframe_image == folder / 'keyframe.png'
+    camera = CameraModel.from_info(info)
+    session = TrackingSession(case, TrackerSettings(), surface=SurfaceSettings(features=160))
+    session.set_camera(camera)
+    registrar = PnPRegistrar(np.concatenate(cast_cue_points(case, camera)),
+                             case.keyframe_T_cam_model)
+    targets = target_points(case.targets[0].mesh, 300)
+    errors = []
+    live = [m for m in images[20:] if not COVER_S[0] * 1e9 <=
+            bagio.stamp_ns(m.header.stamp) - bagio.stamp_ns(images[0].header.stamp)
+            < COVER_S[1] * 1e9 + 3e8]
+    for msg in live:
+        stamp = bagio.stamp_ns(msg.header.stamp)
+        o = session.process(frame_to_gray(msg), stamp)
+        if o.result is None:
+            continue
+        features = None if o.surface is None else (o.surface.pixels, o.surface.points)
+        r = registrar.register(o.result.points, o.result.visible, camera, features)
+        if r.T_cam_model is not None:
+            errors.append(tre_mm(r.T_cam_model, pose_from_msg(truth_msgs[stamp].pose),
+                                 targets))
+    assert len(errors) >= 0.9 * len(live), (len(errors), len(live))
+    assert np.median(errors) < 1.0

@@ -32,7 +32,7 @@ CAMERA = textwrap.dedent('''
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import CameraInfo, CompressedImage
     from overlay_nodes.io import bagio
-    bag, ns = sys.argv[1], sys.argv[2]
+    bag, ns, skip = sys.argv[1], sys.argv[2], int(sys.argv[3])
     rclpy.init()
     node = rclpy.create_node('camera_driver', namespace=ns)
     pubs = {'/endoscope/image_raw/compressed': node.create_publisher(
@@ -49,8 +49,12 @@ CAMERA = textwrap.dedent('''
         if time.monotonic() > deadline:
             sys.exit('the graph never subscribed')
     time.sleep(1.0)
-    start, first = time.monotonic(), None
+    start, first, images = time.monotonic(), None, 0
     for topic, _, t_ns, raw in bagio.iter_messages(bag, list(pubs)):
+        if topic == '/endoscope/image_raw/compressed':
+            images += 1
+        if images <= skip:         # frames before the camera is switched on
+            continue
         first = t_ns if first is None else first
         wait = start + (t_ns - first) / 1e9 - time.monotonic()
         if wait > 0:
@@ -64,6 +68,25 @@ CAMERA = textwrap.dedent('''
 ''')
 
 
+def _with_key_image(bag, case, folder):
+    """A copy of the case with its key frame (the bag's first image) saved beside it."""
+    import shutil
+
+    import cv2
+    import yaml
+
+    from overlay_nodes.imaging import frame_to_rgb
+    shutil.copytree(case.parent, folder)
+    for _, msgtype, _, raw in bagio.iter_messages(bag, [graph.COMPRESSED.path]):
+        rgb = frame_to_rgb(bagio.deserialize(raw, msgtype))
+        break
+    cv2.imwrite(str(folder / 'keyframe.png'), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    doc = yaml.safe_load((folder / case.name).read_text())
+    doc['keyframe']['image'] = 'keyframe.png'
+    (folder / case.name).write_text(yaml.safe_dump(doc, sort_keys=False))
+    return folder / case.name
+
+
 def _tre(run, case):
     targets = target_points(load_case(case).targets[0].mesh, 500)
     errors = [tre_mm(f.T_est, f.T_true, targets) for f in run.frames
@@ -71,9 +94,17 @@ def _tre(run, case):
     return len(errors) / max(len(run.frames), 1), float(np.median(errors))
 
 
-def test_a_live_best_effort_camera_under_a_namespace_is_posed(small_surgery, tmp_path):
+@pytest.mark.parametrize('key_image', [False, True])
+def test_a_live_best_effort_camera_under_a_namespace_is_posed(small_surgery, tmp_path,
+                                                             key_image):
+    """Without a key-frame image the key frame is the first image received; with one
+    (``overlay-init --live`` saves it) the camera starts 15 frames later, and tracking
+    starts from the image."""
     bag, case, spec = small_surgery
-    camera = subprocess.Popen([sys.executable, '-c', CAMERA, str(bag), '/left'],
+    skip = 0
+    if key_image:
+        case, skip = _with_key_image(bag, case, tmp_path / 'case'), 15
+    camera = subprocess.Popen([sys.executable, '-c', CAMERA, str(bag), '/left', str(skip)],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     launch = subprocess.Popen(
         [sys.executable, '-m', 'overlay_nodes.launcher.cli', '--live', '--camera-ns',
@@ -94,9 +125,10 @@ def test_a_live_best_effort_camera_under_a_namespace_is_posed(small_surgery, tmp
     topics = bagio.inspect_bag(tmp_path / 'rec', require_camera=False).topics
     assert '/left/registration/pose' in topics and '/left/overlay/image/compressed' in topics
     run = read_run(tmp_path / 'rec')
-    assert len(run.frames) >= 0.95 * spec.num_frames
+    assert len(run.frames) >= 0.95 * (spec.num_frames - skip)
     posed, median = _tre(run, case)
-    assert posed >= 0.95 and median <= 1.0, (posed, median)
+    # From a key-frame image the first live frames go by while the cue is found again.
+    assert posed >= (0.9 if key_image else 0.95) and median <= 1.0, (posed, median)
 
 
 def test_a_live_run_without_a_camera_says_so(small_surgery, tmp_path):
