@@ -28,7 +28,7 @@ setup(
             'overlay-compositor = overlay_nodes.nodes.compositor:main',
             'overlay-recorder = overlay_nodes.nodes.recorder:main',
             'overlay-console = overlay_nodes.nodes.console:main',
-            'overlay-init = overlay_nodes.init_tool.cli:main',
+            'overlay-init = overlay_nodes.nodes.init_page:main',
             'overlay-make-surgery = overlay_nodes.synthetic.cli:main',
             'overlay-report = overlay_nodes.evaluation.report:main',
             'overlay-make-cases = overlay_nodes.synthetic.cases_cli:main',

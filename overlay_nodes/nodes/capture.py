@@ -18,17 +18,23 @@ from ..errors import OverlayError
 from ..geometry import CameraModel
 from ..imaging import frame_to_rgb
 
-__all__ = ['capture_frame']
+__all__ = ['capture_frame', 'check_camera_ns']
+
+
+def check_camera_ns(namespace: str) -> str:
+    """The namespace, checked (:func:`graph.check_namespace`); OverlayError if it is not
+    a ROS namespace."""
+    try:
+        return graph.check_namespace(namespace)
+    except ValueError as exc:
+        raise OverlayError(f'--camera-ns: {exc}') from None
 
 
 def capture_frame(namespace: str = '', *, timeout_s: float = 30.0,
                   rectified: bool = False) -> tuple[np.ndarray, CameraModel]:
     """The camera's next frame (RGB) and its camera; OverlayError when none comes within
     ``timeout_s`` or the frame disagrees with camera_info."""
-    try:
-        ns = graph.check_namespace(namespace)
-    except ValueError as exc:
-        raise OverlayError(f'--camera-ns: {exc}') from None
+    ns = check_camera_ns(namespace)
     names = {t: graph.resolve(t.path, ns) for t in (graph.COMPRESSED, graph.IMAGE,
                                                     graph.CAMERA_INFO)}
     got: dict[str, object] = {}

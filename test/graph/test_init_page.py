@@ -25,7 +25,7 @@ def test_align_draw_and_save_make_a_case_the_graph_runs(small_surgery, tmp_path,
     original = load_case(case)
     port = free_port
     log = open(tmp_path / 'init.log', 'w')
-    server = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.init_tool.cli', '--bag',
+    server = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.nodes.init_page', '--bag',
                                str(bag), '--case', str(work), '--port', str(port)],
                               stdout=log, stderr=subprocess.STDOUT)
     url = f'http://127.0.0.1:{port}/'

@@ -1,5 +1,6 @@
 """``overlay-init``: the key-frame initialisation page for a bag (or a live camera) and a
-case."""
+case. The page itself is pure (:mod:`overlay_nodes.init_tool`); this shell adds the live
+camera's frame (:mod:`.capture`), which needs rclpy."""
 from __future__ import annotations
 
 import argparse
@@ -9,8 +10,8 @@ from pathlib import Path
 from aiohttp import web
 
 from ..errors import OverlayError
-from .session import InitSession, load_keyframe
-from .web import make_app
+from ..init_tool.session import InitSession, load_keyframe
+from ..init_tool.web import make_app
 
 
 def main(argv=None) -> int:
@@ -34,9 +35,11 @@ def main(argv=None) -> int:
             raise OverlayError(f'case file {a.case} does not exist; to create it, give '
                                '--model CASE_WITH_THE_MODEL')
         if a.live:
-            from ..nodes.capture import capture_frame     # rclpy only for a live camera
-            print('overlay-init: waiting for a frame of the camera', file=sys.stderr)
-            rgb, camera = capture_frame(a.camera_ns)
+            from .capture import capture_frame, check_camera_ns   # rclpy: a live camera
+            ns = check_camera_ns(a.camera_ns)
+            print(f'overlay-init: waiting for a frame of the camera {ns or "/"}',
+                  file=sys.stderr)
+            rgb, camera = capture_frame(ns)
         else:
             rgb, camera = load_keyframe(a.bag, a.frame)
         session = InitSession(rgb, camera, 0 if a.live else a.frame, a.case,
