@@ -32,6 +32,7 @@ _FOLD_TOL_PX = 0.05
 # Points per side of a box carried through the lens to bound its raw image: the lens
 # bends a side between two of them by far less than the box's margin.
 _BORDER_SAMPLES = 24
+_OFF_CANVAS = -1e6
 
 
 @dataclass(frozen=True)
@@ -168,10 +169,14 @@ def ideal_canvas(camera: CameraModel, box: tuple[int, int, int, int],
     return canvas if scale == 1.0 else canvas.scaled(scale)
 
 
-def to_canvas(lens: LensMap, gx: np.ndarray, gy: np.ndarray, box, scale: float):
-    """Ideal coordinates as pixel coordinates of :func:`ideal_canvas` (float32 maps)."""
-    return ((gx - box[0] + 0.5) * scale - 0.5).astype(np.float32), \
-        ((gy - box[1] + 0.5) * scale - 0.5).astype(np.float32)
+def to_canvas(gx: np.ndarray, gy: np.ndarray, box, scale: float):
+    """Ideal coordinates as pixel coordinates of :func:`ideal_canvas` (float32 maps for
+    ``cv2.remap``); NaN (no ideal position) becomes a point far off the canvas, which
+    remap fills with its border value."""
+    return (np.nan_to_num((gx - box[0] + 0.5) * scale - 0.5, nan=_OFF_CANVAS)
+            .astype(np.float32),
+            np.nan_to_num((gy - box[1] + 0.5) * scale - 0.5, nan=_OFF_CANVAS)
+            .astype(np.float32))
 
 
 def rasterize_raw(camera: CameraModel, vertices_cam: np.ndarray, faces: np.ndarray, *,
@@ -201,8 +206,7 @@ def rasterize_raw(camera: CameraModel, vertices_cam: np.ndarray, faces: np.ndarr
         verts[~front, 2] = -1.0     # behind the near plane: its faces are dropped
         return rasterize(camera, verts, faces, pixels=np.nan_to_num(raw), **options)
     frags = rasterize(ideal_canvas(camera, lens.box), vertices_cam, faces, **options)
-    mx, my = to_canvas(lens, lens.ideal_x, lens.ideal_y, lens.box, 1.0)
-    mx, my = np.nan_to_num(mx, nan=-1e6), np.nan_to_num(my, nan=-1e6)
+    mx, my = to_canvas(lens.ideal_x, lens.ideal_y, lens.box, 1.0)
 
     def sample(a, fill):
         return np.stack([cv2.remap(layer, mx, my, cv2.INTER_NEAREST,

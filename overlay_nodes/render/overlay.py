@@ -256,8 +256,7 @@ def _distorted_layout(camera, model, verts_cam, style):
     scale = style.render_scale * min(1.0, np.sqrt(2.0 * sub.width * sub.height / area))
     canvas = ideal_canvas(camera, box, scale)
     ideal_depth = _rasterize_layers(canvas, model, verts_cam)
-    mx, my = to_canvas(lens, gx, gy, box, scale)
-    mx, my = np.nan_to_num(mx, nan=-1e6), np.nan_to_num(my, nan=-1e6)
+    mx, my = to_canvas(gx, gy, box, scale)
     depth = np.stack([cv2.remap(layer, mx, my, cv2.INTER_NEAREST,
                                 borderMode=cv2.BORDER_CONSTANT, borderValue=np.inf)
                       for layer in ideal_depth])

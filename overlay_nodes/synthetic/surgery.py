@@ -245,8 +245,7 @@ def _drawing(camera: CameraModel, objects, rng):
                                                      T_cam_instrument=T_instrument)
     lens = lens_map(camera)
     canvas = ideal_canvas(camera, lens.box)
-    mx, my = to_canvas(lens, lens.ideal_x, lens.ideal_y, lens.box, 1.0)
-    mx, my = np.nan_to_num(mx, nan=-1e6), np.nan_to_num(my, nan=-1e6)
+    mx, my = to_canvas(lens.ideal_x, lens.ideal_y, lens.box, 1.0)
 
     def draw(T, T_instrument):
         ideal = render_frame(canvas, T, objects, rng, T_cam_instrument=T_instrument)

@@ -193,23 +193,30 @@ def test_every_node_reports_on_diagnostics(graph_run):
     assert graph.DIAG.stage_p50_ms in last['registration']
 
 
-def test_sigint_mid_replay_leaves_a_readable_bag(small_surgery, tmp_path):
-    """Stopping the graph half-way (SIGINT to the launcher) stops every node and leaves a
-    bag that rosbags reads to its last message."""
+def _slow_replay(small_surgery, tmp_path, *, copy=False):
+    """The launcher replaying the small surgery at 0.3x into ``tmp_path/rec`` (the bag
+    and the case copied into ``tmp_path`` first with ``copy``): (process, out, spec)."""
     import shutil
-    import signal
-    import time
-
-    from overlay_nodes.io import bagio
     bag, case, spec = small_surgery
-    # Copies, so that every node's command line names this test's folder.
-    bag = Path(shutil.copytree(bag, tmp_path / 'bag'))
-    case = Path(shutil.copytree(case.parent, tmp_path / 'case')) / case.name
+    if copy:
+        bag = Path(shutil.copytree(bag, tmp_path / 'bag'))
+        case = Path(shutil.copytree(case.parent, tmp_path / 'case')) / case.name
     out = tmp_path / 'rec'
     proc = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag', str(bag),
                              '--case', str(case), '--record', str(out), '--rate', '0.3',
                              '--log-dir', str(tmp_path / 'logs')],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return proc, out, spec
+
+
+def test_sigint_mid_replay_leaves_a_readable_bag(small_surgery, tmp_path):
+    """Stopping the graph half-way (SIGINT to the launcher) stops every node and leaves a
+    bag that rosbags reads to its last message."""
+    import signal
+    import time
+
+    from overlay_nodes.io import bagio
+    proc, out, spec = _slow_replay(small_surgery, tmp_path)
     # The launcher says 'replaying' as it starts the replay (10 s at 0.3x); a node's own
     # 'ready' comes before the graph has connected, by a time that varies with the load.
     first = proc.stderr.readline()
@@ -229,20 +236,12 @@ def test_a_launcher_killed_outright_leaves_no_node_and_a_readable_bag(small_surg
     """SIGKILL gives the launcher no chance to stop its nodes: the kernel does (each node
     and the fork server asked to be sent SIGTERM when their parent dies), and the
     recorder still closes its bag."""
-    import shutil
     import signal
     import time
 
     from overlay_nodes.io import bagio
-    bag, case, spec = small_surgery
     # Copies, so that every node's command line names this test's folder.
-    bag = Path(shutil.copytree(bag, tmp_path / 'bag'))
-    case = Path(shutil.copytree(case.parent, tmp_path / 'case')) / case.name
-    out = tmp_path / 'rec'
-    proc = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag', str(bag),
-                             '--case', str(case), '--record', str(out), '--rate', '0.3',
-                             '--log-dir', str(tmp_path / 'logs')],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc, out, spec = _slow_replay(small_surgery, tmp_path, copy=True)
     try:
         assert 'replaying' in proc.stderr.readline()
         time.sleep(2.0)
