@@ -5,13 +5,15 @@ find_package(ament_cmake REQUIRED)
 find_package(rosidl_default_generators REQUIRED)
 find_package(std_msgs REQUIRED)
 find_package(geometry_msgs REQUIRED)
+find_package(sensor_msgs REQUIRED)
 
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Keypoint2D.msg"
   "msg/TrackedKeypoints.msg"
   "msg/RegistrationStatus.msg"
   "msg/ReplayStatus.msg"
-  DEPENDENCIES std_msgs geometry_msgs
+  "msg/OverlayLayer.msg"
+  DEPENDENCIES std_msgs geometry_msgs sensor_msgs
 )
 
 ament_export_dependencies(rosidl_default_runtime)

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 __all__ = ['QosSpec', 'QOS', 'Topic', 'Edge', 'NODES', 'IMAGE', 'COMPRESSED', 'CAMERA_INFO',
            'GROUND_TRUTH', 'KEYPOINTS', 'CUE_MASK', 'POSE', 'STATUS', 'CONFIDENT_POSE',
-           'REPLAY_STATUS', 'OVERLAY', 'OVERLAY_COMPRESSED', 'DIAGNOSTICS', 'CLOCK',
-           'START_SERVICE', 'IMAGE_TRANSPORTS', 'RECORDED', 'STOP_TOPIC', 'subscriptions',
+           'REPLAY_STATUS', 'OVERLAY', 'OVERLAY_COMPRESSED', 'OVERLAY_LAYER', 'DIAGNOSTICS',
+           'CLOCK', 'START_SERVICE', 'IMAGE_TRANSPORTS', 'RECORDED', 'STOP_TOPIC', 'subscriptions',
            'edges_before_replay', 'image_topic', 'DIAG', 'status_name', 'total_key',
            'rate_key', 'node_of', 'totals', 'CAMERA_NAMES', 'check_namespace', 'resolve',
            'interface_path', 'remap_arguments', 'SECOND_EYE', 'node_kind']
@@ -95,6 +95,9 @@ REPLAY_STATUS = Topic('ingest/replay_status', 'overlay_msgs/msg/ReplayStatus', '
 OVERLAY = Topic('overlay/image', 'sensor_msgs/msg/Image', 'image_pub', 'compositor')
 OVERLAY_COMPRESSED = Topic('overlay/image/compressed', 'sensor_msgs/msg/CompressedImage',
                            'image_pub', 'compositor')
+# The overlay apart from the frame, for a display that lays it over the camera's image.
+OVERLAY_LAYER = Topic('overlay/layer', 'overlay_msgs/msg/OverlayLayer', 'image_pub',
+                      'compositor')
 DIAGNOSTICS = Topic('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray', 'state', 'every node')
 CLOCK = Topic('/clock', 'rosgraph_msgs/msg/Clock', 'clock', 'ingest')
 
@@ -143,6 +146,8 @@ def subscriptions(transport: str = 'raw') -> tuple[Edge, ...]:
         Edge(STATUS, 'compositor', 'state', before_replay=True),
         Edge(REPLAY_STATUS, 'recorder', 'latched'),
         Edge(OVERLAY_COMPRESSED, 'console', 'image_sub'),
+        Edge(OVERLAY_LAYER, 'console', 'image_sub'),
+        Edge(COMPRESSED, 'console', 'image_sub'),
         Edge(STATUS, 'console', 'state'),
         Edge(CAMERA_INFO, 'console', 'state'),
     )

@@ -20,7 +20,7 @@ from .errors import ImageError
 
 __all__ = ['ImageFields', 'image_to_rgb', 'image_to_gray', 'rgb_to_image_fields',
            'mono_to_image_fields', 'decode_compressed', 'frame_to_rgb', 'frame_to_gray',
-           'encode_jpeg', 'SUPPORTED_ENCODINGS']
+           'frame_size', 'encode_jpeg', 'SUPPORTED_ENCODINGS']
 
 # encoding -> (channels, conversion to RGB or None for mono)
 _ENCODINGS = {
@@ -34,6 +34,7 @@ _ENCODINGS = {
 }
 SUPPORTED_ENCODINGS = tuple(_ENCODINGS)
 _JPEG_MAGIC = b'\xff\xd8'
+_PNG_MAGIC = b'\x89PNG\r\n\x1a\n'
 
 
 @dataclass(frozen=True)
@@ -147,6 +148,29 @@ def _is_compressed(msg) -> bool:
 def frame_to_rgb(msg) -> np.ndarray:
     """(H, W, 3) RGB uint8 from an Image or a CompressedImage message."""
     return decode_compressed(msg) if _is_compressed(msg) else image_to_rgb(msg)
+
+
+def frame_size(msg) -> tuple[int, int]:
+    """(width, height) of an Image or a CompressedImage message, without decoding its
+    pixels where the format says it (a JPEG's header, a PNG's IHDR).
+
+    Raises:
+        ImageError: a compressed image whose size cannot be read.
+    """
+    if not _is_compressed(msg):
+        return int(msg.width), int(msg.height)
+    data = np.frombuffer(msg.data, dtype=np.uint8)
+    if data[:2].tobytes() == _JPEG_MAGIC:
+        try:
+            height, width, _, _ = simplejpeg.decode_jpeg_header(data)
+            return int(width), int(height)
+        except ValueError:
+            pass
+    elif data[:8].tobytes() == _PNG_MAGIC and data.size >= 24:
+        width, height = (int.from_bytes(data[i:i + 4].tobytes(), 'big') for i in (16, 20))
+        return width, height
+    raise ImageError(f'compressed image ({msg.format or "no format"}, {data.size} bytes) '
+                     'has no readable size')
 
 
 def frame_to_gray(msg) -> np.ndarray:

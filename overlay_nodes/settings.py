@@ -158,7 +158,7 @@ class CompositorSettings:
     min_confidence: float = 0.3     # below it (or DEGRADED) the model is faded, marked
     doubtful_alpha: float = 0.35    # fade of a doubtful pose (1: as a confident one)
     max_frame_age_s: float = 0.0    # no frame older than this is drawn (from its arrival);
-                                    # 0: two input frame periods plus the drawing's time
+                                    # 0: automatic (render/sync.py, DisplayQueue)
     # A second eye's compositor: the namespace of the eye that registers ('/' for the
     # root); its poses are carried to this eye through both eyes' camera_info. Empty:
     # this compositor's own eye registers.

@@ -12,6 +12,7 @@ every stage); "end" is the last memory sample.
 """
 from __future__ import annotations
 
+import os
 import shutil
 from pathlib import Path
 
@@ -53,9 +54,12 @@ def read_stream(bag, frames: int | None = None):
 
 
 def make_load_bag(src_bag, src_case, out_dir, *, width: int = 1920, height: int = 1080,
-                  fps: float = 60.0, frames: int = 120):
+                  fps: float = 60.0, frames: int = 120, bounce: bool = False):
     """The first ``frames`` images of ``src_bag`` resized to ``width`` x ``height`` and
     re-timed at ``fps``, with camera_info, ground truth and the case scaled to match.
+    With ``bounce`` they run forth and back (``0 .. n-1, n-2 .. 1``), so that a stream
+    looping over the bag has no cut: a cut every few seconds would measure how often the
+    tracker finds the cue again, not what the graph costs.
 
     Returns ``(bag, case)`` paths under ``out_dir`` (reused when they exist already)."""
     out_dir = Path(out_dir)
@@ -66,6 +70,8 @@ def make_load_bag(src_bag, src_case, out_dir, *, width: int = 1920, height: int 
     shutil.copytree(Path(src_case).parent, case.parent)
     period_ns = int(round(1e9 / fps))
     images, info, truth = read_stream(src_bag, frames)
+    if bounce:
+        images = images + images[-2:0:-1]
     sx, sy = width / info.width, height / info.height
     scale = np.diag([sx, sy, 1.0])
     info.k = (scale @ np.asarray(info.k, dtype=np.float64).reshape(3, 3)).ravel()
@@ -105,6 +111,22 @@ def rss_mb(pid: int) -> float:
     except OSError:
         pass
     return float('nan')
+
+
+def cpu_s(pid: int) -> float:
+    """CPU seconds (user and system) a process has used, NaN when it is gone."""
+    try:
+        fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
+    except OSError:
+        return float('nan')
+    return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+def _cores(series: list[float], warm: int) -> float | None:
+    """Cores used on average from the warm-up's end to the last sample (one a second)."""
+    if len(series) <= warm + 1:
+        return None
+    return round((series[-1] - series[warm]) / (len(series) - 1 - warm), 2)
 
 
 def _percentiles(values) -> dict:
@@ -147,9 +169,10 @@ def _steady_memory(rss: list[float], outs: list[int], warm: int) -> dict:
             'frames': int(outs[-1] - outs[half])}
 
 
-def summarise(method, seconds, probe, rss, start: float, outs=None) -> dict:
-    """The figures of one run; ``rss`` and ``outs`` per stage: its resident memory (MB)
-    and frames out, sampled together once a second."""
+def summarise(method, seconds, probe, rss, start: float, outs=None,
+              output: str = 'compressed overlay', cpu=None) -> dict:
+    """The figures of one run; ``rss``, ``cpu`` and ``outs`` per stage: its resident
+    memory (MB), CPU seconds used and frames out, sampled together once a second."""
     t = probe.totals
     # dropped: what a stage's upstream published that it did not (latest frame wins at the
     # subscriber, or skipped).
@@ -173,12 +196,13 @@ def summarise(method, seconds, probe, rss, start: float, outs=None) -> dict:
         for part in np.array_split(latency, 3):
             thirds.append(round(float(np.median(part)), 1))
     return {
-        'method': method, 'seconds': seconds,
+        'method': method, 'seconds': seconds, 'output': output,
         'input_fps': round(produced / seconds, 1),
         'overlay_fps': round(overlays / span, 1) if span else 0.0,
         'stages': stages,
         'overlays_received': overlays,
         'warm_up_s': warm,
+        'cpu_cores': {n: _cores(v, warm) for n, v in (cpu or {}).items()},
         'latency_ms': _percentiles(latency),
         'latency_p50_by_third_ms': thirds,
         'counters': t,                  # every node's last /diagnostics totals
@@ -196,15 +220,21 @@ def format_load(result: dict) -> str:
     lines = [f"method {result['method']}: {result['seconds']:.0f} s, input "
              f"{result['input_fps']} fps, overlays {result['overlay_fps']} fps "
              f"({result['overlays_received']} received)",
-             f"  latency camera_info -> compressed overlay ms (after {result['warm_up_s']} s): "
+             f"  latency camera_info -> {result.get('output', 'compressed overlay')} ms "
+             f"(after {result['warm_up_s']} s): "
              f"p50 {lat['p50']}  "
              f"p95 {lat['p95']}  p99 {lat['p99']}  max {lat['max']}  "
              f"(p50 by third of the run: {result['latency_p50_by_third_ms']})",
              f"  {'stage':<13}{'in':>7}{'out':>7}{'dropped':>9}{'ms/frame':>10}"
-             f"{'RSS start MB':>14}{'RSS end MB':>12}"]
+             f"{'CPU cores':>11}{'RSS start MB':>14}{'RSS end MB':>12}"]
+    cores = result.get('cpu_cores', {})
     for name, s in result['stages'].items():
         mem = result['rss_mb'].get(name, {})
         compute = '-' if s.get('compute_ms_p50') is None else s['compute_ms_p50']
+        used = '-' if cores.get(name) is None else cores[name]
         lines.append(f"  {name:<13}{s['in']:>7}{s['out']:>7}{s['dropped']:>9}{compute:>10}"
+                     f"{used:>11}"
                      f"{mem.get('start', float('nan')):>14}{mem.get('end', float('nan')):>12}")
+    if cores.get('probe') is not None:
+        lines.append(f"  the benchmark's own subscriber: {cores['probe']} cores")
     return '\n'.join(lines)

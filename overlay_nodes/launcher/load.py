@@ -6,10 +6,11 @@ runs the graph and subscribes to it.
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 from pathlib import Path
 
-from ..evaluation.load import STAGES, rss_mb, stage_counts, summarise
+from ..evaluation.load import STAGES, cpu_s, rss_mb, stage_counts, summarise
 from .. import graph
 from ..io import bagio
 
@@ -26,9 +27,11 @@ class _Probe:
     behind on camera_info, measure a looped stamp against the lap before.
     """
 
-    def __init__(self, node):
+    def __init__(self, node, output: graph.Topic = graph.OVERLAY_COMPRESSED):
         from diagnostic_msgs.msg import DiagnosticArray
-        from sensor_msgs.msg import CameraInfo, CompressedImage
+        from sensor_msgs.msg import CameraInfo
+
+        from ..nodes.common import msg_class
 
         from ..nodes import qos
         self.info_at: dict[int, list[int]] = {}     # stamp -> reception times (ns)
@@ -37,8 +40,8 @@ class _Probe:
         self.stage_ms: dict[str, list[float]] = {}   # each second's median compute time
         node.create_subscription(CameraInfo, graph.CAMERA_INFO.path, self._on_info,
                                  qos.record_profile(()))
-        node.create_subscription(CompressedImage, graph.OVERLAY_COMPRESSED.path,
-                                 self._on_overlay,
+        self.output = output
+        node.create_subscription(msg_class(output.msgtype), output.path, self._on_overlay,
                                  qos.IMAGE_SUB_DISPLAY, raw=True)
         node.create_subscription(DiagnosticArray, graph.DIAGNOSTICS.path, self._on_diag,
                                  qos.STATE)
@@ -48,7 +51,7 @@ class _Probe:
             info['received_timestamp'])
 
     def _on_overlay(self, raw: bytes, info) -> None:
-        msg = bagio.deserialize(raw, 'sensor_msgs/msg/CompressedImage')
+        msg = bagio.deserialize(raw, self.output.msgtype)
         self.overlays.append((time.monotonic(), bagio.stamp_ns(msg.header.stamp),
                               info['received_timestamp']))
 
@@ -72,8 +75,10 @@ class _Probe:
 
 
 def run_load(bag, case, *, method: str = 'pnp', seconds: float = 60.0, log_dir,
-             progress=print) -> dict:
-    """Replay ``bag`` in a loop through the running for ``seconds``; the measurements."""
+             output: graph.Topic = graph.OVERLAY_COMPRESSED, progress=print) -> dict:
+    """Replay ``bag`` in a loop through the graph for ``seconds``, watching ``output``
+    (the composited overlay, or the layer a display lays over the camera's image); the
+    measurements."""
     import rclpy
 
     from ..errors import LaunchError
@@ -85,10 +90,11 @@ def run_load(bag, case, *, method: str = 'pnp', seconds: float = 60.0, log_dir,
     env = join_graph()
     rclpy.init(args=[])
     node = rclpy.create_node('overlay_load')
-    probe = _Probe(node)
+    probe = _Probe(node, output)
     running = Graph(plan, log_dir, env, nodes=STAGES)
     running.extra['ingest'] = {'loop': True}
     rss: dict[str, list[float]] = {}
+    cpu: dict[str, list[float]] = {}
     outs: dict[str, list[int]] = {}
     try:
         running.start()
@@ -103,7 +109,9 @@ def run_load(bag, case, *, method: str = 'pnp', seconds: float = 60.0, log_dir,
                 counts = stage_counts(probe.totals)
                 for name, proc in running.procs.items():
                     rss.setdefault(name, []).append(rss_mb(proc.pid))
+                    cpu.setdefault(name, []).append(cpu_s(proc.pid))
                     outs.setdefault(name, []).append(counts[name][1])
+                cpu.setdefault('probe', []).append(cpu_s(os.getpid()))
                 next_sample += 1.0
         running.procs['ingest'].send_signal(2)         # stop the source, let the rest drain
         drain = time.monotonic() + 2.5
@@ -115,4 +123,6 @@ def run_load(bag, case, *, method: str = 'pnp', seconds: float = 60.0, log_dir,
         running.stop()
         node.destroy_node()
         rclpy.try_shutdown()
-    return summarise(method, seconds, probe, rss, start, outs)
+    return summarise(method, seconds, probe, rss, start, outs,
+                     output='layer' if output == graph.OVERLAY_LAYER else 'compressed overlay',
+                     cpu=cpu)

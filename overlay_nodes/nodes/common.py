@@ -212,6 +212,10 @@ class ImageOutputs:
         self.jpeg = node.create_publisher(CompressedImage, jpeg.name, qos.profile(jpeg.qos))
         self.quality, self.pool = quality, pool
 
+    def wanted(self) -> bool:
+        """Whether anyone subscribes to either topic (else there is nothing to draw)."""
+        return self.raw.get_subscription_count() > 0 or self.jpeg.get_subscription_count() > 0
+
     def publish(self, source_header, rgb: np.ndarray) -> None:
         """Publish ``rgb`` with the stamp and frame of ``source_header`` (any header)."""
         header = ros_header(source_header)

@@ -1,39 +1,45 @@
 """Compositor node: the patient model drawn over each endoscope frame for the surgeon.
 
 Subscribes the frames (raw or ``compressed``: ``image_transport``), camera_info and
-``registration/status``; publishes ``overlay/image`` (rgb8, the source header) and
-``overlay/image/compressed`` (jpeg), each only while subscribed. A frame is drawn only with
-the pose computed from it, and never later than a bound after its arrival
-(:mod:`..render.sync`); what is shown is :func:`..render.compose.present`'s. A frame is
-decoded while it waits for its result, unless the display is dropping frames: then only
-what is drawn is decoded. Drawing runs in the executor's thread (a worker thread's GIL
+``registration/status``; publishes ``overlay/image`` (rgb8, the source header),
+``overlay/image/compressed`` (jpeg) and ``overlay/layer`` (the model apart from the frame,
+``overlay_msgs/OverlayLayer``, for a display that lays it over the camera's image itself),
+each only while subscribed. A frame is drawn only with the pose computed from it, and never
+later than a bound after its arrival (:mod:`..render.sync`); what is shown is
+:func:`..render.compose.present`'s. A frame's pixels are decoded only while someone
+subscribes to a composited overlay: the layer needs the frame's size alone. They are
+decoded while the frame waits for its result, unless the display is dropping frames: then
+only what is drawn is decoded. Drawing runs in the executor's thread (a worker thread's GIL
 hand-offs cost latency); a helper thread encodes half of each JPEG.
 """
 from __future__ import annotations
 
+import array
 import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
-from overlay_msgs.msg import RegistrationStatus
+from overlay_msgs.msg import OverlayLayer, RegistrationStatus
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo
+from std_msgs.msg import ColorRGBA
 
 from .. import graph
 from ..case import load_case
 from ..errors import OverlayError
 from ..geometry import CameraModel, pose_from_msg, stereo_transform
-from ..imaging import encode_jpeg
+from ..imaging import encode_jpeg, frame_size
 from ..render.compose import (EAGER_AFTER_S, ArrivedFrame, FpsMeter, FrameStatus,
                               check_size, present)
 from ..registration.worker import SKIPPED
+from ..render.layer import layer_fields
 from ..render.lens import lens_map
-from ..render.overlay import (OverlayModel, draw_status_bar, load_kernels, render_overlay,
-                              warm_up_overlay)
+from ..render.overlay import (OverlayModel, apply_layer, draw_status_bar, load_kernels,
+                              model_layer, warm_up_overlay)
 from ..render.sync import DisplayQueue, StampMatcher
 from . import qos
-from .common import (ImageOutputs, declare_node_settings, msg_class, raw_image, spin_node,
-                     stamp_ns, steady_clock, warm_up, when_spinning)
+from .common import (ImageOutputs, declare_node_settings, image_msg, msg_class, raw_image,
+                     ros_header, spin_node, stamp_ns, steady_clock, warm_up, when_spinning)
 from .diagnostics import OK, WARN, NodeDiagnostics
 
 DIAG = graph.DIAG
@@ -64,6 +70,8 @@ class CompositorNode(Node):
         encode_jpeg(warm_up_overlay(self.model), s.jpeg_quality, pool=self.encoder)
         self.outputs = ImageOutputs(self, graph.OVERLAY, graph.OVERLAY_COMPRESSED,
                                     s.jpeg_quality, self.encoder)
+        self.layers = self.create_publisher(OverlayLayer, graph.OVERLAY_LAYER.name,
+                                            qos.profile(graph.OVERLAY_LAYER.qos))
         self.diag = NodeDiagnostics(self)
         qos.camera_subscription(self, CameraInfo, graph.CAMERA_INFO.name, self._on_info,
                                 qos.STATE)
@@ -121,15 +129,17 @@ class CompositorNode(Node):
         try:
             frame = ArrivedFrame(raw_image(raw, self.frames.msgtype), None, 0.0, arrived)
             self.ready.saw_image(stamp_ns(frame.msg.header.stamp) / 1e9, arrived)
-            if now - self.last_drop > EAGER_AFTER_S:
+            if now - self.last_drop > EAGER_AFTER_S and self.outputs.wanted():
                 frame = frame.decoded()
         except OverlayError as exc:
             return self._skipped(exc)
         self._emit(self.matcher.add_image(stamp_ns(frame.msg.header.stamp), frame, arrived))
 
     def _on_status(self, msg: RegistrationStatus) -> None:
-        late = self.matcher.late_results
-        self._emit(self.matcher.add_result(stamp_ns(msg.header.stamp), msg, time.monotonic()))
+        late, stamp, now = self.matcher.late_results, stamp_ns(msg.header.stamp), time.monotonic()
+        if (arrived := self.matcher.arrival(stamp)) is not None:
+            self.ready.saw_result(now - arrived)
+        self._emit(self.matcher.add_result(stamp, msg, now))
         if self.matcher.late_results > late:     # its frame was shown without it
             self.diag.count(DIAG.results_too_late)
 
@@ -154,7 +164,7 @@ class CompositorNode(Node):
             try:
                 started = time.perf_counter()
                 earlier = image.decode_s if image.rgb is not None else 0.0
-                posed = self._compose(image.decoded(), status)
+                posed = self._compose(image, status)
                 spent = time.perf_counter() - started
                 self.ready.drawn(spent, posed, time.monotonic())
                 self.diag.stage_time(1e3 * (spent + earlier))
@@ -170,9 +180,16 @@ class CompositorNode(Node):
         self.diag.set_state(WARN, f'frame skipped: {exc}')
 
     def _compose(self, image: ArrivedFrame, status: RegistrationStatus | None) -> bool:
-        """Draw and publish one frame; whether the model was drawn on it."""
-        rgb, camera = image.rgb, self.camera
-        check_size(camera, rgb)
+        """Draw and publish one frame (its layer, the composited overlay: what is
+        subscribed); whether the model was drawn on it."""
+        camera = self.camera
+        composite, layered = self.outputs.wanted(), self.layers.get_subscription_count() > 0
+        if composite:
+            image = image.decoded()
+            rgb = image.rgb
+            check_size(camera, rgb.shape[1::-1])
+        else:
+            check_size(camera, frame_size(image.msg))
         T = None
         if status is not None and status.pose_valid:
             try:
@@ -185,16 +202,34 @@ class CompositorNode(Node):
         shown = present(FrameStatus.of(status), posed=T is not None and camera is not None,
                         min_confidence=self.settings.min_confidence,
                         fps=self.fps.tick(time.monotonic()))
-        if not rgb.flags.writeable:     # a view of the received message
-            rgb = rgb.copy()
-        if shown.draw:
-            render_overlay(rgb, camera, self.model, T,
-                           self.doubtful_style if shown.doubtful else self.style, in_place=True)
-        draw_status_bar(rgb, shown.text, ok=shown.ok)
+        layer = None
+        if shown.draw and (composite or layered):
+            layer = model_layer(camera, self.model, T,
+                                self.doubtful_style if shown.doubtful else self.style)
         self.diag.count(shown.counter)
         self.diag.set_state(OK if shown.ok else WARN, shown.counter.replace(' out', ' frame'))
-        self.outputs.publish(image.msg.header, rgb)
+        if layered:
+            self._publish_layer(image.msg.header, layer, shown)
+        if composite:
+            if not rgb.flags.writeable:     # a view of the received message
+                rgb = rgb.copy()
+            if layer is not None:
+                apply_layer(rgb, layer)
+            draw_status_bar(rgb, shown.text, ok=shown.ok)
+            self.outputs.publish(image.msg.header, rgb)
         return shown.draw
+
+    def _publish_layer(self, source_header, layer, shown) -> None:
+        width, height = (self.camera.width, self.camera.height) if self.camera else (0, 0)
+        fields = layer_fields(layer, width=width, height=height, text=shown.text, ok=shown.ok,
+                              doubtful=shown.doubtful)
+        header = ros_header(source_header)
+        fields['fill'] = image_msg(header, fields['fill'])
+        fields['outline_colors'] = [ColorRGBA(r=r, g=g, b=b, a=a)
+                                    for r, g, b, a in fields['outline_colors']]
+        fields['outline_points'] = array.array('f', fields['outline_points'].tobytes())
+        fields['outline_lengths'] = array.array('I', fields['outline_lengths'].tobytes())
+        self.layers.publish(OverlayLayer(header=header, **fields))
 
     def destroy_node(self):
         self.get_logger().info(f'frames: {dict(self.diag.totals)}')

@@ -123,12 +123,13 @@ class FpsMeter:
         return (len(t) - 1) / (now - t[0]) if len(t) > 1 and now > t[0] else 0.0
 
 
-def check_size(camera, rgb) -> None:
-    """Refuse a frame whose size is not its camera's (None: no camera yet, nothing to check).
+def check_size(camera, size: tuple[int, int]) -> None:
+    """Refuse a frame whose ``(width, height)`` is not its camera's (None: no camera yet,
+    nothing to check).
 
     Raises:
         OverlayError: naming both sizes.
     """
-    if camera is not None and (camera.width, camera.height) != (rgb.shape[1], rgb.shape[0]):
-        raise OverlayError(f'image is {rgb.shape[1]}x{rgb.shape[0]} but camera_info says '
+    if camera is not None and (camera.width, camera.height) != tuple(size):
+        raise OverlayError(f'image is {size[0]}x{size[1]} but camera_info says '
                            f'{camera.width}x{camera.height}')

@@ -21,8 +21,8 @@ from ..geometry import CameraModel, make_pose, transform_points
 from .lens import ideal_canvas, lens_map, to_canvas
 from .raster import flatten_meshes, project_pinhole, rasterize
 
-__all__ = ['OverlayModel', 'OverlayStyle', 'render_overlay', 'draw_status_bar', 'load_kernels',
-           'warm_up_overlay']
+__all__ = ['Layer', 'OverlayModel', 'OverlayStyle', 'render_overlay', 'model_layer',
+           'apply_layer', 'draw_status_bar', 'load_kernels', 'warm_up_overlay']
 
 _NEAR = 1e-3   # metres: vertices nearer the camera than this are not drawn
 _SUBPIXEL_BITS = 4   # outlines are drawn at sub-pixel positions (OpenCV's ``shift``)
@@ -144,15 +144,30 @@ def load_kernels() -> None:
                  np.empty((8, 8), np.uint8), np.empty((8, 8, 3), np.uint8))
 
 
+@dataclass(frozen=True)
+class Layer:
+    """The model drawn for one frame, apart from the frame: what :func:`apply_layer`
+    lays over it, or a display composites itself (:mod:`.layer`).
+
+    Over the raw box ``[x0, x1) x [y0, y1)`` each pixel becomes ``pixel * keep / 255 +
+    tint``, the two maps (at ``render_scale``) enlarged to the box by bilinear
+    interpolation; then the outlines, ``outline_px`` wide, with opacity ``outline_alpha``.
+    """
+
+    box: tuple[int, int, int, int]   # x0, y0, x1, y1 in raw pixels
+    keep: np.ndarray                 # (h, w) uint8: 255 where the frame shows through
+    tint: np.ndarray                 # (h, w, 3) uint8 RGB laid over it, premultiplied
+    # (points (N, 2) in raw pixels, closed, RGB 0..255), back to front
+    outlines: tuple[tuple[np.ndarray, bool, tuple[int, int, int]], ...]
+    outline_px: int
+    outline_alpha: float
+
+
 def render_overlay(rgb: np.ndarray, camera: CameraModel, model: OverlayModel,
                    T_cam_model: np.ndarray, style: OverlayStyle = OverlayStyle(), *,
                    in_place: bool = False) -> np.ndarray:
-    """Composite the model at ``T_cam_model`` over an RGB frame.
-
-    Each structure's silhouette and z-buffer are rasterized at ``render_scale`` within the
-    model's bounding box; the fill is enlarged from there. Outlines are drawn at full
-    resolution. On a distorted camera the model is rasterized in ideal pixels and
-    resampled at the raw pixels (:mod:`.lens`), and the outlines bend with the lens.
+    """Composite the model at ``T_cam_model`` over an RGB frame: :func:`model_layer` laid
+    over it by :func:`apply_layer`.
 
     Args:
         rgb: (H, W, 3) uint8 frame; not modified unless ``in_place``.
@@ -166,13 +181,28 @@ def render_overlay(rgb: np.ndarray, camera: CameraModel, model: OverlayModel,
         The (H, W, 3) uint8 RGB image drawn: a new one, or ``rgb`` when ``in_place``.
     """
     out = rgb if in_place else rgb.copy()
+    layer = model_layer(camera, model, T_cam_model, style)
+    if layer is not None:
+        apply_layer(out, layer)
+    return out
+
+
+def model_layer(camera: CameraModel, model: OverlayModel, T_cam_model: np.ndarray,
+                style: OverlayStyle = OverlayStyle()) -> Layer | None:
+    """The model at ``T_cam_model`` as a :class:`Layer`; None where none of it is seen.
+
+    Each structure's silhouette and z-buffer are rasterized at ``render_scale`` within the
+    model's bounding box; the fill is enlarged from there when applied. Outlines are in
+    full-resolution pixels. On a distorted camera the model is rasterized in ideal pixels
+    and resampled at the raw pixels (:mod:`.lens`), and the outlines bend with the lens.
+    """
     verts_cam = transform_points(T_cam_model, model.vertices)
     z = verts_cam[:, 2]
     layout = (_distorted_layout if camera.distorted else _pinhole_layout)(
         camera, model, verts_cam, style)
     if layout is None:
-        return out
-    (x0, y0, x1, y1), depth, outlines = layout
+        return None
+    box, depth, outlines = layout
     s0 = model.vertex_start
     order = np.argsort([float(np.mean(z[s0[i]:s0[i + 1]])) for i in range(len(model.names))])
     h, w = depth.shape[1:]
@@ -180,21 +210,27 @@ def render_overlay(rgb: np.ndarray, camera: CameraModel, model: OverlayModel,
     tint = np.empty((h, w, 3), np.uint8)
     _fill_shares(depth, order, model.colors, style.fill_alpha_visible * style.dim_alpha,
                  style.fill_alpha_hidden * style.dim_alpha, keep, tint)
-    region = out[y0:y1, x0:x1]
-    _blend(region, keep, tint)
-    # Silhouette outlines at full resolution; a dimmed model gets translucent outlines.
-    under = region.copy() if style.dim_alpha < 1 else None
-    for i in order:
-        color = tuple(int(255 * c) for c in model.colors[i])
-        for closed, lines in zip((True, False), outlines(i)):
-            if lines:
-                cv2.polylines(out, [np.round(p * _SUBPIXEL).astype(np.int32) for p in lines],
-                              closed, color, style.outline_px, cv2.LINE_AA,
-                              shift=_SUBPIXEL_BITS)
+    lines = tuple((p, closed, tuple(int(255 * c) for c in model.colors[i]))
+                  for i in order for closed, group in zip((True, False), outlines(i))
+                  for p in group)
+    return Layer(box, keep, tint, lines, style.outline_px,
+                 float(np.clip(style.dim_alpha, 0.0, 1.0)))
+
+
+def apply_layer(rgb: np.ndarray, layer: Layer) -> None:
+    """Lay ``layer`` over ``rgb`` (writeable, C-contiguous, the layer's camera's size) in
+    place."""
+    x0, y0, x1, y1 = layer.box
+    region = rgb[y0:y1, x0:x1]
+    _blend(region, layer.keep, layer.tint)
+    # A faded model gets translucent outlines: drawn opaque, then mixed back.
+    under = region.copy() if layer.outline_alpha < 1 else None
+    for points, closed, color in layer.outlines:
+        cv2.polylines(rgb, [np.round(points * _SUBPIXEL).astype(np.int32)], closed, color,
+                      layer.outline_px, cv2.LINE_AA, shift=_SUBPIXEL_BITS)
     if under is not None:
-        d = float(np.clip(style.dim_alpha, 0.0, 1.0))
+        d = layer.outline_alpha
         region[:] = cv2.addWeighted(region, d, under, 1 - d, 0)
-    return out
 
 
 def _rasterize_layers(camera: CameraModel, model: OverlayModel, verts_cam: np.ndarray):

@@ -15,7 +15,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ['DisplayQueue', 'StampMatcher']
+__all__ = ['DisplayQueue', 'StampMatcher', 'AUTO_MAX_WAIT_S']
+
+# The automatic bound waits at most this long for a result: the longest a surgeon should
+# look at a frame behind the scope's motion before it is dropped instead.
+AUTO_MAX_WAIT_S = 0.1
 
 
 class StampMatcher:
@@ -33,6 +37,7 @@ class StampMatcher:
     def _reset(self) -> None:
         self._images: OrderedDict[int, tuple[Any, float]] = OrderedDict()
         self._results: dict[int, Any] = {}
+        self._arrivals: OrderedDict[int, float] = OrderedDict()   # recent images' times
         self._released = -1   # newest stamp released
 
     def _check_jump(self, stamp: int) -> None:
@@ -46,6 +51,9 @@ class StampMatcher:
         if stamp <= self._released:
             return []
         self._images[stamp] = (image, now)
+        self._arrivals[stamp] = now
+        while len(self._arrivals) > 4 * self.max_pending:
+            self._arrivals.popitem(last=False)
         if stamp in self._results:
             return self._release_up_to(stamp)
         out = []
@@ -94,6 +102,10 @@ class StampMatcher:
         self._released = stamp
         return out
 
+    def arrival(self, stamp: int) -> float | None:
+        """When a recent image of ``stamp`` was added (pending or released), else None."""
+        return self._arrivals.get(stamp)
+
     @property
     def pending(self) -> int:
         return len(self._images)
@@ -113,10 +125,14 @@ class DisplayQueue:
       drawn, such frames are shown, marked).
     A display that keeps up never drops: each frame is taken before the next is ready.
 
-    The bound is ``max_age_s``, or, when that is 0, two input frame periods plus the
-    drawing's own time, both measured (:meth:`saw_image`, :meth:`drawn`): at 60 fps, a
-    frame may wait for one newer than it, not more. :meth:`result_wait_s` is how long a
-    frame can wait for its result and still be drawn in time.
+    The bound is ``max_age_s``, or, when that is 0, the drawing's own time plus a wait for
+    the result: two input frame periods, or, where results come later than that, their
+    median delay plus one period, at most :data:`AUTO_MAX_WAIT_S`; all measured
+    (:meth:`saw_image`, :meth:`drawn`, :meth:`saw_result`). At 60 fps a frame may wait for
+    one newer than it, and a pipeline whose results take longer than two periods still
+    gets them shown, yet a stage that falls far behind cannot drag the display with it.
+    :meth:`result_wait_s` is how long a frame can wait for its result and still be drawn
+    in time.
 
     Times are monotonic seconds, passed in.
     """
@@ -131,6 +147,7 @@ class DisplayQueue:
         self._period_s: float | None = None     # smoothed interval between input frames
         self._draw_s: float | None = None       # smoothed drawing time
         self._last_image: float | None = None
+        self._result_delays: deque[float] = deque(maxlen=30)   # arrival to result, s
         self._last_posed: float = -np.inf       # when a posed frame was last drawn
         self._newest_arrival: float = -np.inf   # when the newest frame arrived
 
@@ -143,7 +160,11 @@ class DisplayQueue:
         if self.max_age_s > 0:
             return self.max_age_s
         period = self._period_s if self._period_s is not None else 1 / 30
-        return 2 * period + (self._draw_s if self._draw_s is not None else period)
+        wait = 2 * period
+        if self._result_delays:
+            wait = max(wait, min(AUTO_MAX_WAIT_S, float(np.median(self._result_delays))
+                                 + period))
+        return wait + (self._draw_s if self._draw_s is not None else period)
 
     def result_wait_s(self) -> float:
         """How long a frame may wait for its result and still be drawn within the bound."""
@@ -157,6 +178,11 @@ class DisplayQueue:
         if self._last_image is not None and 0 < stamp_s - self._last_image < 1.0:
             self._period_s = _smoothed(self._period_s, stamp_s - self._last_image)
         self._last_image = stamp_s
+
+    def saw_result(self, delay_s: float) -> None:
+        """A frame's result came ``delay_s`` after the frame arrived (whether or not the
+        frame was still waiting for it)."""
+        self._result_delays.append(delay_s)
 
     def drawn(self, seconds: float, posed: bool, now: float) -> None:
         """A frame was drawn in ``seconds`` (for the automatic bound), with a pose or not."""

@@ -8,7 +8,7 @@ import pytest
 
 from overlay_nodes.io import bagio
 from overlay_nodes.errors import ImageError
-from overlay_nodes.imaging import (decode_compressed, encode_jpeg, frame_to_gray,
+from overlay_nodes.imaging import (decode_compressed, encode_jpeg, frame_size, frame_to_gray,
                                    frame_to_rgb, image_to_gray, image_to_rgb,
                                    rgb_to_image_fields)
 
@@ -140,3 +140,14 @@ def test_frames_of_either_kind_convert(rgb):
         assert np.array_equal(frame_to_rgb(msg), rgb)
         assert np.abs(frame_to_gray(msg).astype(int)
                       - cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)).max() <= 1
+
+
+def test_a_frames_size_is_read_without_decoding_it():
+    rgb = _texture(90, 160)
+    ok, png = cv2.imencode('.png', rgb)
+    assert ok
+    assert frame_size(SimpleNamespace(format='jpeg', data=encode_jpeg(rgb))) == (160, 90)
+    assert frame_size(SimpleNamespace(format='png', data=png.tobytes())) == (160, 90)
+    assert frame_size(_msg(rgb, 'rgb8')) == (160, 90)
+    with pytest.raises(ImageError, match='no readable size'):
+        frame_size(SimpleNamespace(format='jpeg', data=b'\xff\xd8garbage'))

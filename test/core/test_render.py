@@ -1,11 +1,15 @@
 """The z-buffer rasterizer and the overlay compositing."""
 import dataclasses
+from types import SimpleNamespace
 
+import cv2
 import numpy as np
 import trimesh
 
 from overlay_nodes.geometry import CameraModel, make_pose, project_points
-from overlay_nodes.render.overlay import OverlayModel, OverlayStyle, render_overlay
+from overlay_nodes.render.layer import fill_rgba, layer_fields, layer_from_fields
+from overlay_nodes.render.overlay import (OverlayModel, OverlayStyle, apply_layer, model_layer,
+                                          render_overlay)
 from overlay_nodes.render.raster import rasterize
 
 CAM = CameraModel(np.array([[500.0, 0, 159.5], [0, 500.0, 119.5], [0, 0, 1]]), np.zeros(5),
@@ -114,3 +118,34 @@ def test_the_fill_is_centred_on_the_projection_at_reduced_resolution():
         ys, xs = np.mgrid[:240, :320]
         centroid = np.array([(xs * w).sum(), (ys * w).sum()]) / w.sum()
         assert np.allclose(centroid, [159.5, 119.5], atol=0.35), (scale, centroid)
+
+
+def test_a_layer_laid_over_by_a_canvas_is_the_composited_overlay():
+    """A browser's canvas premultiplies the layer's straight-alpha fill, stretches it
+    bilinearly and lays it ``source-over`` the frame: the composited fill's pixels."""
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=0.01)
+    inner = mesh.copy().apply_scale(0.5).apply_translation([0, 0, 0.003])
+    model = OverlayModel.from_structures([_structure('organ', mesh, (0.9, 0.4, 0.2)),
+                                          _structure('tumour', inner, (0.2, 0.8, 0.3))])
+    frame = np.random.default_rng(2).integers(30, 220, (240, 320, 3), dtype=np.uint8)
+    T = make_pose(np.eye(3), [0.002, -0.001, 0.08])
+    layer = layer_from_fields(_as_message(layer_fields(
+        model_layer(CAM, model, T), width=320, height=240, text='', ok=True,
+        doubtful=False)))
+    expected = frame.copy()
+    apply_layer(expected, dataclasses.replace(layer, outlines=()))
+    x0, y0, x1, y1 = layer.box
+    rgba = fill_rgba(layer).astype(np.float64) / 255
+    size = (x1 - x0, y1 - y0)
+    premultiplied = cv2.resize(rgba[..., :3] * rgba[..., 3:], size,
+                               interpolation=cv2.INTER_LINEAR)
+    alpha = cv2.resize(rgba[..., 3], size, interpolation=cv2.INTER_LINEAR)[..., None]
+    canvas = frame.astype(np.float64)
+    canvas[y0:y1, x0:x1] = 255 * premultiplied + canvas[y0:y1, x0:x1] * (1 - alpha)
+    assert np.abs(expected[y0:y1, x0:x1] - frame[y0:y1, x0:x1]).mean() > 5   # drawn
+    assert np.abs(canvas - expected).max() <= 2.5
+
+
+def _as_message(fields):
+    """The fields as a message's attributes (colours as ``(r, g, b, a)``)."""
+    return SimpleNamespace(**fields)

@@ -1,5 +1,5 @@
 """Image/result pairing by stamp: order, late results, timeouts; the display queue."""
-from overlay_nodes.render.sync import DisplayQueue, StampMatcher
+from overlay_nodes.render.sync import AUTO_MAX_WAIT_S, DisplayQueue, StampMatcher
 
 SEC = 1_000_000_000
 
@@ -129,3 +129,26 @@ def test_the_automatic_bound_follows_the_stream_and_the_drawing():
     q.saw_image(1 + 40 / 30, 3.0)                        # and a burst: late deliveries
     q.saw_image(1 + 41 / 30, 3.0)
     assert abs(q.bound_s - (2 / 30 + 0.02)) < 2e-3
+
+
+def test_the_automatic_bound_waits_for_results_that_take_longer_than_two_periods():
+    """Results 45 ms behind a 60 fps stream still reach the display; results that fall
+    far behind do not drag the bound past its cap."""
+    q = _queue(max_age_s=0.0)
+    for k in range(40):
+        q.saw_image(k / 60, k / 60)
+        q.drawn(0.002, posed=True, now=k / 60)
+    assert q.result_wait_s() < 0.04
+    for _ in range(30):
+        q.saw_result(0.045)
+    assert abs(q.result_wait_s() - (0.045 + 1 / 60)) < 2e-3
+    for _ in range(30):
+        q.saw_result(0.4)
+    assert abs(q.result_wait_s() - AUTO_MAX_WAIT_S) < 2e-3
+
+
+def test_the_matcher_remembers_when_released_images_arrived():
+    m = StampMatcher(timeout_s=0.05)
+    m.add_image(1, 'a', 10.0)
+    assert m.expire(10.1) == [(1, 'a', None)]       # released without its result
+    assert m.arrival(1) == 10.0 and m.arrival(2) is None

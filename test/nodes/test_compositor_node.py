@@ -7,32 +7,38 @@ import numpy as np
 import pytest
 
 rclpy = pytest.importorskip('rclpy')
-from overlay_msgs.msg import RegistrationStatus  # noqa: E402
+from overlay_msgs.msg import OverlayLayer, RegistrationStatus  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image  # noqa: E402
 
 from overlay_nodes import graph  # noqa: E402
 from overlay_nodes.case import load_case  # noqa: E402
 from overlay_nodes.errors import ConfigError  # noqa: E402
-from overlay_nodes.imaging import encode_jpeg  # noqa: E402
+from overlay_nodes.imaging import decode_compressed, encode_jpeg  # noqa: E402
 from overlay_nodes.nodes.common import pose_to_msg  # noqa: E402
 from overlay_nodes.nodes.compositor import CompositorNode  # noqa: E402
+from overlay_nodes.render.layer import layer_from_fields  # noqa: E402
+from overlay_nodes.render.overlay import OverlayModel, apply_layer, render_overlay  # noqa: E402
 
 
 @pytest.fixture
 def compositor(request, ros, small_surgery, spinner, camera_info):
     """``(send, out, spin_until, node, camera, case)``: ``send(sec, rgb, state, confidence,
     pose)`` publishes an image and its status; ``out`` collects overlays by stamp second.
-    The images go raw, or as JPEG with the fixture's parameter ``'compressed'``."""
+    The images go raw, or as JPEG with the fixture's parameter ``'compressed'``; with
+    ``'layer'`` they go as JPEG and ``out`` collects the overlay layers instead (nobody
+    subscribes to the composited overlay)."""
     _, case_path, spec = small_surgery
-    transport = getattr(request, 'param', 'raw')
+    param = getattr(request, 'param', 'raw')
+    transport = 'compressed' if param == 'layer' else param
     cam = spec.camera()
     case = load_case(case_path)
     node = CompositorNode(parameter_overrides=[Parameter('case', value=str(case_path)),
                                                Parameter('image_transport', value=transport)])
     probe = rclpy.create_node('probe')
     out = {}
-    probe.create_subscription(Image, graph.OVERLAY.path,
+    output = (OverlayLayer, graph.OVERLAY_LAYER) if param == 'layer' else (Image, graph.OVERLAY)
+    probe.create_subscription(output[0], output[1].path,
                               lambda m: out.__setitem__(m.header.stamp.sec, m), 10)
     info_pub = probe.create_publisher(CameraInfo, graph.CAMERA_INFO.path, 10)
     image_pub = (probe.create_publisher(Image, graph.IMAGE.path, 10)
@@ -46,7 +52,8 @@ def compositor(request, ros, small_surgery, spinner, camera_info):
     spin_until(lambda: image_pub.get_subscription_count() > 0 and
                status_pub.get_subscription_count() > 0 and
                info_pub.get_subscription_count() > 0 and
-               node.outputs.raw.get_subscription_count() > 0)
+               (node.layers if param == 'layer' else node.outputs.raw)
+               .get_subscription_count() > 0)
     info_pub.publish(camera_info(cam))
     spin_until(lambda: node.camera is not None)
 
@@ -130,3 +137,36 @@ def test_bad_frames_are_skipped_or_marked_and_the_node_goes_on(compositor):
     assert 5 in out and node.diag.totals[graph.DIAG.bad_poses] == 1
     assert node.diag.totals[graph.DIAG.unregistered_out] == 1
     assert node.diag.totals[graph.DIAG.overlays_out] == 1
+
+
+@pytest.mark.parametrize('compositor', ['layer'], indirect=True)
+def test_a_layer_alone_is_drawn_without_the_frame_and_lays_over_it_as_composited(compositor):
+    """Subscribed only for its layer, the compositor never composites a frame; the layer
+    laid over the frame gives the composited overlay's pixels; a frame whose JPEG is
+    another size than camera_info is skipped, and a frame without a pose gets a layer
+    that draws nothing and says why."""
+    send, out, spin_until, node, cam, case = compositor
+    rng = np.random.default_rng(3)
+    plain = rng.integers(40, 200, (cam.height, cam.width, 3), dtype=np.uint8)
+    send(1, plain)
+    send(2, np.full((cam.height // 2, cam.width // 2, 3), 90, np.uint8))
+    nan_pose = pose_to_msg(case.keyframe_T_cam_model)
+    nan_pose.position.x = math.nan
+    send(3, plain, pose=nan_pose)
+    spin_until(lambda: 3 in out)
+    assert not node.outputs.wanted()
+    assert 2 not in out and node.diag.totals[graph.DIAG.frames_skipped] == 1
+    layer = out[1]
+    assert layer.drawn and layer.ok and not layer.doubtful and 'PNP' in layer.text
+    assert (layer.width, layer.height) == (cam.width, cam.height)
+    frame = decode_compressed(type('Jpeg', (), {'format': 'jpeg',
+                                                'data': encode_jpeg(plain, 95)})())
+    laid = frame.copy()
+    apply_layer(laid, layer_from_fields(layer))
+    model = OverlayModel.from_structures(case.structures)
+    composited = render_overlay(frame, cam, model, case.keyframe_T_cam_model)
+    assert np.abs(laid.astype(int) - frame).mean() > 1.0           # the model is there
+    assert np.abs(laid.astype(int) - composited).max() <= 2
+    lost = out[3]
+    assert not lost.drawn and not lost.ok and lost.fill.width == 0
+    assert lost.text.startswith('NOT REGISTERED')
