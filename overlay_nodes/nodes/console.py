@@ -1,8 +1,10 @@
 """Console node: serves the live overlay, the registration state, fps and latency on a page.
 
-Subscribes ``/overlay/image/compressed`` (newest frame wins), ``registration/status`` and
-``/endoscope/camera_info`` (the moment a frame enters the graph, for the latency); serves
-``http://HOST:PORT/`` with aiohttp. Runs until SIGINT/SIGTERM.
+Subscribes ``/overlay/image/compressed`` (newest frame wins), or with ``--layer`` the
+camera's ``/endoscope/image_raw/compressed`` and ``/overlay/layer``, which the page lays
+over the frame itself (the graph then encodes no composited video for the console);
+``registration/status`` and ``/endoscope/camera_info`` (the moment a frame enters the graph,
+for the latency). Serves ``http://HOST:PORT/`` with aiohttp. Runs until SIGINT/SIGTERM.
 """
 from __future__ import annotations
 
@@ -13,23 +15,33 @@ import time
 
 import rclpy
 from aiohttp import web
-from overlay_msgs.msg import RegistrationStatus
+from overlay_msgs.msg import OverlayLayer, RegistrationStatus
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage
 
 from .. import graph
 from ..console import ConsoleState, make_app
+from ..console.state import LayerPairs
+from ..errors import OverlayError
 from ..render.compose import state_name
+from ..render.layer import layer_json
 from . import qos
 from .common import make_executor, stamp_ns
 
 
 class ConsoleNode(Node):
-    def __init__(self, state: ConsoleState, **kwargs):
+    def __init__(self, state: ConsoleState, *, layer: bool = False, **kwargs):
         super().__init__('console', **kwargs)
         self.state = state
-        self.create_subscription(CompressedImage, graph.OVERLAY_COMPRESSED.name, self._on_frame,
-                                 qos.IMAGE_SUB)
+        if layer:
+            self.pairs = LayerPairs()
+            self.create_subscription(CompressedImage, graph.COMPRESSED.name, self._on_camera,
+                                     qos.IMAGE_SUB)
+            self.create_subscription(OverlayLayer, graph.OVERLAY_LAYER.name, self._on_layer,
+                                     qos.IMAGE_SUB)
+        else:
+            self.create_subscription(CompressedImage, graph.OVERLAY_COMPRESSED.name,
+                                     self._on_frame, qos.IMAGE_SUB)
         self.create_subscription(RegistrationStatus, graph.STATUS.name, self._on_status,
                                  qos.STATE)
         self.create_subscription(CameraInfo, graph.CAMERA_INFO.name, self._on_info,
@@ -40,6 +52,23 @@ class ConsoleNode(Node):
 
     def _on_frame(self, msg: CompressedImage) -> None:
         self.state.on_frame(stamp_ns(msg.header.stamp), bytes(msg.data), time.time())
+
+    def _on_camera(self, msg: CompressedImage) -> None:
+        self._show(self.pairs.add_image(stamp_ns(msg.header.stamp), bytes(msg.data)))
+
+    def _on_layer(self, msg: OverlayLayer) -> None:
+        received = time.time()
+        try:
+            layer, fill = layer_json(msg)
+        except OverlayError as exc:
+            self.get_logger().warning(f'layer skipped: {exc}', throttle_duration_sec=5.0)
+            return
+        self._show(self.pairs.add_layer(stamp_ns(msg.header.stamp), layer, fill, received))
+
+    def _show(self, pair) -> None:
+        if pair is not None:
+            stamp, jpeg, layer, fill, received = pair
+            self.state.on_frame(stamp, jpeg, received, layer=layer, fill=fill)
 
     def _on_status(self, msg: RegistrationStatus) -> None:
         self.state.on_status(stamp_ns(msg.header.stamp),
@@ -55,6 +84,9 @@ def main(argv=None) -> int:
     p.add_argument('--port', type=int, default=8080)
     p.add_argument('--camera-ns', default='',
                    help='the namespace of a graph started with overlay-launch --camera-ns')
+    p.add_argument('--layer', action='store_true',
+                   help="lay the overlay layer over the camera's compressed frames in the "
+                        'page, so that the graph encodes no composited video for the console')
     args, ros_args = p.parse_known_args(sys.argv[1:] if argv is None else argv)
     if not 0 < args.port < 65536:
         p.error('--port must be in 1..65535')
@@ -67,7 +99,7 @@ def main(argv=None) -> int:
                     *graph.remap_arguments(namespace)]
     rclpy.init(args=['overlay-console', *ros_args])
     state = ConsoleState()
-    node = ConsoleNode(state)
+    node = ConsoleNode(state, layer=args.layer)
     executor = make_executor('events')
     executor.add_node(node)
 
@@ -81,7 +113,7 @@ def main(argv=None) -> int:
     spinner.start()
 
     async def app():
-        return make_app(state, host=args.host)
+        return make_app(state, host=args.host, layer=args.layer)
     code = 0
     try:
         web.run_app(app(), host=args.host, port=args.port, print=lambda *_: node.get_logger()

@@ -20,7 +20,7 @@ from ..errors import ImageError
 from ..imaging import ImageFields
 from .overlay import Layer
 
-__all__ = ['layer_fields', 'layer_from_fields', 'fill_rgba']
+__all__ = ['layer_fields', 'layer_from_fields', 'layer_json', 'fill_rgba']
 
 
 def fill_rgba(layer: Layer) -> np.ndarray:
@@ -88,3 +88,25 @@ def layer_from_fields(msg) -> Layer | None:
     return Layer(tuple(int(v) for v in box), (255 - alpha).astype(np.uint8), tint, lines,
                  int(round(msg.outline_width_px)),
                  float(colors[0][3]) if colors else 1.0)
+
+
+def layer_json(msg) -> tuple[dict, bytes]:
+    """An ``OverlayLayer`` for a browser: its geometry and status line as JSON-ready
+    values, and its fill's ``rgba8`` bytes (rows unpadded)."""
+    ends = np.cumsum(np.asarray(msg.outline_lengths, np.int64)) * 2
+    points = np.asarray(msg.outline_points, np.float64)
+    colors = [c if isinstance(c, tuple) else (c.r, c.g, c.b, c.a) for c in msg.outline_colors]
+    outlines = [{'points': [round(float(v), 2) for v in p], 'closed': bool(closed),
+                 'color': [round(float(v), 3) for v in color]}
+                for p, closed, color in zip(np.split(points, ends[:-1]), msg.outline_closed,
+                                            colors)]
+    fill = msg.fill
+    data = bytes(fill.data)
+    if fill.width and (fill.encoding != 'rgba8' or len(data) != fill.height * fill.width * 4):
+        raise ImageError(f'the overlay layer\'s fill is not an unpadded rgba8 image '
+                         f'({fill.width}x{fill.height} {fill.encoding!r}, {len(data)} bytes)')
+    return {'width': int(msg.width), 'height': int(msg.height), 'drawn': bool(msg.drawn),
+            'doubtful': bool(msg.doubtful), 'ok': bool(msg.ok), 'text': str(msg.text),
+            'box': [int(msg.box_x), int(msg.box_y), int(msg.box_width), int(msg.box_height)],
+            'fill_width': int(fill.width), 'fill_height': int(fill.height),
+            'outlines': outlines, 'outline_width': float(msg.outline_width_px)}, data

@@ -1,10 +1,12 @@
 """The console's state and web app, without ROS: newest frame wins, long poll, latency."""
 import asyncio
+import json
 import threading
 
 from aiohttp.test_utils import TestClient, TestServer
 
 from overlay_nodes.console import ConsoleState, make_app
+from overlay_nodes.console.state import LayerPairs
 
 
 def test_state_keeps_the_newest_frame_and_measures_latency():
@@ -43,6 +45,43 @@ def test_web_serves_newest_frame_long_polls_and_status():
             assert bad.status == 400
             status = await (await client.get('/status.json')).json()
             assert status['frames'] == 4 and status['state'] == 'NO DATA'
+        finally:
+            await client.close()
+    asyncio.run(run())
+
+
+def test_frames_and_layers_pair_by_stamp_in_either_order():
+    pairs = LayerPairs(keep=4)
+    assert pairs.add_image(1, b'a') is None
+    assert pairs.add_layer(1, {'n': 1}, b'f1', 5.0) == (1, b'a', {'n': 1}, b'f1', 5.0)
+    assert pairs.add_layer(3, {'n': 3}, b'f3', 6.0) is None       # its frame comes later
+    assert pairs.add_image(3, b'c') == (3, b'c', {'n': 3}, b'f3', 6.0)
+    assert pairs.add_image(4, b'd') is None and pairs.add_image(5, b'e') is None
+    assert pairs.add_layer(5, {'n': 5}, b'', 7.0)[1] == b'e'
+    assert pairs.add_layer(4, {'n': 4}, b'', 8.0) is None          # older than one shown
+
+
+def test_web_serves_a_frames_layer_beside_it():
+    """In layer mode the page draws on a canvas and takes each frame's layer: its JSON and
+    the fill's bytes after it; only the last few frames' layers are kept."""
+    async def run():
+        state = ConsoleState(keep=2)
+        client = TestClient(TestServer(make_app(state, wait_s=0.5, layer=True)))
+        await client.start_server()
+        try:
+            html = await (await client.get('/')).text()
+            assert '<canvas id="view">' in html and 'layer?index=' in html
+            layer = {'drawn': True, 'box': [1, 2, 3, 4], 'fill_width': 2, 'fill_height': 1,
+                     'outlines': [], 'text': 'PNP | REGISTERED', 'ok': True}
+            for i in range(3):
+                state.on_frame(i, b'jpeg%d' % i, float(i), layer=layer, fill=b'\x01' * 8)
+            r = await client.get('/layer?index=3')
+            body = await r.read()
+            n = int.from_bytes(body[:4], 'little')
+            assert r.status == 200 and json.loads(body[4:4 + n]) == layer
+            assert body[4 + n:] == b'\x01' * 8
+            assert (await client.get('/layer?index=1')).status == 404    # no longer kept
+            assert (await client.get('/layer?index=x')).status == 400
         finally:
             await client.close()
     asyncio.run(run())

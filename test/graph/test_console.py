@@ -1,4 +1,5 @@
 """The console display in a real headless Chromium while the graph replays a bag."""
+import base64
 import json
 import os
 import subprocess
@@ -80,3 +81,84 @@ def test_console_shows_live_frames_state_and_latency(small_surgery, tmp_path, br
     # Latency from the image stamps: a number of milliseconds, well under a second.
     assert all(0 < float(x) < 1000 for x in latencies), latencies
     assert console.returncode in (0, -15)
+
+
+def test_console_lays_the_layer_over_the_camera_frames_as_the_compositor_draws(
+        small_surgery, tmp_path, browser, free_port, wait_for):
+    """``overlay-console --layer`` draws each camera frame with its layer on a canvas:
+    below the status line, the picture the compositor recorded for the same stamp."""
+    bag, case, _ = small_surgery
+    url = f'http://127.0.0.1:{free_port}/'
+    log = open(tmp_path / 'console.log', 'w')
+    console = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.nodes.console', '--layer',
+                                '--port', str(free_port)], stdout=log, stderr=subprocess.STDOUT)
+    graph = None
+    driver = browser
+    canvases = {}
+    try:
+        wait_for(lambda: _status(url), 30, 'the console to serve')
+        driver.get(url)
+        graph = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag',
+                                  str(bag), '--case', str(case), '--rate', '0.5', '--record',
+                                  str(tmp_path / 'rec'), '--log-dir', str(tmp_path / 'logs')],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+        def sample():
+            stamp, png = driver.execute_script(
+                "const v = document.getElementById('view');"
+                "return [v.dataset.stamp || '', v.toDataURL('image/png')];")
+            if stamp and (_status(url) or {}).get('state') == 'REGISTERED':
+                canvases[int(stamp)] = png
+            return len(canvases) >= 3
+        wait_for(sample, 90, 'three registered frames drawn on the canvas')
+        out, err = graph.communicate(timeout=120)
+        assert graph.returncode == 0, err
+    finally:
+        if graph is not None and graph.poll() is None:
+            graph.kill()
+        console.terminate()
+        console.wait(timeout=20)
+        log.close()
+
+    recorded = _recorded_jpegs(tmp_path / 'rec')
+    compared = 0
+    for stamp, png in canvases.items():
+        overlay, camera = recorded['overlay'].get(stamp), recorded['camera'].get(stamp)
+        if overlay is None or camera is None:
+            continue
+        drawn = cv2.imdecode(np.frombuffer(base64.b64decode(png.split(',', 1)[1]), np.uint8),
+                             cv2.IMREAD_COLOR)
+        assert drawn.shape == overlay.shape
+        below = slice(max(22, drawn.shape[0] // 24) + 2, None)     # under the status line
+        model = np.abs(overlay[below].astype(int) - camera[below]).max(axis=2) > 12
+        assert model.mean() > 0.01                                  # the model is there
+        # Smoothed, so that the overlay's own JPEG noise and the two rasterizers'
+        # anti-aliasing do not count: a shift by a pixel, a wrong alpha or colour would.
+        diff = np.abs(_smooth(drawn[below]) - _smooth(overlay[below])).max(axis=2)
+        assert diff[model].mean() < 4.5 and diff.mean() < 2.0, (diff[model].mean(), diff.mean())
+        compared += 1
+    assert compared >= 2, (len(canvases), compared)
+
+
+def _smooth(bgr):
+    return cv2.GaussianBlur(bgr.astype(np.float32), (0, 0), 2.0)
+
+
+def _status(url):
+    try:
+        return json.load(urllib.request.urlopen(url + 'status.json', timeout=1))
+    except OSError:
+        return None
+
+
+def _recorded_jpegs(run):
+    """{'overlay' | 'camera': {stamp ns: BGR image}} of a recorded run."""
+    from overlay_nodes import graph
+    from overlay_nodes.io import bagio
+    topics = {graph.OVERLAY_COMPRESSED.path: 'overlay', graph.COMPRESSED.path: 'camera'}
+    out = {'overlay': {}, 'camera': {}}
+    for topic, msgtype, _, raw in bagio.iter_messages(run, list(topics)):
+        msg = bagio.deserialize(raw, msgtype)
+        out[topics[topic]][bagio.stamp_ns(msg.header.stamp)] = cv2.imdecode(
+            np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
+    return out
