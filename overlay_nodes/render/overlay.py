@@ -235,7 +235,8 @@ def apply_layer(rgb: np.ndarray, layer: Layer) -> None:
 
 def _rasterize_layers(camera: CameraModel, model: OverlayModel, verts_cam: np.ndarray):
     return rasterize(camera, verts_cam, model.faces, layers=model.layers,
-                     num_layers=len(model.names), near=_NEAR, conservative=True).depth
+                     num_layers=len(model.names), near=_NEAR, conservative=True,
+                     need_faces=False).depth
 
 
 def _contours(mask: np.ndarray, mode=cv2.CHAIN_APPROX_SIMPLE) -> list[np.ndarray]:

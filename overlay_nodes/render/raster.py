@@ -29,7 +29,8 @@ class Fragments:
     """Per-pixel result of rasterizing one or more layers.
 
     Attributes:
-        face_index: (L, H, W) int32 index of the front-most face per layer, -1 if none.
+        face_index: (L, H, W) int32 index of the front-most face per layer, -1 if none
+            (None where not asked for).
         depth: (L, H, W) float32 camera-frame z of that face, inf if none.
         bary: (L, H, W, 3) float32 perspective-correct barycentrics, or None.
     """
@@ -50,8 +51,8 @@ def project_pinhole(camera: CameraModel, vertices_cam: np.ndarray) -> np.ndarray
 
 def rasterize(camera: CameraModel, vertices_cam: np.ndarray, faces: np.ndarray, *,
               layers: np.ndarray | None = None, num_layers: int = 1,
-              cull_backfaces: bool = True, need_bary: bool = False,
-              near: float = 1e-3, conservative: bool = False,
+              cull_backfaces: bool = True, need_faces: bool = True,
+              need_bary: bool = False, near: float = 1e-3, conservative: bool = False,
               pixels: np.ndarray | None = None) -> Fragments:
     """Rasterize triangles with a z-buffer per layer.
 
@@ -63,6 +64,7 @@ def rasterize(camera: CameraModel, vertices_cam: np.ndarray, faces: np.ndarray, 
             z-buffer, e.g. one per anatomical structure); all faces in layer 0 if None.
         num_layers: number of layers.
         cull_backfaces: drop faces whose normal points away from the camera.
+        need_faces: also return each pixel's face (else ``face_index`` is None).
         need_bary: also return barycentric coordinates.
         near: faces with a vertex closer than this (metres) are dropped.
         conservative: cover every pixel whose square the triangle overlaps, not only those
@@ -87,17 +89,18 @@ def rasterize(camera: CameraModel, vertices_cam: np.ndarray, faces: np.ndarray, 
     if len(faces) and not 0 <= faces.min() <= faces.max() < len(verts):
         raise ValueError(f'faces index vertices outside 0..{len(verts) - 1}')
     depth = np.full((num_layers, H, W), np.inf, np.float32)
-    face_index = np.full((num_layers, H, W), -1, np.int32)
+    face_index = np.full((num_layers, H, W) if need_faces else (1, 1, 1), -1, np.int32)
     bary = np.zeros((num_layers, H, W, 3) if need_bary else (1, 1, 1, 3), np.float32)
     uv = project_pinhole(camera, verts) if pixels is None else \
         np.ascontiguousarray(pixels, dtype=np.float64).reshape(-1, 2)
-    _scan(verts, uv, faces, layers, bool(cull_backfaces),
-          float(near), bool(need_bary), 0.5 if conservative else 0.0, depth, face_index, bary)
-    return Fragments(face_index, depth, bary if need_bary else None)
+    _scan(verts, uv, faces, layers, bool(cull_backfaces), float(near), bool(need_faces),
+          bool(need_bary), 0.5 if conservative else 0.0, depth, face_index, bary)
+    return Fragments(face_index if need_faces else None, depth, bary if need_bary else None)
 
 
 @numba.njit(cache=True, nogil=True, error_model='numpy')
-def _scan(verts, uv, faces, layers, cull, near, need_bary, reach, depth, face_index, bary):
+def _scan(verts, uv, faces, layers, cull, near, need_faces, need_bary, reach, depth,
+          face_index, bary):
     """Scan every face over its clipped bounding box; keep the nearest per layer (a later
     face wins a tie). A pixel is covered where each edge function, moved ``reach`` pixels
     in x and in y towards the triangle, is >= -1e-9 (0: its centre is inside; 0.5: its
@@ -146,7 +149,8 @@ def _scan(verts, uv, faces, layers, cull, near, need_bary, reach, depth, face_in
                 z = 1.0 / inv_depth
                 if z <= depth[layer, py, px]:
                     depth[layer, py, px] = z
-                    face_index[layer, py, px] = f
+                    if need_faces:
+                        face_index[layer, py, px] = f
                     if need_bary:
                         bary[layer, py, px, 0] = w0 * iz0 / inv_depth
                         bary[layer, py, px, 1] = w1 * iz1 / inv_depth
