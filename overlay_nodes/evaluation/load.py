@@ -172,7 +172,9 @@ def _steady_memory(rss: list[float], outs: list[int], warm: int) -> dict:
 def summarise(method, seconds, probe, rss, start: float, outs=None,
               output: str = 'compressed overlay', cpu=None) -> dict:
     """The figures of one run; ``rss``, ``cpu`` and ``outs`` per stage: its resident
-    memory (MB), CPU seconds used and frames out, sampled together once a second."""
+    memory (MB), CPU seconds used and frames out, sampled together once a second.
+    Latency counts from the warm-up's end to the source's stop at ``start + seconds``
+    (the drain after it shows the stream's last frame however late, by design)."""
     t = probe.totals
     # dropped: what a stage's upstream published that it did not (latest frame wins at the
     # subscriber, or skipped).
@@ -188,7 +190,7 @@ def summarise(method, seconds, probe, rss, start: float, outs=None,
     arrivals = np.array([a for a, _ in measured])
     span = float(arrivals[-1] - arrivals[0]) if arrivals.size > 1 else 0.0
     overlays = int(arrivals.size)
-    settled = arrivals >= start + warm
+    settled = (arrivals >= start + warm) & (arrivals <= start + seconds)
     arrivals = arrivals[settled]
     latency = np.array([v for _, v in measured])[settled]
     thirds = []
