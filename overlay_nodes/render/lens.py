@@ -129,19 +129,20 @@ def _cached(key: tuple) -> LensMap:
     coarse = ideal.reshape(len(gy), len(gx), 2).astype(np.float32)
     fx = (np.arange(width, dtype=np.float32) / _GRID_STEP)
     fy = (np.arange(height, dtype=np.float32) / _GRID_STEP)
-    mx, my = np.meshgrid(fx, fy)
     # Bilinear between grid nodes, in floating point (remap's own interpolation is
-    # quantised to 1/32 of a pixel, which would be 1/4 of an ideal pixel here).
-    ix, iy = np.floor(mx).astype(np.int32), np.floor(my).astype(np.int32)
-    ax, ay = mx - ix, my - iy
+    # quantised to 1/32 of a pixel, which would be 1/4 of an ideal pixel here); along x
+    # on the grid's rows first, then along y between whole rows: the same sums as the
+    # four-corner form, without gathering four full-size images.
+    ix = np.floor(fx).astype(np.int32)
+    iy = np.floor(fy).astype(np.int32)
+    ax, ay = fx - ix, (fy - iy)[:, None]
     ix1 = np.minimum(ix + 1, len(gx) - 1)
     iy1 = np.minimum(iy + 1, len(gy) - 1)
     planes = []
     for c in range(2):
         g = coarse[..., c]
-        top = g[iy, ix] * (1 - ax) + g[iy, ix1] * ax
-        bottom = g[iy1, ix] * (1 - ax) + g[iy1, ix1] * ax
-        planes.append((top * (1 - ay) + bottom * ay).astype(np.float32))
+        rows = g[:, ix] * (1 - ax) + g[:, ix1] * ax
+        planes.append((rows[iy] * (1 - ay) + rows[iy1] * ay).astype(np.float32))
     finite = np.isfinite(planes[0]) & np.isfinite(planes[1])
     if not finite.any():
         raise ValueError('the lens model inverts at no pixel of the image')

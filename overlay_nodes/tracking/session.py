@@ -158,7 +158,10 @@ class TrackingSession:
         """The first camera is kept: a resume needs the one the pose was estimated with."""
         if self.camera is None:
             self.camera = camera
-            if camera.distorted:   # the lens map, before the key frame needs it
+            # The surface features' views take their depth through the lens: the map now,
+            # not on the key frame. Without them nothing here needs it, and computing it
+            # would hold up the frames that come with the first camera_info.
+            if camera.distorted and self.surface_settings.features:
                 lens_map(camera)
 
     def set_confident_pose(self, T_cam_model: np.ndarray, now_s: float) -> None:
