@@ -1,6 +1,7 @@
 """Cameras as they come through the whole graph: a distorted endoscope posed, accurate and
 drawn where the lens puts the model; the same surgery already rectified, replayed with
-``--image-rect``; a stereo pair whose second eye is drawn from the first eye's pose."""
+``--image-rect``; a stereo pair whose eyes are both drawn, from the first eye's pose, where
+their true poses put the model."""
 import subprocess
 import sys
 
@@ -14,6 +15,7 @@ from overlay_nodes.evaluation.metrics import target_points, tre_mm
 from overlay_nodes.evaluation.runs import read_run
 from overlay_nodes.imaging import frame_to_rgb
 from overlay_nodes.io import bagio
+from overlay_nodes.render.overlay import OverlayModel, render_overlay
 
 pytestmark = pytest.mark.graph
 
@@ -46,9 +48,9 @@ def _posed_and_tre(run, case):
     return len(errors) / len(run.frames), float(np.median(errors))
 
 
-def _changed_box(bag, rec, index, eye=''):
-    """The box of the pixels that the overlay changed in image ``index`` (below the
-    status bar) of the eye under namespace ``eye`` (the first: '')."""
+def _frames(bag, rec, index, eye=''):
+    """Image ``index`` of the eye under namespace ``eye`` (the first: ''): as it came in
+    and as the overlay drew it (RGB, int)."""
     def image(path, topic):
         stamp = stamps[index]
         for _, msgtype, _, raw in bagio.iter_messages(path, [topic]):
@@ -57,12 +59,15 @@ def _changed_box(bag, rec, index, eye=''):
                 return frame_to_rgb(msg).astype(int)
     stamps = [bagio.stamp_ns(bagio.deserialize(raw, t).header.stamp) for _, t, _, raw in
               bagio.iter_messages(bag, [graph.COMPRESSED.path])]
-    before = image(bag, graph.resolve(graph.COMPRESSED.path, eye))
-    after = image(rec, graph.resolve(graph.OVERLAY_COMPRESSED.path, eye))
-    changed = np.abs(after - before).max(axis=2) > 40
-    changed[:30] = False
-    ys, xs = np.nonzero(changed)
-    return np.array([xs.min(), ys.min(), xs.max(), ys.max()])
+    return (image(bag, graph.resolve(graph.COMPRESSED.path, eye)),
+            image(rec, graph.resolve(graph.OVERLAY_COMPRESSED.path, eye)))
+
+
+def _changed_box(bag, rec, index, eye=''):
+    """The box of the pixels that the overlay changed in image ``index`` (below the
+    status bar) of the eye under namespace ``eye`` (the first: '')."""
+    before, after = _frames(bag, rec, index, eye)
+    return _mask_box(_changed(after, before))
 
 
 def test_a_distorted_surgery_is_posed_and_drawn_through_its_lens(tmp_path):
@@ -100,6 +105,11 @@ def test_a_rectified_surgery_with_its_raw_camera_info_runs_with_image_rect(tmp_p
 
 
 def test_a_stereo_pairs_second_eye_is_drawn_from_the_first_eyes_pose(tmp_path):
+    """Each eye's overlay is the model drawn at that eye's pose within a pixel: the same
+    frame drawn here at the pose the graph estimated, carried to the second eye through
+    the stereo calibration, changes the same pixels. Against the true poses the registration's
+    own error remains: seen from the second eye, an error along the first eye's line of
+    sight shows, so that comparison allows a few pixels."""
     from overlay_nodes.synthetic.surgery import RIGHT_EYE_NS, SurgerySpec, make_surgery
     spec = SurgerySpec(width=640, height=360, seconds=1.5, fps=30.0, seed=2,
                        instrument=False, stereo_baseline_mm=5.0)
@@ -109,13 +119,54 @@ def test_a_stereo_pairs_second_eye_is_drawn_from_the_first_eyes_pose(tmp_path):
     # A third drawing process on two cores drops frames when the machine is busy; how
     # many it keeps is the load benchmark's question, that it draws them right is this.
     assert np.isfinite(right).mean() >= 0.5
-    index = len(run.frames) // 2
-    T = run.frames[index].T_est
-    assert T is not None
-    verts = np.vstack([s.mesh.vertices for s in load_case(case).structures])
-    camera = spec.camera()
-    drawn = _changed_box(bag, tmp_path / 'rec', index, RIGHT_EYE_NS)
-    right_eye = _box(verts, spec.right_from_left() @ T, camera.K, None, spec)
-    assert np.abs(drawn - right_eye).max() <= 4, (drawn, right_eye)
-    # The first eye's pose drawn unchanged would be off by the disparity.
-    assert np.abs(_box(verts, T, camera.K, None, spec) - right_eye).max() > 20
+    model = OverlayModel.from_structures(load_case(case).structures)
+    camera, D = spec.camera(), spec.right_from_left()
+    checked = 0
+    for index in range(len(run.frames) // 3, len(run.frames)):
+        frame = run.frames[index]
+        if frame.T_est is None or not np.isfinite(right[index]):
+            continue
+        for eye, T_est, T_true in (('', frame.T_est, frame.T_true),
+                                   (RIGHT_EYE_NS, D @ frame.T_est, D @ frame.T_true)):
+            drawn, estimated, true = _drawn_and_at(bag, tmp_path / 'rec', index, eye, camera,
+                                                   model, (T_est, T_true))
+            assert np.abs(_mask_box(drawn) - _mask_box(estimated)).max() <= 1, \
+                (eye, _mask_box(drawn), _mask_box(estimated))
+            assert np.abs(_centroid(drawn) - _centroid(estimated)).max() <= 0.5, \
+                (eye, _centroid(drawn), _centroid(estimated))
+            assert np.abs(_mask_box(drawn) - _mask_box(true)).max() <= 5, \
+                (eye, _mask_box(drawn), _mask_box(true))
+        # The first eye's pose drawn unchanged would be off by the disparity.
+        assert np.abs(_mask_box(_drawn_and_at(bag, tmp_path / 'rec', index, RIGHT_EYE_NS,
+                                              camera, model, (frame.T_est,))[1])
+                      - _mask_box(drawn)).max() > 20
+        checked += 1
+        if checked == 3:
+            break
+    assert checked == 3, checked
+
+
+def _drawn_and_at(bag, rec, index, eye, camera, model, poses):
+    """The pixels the overlay changed in image ``index`` of the eye under namespace
+    ``eye``, then those that the model drawn here at each of ``poses`` on the same frame
+    changes."""
+    before, after = _frames(bag, rec, index, eye)
+    return (_changed(after, before), *(
+        _changed(render_overlay(before.astype(np.uint8), camera, model, T).astype(int), before)
+        for T in poses))
+
+
+def _changed(after, before):
+    changed = np.abs(after - before).max(axis=2) > 40
+    changed[:30] = False            # the status bar
+    return changed
+
+
+def _mask_box(mask):
+    ys, xs = np.nonzero(mask)
+    return np.array([xs.min(), ys.min(), xs.max(), ys.max()])
+
+
+def _centroid(mask):
+    ys, xs = np.nonzero(mask)
+    return np.array([xs.mean(), ys.mean()])
