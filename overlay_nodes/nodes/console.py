@@ -4,7 +4,9 @@ Subscribes ``/overlay/image/compressed`` (newest frame wins), or with ``--layer`
 camera's ``/endoscope/image_raw/compressed`` and ``/overlay/layer``, which the page lays
 over the frame itself (the graph then encodes no composited video for the console);
 ``registration/status`` and ``/endoscope/camera_info`` (the moment a frame enters the graph,
-for the latency). Serves ``http://HOST:PORT/`` with aiohttp. Runs until SIGINT/SIGTERM.
+for the latency); with ``--stereo NS`` the same for a stereo scope's second eye under NS,
+shown beside the first. Serves ``http://HOST:PORT/`` with aiohttp. Runs until
+SIGINT/SIGTERM.
 """
 from __future__ import annotations
 
@@ -30,51 +32,59 @@ from .common import make_executor, stamp_ns
 
 
 class ConsoleNode(Node):
-    def __init__(self, state: ConsoleState, *, layer: bool = False, **kwargs):
+    """Feeds ``state`` (and ``second``, a stereo scope's second eye under the namespace
+    ``second_ns``: its overlay, or camera frames and layers, and camera_info there)."""
+
+    def __init__(self, state: ConsoleState, *, layer: bool = False,
+                 second: ConsoleState | None = None, second_ns: str = '', **kwargs):
         super().__init__('console', **kwargs)
         self.state = state
-        if layer:
-            self.pairs = LayerPairs()
-            self.create_subscription(CompressedImage, graph.COMPRESSED.name, self._on_camera,
-                                     qos.IMAGE_SUB)
-            self.create_subscription(OverlayLayer, graph.OVERLAY_LAYER.name, self._on_layer,
-                                     qos.IMAGE_SUB)
-        else:
-            self.create_subscription(CompressedImage, graph.OVERLAY_COMPRESSED.name,
-                                     self._on_frame, qos.IMAGE_SUB)
+        self._eye(state, layer, lambda topic: topic.name)
+        if second is not None:
+            self._eye(second, layer, lambda topic: graph.resolve(topic.path, second_ns))
         self.create_subscription(RegistrationStatus, graph.STATUS.name, self._on_status,
                                  qos.STATE)
-        self.create_subscription(CameraInfo, graph.CAMERA_INFO.name, self._on_info,
-                                 qos.STATE)
 
-    def _on_info(self, msg: CameraInfo) -> None:
-        self.state.on_input(stamp_ns(msg.header.stamp), time.time())
+    def _eye(self, state: ConsoleState, layer: bool, name) -> None:
+        """The subscriptions that show one eye; ``name(topic)``: its name for that eye."""
+        if layer:
+            pairs = LayerPairs()
+            self.create_subscription(
+                CompressedImage, name(graph.COMPRESSED),
+                lambda m: _show(state, pairs.add_image(stamp_ns(m.header.stamp),
+                                                       bytes(m.data))), qos.IMAGE_SUB)
+            self.create_subscription(OverlayLayer, name(graph.OVERLAY_LAYER),
+                                     lambda m: self._on_layer(state, pairs, m), qos.IMAGE_SUB)
+        else:
+            self.create_subscription(
+                CompressedImage, name(graph.OVERLAY_COMPRESSED),
+                lambda m: state.on_frame(stamp_ns(m.header.stamp), bytes(m.data), time.time()),
+                qos.IMAGE_SUB)
+        self.create_subscription(
+            CameraInfo, name(graph.CAMERA_INFO),
+            lambda m: state.on_input(stamp_ns(m.header.stamp), time.time()), qos.STATE)
 
-    def _on_frame(self, msg: CompressedImage) -> None:
-        self.state.on_frame(stamp_ns(msg.header.stamp), bytes(msg.data), time.time())
-
-    def _on_camera(self, msg: CompressedImage) -> None:
-        self._show(self.pairs.add_image(stamp_ns(msg.header.stamp), bytes(msg.data)))
-
-    def _on_layer(self, msg: OverlayLayer) -> None:
+    def _on_layer(self, state: ConsoleState, pairs: LayerPairs, msg: OverlayLayer) -> None:
         received = time.time()
         try:
             layer, fill = layer_json(msg)
         except OverlayError as exc:
             self.get_logger().warning(f'layer skipped: {exc}', throttle_duration_sec=5.0)
             return
-        self._show(self.pairs.add_layer(stamp_ns(msg.header.stamp), layer, fill, received))
-
-    def _show(self, pair) -> None:
-        if pair is not None:
-            stamp, jpeg, layer, fill, received = pair
-            self.state.on_frame(stamp, jpeg, received, layer=layer, fill=fill)
+        _show(state, pairs.add_layer(stamp_ns(msg.header.stamp), layer, fill, received))
 
     def _on_status(self, msg: RegistrationStatus) -> None:
         self.state.on_status(stamp_ns(msg.header.stamp),
                              state=state_name(msg.state),
                              method=msg.method, message=msg.message,
                              registered=bool(msg.pose_valid))
+
+
+def _show(state: ConsoleState, pair) -> None:
+    """A camera frame paired with its layer, to ``state``."""
+    if pair is not None:
+        stamp, jpeg, layer, fill, received = pair
+        state.on_frame(stamp, jpeg, received, layer=layer, fill=fill)
 
 
 def main(argv=None) -> int:
@@ -84,6 +94,9 @@ def main(argv=None) -> int:
     p.add_argument('--port', type=int, default=8080)
     p.add_argument('--camera-ns', default='',
                    help='the namespace of a graph started with overlay-launch --camera-ns')
+    p.add_argument('--stereo', default='', metavar='NS',
+                   help="also show a stereo scope's second eye, drawn under NS (as "
+                        'overlay-launch --stereo NS), beside the first')
     p.add_argument('--layer', action='store_true',
                    help="lay the overlay layer over the camera's compressed frames in the "
                         'page, so that the graph encodes no composited video for the console')
@@ -94,12 +107,19 @@ def main(argv=None) -> int:
         namespace = graph.check_namespace(args.camera_ns)
     except ValueError as exc:
         p.error(f'--camera-ns: {exc}')
+    try:
+        second_ns = graph.check_namespace(args.stereo) if args.stereo else ''
+    except ValueError as exc:
+        p.error(f'--stereo: {exc}')
+    if args.stereo and not second_ns:
+        p.error('--stereo: the second eye needs a namespace of its own')
     if namespace:
         ros_args = [*ros_args, *(['--ros-args'] if '--ros-args' not in ros_args else []),
                     *graph.remap_arguments(namespace)]
     rclpy.init(args=['overlay-console', *ros_args])
     state = ConsoleState()
-    node = ConsoleNode(state, layer=args.layer)
+    second = ConsoleState() if second_ns else None
+    node = ConsoleNode(state, layer=args.layer, second=second, second_ns=second_ns)
     executor = make_executor('events')
     executor.add_node(node)
 
@@ -113,7 +133,7 @@ def main(argv=None) -> int:
     spinner.start()
 
     async def app():
-        return make_app(state, host=args.host, layer=args.layer)
+        return make_app(state, host=args.host, layer=args.layer, second=second)
     code = 0
     try:
         web.run_app(app(), host=args.host, port=args.port, print=lambda *_: node.get_logger()

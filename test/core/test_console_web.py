@@ -85,3 +85,31 @@ def test_web_serves_a_frames_layer_beside_it():
         finally:
             await client.close()
     asyncio.run(run())
+
+
+def test_web_serves_a_second_eye_beside_the_first():
+    async def run():
+        left, right = ConsoleState(), ConsoleState()
+        client = TestClient(TestServer(make_app(left, wait_s=0.2, second=right)))
+        await client.start_server()
+        try:
+            html = await (await client.get('/')).text()
+            assert 'id="view_right"' in html and 'fps_right' in html
+            left.on_frame(1, b'left', 1.0)
+            right.on_input(1, 1.0)
+            right.on_frame(1, b'right', 1.05)
+            assert await (await client.get('/frame.jpg?after=0')).read() == b'left'
+            assert await (await client.get('/frame.jpg?after=0&eye=1')).read() == b'right'
+            assert (await client.get('/frame.jpg?after=0&eye=2')).status == 404
+            status = await (await client.get('/status.json')).json()
+            assert status['frames'] == 1 and abs(status['second']['latency_ms'] - 50) < 0.1
+            single = TestClient(TestServer(make_app(ConsoleState(), wait_s=0.2)))
+            await single.start_server()
+            try:
+                assert (await single.get('/frame.jpg?after=0&eye=1')).status == 404
+                assert 'id="view_right"' not in await (await single.get('/')).text()
+            finally:
+                await single.close()
+        finally:
+            await client.close()
+    asyncio.run(run())

@@ -162,3 +162,50 @@ def _recorded_jpegs(run):
         out[topics[topic]][bagio.stamp_ns(msg.header.stamp)] = cv2.imdecode(
             np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
     return out
+
+
+def test_console_shows_a_stereo_scopes_two_eyes_side_by_side(tmp_path, browser, free_port,
+                                                             wait_for):
+    """``overlay-console --stereo NS`` beside ``overlay-launch --stereo NS``: both eyes'
+    overlays arrive, side by side, and differ (the second eye is drawn from its own
+    viewpoint); the second eye's fps is shown."""
+    from overlay_nodes.synthetic.surgery import RIGHT_EYE_NS, SurgerySpec, make_surgery
+    spec = SurgerySpec(width=640, height=360, seconds=2.0, fps=30.0, seed=2,
+                       instrument=False, stereo_baseline_mm=5.0)
+    bag, case = make_surgery(tmp_path / 'surgery', spec)
+    url = f'http://127.0.0.1:{free_port}/'
+    log = open(tmp_path / 'console.log', 'w')
+    console = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.nodes.console',
+                                '--stereo', RIGHT_EYE_NS, '--port', str(free_port)],
+                               stdout=log, stderr=subprocess.STDOUT)
+    graph = None
+    driver = browser
+    try:
+        wait_for(lambda: _status(url), 30, 'the console to serve')
+        driver.get(url)
+        graph = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag',
+                                  str(bag), '--case', str(case), '--rate', '0.5', '--stereo',
+                                  RIGHT_EYE_NS, '--log-dir', str(tmp_path / 'logs')],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+        def both():
+            return all(int(driver.find_element('id', v).get_attribute('data-index') or 0) >= 3
+                       for v in ('view', 'view_right'))
+        wait_for(both, 90, 'both eyes shown')
+        left, right = (driver.find_element('id', v) for v in ('view', 'view_right'))
+        assert left.location['y'] == right.location['y']                 # side by side
+        assert right.location['x'] >= left.location['x'] + left.size['width']
+        shots = [cv2.imdecode(np.frombuffer(v.screenshot_as_png, np.uint8), 1)
+                 for v in (left, right)]
+        assert shots[0].shape == shots[1].shape and all(s.std() > 5 for s in shots)
+        assert np.abs(shots[0].astype(int) - shots[1].astype(int)).mean() > 2
+        wait_for(lambda: driver.find_element('id', 'fps_right').text not in ('', '-'), 30,
+                 "the second eye's fps")
+        out, err = graph.communicate(timeout=120)
+        assert graph.returncode == 0, err
+    finally:
+        if graph is not None and graph.poll() is None:
+            graph.kill()
+        console.terminate()
+        console.wait(timeout=20)
+        log.close()
