@@ -70,12 +70,10 @@ def layer_from_fields(msg) -> Layer | None:
     if not msg.drawn:
         return None
     fill = msg.fill
-    data = np.frombuffer(bytes(fill.data), np.uint8)
-    if fill.encoding != 'rgba8' or fill.step != 4 * fill.width or \
-            data.size != fill.height * fill.step or not data.size:
-        raise ImageError(f'the overlay layer\'s fill is not an unpadded rgba8 image '
-                         f'({fill.width}x{fill.height} {fill.encoding!r}, {data.size} bytes)')
-    rgba = data.reshape(fill.height, fill.width, 4)
+    data = _fill_bytes(fill)
+    if not data:
+        raise ImageError('the overlay layer is drawn but its fill is empty')
+    rgba = np.frombuffer(data, np.uint8).reshape(fill.height, fill.width, 4)
     alpha = rgba[..., 3].astype(np.uint16)
     tint = ((rgba[..., :3].astype(np.uint16) * alpha[..., None] + 127) // 255).astype(np.uint8)
     points = np.asarray(msg.outline_points, np.float64).reshape(-1, 2)
@@ -101,12 +99,21 @@ def layer_json(msg) -> tuple[dict, bytes]:
                 for p, closed, color in zip(np.split(points, ends[:-1]), msg.outline_closed,
                                             colors)]
     fill = msg.fill
-    data = bytes(fill.data)
-    if fill.width and (fill.encoding != 'rgba8' or len(data) != fill.height * fill.width * 4):
-        raise ImageError(f'the overlay layer\'s fill is not an unpadded rgba8 image '
-                         f'({fill.width}x{fill.height} {fill.encoding!r}, {len(data)} bytes)')
+    data = _fill_bytes(fill)
     return {'width': int(msg.width), 'height': int(msg.height), 'drawn': bool(msg.drawn),
             'doubtful': bool(msg.doubtful), 'ok': bool(msg.ok), 'text': str(msg.text),
             'box': [int(msg.box_x), int(msg.box_y), int(msg.box_width), int(msg.box_height)],
             'fill_width': int(fill.width), 'fill_height': int(fill.height),
             'outlines': outlines, 'outline_width': float(msg.outline_width_px)}, data
+
+
+def _fill_bytes(fill) -> bytes:
+    """The fill's bytes (empty for a 0 x 0 fill); ImageError unless it is unpadded
+    ``rgba8``."""
+    data = bytes(fill.data)
+    if (fill.width or fill.height or data) and (
+            fill.encoding != 'rgba8' or fill.step != 4 * fill.width
+            or len(data) != fill.height * fill.step):
+        raise ImageError(f'the overlay layer\'s fill is not an unpadded rgba8 image '
+                         f'({fill.width}x{fill.height} {fill.encoding!r}, {len(data)} bytes)')
+    return data

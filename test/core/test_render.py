@@ -4,10 +4,12 @@ from types import SimpleNamespace
 
 import cv2
 import numpy as np
+import pytest
 import trimesh
 
+from overlay_nodes.errors import ImageError
 from overlay_nodes.geometry import CameraModel, make_pose, project_points
-from overlay_nodes.render.layer import fill_rgba, layer_fields, layer_from_fields
+from overlay_nodes.render.layer import fill_rgba, layer_fields, layer_from_fields, layer_json
 from overlay_nodes.render.overlay import (OverlayModel, OverlayStyle, apply_layer, model_layer,
                                           render_overlay)
 from overlay_nodes.render.raster import rasterize
@@ -149,3 +151,12 @@ def test_a_layer_laid_over_by_a_canvas_is_the_composited_overlay():
 def _as_message(fields):
     """The fields as a message's attributes (colours as ``(r, g, b, a)``)."""
     return SimpleNamespace(**fields)
+
+
+def test_a_layer_whose_fill_is_not_unpadded_rgba8_is_refused():
+    fields = layer_fields(None, width=4, height=4, text='', ok=True, doubtful=False)
+    fields.update(drawn=True, fill=SimpleNamespace(width=2, height=1, encoding='rgb8',
+                                                   step=6, data=b'\0' * 6))
+    for read in (layer_from_fields, layer_json):
+        with pytest.raises(ImageError, match='not an unpadded rgba8 image'):
+            read(SimpleNamespace(**fields))
