@@ -1,5 +1,6 @@
 """The console display in a real headless Chromium while the graph replays a bag."""
 import base64
+import contextlib
 import json
 import os
 import subprocess
@@ -20,25 +21,11 @@ pytestmark = pytest.mark.graph
 def test_console_shows_live_frames_state_and_latency(small_surgery, tmp_path, browser,
                                                      free_port, wait_for):
     bag, case, spec = small_surgery
-    port = free_port
-    log = open(tmp_path / 'console.log', 'w')
-    console = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.nodes.console',
-                                '--port', str(port)], stdout=log, stderr=subprocess.STDOUT)
-    graph = None
     driver = browser
-    url = f'http://127.0.0.1:{port}/'
-    try:
-        def ready():
-            try:
-                return json.load(urllib.request.urlopen(url + 'status.json', timeout=1))
-            except OSError:
-                return None
-        assert wait_for(ready, 30, 'the console to serve')['frames'] == 0
+    with _console_beside_replay(tmp_path, free_port, wait_for, [], [
+            '--bag', str(bag), '--case', str(case), '--record', str(tmp_path / 'rec')]) as url:
+        assert _status(url)['frames'] == 0
         driver.get(url)
-        graph = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag',
-                                  str(bag), '--case', str(case), '--rate', '0.5', '--record',
-                                  str(tmp_path / 'rec'), '--log-dir', str(tmp_path / 'logs')],
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
         def shown():
             return int(driver.find_element('id', 'shown').text or 0)
@@ -59,14 +46,6 @@ def test_console_shows_live_frames_state_and_latency(small_surgery, tmp_path, br
             time.sleep(0.7)
         if os.environ.get('OVERLAY_SCREENSHOTS'):
             driver.save_screenshot(str(Path(os.environ['OVERLAY_SCREENSHOTS']) / 'console.png'))
-        out, err = graph.communicate(timeout=120)
-        assert graph.returncode == 0, err
-    finally:
-        if graph is not None and graph.poll() is None:
-            graph.kill()
-        console.terminate()
-        console.wait(timeout=20)
-        log.close()
 
     # Frames arrived and changed: newer indices, different pictures, not blank.
     assert indices[0] < indices[1] < indices[2]
@@ -80,7 +59,6 @@ def test_console_shows_live_frames_state_and_latency(small_surgery, tmp_path, br
     assert 'REGISTERED' in states
     # Latency from the image stamps: a number of milliseconds, well under a second.
     assert all(0 < float(x) < 1000 for x in latencies), latencies
-    assert console.returncode in (0, -15)
 
 
 def test_console_lays_the_layer_over_the_camera_frames_as_the_compositor_draws(
@@ -88,20 +66,11 @@ def test_console_lays_the_layer_over_the_camera_frames_as_the_compositor_draws(
     """``overlay-console --layer`` draws each camera frame with its layer on a canvas:
     below the status line, the picture the compositor recorded for the same stamp."""
     bag, case, _ = small_surgery
-    url = f'http://127.0.0.1:{free_port}/'
-    log = open(tmp_path / 'console.log', 'w')
-    console = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.nodes.console', '--layer',
-                                '--port', str(free_port)], stdout=log, stderr=subprocess.STDOUT)
-    graph = None
     driver = browser
     canvases = {}
-    try:
-        wait_for(lambda: _status(url), 30, 'the console to serve')
+    with _console_beside_replay(tmp_path, free_port, wait_for, ['--layer'], [
+            '--bag', str(bag), '--case', str(case), '--record', str(tmp_path / 'rec')]) as url:
         driver.get(url)
-        graph = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag',
-                                  str(bag), '--case', str(case), '--rate', '0.5', '--record',
-                                  str(tmp_path / 'rec'), '--log-dir', str(tmp_path / 'logs')],
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
         def sample():
             stamp, png = driver.execute_script(
@@ -111,14 +80,6 @@ def test_console_lays_the_layer_over_the_camera_frames_as_the_compositor_draws(
                 canvases[int(stamp)] = png
             return len(canvases) >= 3
         wait_for(sample, 90, 'three registered frames drawn on the canvas')
-        out, err = graph.communicate(timeout=120)
-        assert graph.returncode == 0, err
-    finally:
-        if graph is not None and graph.poll() is None:
-            graph.kill()
-        console.terminate()
-        console.wait(timeout=20)
-        log.close()
 
     recorded = _recorded_jpegs(tmp_path / 'rec')
     compared = 0
@@ -173,20 +134,10 @@ def test_console_shows_a_stereo_scopes_two_eyes_side_by_side(tmp_path, browser, 
     spec = SurgerySpec(width=640, height=360, seconds=2.0, fps=30.0, seed=2,
                        instrument=False, stereo_baseline_mm=5.0)
     bag, case = make_surgery(tmp_path / 'surgery', spec)
-    url = f'http://127.0.0.1:{free_port}/'
-    log = open(tmp_path / 'console.log', 'w')
-    console = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.nodes.console',
-                                '--stereo', RIGHT_EYE_NS, '--port', str(free_port)],
-                               stdout=log, stderr=subprocess.STDOUT)
-    graph = None
     driver = browser
-    try:
-        wait_for(lambda: _status(url), 30, 'the console to serve')
+    with _console_beside_replay(tmp_path, free_port, wait_for, ['--stereo', RIGHT_EYE_NS], [
+            '--bag', str(bag), '--case', str(case), '--stereo', RIGHT_EYE_NS]) as url:
         driver.get(url)
-        graph = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag',
-                                  str(bag), '--case', str(case), '--rate', '0.5', '--stereo',
-                                  RIGHT_EYE_NS, '--log-dir', str(tmp_path / 'logs')],
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
         def both():
             return all(int(driver.find_element('id', v).get_attribute('data-index') or 0) >= 3
@@ -201,11 +152,32 @@ def test_console_shows_a_stereo_scopes_two_eyes_side_by_side(tmp_path, browser, 
         assert np.abs(shots[0].astype(int) - shots[1].astype(int)).mean() > 2
         wait_for(lambda: driver.find_element('id', 'fps_right').text not in ('', '-'), 30,
                  "the second eye's fps")
-        out, err = graph.communicate(timeout=120)
-        assert graph.returncode == 0, err
+
+
+@contextlib.contextmanager
+def _console_beside_replay(tmp_path, port, wait_for, console_args, launch_args):
+    """``overlay-console CONSOLE_ARGS`` serving on ``port``, then ``overlay-launch
+    LAUNCH_ARGS`` at half speed; yields the page's URL while the replay runs, then waits
+    for the replay to end (exit 0) and stops the console (exit 0 or SIGTERM's)."""
+    url = f'http://127.0.0.1:{port}/'
+    log = open(tmp_path / 'console.log', 'w')
+    console = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.nodes.console',
+                                *console_args, '--port', str(port)], stdout=log,
+                               stderr=subprocess.STDOUT)
+    replay = None
+    try:
+        wait_for(lambda: _status(url), 30, 'the console to serve')
+        replay = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launcher.cli',
+                                   *launch_args, '--rate', '0.5',
+                                   '--log-dir', str(tmp_path / 'logs')],
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        yield url
+        _, err = replay.communicate(timeout=120)
+        assert replay.returncode == 0, err
     finally:
-        if graph is not None and graph.poll() is None:
-            graph.kill()
+        if replay is not None and replay.poll() is None:
+            replay.kill()
         console.terminate()
         console.wait(timeout=20)
         log.close()
+    assert console.returncode in (0, -15)
