@@ -80,12 +80,17 @@ def main(argv=None) -> int:
             results.append({'seed': seed, 'variant': name, 'motion': spec.motion,
                             'cover_s': spec.cover_cue_s, 'cut': spec.drop_frames,
                             'keyframe_error': spec.keyframe_error,
-                            'cue_points': spec.cue_points, **figures})
-    header = (f"{'seed':>5} {'variant':<9} {'posed':>6} {'TRE p50':>8} {'p90':>6} "
+                            'cue_points': spec.cue_points, 'cue_shape': spec.cue_shape,
+                            'zoom': spec.zoom, 'pan': spec.pan, 'haze': spec.haze,
+                            'motion_blur': spec.motion_blur, 'exposure': spec.exposure,
+                            'texture_detail': spec.texture_detail,
+                            'breathing_mm': spec.breathing_mm, **figures})
+    header = (f"{'seed':>5} {'variant':<9} {'posed':>6} {'of seen':>8} {'TRE p50':>8} {'p90':>6} "
               f"{'key TRE':>8} {'back in':>8} {'wrong REG':>10} {'far drawn':>10}")
     print(header)
     for r in results:
         print(f"{r['seed']:>5} {r['variant']:<9} {100 * r['posed']:>5.1f}% "
+              f"{100 * r['posed_trackable']:>7.1f}% "
               f"{_fmt(r['tre_p50']):>8} {_fmt(r['tre_p90']):>6} {_fmt(r['keyframe_tre']):>8} "
               f"{r['recovery_frames']:>8} {100 * r['wrong_registered']:>9.1f}% "
               f"{100 * r['drawn_far']:>9.1f}%")
@@ -94,7 +99,9 @@ def main(argv=None) -> int:
         back = np.array([r['recovery_frames'] for r in rs])
         excess = [r['tre_p50'] - r['keyframe_tre'] for r in rs if r['tre_p50'] is not None]
         print(f"{name}: posed {100 * np.mean([r['posed'] for r in rs]):.1f}% on average, "
-              f"min {100 * min(r['posed'] for r in rs):.1f}%; back within 3 frames "
+              f"min {100 * min(r['posed'] for r in rs):.1f}%; of the trackable frames "
+              f"{100 * np.mean([r['posed_trackable'] for r in rs]):.1f}%, min "
+              f"{100 * min(r['posed_trackable'] for r in rs):.1f}%; back within 3 frames "
               f"{int((back <= 3).sum())}/{len(rs)}, p95 {np.percentile(back, 95):.0f}; "
               f"median TRE over the key frame's {np.median(excess):+.2f} mm; "
               f"wrong REGISTERED {100 * max(r['wrong_registered'] for r in rs):.1f}% at most")

@@ -1,9 +1,11 @@
 """The tracking suite: recordings that vary what a real surgery varies, in two splits.
 
-Each recording's variation is drawn from its seed (:func:`suite_spec`): the camera path's
-scale, an occluder over the whole cue for 1–3 s, a cut of 5–10 frames, a key frame off
-by up to 3 mm / 3°, the instrument, the cue's point count, the JPEG quality, and the
-anatomy and tissue texture that the seed draws anyway. Split ``A`` is the one to tune on;
+Each recording's variation is drawn from its seed (:func:`suite_spec`): the camera's
+turns (up to 35°), zoom and a fast pan, an occluder over the whole cue for 1–3 s, a cut
+of 5–10 frames, a key frame off by up to 3 mm / 3°, the instrument, smoke, motion blur,
+exposure changes, breathing, low-contrast tissue, the cue's shape (a loop, an open
+stroke, two loops) and point count (4–6 or 12–16), the JPEG quality, and the anatomy and
+tissue texture that the seed draws anyway. Split ``A`` is the one to tune on;
 split ``B`` (other seeds) is the one to report. :func:`judge_run` computes the figures of
 one replayed recording against its ground truth; :func:`replay_cores` computes the same
 figures from the tracking and registration cores run in one process on every frame, the
@@ -18,9 +20,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
-from ..case import cast_cue_points, load_case
-from ..geometry import CameraModel, pose_from_msg
+from ..case import Case, cast_cue_points, cast_rays, load_case
+from ..geometry import CameraModel, pose_from_msg, project_points, transform_points
 from ..imaging import frame_to_gray
 from ..io import bagio
 from ..registration import PnPRegistrar, RegistrationState
@@ -36,6 +39,37 @@ __all__ = ['SPLITS', 'suite_spec', 'judge_run', 'replay_cores']
 
 SPLITS = {'A': range(1, 9), 'B': range(101, 109)}
 REGISTERED = 1
+# A frame is trackable (the issue's "at least half of the cue or 30 surface features
+# visible") when half of the cue's points are in view and not under the occluder, or when
+# this many of SURFACE_SAMPLES points on the organ face the camera inside the view.
+SURFACE_SAMPLES = 300
+SURFACE_VISIBLE = 30
+
+
+class _Trackable:
+    """Whether a frame at its true pose shows enough to track (see SURFACE_VISIBLE)."""
+
+    def __init__(self, case: Case, spec: SurgerySpec, T_key_true: np.ndarray):
+        self.spec, self.camera = spec, spec.camera()
+        self.cue = np.vstack([cast_rays(case.target_intersector, T_key_true, self.camera,
+                                        cue.points_px) for cue in case.cues])
+        mesh = case.targets[0].mesh
+        self.points, faces = trimesh.sample.sample_surface(mesh, SURFACE_SAMPLES, seed=0)
+        self.normals = mesh.face_normals[faces]
+
+    def _in_view(self, T: np.ndarray, points: np.ndarray) -> np.ndarray:
+        uv, depth = project_points(self.camera, T, points)
+        w, h = self.camera.width, self.camera.height
+        return (depth > 0) & np.all((uv >= 0) & (uv <= [w - 1, h - 1]), axis=1)
+
+    def __call__(self, T_true: np.ndarray, t: float) -> bool:
+        cover = self.spec.cover_cue_s
+        if not (len(cover) == 2 and cover[0] <= t < cover[1]) and \
+                self._in_view(T_true, self.cue).sum() >= len(self.cue) / 2:
+            return True
+        facing = np.einsum('ij,ij->i', transform_points(T_true, self.points),
+                           self.normals @ T_true[:3, :3].T) < 0
+        return int((facing & self._in_view(T_true, self.points)).sum()) >= SURFACE_VISIBLE
 
 
 def suite_spec(seed: int, *, width: int = 640, height: int = 360,
@@ -49,20 +83,50 @@ def suite_spec(seed: int, *, width: int = 640, height: int = 360,
     if rng.random() < 0.5:
         first = int(rng.uniform(cover[1] + 0.3, seconds - 0.7) * fps)
         drop = (first, first + int(rng.integers(5, 11)))
-    return SurgerySpec(width=width, height=height, fps=fps, seconds=seconds, seed=seed,
-                       motion=float(rng.uniform(0.8, 2.0)),
-                       instrument=bool(rng.random() < 0.5),
-                       jpeg_quality=int(rng.integers(50, 91)),
-                       cue_points=int(rng.integers(4, 13)), cover_cue_s=cover,
-                       drop_frames=drop,
-                       keyframe_error=(float(rng.uniform(0, 3)), float(rng.uniform(0, 3))))
+    base = dict(width=width, height=height, fps=fps, seconds=seconds, seed=seed,
+                motion=float(rng.uniform(0.8, 2.0)),
+                instrument=bool(rng.random() < 0.5),
+                jpeg_quality=int(rng.integers(50, 91)),
+                cue_points=int(rng.integers(4, 13)), cover_cue_s=cover,
+                drop_frames=drop,
+                keyframe_error=(float(rng.uniform(0, 3)), float(rng.uniform(0, 3))))
+    # The rest is drawn from a generator of its own, so that the draws above (the
+    # occluder, the cut, the key frame's error) stay those of the suite's earlier runs;
+    # it widens the camera's turns and the cue's point counts.
+    return SurgerySpec(**{**base, **_conditions(np.random.default_rng(20_000 + seed),
+                                                seconds)})
+
+
+def _conditions(rng: np.random.Generator, seconds: float) -> dict:
+    """What a real surgery varies beside the occluder and the cut: turns of up to 35°,
+    zoom, a fast pan, smoke, motion blur, exposure, low-contrast tissue, breathing, and
+    cues of 4–6 or 12–16 points as one loop, an open stroke or two loops."""
+    shape = str(rng.choice(['loop', 'stroke', 'two']))
+    points = int(rng.integers(4, 7)) if rng.random() < 0.4 else int(rng.integers(12, 17))
+    smoke_at = float(rng.uniform(0.5, seconds - 1.5))
+    pan_at = float(rng.uniform(0.5, seconds - 1.0))
+    return dict(
+        motion=float(rng.uniform(0.8, 2.5)),     # turns of up to 35 degrees
+        zoom=float(rng.uniform(0.0, np.log(2.0) * 0.8)),
+        pan=(pan_at, float(rng.uniform(10, 30)), float(rng.uniform(0, 360)))
+        if rng.random() < 0.5 else (),
+        haze=(smoke_at, smoke_at + float(rng.uniform(0.5, 1.5)), float(rng.uniform(0.3, 0.7)))
+        if rng.random() < 0.5 else (),
+        motion_blur=float(rng.uniform(0.0, 0.6)),
+        exposure=float(rng.uniform(0.0, 0.3)),
+        texture_detail=float(rng.uniform(0.3, 1.0)),
+        breathing_mm=float(rng.uniform(1.0, 3.0)),
+        cue_shape=shape, cue_points=max(points, 6 if shape == 'two' else 4),
+        auto_exposure=True)
 
 
 def judge_run(run_path, case_path, spec: SurgerySpec) -> dict:
     """The figures of one recorded run of a suite recording.
 
     Returns:
-        ``frames``, ``posed`` (share of frames with a pose), ``tre_p50`` / ``tre_p90``
+        ``frames``, ``posed`` (share of frames with a pose), ``trackable`` (share of
+        frames that show enough to track, :class:`_Trackable`), ``posed_trackable``
+        (share of those with a pose), ``tre_p50`` / ``tre_p90``
         (where posed), ``keyframe_tre`` (the key frame's own error: the floor),
         ``recovery_frames`` (after the occluder leaves, frames until a REGISTERED pose
         within 5 mm; 0 if it never went), ``wrong_registered`` (share of frames shown
@@ -72,13 +136,15 @@ def judge_run(run_path, case_path, spec: SurgerySpec) -> dict:
     case = load_case(case_path)
     run = read_run(run_path)
     targets = target_points(case.targets[0].mesh, 500)
+    key = run.frames[0]
+    trackable = _Trackable(case, spec, key.T_true)
     rows = []
     for f in run.frames:
         tre = (tre_mm(f.T_est, f.T_true, targets)
                if f.T_est is not None and f.T_true is not None else None)
         state = f.status.state if f.status is not None else -1
-        rows.append((f.stamp_ns, tre, state))
-    key = run.frames[0]
+        seen = f.T_true is not None and trackable(f.T_true, (f.stamp_ns - key.stamp_ns) / 1e9)
+        rows.append((f.stamp_ns, tre, state, seen))
     keyframe_tre = (tre_mm(case.keyframe_T_cam_model, key.T_true, targets)
                     if key.T_true is not None else float('nan'))
     return _figures(rows, keyframe_tre, spec)
@@ -98,6 +164,7 @@ def replay_cores(recording_dir, spec: SurgerySpec, *, features: int = 160) -> di
     session.set_camera(camera)
     registrar = PnPRegistrar(np.concatenate(cast_cue_points(case, camera)),
                              case.keyframe_T_cam_model)
+    trackable = _Trackable(case, spec, pose_from_msg(truth[stamps[0]].pose))
     rows = []
     for stamp, msg in zip(stamps, images):
         outcome = session.process(frame_to_gray(msg), stamp)
@@ -110,16 +177,19 @@ def replay_cores(recording_dir, spec: SurgerySpec, *, features: int = 160) -> di
         T_true = pose_from_msg(truth[stamp].pose)
         tre = None if result.T_cam_model is None else tre_mm(result.T_cam_model, T_true,
                                                              targets)
-        rows.append((stamp, tre, int(result.state)))
+        rows.append((stamp, tre, int(result.state),
+                     trackable(T_true, (stamp - stamps[0]) / 1e9)))
     keyframe_tre = tre_mm(case.keyframe_T_cam_model, pose_from_msg(truth[stamps[0]].pose),
                           targets)
     return _figures(rows, keyframe_tre, spec)
 
 
 def _figures(rows, keyframe_tre: float, spec: SurgerySpec) -> dict:
-    """:func:`judge_run`'s figures from ``(stamp_ns, TRE or None, state)`` per frame."""
+    """:func:`judge_run`'s figures from ``(stamp_ns, TRE or None, state, trackable)`` per
+    frame."""
     t0 = rows[0][0]
-    rows = [((stamp - t0) / 1e9, tre, state) for stamp, tre, state in rows]
+    seen = [r[3] for r in rows]
+    rows = [((stamp - t0) / 1e9, tre, state) for stamp, tre, state, _ in rows]
     posed = [r[1] for r in rows if r[1] is not None]
     after = [r for r in rows if r[0] >= spec.cover_cue_s[1]] if spec.cover_cue_s else []
     recovery = next((k for k, r in enumerate(after) if r[2] == REGISTERED and
@@ -128,6 +198,9 @@ def _figures(rows, keyframe_tre: float, spec: SurgerySpec) -> dict:
     return {
         'frames': len(rows),
         'posed': len(posed) / n,
+        'trackable': sum(seen) / n,
+        'posed_trackable': (sum(r[1] is not None for r, s in zip(rows, seen) if s)
+                            / max(sum(seen), 1)),
         'tre_p50': float(np.median(posed)) if posed else None,
         'tre_p90': float(np.percentile(posed, 90)) if posed else None,
         'keyframe_tre': float(keyframe_tre),

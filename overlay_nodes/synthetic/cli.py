@@ -6,7 +6,7 @@ import sys
 import time
 
 from ..errors import OverlayError
-from .surgery import SurgerySpec, make_surgery
+from .surgery import CUE_SHAPES, SurgerySpec, make_surgery
 
 
 def _progress(done: int, total: int, start: float) -> None:
@@ -20,15 +20,17 @@ def _progress(done: int, total: int, start: float) -> None:
                      + end)
 
 
-def _pair(kind):
-    """An argparse type: two comma-separated numbers."""
+def _numbers(kind, count: int = 2):
+    """An argparse type: ``count`` comma-separated numbers."""
     def parse(text: str) -> tuple:
         try:
-            a, b = (kind(x) for x in text.split(','))
+            values = tuple(kind(x) for x in text.split(','))
         except ValueError:
-            raise argparse.ArgumentTypeError(f'expected two numbers A,B, got {text!r}') \
-                from None
-        return a, b
+            values = ()
+        if len(values) != count:
+            raise argparse.ArgumentTypeError(
+                f'expected {count} comma-separated numbers, got {text!r}')
+        return values
     return parse
 
 
@@ -58,11 +60,11 @@ def main(argv=None) -> int:
                    help='no instrument sweeping over the organ')
     p.add_argument('--motion', type=float, default=1.0,
                    help='scale of the camera path (turns, zoom, pans); 1: the default tour')
-    p.add_argument('--cover-cue', type=_pair(float), default=(), metavar='START,END',
+    p.add_argument('--cover-cue', type=_numbers(float), default=(), metavar='START,END',
                    help='an occluder over the whole cue from START to END seconds')
-    p.add_argument('--drop-frames', type=_pair(int), default=(), metavar='FIRST,END',
+    p.add_argument('--drop-frames', type=_numbers(int), default=(), metavar='FIRST,END',
                    help='frames FIRST..END-1 left out of the bag (a cut in the video)')
-    p.add_argument('--keyframe-error', type=_pair(float), default=(0.0, 0.0), metavar='MM,DEG',
+    p.add_argument('--keyframe-error', type=_numbers(float), default=(0.0, 0.0), metavar='MM,DEG',
                    help="the case's key-frame pose off by MM and DEG in random directions")
     p.add_argument('--distortion', type=_coefficients, default=(), metavar='K1,K2,P1,P2,K3',
                    help='lens distortion (plumb_bob) of the images and their camera_info')
@@ -72,11 +74,35 @@ def main(argv=None) -> int:
     p.add_argument('--stereo', type=float, default=0.0, metavar='BASELINE_MM',
                    help='also render a right eye this far to the right, on /right/image_raw'
                         '[/compressed] and /right/camera_info (a rectified pair)')
+    c = p.add_argument_group('what a real surgery varies (all off by default)')
+    c.add_argument('--cue-points', type=int, default=8, help='key points of the cue(s)')
+    c.add_argument('--cue-shape', choices=CUE_SHAPES, default='loop',
+                   help='a closed loop, an open stroke, or two loops')
+    c.add_argument('--zoom', type=float, default=0.0, metavar='LOG',
+                   help='the distance swings by exp(+-LOG) (0.69: 0.5-2x)')
+    c.add_argument('--pan', type=_numbers(float, 3), default=(), metavar='START,PX,DEG',
+                   help='a fast pan from START s, at up to PX pixels a frame, towards DEG')
+    c.add_argument('--haze', type=_numbers(float, 3), default=(),
+                   metavar='START,END,OPACITY', help='smoke over the view')
+    c.add_argument('--motion-blur', type=float, default=0.0, metavar='SHARE',
+                   help='the shutter is open this share of a frame (0..1)')
+    c.add_argument('--exposure', type=float, default=0.0, metavar='AMPLITUDE',
+                   help='the gain swings slowly by this much around 1')
+    c.add_argument('--texture-detail', type=float, default=1.0, metavar='SCALE',
+                   help="contrast of the tissue's fine texture (below 1: smoother)")
+    c.add_argument('--breathing', type=float, default=0.0, metavar='MM',
+                   help='the tissue deforms by up to MM with each breath')
+    c.add_argument('--auto-exposure', action='store_true',
+                   help='the light follows the distance to the organ (a scope\'s AE)')
     a = p.parse_args(argv)
     if a.stereo < 0:
         p.error('--stereo needs a positive baseline in millimetres')
     if a.rectified and not any(a.distortion):
         p.error('--rectified needs --distortion')
+    if a.cue_points < (6 if a.cue_shape == 'two' else 4) or \
+            not 0 <= a.motion_blur <= 1 or a.texture_detail < 0 or a.breathing < 0:
+        p.error('--cue-points must be >= 4 (6 for two loops), --motion-blur in 0..1, '
+                '--texture-detail and --breathing >= 0')
     if a.width < 64 or a.height < 64 or a.fps <= 0 or a.seconds <= 0:
         p.error('width/height must be >= 64 and fps/seconds positive')
     spec = SurgerySpec(width=a.width, height=a.height, fps=a.fps, seconds=a.seconds,
@@ -84,7 +110,11 @@ def main(argv=None) -> int:
                        instrument=not a.no_instrument, motion=a.motion,
                        cover_cue_s=a.cover_cue, drop_frames=a.drop_frames,
                        keyframe_error=a.keyframe_error, distortion=a.distortion,
-                       rectified=a.rectified, stereo_baseline_mm=a.stereo)
+                       rectified=a.rectified, stereo_baseline_mm=a.stereo,
+                       cue_points=a.cue_points, cue_shape=a.cue_shape, zoom=a.zoom,
+                       pan=a.pan, haze=a.haze, motion_blur=a.motion_blur,
+                       exposure=a.exposure, texture_detail=a.texture_detail,
+                       breathing_mm=a.breathing, auto_exposure=a.auto_exposure)
     start = time.monotonic()
     try:
         bag, case = make_surgery(a.out, spec, progress=lambda d, t: _progress(d, t, start))

@@ -1,6 +1,7 @@
 """Endoscope-like rendering of a synthetic scene: headlight, falloff, speculars, noise."""
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -37,8 +38,10 @@ class EndoscopeOptics:
 
 def render_frame(camera: CameraModel, T_cam_model: np.ndarray, objects: list[SceneObject],
                  rng: np.random.Generator, optics: EndoscopeOptics = EndoscopeOptics(),
-                 T_cam_instrument: np.ndarray | None = None) -> np.ndarray:
-    """Render one RGB uint8 frame of the scene at ``T_cam_model``."""
+                 T_cam_instrument: np.ndarray | None = None,
+                 deform: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
+    """Render one RGB uint8 frame of the scene at ``T_cam_model``; ``deform`` moves the
+    tissue's vertices (model frame) first, its texture moving with it."""
     verts_cam, verts_tex, normals, faces, owner = [], [], [], [], []
     offset = 0
     for i, obj in enumerate(objects):
@@ -46,7 +49,8 @@ def render_frame(camera: CameraModel, T_cam_model: np.ndarray, objects: list[Sce
         if T is None:
             continue
         v = np.asarray(obj.mesh.vertices)
-        verts_cam.append(transform_points(T, v))
+        moved = v if deform is None or obj.in_camera_frame else deform(v)
+        verts_cam.append(transform_points(T, moved))
         verts_tex.append(v)
         normals.append(np.asarray(obj.mesh.vertex_normals) @ T[:3, :3].T)
         faces.append(np.asarray(obj.mesh.faces) + offset)

@@ -2,6 +2,7 @@
 plus the case file (meshes, key-frame pose, cue) that the graph needs."""
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -16,7 +17,8 @@ from ..geometry import CameraModel, invert_pose, make_pose, project_points, quat
 from ..imaging import encode_jpeg
 from ..render.lens import ideal_canvas, lens_map, to_canvas
 from .anatomy import make_anatomy, make_instrument
-from .endoscope import SceneObject, render_frame
+from .conditions import Breathing, Smoke, exposure_gain, motion_blur, smoke_opacity
+from .endoscope import EndoscopeOptics, SceneObject, render_frame
 from .texture import make_tissues
 
 __all__ = ['SurgerySpec', 'camera_path', 'instrument_pose', 'make_surgery', 'STRUCTURE_COLORS']
@@ -30,6 +32,9 @@ STRUCTURE_COLORS = {
 }
 START_NS = 1_700_000_000 * 1_000_000_000
 RIGHT_EYE_NS = '/right'     # the second eye's topics: a driver's names under it
+CUE_SHAPES = ('loop', 'stroke', 'two')
+PAN_SPAN = 0.25             # a pan moves the view by this share of the image width
+ZOOM_PERIOD_S = 8.3
 
 
 @dataclass(frozen=True)
@@ -60,6 +65,20 @@ class SurgerySpec:
     # A second eye this far (mm) to the right of the first, on RIGHT_EYE_NS (0: none): a
     # rectified stereo pair (R = I), the right camera_info's P[0, 3] = -fx * baseline.
     stereo_baseline_mm: float = 0.0
+    # What a real surgery does beside the camera's tour (:mod:`.conditions`; all off):
+    zoom: float = 0.0                  # log-amplitude of the distance's swing (ln 2: 0.5-2x)
+    pan: tuple[float, ...] = ()        # (start s, peak px a frame, direction deg): a fast pan
+    haze: tuple[float, ...] = ()       # (start s, end s, opacity): smoke over the view
+    motion_blur: float = 0.0           # the shutter is open for this share of a frame
+    exposure: float = 0.0              # amplitude of the gain's slow swing
+    texture_detail: float = 1.0        # contrast of the tissue's fine texture (1: default)
+    breathing_mm: float = 0.0          # non-rigid deformation of the tissue, at most
+    auto_exposure: bool = False        # the light follows the distance, as a scope's AE
+    cue_shape: str = 'loop'            # 'loop', 'stroke' (open) or 'two' (two loops)
+
+    def __post_init__(self):
+        if self.cue_shape not in CUE_SHAPES:
+            raise ValueError(f'cue_shape must be one of {", ".join(CUE_SHAPES)}')
 
     @property
     def num_frames(self) -> int:
@@ -101,9 +120,27 @@ def camera_path(spec: SurgerySpec, t: float) -> np.ndarray:
     pitch = np.radians(9 * m) * np.sin(2 * np.pi * t / 6.5 + 1.1)
     roll = np.radians(6 * m) * np.sin(2 * np.pi * t / 7.3 + 2.0)
     dist = spec.distance_m * (1 + 0.12 * m * np.sin(2 * np.pi * t / 7.7 + 0.7))
+    dist *= np.exp(spec.zoom * np.sin(2 * np.pi * t / ZOOM_PERIOD_S))
     target = 0.003 * m * np.array([np.sin(2 * np.pi * t / 5.1), np.cos(2 * np.pi * t / 6.1), 0])
+    target = target + _pan_offset(spec, t)
     u = np.array([np.sin(yaw) * np.cos(pitch), np.sin(pitch), -np.cos(yaw) * np.cos(pitch)])
     return _look_at(target + dist * u, target, roll)
+
+
+def _pan_offset(spec: SurgerySpec, t: float) -> np.ndarray:
+    """The look-at point's shift (model frame, metres) of the fast pan at ``t``: the view
+    moves by :data:`PAN_SPAN` of the width and back, at ``pan[1]`` pixels a frame at most."""
+    if len(spec.pan) != 3 or spec.pan[1] <= 0:
+        return np.zeros(3)
+    start, peak, direction = spec.pan
+    span_px = PAN_SPAN * spec.width
+    duration = np.pi * span_px / (peak * spec.fps)     # peak speed of a sin^2 profile
+    if not start <= t <= start + duration:
+        return np.zeros(3)
+    reach = span_px * spec.distance_m / spec.camera().K[0, 0]
+    a = np.radians(direction)
+    return reach * np.sin(np.pi * (t - start) / duration) ** 2 * np.array([np.cos(a),
+                                                                           np.sin(a), 0])
 
 
 def instrument_pose(spec: SurgerySpec, t: float) -> np.ndarray | None:
@@ -124,17 +161,32 @@ def instrument_pose(spec: SurgerySpec, t: float) -> np.ndarray | None:
     return make_pose(np.column_stack([axis, y, np.cross(axis, y)]), tip)
 
 
-def _choose_cue(spec: SurgerySpec, camera: CameraModel, T_key: np.ndarray, prostate,
-                rng: np.random.Generator) -> Cue:
-    """A closed free-shape cue on the prostate's visible face (points on a wobbly loop)."""
+def _choose_cues(spec: SurgerySpec, camera: CameraModel, T_key: np.ndarray, prostate,
+                 rng: np.random.Generator) -> list[Cue]:
+    """Free-shape cues on the prostate's visible face, as ``spec.cue_shape`` says: one
+    wobbly closed loop, an open stroke (an arc), or two small loops side by side."""
     uv, _ = project_points(camera, T_key, prostate.vertices)
     center = project_points(camera, T_key, prostate.centroid[None])[0][0]
     radius = 0.5 * (np.percentile(uv, 95, axis=0) - np.percentile(uv, 5, axis=0)) / 2
     n = spec.cue_points
-    angles = np.linspace(0, 2 * np.pi, n, endpoint=False) + rng.uniform(0, 2 * np.pi)
-    scale = rng.uniform(0.75, 1.15, n)
-    pts = center + np.column_stack([np.cos(angles), np.sin(angles)]) * radius * scale[:, None]
-    return Cue('loop', pts, closed=True, width_px=max(4.0, round(spec.width / 128)))
+    width = max(4.0, round(spec.width / 128))
+
+    def arc(name, n, centre, radius, span, closed):
+        angles = np.linspace(0, span, n, endpoint=False if closed else True) + \
+            rng.uniform(0, 2 * np.pi)
+        scale = rng.uniform(0.75, 1.15, n)
+        pts = centre + np.column_stack([np.cos(angles), np.sin(angles)]) * radius * \
+            scale[:, None]
+        return Cue(name, pts, closed=closed, width_px=width)
+    if spec.cue_shape == 'stroke':
+        return [arc('stroke', n, center, radius, rng.uniform(0.6, 1.2) * np.pi, False)]
+    if spec.cue_shape == 'two':
+        a = rng.uniform(0, 2 * np.pi)
+        side = 0.5 * radius * np.array([np.cos(a), np.sin(a)])
+        return [arc('loop_a', max(3, n // 2), center + side, 0.45 * radius, 2 * np.pi, True),
+                arc('loop_b', max(3, n - n // 2), center - side, 0.45 * radius, 2 * np.pi,
+                    True)]
+    return [arc('loop', n, center, radius, 2 * np.pi, True)]
 
 
 def make_surgery(out_dir, spec: SurgerySpec = SurgerySpec(),
@@ -150,6 +202,8 @@ def make_surgery(out_dir, spec: SurgerySpec = SurgerySpec(),
     rng = np.random.default_rng(spec.seed)
     anatomy = make_anatomy(spec.seed)
     tissues = make_tissues(rng)
+    for tissue in tissues.values():
+        tissue.detail *= spec.texture_detail
     camera = spec.camera()
 
     entries = []
@@ -158,10 +212,10 @@ def make_surgery(out_dir, spec: SurgerySpec = SurgerySpec(),
         entries.append({'name': name, 'mesh': f'{name}.ply', 'color': STRUCTURE_COLORS[name],
                         'registration_target': name == 'prostate'})
     T_key = camera_path(spec, 0.0)
-    cue = _choose_cue(spec, camera, T_key, anatomy.structures['prostate'], rng)
+    cues = _choose_cues(spec, camera, T_key, anatomy.structures['prostate'], rng)
     case_path = case_dir / 'case.yaml'
     write_case(case_path, structures=entries, keyframe_index=0,
-               T_cam_model=_misaligned(T_key, spec.keyframe_error, rng), cues=[cue])
+               T_cam_model=_misaligned(T_key, spec.keyframe_error, rng), cues=cues)
     cast_cue_points(load_case(case_path), camera)   # every ray must hit the prostate
 
     s = anatomy.structures
@@ -174,11 +228,13 @@ def make_surgery(out_dir, spec: SurgerySpec = SurgerySpec(),
     info = _camera_info(spec, camera, 0.0)
     right_info = _camera_info(spec, camera, -camera.K[0, 0] * spec.stereo_baseline_mm * 1e-3)
     draw = _drawing(camera, objects, rng)
+    effects = _effects(spec, camera, anatomy.structures['prostate'].centroid)
+    breathing = Breathing(spec.breathing_mm * 1e-3, spec.seed + 11)
     stereo = spec.stereo_baseline_mm > 0
     right_names = {t: graph.resolve(t.path, RIGHT_EYE_NS)
                    for t in (graph.CAMERA_INFO, graph.COMPRESSED, graph.IMAGE)}
     with bagio.BagWriter(bag_path) as bag:
-        cover = _cover(spec, camera, T_key, cue, load_case(case_path)) \
+        cover = _cover(spec, camera, T_key, load_case(case_path)) \
             if spec.cover_cue_s else None
         for i in range(spec.num_frames):
             if len(spec.drop_frames) == 2 and spec.drop_frames[0] <= i < spec.drop_frames[1]:
@@ -195,9 +251,10 @@ def make_surgery(out_dir, spec: SurgerySpec = SurgerySpec(),
                              bagio.make_header(t_ns, f'{spec.frame_id}_right'), right_info,
                              right_names))
             for T_eye, tool_eye, eye_header, eye_info, names in eyes:
-                rgb = draw(T_eye, tool_eye)
+                rgb = draw(T_eye, tool_eye, lambda v: breathing(v, t), _optics(spec, T_eye))
                 if len(spec.cover_cue_s) == 2 and spec.cover_cue_s[0] <= t < spec.cover_cue_s[1]:
                     cover(rgb, T_eye)
+                rgb = effects(rgb, t)
                 _write_frame(bag, spec, t_ns, eye_header, rgb, eye_info, names)
             bag.write(graph.GROUND_TRUTH.path, t_ns, pose_msg(header, T),
                       'geometry_msgs/msg/PoseStamped')
@@ -241,16 +298,49 @@ def _drawing(camera: CameraModel, objects, rng):
     camera, the ideal region its image shows is rendered and resampled through the lens
     (bilinear), as the optics would bend the scene."""
     if not camera.distorted:
-        return lambda T, T_instrument: render_frame(camera, T, objects, rng,
-                                                     T_cam_instrument=T_instrument)
+        return lambda T, T_instrument, deform, optics: render_frame(
+            camera, T, objects, rng, optics, T_cam_instrument=T_instrument, deform=deform)
     lens = lens_map(camera)
     canvas = ideal_canvas(camera, lens.box)
     mx, my = to_canvas(lens.ideal_x, lens.ideal_y, lens.box, 1.0)
 
-    def draw(T, T_instrument):
-        ideal = render_frame(canvas, T, objects, rng, T_cam_instrument=T_instrument)
+    def draw(T, T_instrument, deform, optics):
+        ideal = render_frame(canvas, T, objects, rng, optics, T_cam_instrument=T_instrument,
+                             deform=deform)
         return cv2.remap(ideal, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     return draw
+
+
+def _optics(spec: SurgerySpec, T_cam_model: np.ndarray) -> EndoscopeOptics:
+    """The light of a frame: fixed, or with auto exposure the headlight's unit distance
+    moves with the camera's distance to the organ, so that the organ stays as bright as
+    at the default distance when the camera zooms in or out."""
+    optics = EndoscopeOptics()
+    if not spec.auto_exposure:
+        return optics
+    scale = np.linalg.norm(T_cam_model[:3, 3]) / spec.distance_m
+    return dataclasses.replace(optics, light_distance_m=optics.light_distance_m * scale)
+
+
+def _effects(spec: SurgerySpec, camera: CameraModel, organ_centre: np.ndarray):
+    """A function that puts the frame at ``t`` through the spec's smoke, motion blur and
+    exposure (the identity when all are off). The blur follows the organ's image motion
+    while the shutter is open."""
+    smoke = Smoke(spec.width, spec.height, spec.seed + 13) if spec.haze else None
+    open_s = spec.motion_blur / spec.fps
+
+    def apply(rgb: np.ndarray, t: float) -> np.ndarray:
+        if smoke is not None:
+            rgb = smoke.apply(rgb, smoke_opacity(spec.haze, t), t)
+        if open_s > 0:
+            ends = [project_points(camera, camera_path(spec, t + dt), organ_centre[None])[0][0]
+                    for dt in (-open_s / 2, open_s / 2)]
+            rgb = motion_blur(rgb, ends[1] - ends[0])
+        gain = exposure_gain(spec.exposure, t)
+        if gain != 1.0:
+            rgb = np.clip(rgb.astype(np.float32) * gain, 0, 255).astype(np.uint8)
+        return rgb
+    return apply
 
 
 def _misaligned(T: np.ndarray, error: tuple[float, float], rng) -> np.ndarray:
@@ -265,10 +355,11 @@ def _misaligned(T: np.ndarray, error: tuple[float, float], rng) -> np.ndarray:
     return make_pose(R @ T[:3, :3], T[:3, 3] + shift / np.linalg.norm(shift) * mm * 1e-3)
 
 
-def _cover(spec: SurgerySpec, camera: CameraModel, T_key: np.ndarray, cue: Cue, case):
+def _cover(spec: SurgerySpec, camera: CameraModel, T_key: np.ndarray, case):
     """A function that paints an occluder (a dull grey, textured instrument-like disc)
-    over the whole cue of a frame at its true pose ``T``."""
-    points = cast_rays(case.target_intersector, T_key, camera, cue.points_px)
+    over every cue of a frame at its true pose ``T``."""
+    points = np.vstack([cast_rays(case.target_intersector, T_key, camera, cue.points_px)
+                        for cue in case.cues])
     texture = np.random.default_rng(spec.seed + 7).integers(60, 90, (spec.height, spec.width))
 
     def paint(rgb: np.ndarray, T: np.ndarray) -> None:
