@@ -26,7 +26,7 @@ __all__ = [
     'transform_points', 'is_rigid', 'check_rigid',
     'pose_from_rvec_tvec', 'rvec_tvec_from_pose', 'pose_from_quaternion', 'pose_from_msg',
     'quaternion_from_pose', 'rotation_angle_deg', 'pose_distance', 'project_points',
-    'reprojection_rms_px', 'stereo_transform',
+    'reprojection_rms_px', 'pose_spread_m', 'stereo_transform',
     'polyline_arc',
 ]
 
@@ -273,6 +273,38 @@ def reprojection_rms_px(camera: CameraModel, T_cam_model: np.ndarray, points_mod
     and ``pixels`` (N, 2)."""
     uv, _ = project_points(camera, T_cam_model, points_model)
     return float(np.sqrt(np.mean(np.sum((uv - np.reshape(pixels, (-1, 2))) ** 2, axis=1))))
+
+def pose_spread_m(camera: CameraModel, T_cam_model: np.ndarray, points_model: np.ndarray, *,
+                  sigma_px: float = 1.0, radius: float = 0.03) -> float:
+    """How well ``points_model`` (N, 3) pin down the pose that PnP estimates from them:
+    the RMS displacement (metres, one standard deviation) of points at ``radius`` around
+    their centroid, when each of their pixels is off by ``sigma_px`` (independent, both
+    axes). First order: the Gauss-Newton covariance of ``(rvec, tvec)`` at ``T_cam_model``
+    carried onto those points. A small cue, or one that lies nearly on a line, gives a
+    pose that fits it well and is still far off elsewhere on the organ; this measures
+    that. ``inf`` when the points do not determine a pose at all.
+    """
+    obj = np.asarray(points_model, np.float64).reshape(-1, 3)
+    if len(obj) < 3:
+        return float('inf')
+    rvec, tvec = rvec_tvec_from_pose(T_cam_model)
+    _, J = cv2.projectPoints(obj.reshape(-1, 1, 3), rvec, tvec, camera.K, camera.dist)
+    J = J[:, :6]                                   # d(pixels) / d(rvec, tvec)
+    info = J.T @ J
+    if not np.all(np.isfinite(info)) or np.linalg.cond(info) > 1e12:
+        return float('inf')
+    cov = sigma_px ** 2 * np.linalg.inv(info)
+    probes = obj.mean(0) + radius * np.vstack([np.eye(3), -np.eye(3)])
+    base = transform_points(T_cam_model, probes)
+    G = np.empty((len(probes), 3, 6))              # d(probe in camera) / d(rvec, tvec)
+    step = 1e-6
+    for i in range(6):
+        r, t = rvec.ravel().copy(), tvec.ravel().copy()
+        (r if i < 3 else t)[i % 3] += step
+        G[:, :, i] = (transform_points(pose_from_rvec_tvec(r, t), probes) - base) / step
+    var = np.einsum('kij,jl,kil->k', G, cov, G)
+    return float(np.sqrt(np.mean(var)))
+
 
 def polyline_arc(points: np.ndarray, closed: bool) -> tuple[np.ndarray, np.ndarray]:
     """A polyline's path and the arc length at each of its vertices.

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import RegistrationError
-from ..geometry import CameraModel, polyline_arc, pose_distance
+from ..geometry import CameraModel, polyline_arc, pose_distance, pose_spread_m
 from ..tracking.tracker import draw_cue_mask
 from .pnp import PnPSettings, solve_pnp
 
@@ -118,6 +118,12 @@ class PnPRegistrar:
         self.settings = settings
         self.degraded_rms_px = degraded_rms_px
         self.continuity = _Continuity(keyframe_T_cam_model, max_jump_m, reject_jump_m)
+        self.join_spread_m = settings.join_spread_mm * 1e-3
+        self.doubt_spread_m = settings.doubt_spread_mm * 1e-3
+
+    @staticmethod
+    def _spread_m(camera: CameraModel, T: np.ndarray, points: np.ndarray) -> float:
+        return pose_spread_m(camera, T, points, radius=JUMP_RADIUS_M)
 
     def register(self, points_2d: np.ndarray, visible: np.ndarray, camera: CameraModel,
                  features: tuple[np.ndarray, np.ndarray] | None = None) -> FrameResult:
@@ -140,23 +146,41 @@ class PnPRegistrar:
             np.asarray(features[1], np.float64).reshape(-1, 3))
         counts['num_features'] = len(fpx)
         # The cue, anchored to the key frame, is the more accurate: the features drift a
-        # little over time. They join it only when too little of it is seen.
-        m = len(fpx) if k < max(self.settings.min_inliers, n / 2) else 0
-        if m:
-            obj = np.vstack([np.tile(obj, (w, 1)), fpts])
-            img = np.vstack([np.tile(img, (w, 1)), fpx])
-        try:
-            res = solve_pnp(obj, img, camera, previous=self.continuity.previous,
-                            settings=self.settings)
-        except RegistrationError as exc:
-            return FrameResult(RegistrationState.LOST, None, message=str(exc), **counts)
+        # little over time. They join it when too little of it is seen, when it gives no
+        # pose, or when what is seen does not pin the pose down (a small cue, an open
+        # stroke: its pose fits it and is still far off elsewhere on the organ).
+        joined = len(fpx) > 0 and k < max(self.settings.min_inliers, n / 2)
+        res = error = None
+        if not joined:
+            try:
+                res = solve_pnp(obj, img, camera, previous=self.continuity.previous,
+                                settings=self.settings)
+            except RegistrationError as exc:
+                error = exc
+            joined = len(fpx) > 0 and (res is None or self._spread_m(
+                camera, res.T_cam_model, obj[res.inliers]) > self.join_spread_m)
+        if joined:
+            try:
+                res = solve_pnp(np.vstack([np.tile(obj, (w, 1)), fpts]),
+                                np.vstack([np.tile(img, (w, 1)), fpx]), camera,
+                                previous=self.continuity.previous, settings=self.settings)
+            except RegistrationError as exc:
+                # The cue's own pose, if it had one, stands (doubted if it spreads).
+                joined, error = False, exc if res is None else error
+        if res is None:
+            return FrameResult(RegistrationState.LOST, None, message=str(error), **counts)
+        m = len(fpx) if joined else 0
         jump_factor, jump_message, rejected = self.continuity.judge(res.T_cam_model)
         if rejected:
             return FrameResult(RegistrationState.LOST, None, message=jump_message,
                                rms_px=res.rms_px, **counts)
-        on_cue = res.inliers[res.inliers < w * k] if m else res.inliers
-        inliers = len(np.unique(on_cue % k)) if m and k else len(on_cue)
-        feature_inliers = int(np.sum(res.inliers >= w * k)) if m else 0
+        on_cue = np.unique(res.inliers[res.inliers < w * k] % k) if m and k else \
+            res.inliers[res.inliers < k]
+        on_features = res.inliers[res.inliers >= w * k] - w * k if m else np.zeros(0, int)
+        inliers, feature_inliers = len(on_cue), len(on_features)
+        spread = self._spread_m(camera, res.T_cam_model,
+                                np.vstack([obj[on_cue], fpts[on_features]]))
+        loose = spread > self.doubt_spread_m
         # Without the cue the pose is the features' alone: they cover a wide area of the
         # model, where a hand alignment that is off (or a model that does not fit the
         # tissue) shows as the view turns. Such a pose is drawn, doubted.
@@ -172,11 +196,13 @@ class PnPRegistrar:
             else []
         if cue_hidden:
             messages.append(f'cue hidden: pose from {feature_inliers} surface features')
+        if loose:
+            messages.append(f'pose poorly constrained: {spread * 1e3:.1f} mm at 1 px')
         messages += [jump_message] if jump_message else []
         if ambiguous:
             messages.append(f'planar solutions {res.margin:.2f}x apart')
         return FrameResult(
-            RegistrationState.DEGRADED if few or cue_hidden or jump_message
+            RegistrationState.DEGRADED if few or cue_hidden or jump_message or loose
             else RegistrationState.REGISTERED,
             res.T_cam_model, confidence=confidence, rms_px=res.rms_px, num_inliers=inliers,
             num_solutions=res.num_candidates, solution_index=res.chosen,

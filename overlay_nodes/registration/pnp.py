@@ -37,6 +37,11 @@ class PnPSettings:
     distinct_m: float = 0.002        # candidates closer than this are the same solution
     cue_weight: int = 3              # each cue point counts as this many surface features
     min_feature_inliers: int = 20    # this many agreeing features pose a hidden cue
+    # How well the points pin the pose down (geometry.pose_spread_m, at 1 px): a cue that
+    # spreads more than join_spread_mm is solved with the surface features when there are
+    # any, and a pose that spreads more than doubt_spread_mm is doubted.
+    join_spread_mm: float = 3.0
+    doubt_spread_mm: float = 6.0
 
     def __post_init__(self):
         if self.min_inliers < 4:
@@ -45,8 +50,10 @@ class PnPSettings:
             raise RegistrationError('min_points_with_prior must be in 3..min_inliers')
         if not self.ransac_threshold_px > 0 or not self.max_rms_px > 0:
             raise RegistrationError('PnP thresholds must be positive')
-        if self.cue_weight < 1 or self.min_feature_inliers < 4:
-            raise RegistrationError('cue_weight >= 1 and min_feature_inliers >= 4 are required')
+        if self.cue_weight < 1 or self.min_feature_inliers < 4 or \
+                not 0 < self.join_spread_mm <= self.doubt_spread_mm:
+            raise RegistrationError('cue_weight >= 1, min_feature_inliers >= 4 and '
+                                    '0 < join_spread_mm <= doubt_spread_mm are required')
 
 
 @dataclass(frozen=True)

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from overlay_nodes.errors import RegistrationError
-from overlay_nodes.geometry import (CameraModel, make_pose, pose_from_rvec_tvec, project_points,
-                                    rotation_angle_deg)
+from overlay_nodes.geometry import (CameraModel, make_pose, pose_from_rvec_tvec, pose_spread_m,
+                                    project_points, rotation_angle_deg, transform_points)
 from overlay_nodes.registration import PnPRegistrar, RegistrationState, solve_pnp
 
 CAM = CameraModel(np.array([[1050.0, 0, 639.5], [0, 1050.0, 359.5], [0, 0, 1]]), np.zeros(5),
@@ -154,3 +154,48 @@ def test_a_far_off_pose_is_not_shown_until_a_second_frame_confirms_it():
     assert frame(far).state == RegistrationState.REGISTERED
     assert frame(T0).state == RegistrationState.LOST
     assert frame(far).state == RegistrationState.REGISTERED
+
+
+def test_the_spread_of_a_pose_is_what_pixel_noise_does_to_it():
+    """pose_spread_m against Monte Carlo: the same cue, its pixels off by 1 px, solved
+    again and again; the RMS displacement of points 3 cm around it is the spread."""
+    pts = _cue(8, radius=0.006, bulge=0.002)
+    T = pose_from_rvec_tvec([0.3, -0.2, 0.1], [0.002, -0.001, 0.09])
+    uv, _ = project_points(CAM, T, pts)
+    probes = pts.mean(0) + 0.03 * np.vstack([np.eye(3), -np.eye(3)])
+    rng = np.random.default_rng(2)
+    moved = []
+    for _ in range(300):
+        rvec, tvec = cv2.Rodrigues(T[:3, :3])[0], T[:3, 3].copy()
+        _, rvec, tvec = cv2.solvePnP(pts, uv + rng.normal(0, 1.0, uv.shape), CAM.K, CAM.dist,
+                                     rvec, tvec, useExtrinsicGuess=True,
+                                     flags=cv2.SOLVEPNP_ITERATIVE)
+        T_noisy = pose_from_rvec_tvec(rvec, tvec)
+        moved.append(np.sum((transform_points(T_noisy, probes)
+                             - transform_points(T, probes)) ** 2, axis=1))
+    monte_carlo = float(np.sqrt(np.mean(moved)))
+    spread = pose_spread_m(CAM, T, pts)
+    assert spread == pytest.approx(monte_carlo, rel=0.2)
+    # Twice as wide pins it down better; points on a line do not pin it down at all.
+    assert pose_spread_m(CAM, T, 2 * pts) < 0.6 * spread
+    line = np.column_stack([np.linspace(-0.01, 0.01, 8), np.zeros(8), np.zeros(8)])
+    assert pose_spread_m(CAM, T, line) > 100 * spread
+
+
+def test_a_cue_that_does_not_pin_the_pose_down_is_doubted_or_joined_by_features():
+    """A short open stroke fits many poses: alone it is doubted and says why; with
+    surface features spread over the organ beside it, it is solved with them and shown."""
+    stroke = np.column_stack([np.linspace(-0.003, 0.003, 5), 0.0008 * np.sin(
+        np.linspace(0, 3, 5)), np.zeros(5)])
+    T = pose_from_rvec_tvec([0.2, -0.1, 0.05], [0.004, -0.002, 0.1])
+    uv, _ = project_points(CAM, T, stroke)
+    alone = PnPRegistrar(stroke, T).register(uv, np.ones(5, bool), CAM)
+    assert alone.state == RegistrationState.DEGRADED
+    assert 'poorly constrained' in alone.message
+    surface = np.random.default_rng(4).uniform(-0.015, 0.015, (60, 3)) * [1, 1, 0.3]
+    feature_px, _ = project_points(CAM, T, surface)
+    joined = PnPRegistrar(stroke, T).register(uv, np.ones(5, bool), CAM,
+                                              (feature_px, surface))
+    assert joined.state == RegistrationState.REGISTERED, joined.message
+    assert joined.num_feature_inliers == 60
+    np.testing.assert_allclose(joined.T_cam_model, T, atol=1e-6)
