@@ -12,8 +12,9 @@ features (:meth:`SurfaceTracker.follow`). Otherwise, every frame
    features do not drift; a feature that disagrees is kept at its projection and may
    come back, and too few agreeing brings the nearest view's corners in.
 When too few features agree (an instrument, smoke, a cut, a restart) the organ is found
-again anywhere by ORB matching against a bank of reference views with known poses (the
-key frame and views added while the pose was confident), verified by PnP-RANSAC.
+again anywhere by descriptor matching (SIFT, :class:`.views.Describer`) against a bank of
+reference views with known poses (the key frame and views added while the pose was
+confident), verified by PnP-RANSAC.
 
 Convention: pixels ``(u, v)``; ``T_cam_model`` and model points in metres; stamps in ns.
 """
@@ -30,7 +31,7 @@ from ..geometry import (CameraModel, invert_pose, pose_from_rvec_tvec, project_p
 from ..errors import TrackingError
 from .reacquire import roi
 from .tracker import REDETECT_EVERY, highpass
-from .views import ModelSurface, ReferenceView, make_view, match_views
+from .views import DESCRIPTORS, Describer, ModelSurface, ReferenceView, make_view, match_views
 
 __all__ = ['SurfaceSettings', 'SurfaceResult', 'SurfaceTracker', 'predict_pose', 'fit_pose']
 
@@ -64,7 +65,9 @@ class SurfaceSettings:
     corner_spacing_px: float = 12.0
     edge_margin_px: int = 8        # corners keep this far inside the model's silhouette
     max_depth_step_m: float = 0.002  # corners next to a depth edge are dropped
-    orb_features: int = 1200       # ORB key points per view, for re-detection
+    descriptor: str = 'sift'       # re-detection's key points: 'sift' or 'orb' (views.py)
+    descriptor_features: int = 800  # ... at most so many per view and per frame
+    descriptor_height_px: int = 180  # ... found on the frame scaled to this height
     match_ratio: float = 0.8       # Lowe's ratio test of a descriptor match
 
     def __post_init__(self):
@@ -77,6 +80,10 @@ class SurfaceSettings:
             raise TrackingError('surface thresholds must be positive, bank_size >= 1')
         if not 0 < self.match_ratio <= 1:
             raise TrackingError('surface.match_ratio must be in (0, 1]')
+        if self.descriptor not in DESCRIPTORS or self.descriptor_features < 16 or \
+                self.descriptor_height_px < 64:
+            raise TrackingError(f'surface.descriptor must be one of {", ".join(DESCRIPTORS)}'
+                                ', descriptor_features >= 16, descriptor_height_px >= 64')
 
 
 @dataclass(frozen=True)
@@ -197,6 +204,10 @@ class SurfaceTracker:
         self._pending: Future | None = None   # a view being made
         self._lost = 0                         # frames lost in a row
         self._placed = False                   # the features were placed by a pose
+        # Detectors are not shared between threads: one for the frames, one for the views
+        # made in the helper thread.
+        self._describe = Describer(settings, camera.height)
+        self._describe_views = Describer(settings, camera.height)
 
     @property
     def started(self) -> bool:
@@ -211,7 +222,8 @@ class SurfaceTracker:
         """Seed from the key frame (or a kept one) at its pose; False when the model is
         not seen there."""
         gray = self._prepare(gray)
-        view = self._view(gray, T_cam_model)
+        view = make_view(gray, self.camera, T_cam_model, self.surface, self.settings,
+                         self._describe)
         if view is None:
             return False
         self.bank = [view]
@@ -224,7 +236,9 @@ class SurfaceTracker:
         return True
 
     def _view(self, gray, T) -> ReferenceView | None:
-        return make_view(gray, self.camera, T, self.surface, self.settings)
+        """A reference view (in the helper thread)."""
+        return make_view(gray, self.camera, T, self.surface, self.settings,
+                         self._describe_views)
 
     def follow(self, gray: np.ndarray, stamp_ns: int, T_cam_model: np.ndarray) -> None:
         """A frame whose pose is known otherwise (the cue, well tracked): the features are
@@ -401,19 +415,24 @@ class SurfaceTracker:
         return T, agree
 
     def _redetect(self, gray: np.ndarray):
-        """``(pose, model points, pixels)`` of the ORB matches against the bank that
+        """``(pose, model points, pixels)`` of the descriptor matches against the bank that
         agree on a pose, or None."""
         s = self.settings
-        points, pixels = match_views(gray, self.bank, s)
+        points, pixels = match_views(gray, self.bank, s, self._describe)
         if len(points) < s.redetect_inliers:
             return None
         found = _ransac_pose(np.ascontiguousarray(points), np.ascontiguousarray(pixels),
-                             self.camera, None, 2 * s.ransac_px, iterations=500,
+                             self.camera, None, self._redetect_px(), iterations=500,
                              min_inliers=s.redetect_inliers)
         if found is None or found[0][2, 3] <= 0:
             return None
         T, inl = found
         return T, points[inl], pixels[inl]
+
+    def _redetect_px(self) -> float:
+        """The re-detection's RANSAC threshold: key points found on a frame scaled down
+        are placed only to a pixel or so of that scale."""
+        return 2 * self.settings.ransac_px * max(1.0, 0.5 / self._describe.scale)
 
     def _reseed(self, T: np.ndarray) -> None:
         """Follow the features of the view nearest ``T`` (and the key frame's)."""
@@ -428,7 +447,7 @@ class SurfaceTracker:
     def _maybe_add_view(self, gray: np.ndarray | None, T: np.ndarray, agreeing: int) -> None:
         """A confident view far from every view joins the bank and brings its features
         (``gray`` prepared, or None: the raw frame is). The view is made in a helper
-        thread (rendering, corners and ORB release the GIL), so that the frame does not
+        thread (rendering, corners and descriptors release the GIL), so that the frame does not
         wait for it; it joins once made, its corners placed by the pose of that frame."""
         s = self.settings
         self._since_added += 1

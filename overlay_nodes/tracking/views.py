@@ -2,7 +2,7 @@
 
 A reference view is the key frame, or a later frame seen while the pose was confident.
 Rendering the patient model's depth at that pose gives every visible model pixel its 3D
-point, so the view's texture features (corners for Lucas–Kanade, ORB key points for
+point, so the view's texture features (corners for Lucas–Kanade, described key points for
 re-detection) come with their model-frame points. A bank of such views lets tracking
 find the organ again anywhere, without a prior, and keeps a reference close to the
 current view when the camera has turned far from the key frame.
@@ -21,7 +21,9 @@ from ..geometry import CameraModel, invert_pose, rotation_angle_deg, transform_p
 from ..render.lens import rasterize_raw
 from ..render.raster import flatten_meshes
 
-__all__ = ['ReferenceView', 'ModelSurface', 'make_view', 'match_views']
+__all__ = ['ReferenceView', 'ModelSurface', 'Describer', 'make_view', 'match_views']
+
+DESCRIPTORS = ('sift', 'orb')
 
 
 @dataclass(frozen=True)
@@ -51,8 +53,8 @@ class ReferenceView:
     T_cam_model: np.ndarray
     corners: np.ndarray     # (M, 2) pixels in this view
     corner_points: np.ndarray  # (M, 3) their model points
-    orb_points: np.ndarray  # (K, 3) model points of the ORB key points
-    descriptors: np.ndarray | None   # (K, 32) uint8
+    described_points: np.ndarray   # (K, 3) model points of the described key points
+    descriptors: np.ndarray | None  # (K, D): the Describer's
 
     def turned_from(self, T_cam_model: np.ndarray) -> float:
         """Degrees between this view's camera orientation and another's."""
@@ -87,8 +89,44 @@ def _usable_mask(depth: np.ndarray, settings) -> np.ndarray:
     return mask
 
 
+class Describer:
+    """Key points and descriptors for re-detection, on the frame scaled to
+    ``descriptor_height_px`` rows (the organ found again, not placed: the features'
+    refinement places it).
+
+    SIFT by default: on low-contrast tissue seen after a turn of 20-30° and a zoom, ORB's
+    binary tests stop matching the key frame while SIFT's gradient histograms still do
+    (the design notes give the figures); ``orb`` is kept for speed. Pixels are returned
+    in the full frame's coordinates.
+    """
+
+    def __init__(self, settings, height: int):
+        self.scale = min(1.0, settings.descriptor_height_px / height)
+        n = settings.descriptor_features
+        if settings.descriptor == 'sift':
+            self.detector, norm = cv2.SIFT_create(n), cv2.NORM_L2
+        else:
+            self.detector, norm = cv2.ORB_create(n), cv2.NORM_HAMMING
+        self.matcher = cv2.BFMatcher(norm)
+
+    def _scaled(self, image: np.ndarray, interpolation) -> np.ndarray:
+        if self.scale == 1.0:
+            return image
+        return cv2.resize(image, None, fx=self.scale, fy=self.scale,
+                          interpolation=interpolation)
+
+    def describe(self, gray: np.ndarray, mask: np.ndarray | None = None):
+        """``(pixels (K, 2), descriptors (K, D) or None)`` of ``gray`` (inside ``mask``)."""
+        small = self._scaled(gray, cv2.INTER_AREA)
+        small_mask = None if mask is None else self._scaled(mask, cv2.INTER_NEAREST)
+        keys, descriptors = self.detector.detectAndCompute(small, small_mask)
+        pixels = np.array([k.pt for k in keys], np.float64).reshape(-1, 2)
+        return (pixels + 0.5) / self.scale - 0.5, descriptors
+
+
 def make_view(gray: np.ndarray, camera: CameraModel, T_cam_model: np.ndarray,
-              surface: ModelSurface, settings) -> ReferenceView | None:
+              surface: ModelSurface, settings,
+              describer: Describer | None = None) -> ReferenceView | None:
     """A reference view of ``gray`` at ``T_cam_model``; None when the model is not seen.
 
     Args:
@@ -96,7 +134,8 @@ def make_view(gray: np.ndarray, camera: CameraModel, T_cam_model: np.ndarray,
         camera: its camera.
         T_cam_model: its pose (the key frame's, or a confident one).
         surface: the model's surface.
-        settings: :class:`.surface.SurfaceSettings` (``corners``, ``orb_features`` ...).
+        settings: :class:`.surface.SurfaceSettings` (``corners``, ``descriptor`` ...).
+        describer: the re-detection's key points (default: made from ``settings``).
     """
     depth = surface.depth(camera, T_cam_model)
     mask = _usable_mask(depth, settings)
@@ -106,25 +145,24 @@ def make_view(gray: np.ndarray, camera: CameraModel, T_cam_model: np.ndarray,
                                     settings.corner_spacing_px, mask=mask, blockSize=7)
     corners = (np.zeros((0, 2)) if found is None
                else found.reshape(-1, 2).astype(np.float64))
-    orb = cv2.ORB_create(settings.orb_features)
-    keypoints, descriptors = orb.detectAndCompute(gray, mask)
-    orb_px = np.array([k.pt for k in keypoints], np.float64).reshape(-1, 2)
+    describer = describer or Describer(settings, gray.shape[0])
+    described, descriptors = describer.describe(gray, mask)
     return ReferenceView(gray, np.asarray(T_cam_model, np.float64), corners,
                          _model_points(camera, T_cam_model, depth, corners),
-                         _model_points(camera, T_cam_model, depth, orb_px), descriptors)
+                         _model_points(camera, T_cam_model, depth, described), descriptors)
 
 
-def match_views(gray: np.ndarray, views, settings) -> tuple[np.ndarray, np.ndarray]:
-    """ORB matches of ``gray`` against every view: (model points (N, 3), pixels (N, 2)).
-
-    Each frame key point keeps its best match over all views that passes the ratio test.
+def match_views(gray: np.ndarray, views, settings,
+                describer: Describer | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Descriptor matches of ``gray`` against every view: (model points (N, 3), pixels
+    (N, 2)). Each frame key point keeps its best match over all views that passes the
+    ratio test.
     """
-    orb = cv2.ORB_create(2 * settings.orb_features)
-    keypoints, descriptors = orb.detectAndCompute(gray, None)
-    if descriptors is None or not keypoints:
+    describer = describer or Describer(settings, gray.shape[0])
+    pixels, descriptors = describer.describe(gray)
+    if descriptors is None or not len(pixels):
         return np.zeros((0, 3)), np.zeros((0, 2))
-    pixels = np.array([k.pt for k in keypoints], np.float64)
-    matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+    matcher = describer.matcher
     best: dict[int, tuple[float, np.ndarray]] = {}
     for view in views:
         if view.descriptors is None or len(view.descriptors) < 2:
@@ -135,7 +173,7 @@ def match_views(gray: np.ndarray, views, settings) -> tuple[np.ndarray, np.ndarr
             m, n = pair
             if m.distance < settings.match_ratio * n.distance and \
                     m.distance < best.get(m.queryIdx, (np.inf,))[0]:
-                best[m.queryIdx] = (m.distance, view.orb_points[m.trainIdx])
+                best[m.queryIdx] = (m.distance, view.described_points[m.trainIdx])
     if not best:
         return np.zeros((0, 3)), np.zeros((0, 2))
     idx = np.fromiter(best, int)
