@@ -221,8 +221,8 @@ class SurfaceTracker:
     def start(self, gray: np.ndarray, stamp_ns: int, T_cam_model: np.ndarray) -> bool:
         """Seed from the key frame (or a kept one) at its pose; False when the model is
         not seen there."""
-        gray = self._prepare(gray)
-        view = make_view(gray, self.camera, T_cam_model, self.surface, self.settings,
+        raw, gray = gray, self._prepare(gray)
+        view = make_view(gray, raw, self.camera, T_cam_model, self.surface, self.settings,
                          self._describe)
         if view is None:
             return False
@@ -235,9 +235,9 @@ class SurfaceTracker:
         self._pending = None
         return True
 
-    def _view(self, gray, T) -> ReferenceView | None:
+    def _view(self, gray, raw, T) -> ReferenceView | None:
         """A reference view (in the helper thread)."""
-        return make_view(gray, self.camera, T, self.surface, self.settings,
+        return make_view(gray, raw, self.camera, T, self.surface, self.settings,
                          self._describe_views)
 
     def follow(self, gray: np.ndarray, stamp_ns: int, T_cam_model: np.ndarray) -> None:
@@ -253,7 +253,7 @@ class SurfaceTracker:
         """Follow the features into ``gray`` (stamped ``stamp_ns``) and estimate its pose."""
         if self._prev is None:
             self._prev = self._prepare(self._prev_raw)
-        self._prev_raw = gray
+        self._prev_raw = raw = gray
         gray = self._prepare(gray)
         predicted = predict_pose(self.poses, stamp_ns)
         pixels, ok = self._flow(gray, predicted)
@@ -272,7 +272,7 @@ class SurfaceTracker:
             # Matching the whole frame against the bank costs several frames' time: while
             # lost, it is tried on every REDETECT_EVERY-th frame.
             self._lost += 1
-            found = self._redetect(gray) if self._lost % REDETECT_EVERY == 1 else None
+            found = self._redetect(raw) if self._lost % REDETECT_EVERY == 1 else None
             self._prev = gray
             if found is None:
                 self._pixels = pixels
@@ -414,11 +414,11 @@ class SurfaceTracker:
             return None, np.zeros(m, bool)
         return T, agree
 
-    def _redetect(self, gray: np.ndarray):
+    def _redetect(self, raw: np.ndarray):
         """``(pose, model points, pixels)`` of the descriptor matches against the bank that
         agree on a pose, or None."""
         s = self.settings
-        points, pixels = match_views(gray, self.bank, s, self._describe)
+        points, pixels = match_views(raw, self.bank, s, self._describe)
         if len(points) < s.redetect_inliers:
             return None
         found = _ransac_pose(np.ascontiguousarray(points), np.ascontiguousarray(pixels),
@@ -461,7 +461,7 @@ class SurfaceTracker:
             return
         self._since_added = 0
         frame = self._prepare(self._prev_raw) if gray is None else gray
-        self._pending = self._pool().submit(self._view, frame.copy(), T)
+        self._pending = self._pool().submit(self._view, frame.copy(), self._prev_raw.copy(), T)
 
     def _pool(self) -> ThreadPoolExecutor:
         if self._executor is None:

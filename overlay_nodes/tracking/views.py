@@ -90,8 +90,9 @@ def _usable_mask(depth: np.ndarray, settings) -> np.ndarray:
 
 
 class Describer:
-    """Key points and descriptors for re-detection, on the frame scaled to
-    ``descriptor_height_px`` rows (the organ found again, not placed: the features'
+    """Key points and descriptors for re-detection: on the frame as it came (not
+    high-passed), its contrast equalised locally (CLAHE), scaled to
+    ``descriptor_height_px`` rows (the organ is found again, not placed: the features'
     refinement places it).
 
     SIFT by default: on low-contrast tissue seen after a turn of 20-30° and a zoom, ORB's
@@ -108,6 +109,7 @@ class Describer:
         else:
             self.detector, norm = cv2.ORB_create(n), cv2.NORM_HAMMING
         self.matcher = cv2.BFMatcher(norm)
+        self.clahe = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8))
 
     def _scaled(self, image: np.ndarray, interpolation) -> np.ndarray:
         if self.scale == 1.0:
@@ -115,22 +117,24 @@ class Describer:
         return cv2.resize(image, None, fx=self.scale, fy=self.scale,
                           interpolation=interpolation)
 
-    def describe(self, gray: np.ndarray, mask: np.ndarray | None = None):
-        """``(pixels (K, 2), descriptors (K, D) or None)`` of ``gray`` (inside ``mask``)."""
-        small = self._scaled(gray, cv2.INTER_AREA)
+    def describe(self, raw: np.ndarray, mask: np.ndarray | None = None):
+        """``(pixels (K, 2), descriptors (K, D) or None)`` of the grey frame ``raw`` (as it
+        came, inside ``mask``)."""
+        small = self._scaled(self.clahe.apply(raw), cv2.INTER_AREA)
         small_mask = None if mask is None else self._scaled(mask, cv2.INTER_NEAREST)
         keys, descriptors = self.detector.detectAndCompute(small, small_mask)
         pixels = np.array([k.pt for k in keys], np.float64).reshape(-1, 2)
         return (pixels + 0.5) / self.scale - 0.5, descriptors
 
 
-def make_view(gray: np.ndarray, camera: CameraModel, T_cam_model: np.ndarray,
+def make_view(gray: np.ndarray, raw: np.ndarray, camera: CameraModel, T_cam_model: np.ndarray,
               surface: ModelSurface, settings,
               describer: Describer | None = None) -> ReferenceView | None:
-    """A reference view of ``gray`` at ``T_cam_model``; None when the model is not seen.
+    """A reference view of a frame at ``T_cam_model``; None when the model is not seen.
 
     Args:
-        gray: the frame.
+        gray: the frame, prepared (high-passed) as the features are tracked on it.
+        raw: the frame as it came (the descriptors' :class:`Describer`).
         camera: its camera.
         T_cam_model: its pose (the key frame's, or a confident one).
         surface: the model's surface.
@@ -146,20 +150,20 @@ def make_view(gray: np.ndarray, camera: CameraModel, T_cam_model: np.ndarray,
     corners = (np.zeros((0, 2)) if found is None
                else found.reshape(-1, 2).astype(np.float64))
     describer = describer or Describer(settings, gray.shape[0])
-    described, descriptors = describer.describe(gray, mask)
+    described, descriptors = describer.describe(raw, mask)
     return ReferenceView(gray, np.asarray(T_cam_model, np.float64), corners,
                          _model_points(camera, T_cam_model, depth, corners),
                          _model_points(camera, T_cam_model, depth, described), descriptors)
 
 
-def match_views(gray: np.ndarray, views, settings,
+def match_views(raw: np.ndarray, views, settings,
                 describer: Describer | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Descriptor matches of ``gray`` against every view: (model points (N, 3), pixels
-    (N, 2)). Each frame key point keeps its best match over all views that passes the
-    ratio test.
+    """Descriptor matches of the frame ``raw`` (as it came) against every view: (model
+    points (N, 3), pixels (N, 2)). Each frame key point keeps its best match over all
+    views that passes the ratio test.
     """
-    describer = describer or Describer(settings, gray.shape[0])
-    pixels, descriptors = describer.describe(gray)
+    describer = describer or Describer(settings, raw.shape[0])
+    pixels, descriptors = describer.describe(raw)
     if descriptors is None or not len(pixels):
         return np.zeros((0, 3)), np.zeros((0, 2))
     matcher = describer.matcher
