@@ -274,6 +274,7 @@ def reprojection_rms_px(camera: CameraModel, T_cam_model: np.ndarray, points_mod
     uv, _ = project_points(camera, T_cam_model, points_model)
     return float(np.sqrt(np.mean(np.sum((uv - np.reshape(pixels, (-1, 2))) ** 2, axis=1))))
 
+
 def pose_spread_m(camera: CameraModel, T_cam_model: np.ndarray, points_model: np.ndarray, *,
                   sigma_px: float = 1.0, radius: float = 0.03) -> float:
     """How well ``points_model`` (N, 3) pin down the pose that PnP estimates from them:
@@ -291,17 +292,19 @@ def pose_spread_m(camera: CameraModel, T_cam_model: np.ndarray, points_model: np
     _, J = cv2.projectPoints(obj.reshape(-1, 1, 3), rvec, tvec, camera.K, camera.dist)
     J = J[:, :6]                                   # d(pixels) / d(rvec, tvec)
     info = J.T @ J
-    if not np.all(np.isfinite(info)) or np.linalg.cond(info) > 1e12:
+    eig = np.linalg.eigvalsh(info) if np.all(np.isfinite(info)) else np.zeros(6)
+    if not eig[0] > 1e-12 * eig[-1]:
         return float('inf')
     cov = sigma_px ** 2 * np.linalg.inv(info)
     probes = obj.mean(0) + radius * np.vstack([np.eye(3), -np.eye(3)])
-    base = transform_points(T_cam_model, probes)
+    R = T_cam_model[:3, :3]
     G = np.empty((len(probes), 3, 6))              # d(probe in camera) / d(rvec, tvec)
+    G[:, :, 3:] = np.eye(3)                        # a shift moves every point alike
     step = 1e-6
-    for i in range(6):
-        r, t = rvec.ravel().copy(), tvec.ravel().copy()
-        (r if i < 3 else t)[i % 3] += step
-        G[:, :, i] = (transform_points(pose_from_rvec_tvec(r, t), probes) - base) / step
+    for i in range(3):
+        r = rvec.ravel().copy()
+        r[i] += step
+        G[:, :, i] = probes @ (cv2.Rodrigues(r)[0] - R).T / step
     var = np.einsum('kij,jl,kil->k', G, cov, G)
     return float(np.sqrt(np.mean(var)))
 
