@@ -85,8 +85,8 @@ def main(argv=None) -> int:
                             'motion_blur': spec.motion_blur, 'exposure': spec.exposure,
                             'texture_detail': spec.texture_detail,
                             'breathing_mm': spec.breathing_mm, **figures})
-    header = (f"{'seed':>5} {'variant':<9} {'posed':>6} {'of seen':>8} {'TRE p50':>8} {'p90':>6} "
-              f"{'key TRE':>8} {'back in':>8} {'wrong REG':>10} {'far drawn':>10}")
+    header = (f"{'seed':>5} {'variant':<9} {'posed':>6} {'of seen':>8} {'TRE p50':>8} "
+              f"{'p90':>6} {'key TRE':>8} {'back in':>8} {'wrong REG':>10} {'far drawn':>10}")
     print(header)
     for r in results:
         print(f"{r['seed']:>5} {r['variant']:<9} {100 * r['posed']:>5.1f}% "

@@ -1,7 +1,7 @@
 """A short version of the tracking suite (bench/tracking_suite.py): one recording drawn
 by the suite's generator — a fast camera path, zoom, breathing, low-contrast tissue, two
-loops of cue under an occluder, a cut, a key frame aligned by hand that is off — tracked
-and registered by the cores, every frame.
+loops of cue under an occluder, a key frame aligned by hand that is off — tracked and
+registered by the cores, every frame.
 
 It holds the suite's targets but one: the median TRE is held within 0.5 mm of the key
 frame's own error, where the target is 0.3 mm (this recording: about 0.4). The whole
@@ -26,7 +26,7 @@ def test_the_seed_is_in_the_tuning_split():
     assert SEED in SPLITS['A'] and SEED not in SPLITS['B']
 
 
-def test_a_suite_recording_meets_the_tracking_targets(recording):
+def test_a_suite_recording_keeps_its_pose_through_the_occluder(recording):
     out, spec = recording
     assert spec.cover_cue_s and spec.keyframe_error[0] > 1.0    # the case is a hard one
     figures = replay_cores(out, spec)
