@@ -39,8 +39,8 @@ def _inliers(gray, view, camera, settings, describer) -> int:
     points, pixels = match_views(gray, [view], settings, describer)
     if len(points) < 6:
         return 0
-    threshold = 2 * settings.ransac_px * max(1.0, 0.5 / describer.scale)
-    found = _ransac_pose(points, pixels, camera, None, threshold, iterations=500,
+    found = _ransac_pose(points, pixels, camera, None,
+                         describer.ransac_px(2 * settings.ransac_px), iterations=500,
                          min_inliers=1)
     return 0 if found is None else len(found[1])
 

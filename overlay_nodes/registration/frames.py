@@ -150,15 +150,16 @@ class PnPRegistrar:
         # pose, or when what is seen does not pin the pose down (a small cue, an open
         # stroke: its pose fits it and is still far off elsewhere on the organ).
         joined = len(fpx) > 0 and k < max(self.settings.min_inliers, n / 2)
-        res = error = None
+        res = error = cue_spread = None
         if not joined:
             try:
                 res = solve_pnp(obj, img, camera, previous=self.continuity.previous,
                                 settings=self.settings)
             except RegistrationError as exc:
                 error = exc
-            joined = len(fpx) > 0 and (res is None or self._spread_m(
-                camera, res.T_cam_model, obj[res.inliers]) > self.join_spread_m)
+            if res is not None and len(fpx):
+                cue_spread = self._spread_m(camera, res.T_cam_model, obj[res.inliers])
+            joined = len(fpx) > 0 and (res is None or cue_spread > self.join_spread_m)
         if joined:
             try:
                 res = solve_pnp(np.vstack([np.tile(obj, (w, 1)), fpts]),
@@ -178,8 +179,9 @@ class PnPRegistrar:
             res.inliers[res.inliers < k]
         on_features = res.inliers[res.inliers >= w * k] - w * k if m else np.zeros(0, int)
         inliers, feature_inliers = len(on_cue), len(on_features)
-        spread = self._spread_m(camera, res.T_cam_model,
-                                np.vstack([obj[on_cue], fpts[on_features]]))
+        # The cue's own pose was measured already when the features did not join it.
+        spread = cue_spread if cue_spread is not None and not m else self._spread_m(
+            camera, res.T_cam_model, np.vstack([obj[on_cue], fpts[on_features]]))
         loose = spread > self.doubt_spread_m
         # Without the cue the pose is the features' alone: they cover a wide area of the
         # model, where a hand alignment that is off (or a model that does not fit the

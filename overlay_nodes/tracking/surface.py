@@ -422,17 +422,12 @@ class SurfaceTracker:
         if len(points) < s.redetect_inliers:
             return None
         found = _ransac_pose(np.ascontiguousarray(points), np.ascontiguousarray(pixels),
-                             self.camera, None, self._redetect_px(), iterations=500,
-                             min_inliers=s.redetect_inliers)
+                             self.camera, None, self._describe.ransac_px(2 * s.ransac_px),
+                             iterations=500, min_inliers=s.redetect_inliers)
         if found is None or found[0][2, 3] <= 0:
             return None
         T, inl = found
         return T, points[inl], pixels[inl]
-
-    def _redetect_px(self) -> float:
-        """The re-detection's RANSAC threshold: key points found on a frame scaled down
-        are placed only to a pixel or so of that scale."""
-        return 2 * self.settings.ransac_px * max(1.0, 0.5 / self._describe.scale)
 
     def _reseed(self, T: np.ndarray) -> None:
         """Follow the features of the view nearest ``T`` (and the key frame's)."""

@@ -117,6 +117,12 @@ class Describer:
         return cv2.resize(image, None, fx=self.scale, fy=self.scale,
                           interpolation=interpolation)
 
+    def ransac_px(self, full_px: float) -> float:
+        """A RANSAC threshold of ``full_px`` at full resolution, widened for key points
+        found on a frame scaled down: they are placed only to a pixel or so of that
+        scale."""
+        return full_px * max(1.0, 0.5 / self.scale)
+
     def describe(self, raw: np.ndarray, mask: np.ndarray | None = None):
         """``(pixels (K, 2), descriptors (K, D) or None)`` of the grey frame ``raw`` (as it
         came, inside ``mask``)."""
@@ -128,8 +134,7 @@ class Describer:
 
 
 def make_view(gray: np.ndarray, raw: np.ndarray, camera: CameraModel, T_cam_model: np.ndarray,
-              surface: ModelSurface, settings,
-              describer: Describer | None = None) -> ReferenceView | None:
+              surface: ModelSurface, settings, describer: Describer) -> ReferenceView | None:
     """A reference view of a frame at ``T_cam_model``; None when the model is not seen.
 
     Args:
@@ -139,7 +144,7 @@ def make_view(gray: np.ndarray, raw: np.ndarray, camera: CameraModel, T_cam_mode
         T_cam_model: its pose (the key frame's, or a confident one).
         surface: the model's surface.
         settings: :class:`.surface.SurfaceSettings` (``corners``, ``descriptor`` ...).
-        describer: the re-detection's key points (default: made from ``settings``).
+        describer: the re-detection's key points.
     """
     depth = surface.depth(camera, T_cam_model)
     mask = _usable_mask(depth, settings)
@@ -149,7 +154,6 @@ def make_view(gray: np.ndarray, raw: np.ndarray, camera: CameraModel, T_cam_mode
                                     settings.corner_spacing_px, mask=mask, blockSize=7)
     corners = (np.zeros((0, 2)) if found is None
                else found.reshape(-1, 2).astype(np.float64))
-    describer = describer or Describer(settings, gray.shape[0])
     described, descriptors = describer.describe(raw, mask)
     return ReferenceView(gray, np.asarray(T_cam_model, np.float64), corners,
                          _model_points(camera, T_cam_model, depth, corners),
@@ -157,12 +161,11 @@ def make_view(gray: np.ndarray, raw: np.ndarray, camera: CameraModel, T_cam_mode
 
 
 def match_views(raw: np.ndarray, views, settings,
-                describer: Describer | None = None) -> tuple[np.ndarray, np.ndarray]:
+                describer: Describer) -> tuple[np.ndarray, np.ndarray]:
     """Descriptor matches of the frame ``raw`` (as it came) against every view: (model
     points (N, 3), pixels (N, 2)). Each frame key point keeps its best match over all
     views that passes the ratio test.
     """
-    describer = describer or Describer(settings, raw.shape[0])
     pixels, descriptors = describer.describe(raw)
     if descriptors is None or not len(pixels):
         return np.zeros((0, 3)), np.zeros((0, 2))
