@@ -168,6 +168,7 @@ def replay_cores(recording_dir, spec: SurgerySpec, *, features: int = 160) -> di
     rows = []
     for stamp, msg in zip(stamps, images):
         outcome = session.process(frame_to_gray(msg), stamp)
+        session.settle()
         surface = outcome.surface
         result = registrar.register(outcome.result.points, outcome.result.visible, camera,
                                     None if surface is None else

@@ -199,6 +199,13 @@ class TrackingSession:
         return result, (f'resumed: {int(result.visible.sum())}/{len(result.visible)} '
                         'key points found again')
 
+    def settle(self) -> None:
+        """Wait for the work the surface features do beside the frames (a reference view,
+        a re-detection), so that it is ready for the next frame: a machine fast enough
+        for it, for evaluation and tests."""
+        if self.surface is not None:
+            self.surface.wait()
+
     def skip(self) -> None:
         """A frame that could not be decoded: it still counts in the stream's index."""
         self.frame_index += 1

@@ -14,7 +14,9 @@ features (:meth:`SurfaceTracker.follow`). Otherwise, every frame
 When too few features agree (an instrument, smoke, a cut, a restart) the organ is found
 again anywhere by descriptor matching (SIFT, :class:`.views.Describer`) against a bank of
 reference views with known poses (the key frame and views added while the pose was
-confident), verified by PnP-RANSAC.
+confident), verified by PnP-RANSAC. That search costs several frames' time: it runs in a
+helper thread on the newest lost frame, and the pose it finds is carried by the flow
+into the frame it is ready on, so that no frame waits for it.
 
 Convention: pixels ``(u, v)``; ``T_cam_model`` and model points in metres; stamps in ns.
 """
@@ -30,7 +32,7 @@ from ..geometry import (CameraModel, invert_pose, pose_from_rvec_tvec, project_p
                         reprojection_rms_px, rvec_tvec_from_pose)
 from ..errors import TrackingError
 from .reacquire import roi
-from .tracker import REDETECT_EVERY, highpass
+from .tracker import highpass
 from .views import DESCRIPTORS, Describer, ModelSurface, ReferenceView, make_view, match_views
 
 __all__ = ['SurfaceSettings', 'SurfaceResult', 'SurfaceTracker', 'predict_pose', 'fit_pose']
@@ -202,12 +204,12 @@ class SurfaceTracker:
         self._since_added = 0
         self._executor: ThreadPoolExecutor | None = None
         self._pending: Future | None = None   # a view being made
-        self._lost = 0                         # frames lost in a row
+        self._redetecting: Future | None = None   # a re-detection running
         self._placed = False                   # the features were placed by a pose
-        # Detectors are not shared between threads: one for the frames, one for the views
-        # made in the helper thread.
+        # Detectors are not shared between threads: one for the key frame, one for the
+        # helper thread (reference views, re-detections).
         self._describe = Describer(settings, camera.height)
-        self._describe_views = Describer(settings, camera.height)
+        self._describe_helper = Describer(settings, camera.height)
 
     @property
     def started(self) -> bool:
@@ -232,18 +234,18 @@ class SurfaceTracker:
         self._prev = view.gray
         self.poses = [(int(stamp_ns), np.asarray(T_cam_model, np.float64))]
         self._since_added = 0
-        self._pending = None
+        self._pending = self._redetecting = None
         return True
 
     def _view(self, gray, raw, T) -> ReferenceView | None:
         """A reference view (in the helper thread)."""
         return make_view(gray, raw, self.camera, T, self.surface, self.settings,
-                         self._describe_views)
+                         self._describe_helper)
 
     def follow(self, gray: np.ndarray, stamp_ns: int, T_cam_model: np.ndarray) -> None:
         """A frame whose pose is known otherwise (the cue, well tracked): the features are
         where that pose projects them, and no image work is done unless a view is due."""
-        self._prev, self._prev_raw, self._lost = None, gray, 0
+        self._prev, self._prev_raw = None, gray
         self._pixels, _ = project_points(self.camera, T_cam_model, self._points)
         self._placed = True
         self.poses = (self.poses + [(int(stamp_ns), T_cam_model)])[-2:]
@@ -255,33 +257,18 @@ class SurfaceTracker:
             self._prev = self._prepare(self._prev_raw)
         self._prev_raw = raw = gray
         gray = self._prepare(gray)
-        predicted = predict_pose(self.poses, stamp_ns)
-        pixels, ok = self._flow(gray, predicted)
-        T, inliers = self._pose(self._points[ok], pixels[ok], predicted)
-        if T is not None and self.settings.anchor:
-            # Frame-to-frame flow drifts; each feature is refined against the view it was
-            # seeded on, warped to this frame by the pose, and the pose solved again.
-            # Features placed by another pose (the cue's) start where the model, aligned
-            # by hand, puts them, not on their texture: the first refinement may move
-            # them further.
-            reach = self.settings.anchor_px * (PLACED_REACH if self._placed else 1)
-            pixels, ok = self._anchor(gray, T, pixels, ok, reach)
-            T, inliers = self._pose(self._points[ok], pixels[ok], T)
-        self._placed = False
+        redetected = self._take_redetection()
+        T, pixels, ok, inliers = self._step(gray, stamp_ns)
         if T is None:
-            # Matching the whole frame against the bank costs several frames' time: while
-            # lost, it is tried on every REDETECT_EVERY-th frame.
-            self._lost += 1
-            found = self._redetect(raw) if self._lost % REDETECT_EVERY == 1 else None
-            self._prev = gray
-            if found is None:
-                self._pixels = pixels
-                return SurfaceResult(np.zeros((0, 2)), np.zeros((0, 3)), None)
-            T, points, matched = found
-            self._lost = 0
-            self._reseed(T)
-            self.poses = [(int(stamp_ns), T)]
-            return SurfaceResult(matched, points, T, redetected=True)
+            self._prev, self._pixels = gray, pixels
+            # Matching the whole frame against the bank costs several frames' time: it runs
+            # beside the frames, on the newest one whenever it is free, and its pose is
+            # carried into the frame it is ready on (_take_redetection).
+            if self._redetecting is None:
+                self._redetecting = self._pool().submit(
+                    self._redetect_at, tuple(self.bank), raw.copy(), gray.copy(),
+                    int(stamp_ns))
+            return SurfaceResult(np.zeros((0, 2)), np.zeros((0, 3)), None)
         self._prev = gray
         agree = np.zeros(len(ok), bool)
         agree[np.flatnonzero(ok)[inliers]] = True
@@ -289,14 +276,60 @@ class SurfaceTracker:
         # Features that disagree are kept at their projection: they may come back.
         self._pixels = np.where(agree[:, None], pixels, projected)
         self.poses = (self.poses + [(int(stamp_ns), T)])[-2:]
-        self._lost = 0
-        result = SurfaceResult(pixels[agree], self._points[agree], T)
+        result = SurfaceResult(pixels[agree], self._points[agree], T, redetected)
         if agree.sum() < self.settings.features // 2:
             self._refill(T, agree)
         # Anchored features drift little: a pose that many of them agree on may add a
         # view, so that the bank keeps up with a camera that turns while the cue is hidden.
         self._maybe_add_view(gray, T, int(agree.sum()) // 2)
         return result
+
+    def _step(self, gray: np.ndarray, stamp_ns: int):
+        """Flow, pose, anchoring and the pose again from the previous frame into ``gray``
+        (prepared); ``(T or None, pixels, usable, inliers among the usable)``."""
+        predicted = predict_pose(self.poses, stamp_ns)
+        pixels, ok = self._flow(gray, predicted)
+        T, inliers = self._pose(self._points[ok], pixels[ok], predicted)
+        if T is not None and self.settings.anchor:
+            # Frame-to-frame flow drifts; each feature is refined against the view it was
+            # seeded on, warped to this frame by the pose, and the pose solved again.
+            # Features placed by another pose (the cue's, a re-detection's) start where
+            # that pose puts them, not on their texture: the first refinement may move
+            # them further.
+            reach = self.settings.anchor_px * (PLACED_REACH if self._placed else 1)
+            pixels, ok = self._anchor(gray, T, pixels, ok, reach)
+            T, inliers = self._pose(self._points[ok], pixels[ok], T)
+        self._placed = False
+        return T, pixels, ok, inliers
+
+    def _redetect_at(self, bank, raw: np.ndarray, gray: np.ndarray, stamp_ns: int):
+        """The pose of one frame found against ``bank`` (in the helper thread), with that
+        frame (prepared) and its stamp, or None."""
+        T = self._redetect(raw, bank)
+        return None if T is None else (T, gray, stamp_ns)
+
+    def _take_redetection(self) -> bool:
+        """A re-detection that is ready replaces the lost features: they are placed on
+        its frame by its pose and followed from that frame into the next as if it had
+        been the previous one. True when one did."""
+        if self._redetecting is None or not self._redetecting.done():
+            return False
+        found, self._redetecting = self._redetecting.result(), None
+        # A pose found since (the cue came back) is newer than the re-detection's frame.
+        if found is None or (self.poses and self.poses[-1][0] >= found[2]):
+            return False
+        T, gray, stamp = found
+        self._reseed(T)
+        self._prev, self._placed = gray, True
+        self.poses = [(stamp, T)]
+        return True
+
+    def wait(self) -> None:
+        """Let the helper thread finish what it has (a view, a re-detection): a machine
+        fast enough that its result is ready for the next frame (evaluation, tests)."""
+        for job in (self._pending, self._redetecting):
+            if job is not None:
+                job.exception()
 
     def _refill(self, T: np.ndarray, agree: np.ndarray) -> None:
         """Too few features agree (they left the view, or went under an instrument):
@@ -414,20 +447,20 @@ class SurfaceTracker:
             return None, np.zeros(m, bool)
         return T, agree
 
-    def _redetect(self, raw: np.ndarray):
-        """``(pose, model points, pixels)`` of the descriptor matches against the bank that
-        agree on a pose, or None."""
+    def _redetect(self, raw: np.ndarray, bank) -> np.ndarray | None:
+        """The pose on which the descriptor matches of ``raw`` against ``bank`` (reference
+        views) agree, or None."""
         s = self.settings
-        points, pixels = match_views(raw, self.bank, s, self._describe)
+        describe = self._describe_helper
+        points, pixels = match_views(raw, bank, s, describe)
         if len(points) < s.redetect_inliers:
             return None
         found = _ransac_pose(np.ascontiguousarray(points), np.ascontiguousarray(pixels),
-                             self.camera, None, self._describe.ransac_px(2 * s.ransac_px),
+                             self.camera, None, describe.ransac_px(2 * s.ransac_px),
                              iterations=500, min_inliers=s.redetect_inliers)
         if found is None or found[0][2, 3] <= 0:
             return None
-        T, inl = found
-        return T, points[inl], pixels[inl]
+        return found[0]
 
     def _reseed(self, T: np.ndarray) -> None:
         """Follow the features of the view nearest ``T`` (and the key frame's)."""

@@ -227,13 +227,21 @@ class KeypointTracker:
             if retry[1][:k].sum() > accept[:k].sum():
                 H, (points, accept, fb, ncc) = hint_H, retry
         if accept.sum() < 4:
-            # The frame-to-frame estimates misled the homography (e.g. after a jump).
-            H2 = (hint_H if hint_H is not None and H is not hint_H
-                  else self._relocate(raw, self._last_H))
-            retry = self._refine_all(gray, H2, estimate, np.zeros(n, bool),
-                                     hinted=H2 is hint_H)
-            if retry[1].sum() > accept.sum():
-                H, (points, accept, fb, ncc) = H2, retry
+            # The frame-to-frame estimates misled the homography (e.g. after a jump), or
+            # the pose's prediction did not lock on: the cue is searched around where it
+            # was last seen. While a hint stands in for the cue (it is under an
+            # instrument), that search runs on every REDETECT_EVERY-th miss only: it
+            # doubles a hidden cue's frame time.
+            H2 = None
+            if hint_H is not None and H is not hint_H:
+                H2 = hint_H
+            elif hint_H is None or self._hinted_misses % REDETECT_EVERY == 0:
+                H2 = self._relocate(raw, self._last_H)
+            if H2 is not None:
+                retry = self._refine_all(gray, H2, estimate, np.zeros(n, bool),
+                                         hinted=H2 is hint_H)
+                if retry[1].sum() > accept.sum():
+                    H, (points, accept, fb, ncc) = H2, retry
         if hint_H is not None and accept.sum() < 4:
             # The pose's prediction is not close enough to lock on: every few frames,
             # search each point around it at a few scales, as after a restart.

@@ -14,8 +14,9 @@ from overlay_nodes.imaging import frame_to_gray
 from overlay_nodes.io import bagio
 from overlay_nodes.registration import PnPRegistrar, RegistrationState
 from overlay_nodes.tracking.session import TrackingSession, TrackingState
-from overlay_nodes.tracking.surface import SurfaceSettings, predict_pose
+from overlay_nodes.tracking.surface import SurfaceSettings, SurfaceTracker, predict_pose
 from overlay_nodes.tracking.tracker import TrackerSettings
+from overlay_nodes.tracking.views import ModelSurface
 
 COVER_S = (1.0, 2.0)
 CUT = (75, 83)          # frames left out: a cut in the video
@@ -47,6 +48,7 @@ def _replay(bag, case_path, surface: SurfaceSettings):
     out = []
     for stamp, gray in frames:
         o = session.process(gray, stamp)
+        session.settle()
         features = None
         if o.surface is not None:
             features = (o.surface.pixels, o.surface.points)
@@ -82,6 +84,40 @@ def test_without_surface_features_the_hidden_cue_loses_the_pose(covered_surgery)
     rows = _replay(*covered_surgery, SurfaceSettings(features=0))
     hidden = [r for r in rows if COVER_S[0] + 0.1 <= r[0] < COVER_S[1]]
     assert sum(r[3] is not None for r in hidden) < 0.2 * len(hidden)
+
+
+def test_the_organ_is_found_again_beside_the_frames(covered_surgery):
+    """After a black frame the flow has nothing to follow: the next frame is lost too,
+    the organ is found again on it in the helper thread, and its pose is carried into the
+    frame after. A re-detection that a newer pose (the cue's) has overtaken is not used."""
+    bag, case_path = covered_surgery
+    case = load_case(case_path)
+    images, info, truth_msgs = read_stream(bag)
+    camera = CameraModel.from_info(info)
+    stamps = [bagio.stamp_ns(m.header.stamp) for m in images]
+    grays = [frame_to_gray(m) for m in images]
+    targets = target_points(case.targets[0].mesh, 300)
+    later = len(images) - 2
+    truth = pose_from_msg(truth_msgs[stamps[later + 1]].pose)
+
+    def lost_after_a_black_frame(overtaken: bool):
+        tracker = SurfaceTracker(ModelSurface.from_structures(case.structures), camera,
+                                 SurfaceSettings(features=160))
+        assert tracker.start(grays[0], stamps[0], case.keyframe_T_cam_model)
+        assert tracker.track(np.zeros_like(grays[0]), stamps[1]).T_cam_model is None
+        tracker.wait()                  # nothing is found on a black frame
+        lost = tracker.track(grays[later], stamps[later])
+        assert lost.T_cam_model is None and not lost.redetected
+        if overtaken:
+            tracker.follow(grays[later], stamps[later] + 1, truth)
+        tracker.wait()
+        return tracker.track(grays[later + 1], stamps[later + 1])
+
+    found = lost_after_a_black_frame(overtaken=False)
+    assert found.redetected and len(found.pixels) >= 30
+    assert tre_mm(found.T_cam_model, truth, targets) < 2.0
+    after = lost_after_a_black_frame(overtaken=True)
+    assert after.T_cam_model is not None and not after.redetected
 
 
 def test_constant_velocity_prediction():
@@ -130,6 +166,7 @@ def test_tracking_starts_from_a_key_frame_image_the_stream_never_shows(covered_s
     for msg in live:
         stamp = bagio.stamp_ns(msg.header.stamp)
         o = session.process(frame_to_gray(msg), stamp)
+        session.settle()
         if o.result is None:
             continue
         features = None if o.surface is None else (o.surface.pixels, o.surface.points)
