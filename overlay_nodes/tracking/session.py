@@ -23,7 +23,9 @@ import numpy as np
 
 from ..case import Case, cast_cue_points
 from ..errors import OverlayError
-from ..geometry import CameraModel, invert_pose, pose_distance, project_points, transform_points
+from ..geometry import (CameraModel, invert_pose, pose_distance, pose_spread_m, project_points,
+                        transform_points)
+from ..registration.pnp import PnPSettings
 from ..render.lens import lens_map
 from .resume_state import ResumeState
 from .surface import SurfaceResult, SurfaceSettings, SurfaceTracker, fit_pose, predict_pose
@@ -35,8 +37,11 @@ __all__ = ['TrackingSession', 'TrackingState', 'FrameOutcome', 'VIEW_KEEP_PERIOD
 # The confident pose is kept at most this often: each write costs some of the tracker's
 # frame time, and a restart takes longer than this anyway.
 VIEW_KEEP_PERIOD_S = 0.2
-# A cue whose points fit one pose this well gives the pose alone (pixels RMS).
+# A cue whose points fit one pose this well gives the pose alone (pixels RMS), unless
+# that pose is one the registration solves with the features (its join_spread_mm): a small
+# cue or an open stroke fits a pose that is still far off elsewhere on the organ.
 WELL_TRACKED_RMS_PX = 2.0
+WELL_CONSTRAINED_M = PnPSettings.join_spread_mm * 1e-3
 # The features' frame is corrected into the cue's by at most this much (points 3 cm from
 # the model origin, as the registration's jumps are measured): more means one of the two
 # poses was wrong when they were compared.
@@ -318,13 +323,19 @@ class TrackingSession:
                                    T_cam_model=self._corrected(surface.T_cam_model))
 
     def _cue_pose(self, result: TrackResult) -> np.ndarray | None:
-        """The pose of a well-tracked cue (most points, fitting one pose), or None."""
+        """The pose of a well-tracked cue (most points, fitting one pose that they pin
+        down), or None."""
         visible = result.visible
         if visible.sum() < max(6, 0.75 * len(visible)):
             return None
         prior = self.surface.poses[-1][1] if self.surface.poses else None
-        return fit_pose(self._cue_3d()[visible], result.points[visible], self.camera, prior,
-                        max_rms_px=WELL_TRACKED_RMS_PX)
+        points = self._cue_3d()[visible]
+        T = fit_pose(points, result.points[visible], self.camera, prior,
+                     max_rms_px=WELL_TRACKED_RMS_PX)
+        if T is None or pose_spread_m(self.camera, T, points,
+                                      radius=CORRECTION_RADIUS_M) > WELL_CONSTRAINED_M:
+            return None
+        return T
 
     def _hint(self, T: np.ndarray | None) -> np.ndarray | None:
         """The key frame's cue in a frame at pose ``T`` (a homography), or None."""

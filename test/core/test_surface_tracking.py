@@ -25,7 +25,9 @@ CUT = (75, 83)          # frames left out: a cut in the video
 @pytest.fixture(scope='module')
 def covered_surgery(tmp_path_factory):
     from overlay_nodes.synthetic.surgery import SurgerySpec, make_surgery
-    spec = SurgerySpec(width=480, height=270, seconds=3.2, fps=30.0, seed=5,
+    # At this size the cue pins its pose down and places the features until it is
+    # covered (docs/design.md, "drift through a long hide").
+    spec = SurgerySpec(width=640, height=360, seconds=3.2, fps=30.0, seed=5,
                        instrument=False, motion=1.4, cover_cue_s=COVER_S, drop_frames=CUT)
     bag, case = make_surgery(tmp_path_factory.mktemp('covered'), spec)
     return bag, case
