@@ -27,7 +27,7 @@ from ..geometry import CameraModel, pose_from_msg, project_points, transform_poi
 from ..imaging import frame_to_gray
 from ..io import bagio
 from ..registration import PnPRegistrar, RegistrationState
-from ..synthetic.surgery import SurgerySpec
+from ..synthetic.surgery import SurgerySpec, occluder_disc
 from ..tracking.session import TrackingSession
 from ..tracking.surface import SurfaceSettings
 from ..tracking.tracker import TrackerSettings
@@ -35,18 +35,19 @@ from .load import read_stream
 from .metrics import target_points, tre_mm
 from .runs import read_run
 
-__all__ = ['SPLITS', 'suite_spec', 'judge_run', 'replay_cores']
+__all__ = ['SPLITS', 'Trackable', 'suite_spec', 'judge_run', 'replay_cores']
 
 SPLITS = {'A': range(1, 9), 'B': range(101, 109)}
 REGISTERED = 1
 # A frame is trackable (the issue's "at least half of the cue or 30 surface features
 # visible") when half of the cue's points are in view and not under the occluder, or when
-# this many of SURFACE_SAMPLES points on the organ face the camera inside the view.
+# this many of SURFACE_SAMPLES points on the organ face the camera inside the view and
+# outside the occluder.
 SURFACE_SAMPLES = 300
 SURFACE_VISIBLE = 30
 
 
-class _Trackable:
+class Trackable:
     """Whether a frame at its true pose shows enough to track (see SURFACE_VISIBLE)."""
 
     def __init__(self, case: Case, spec: SurgerySpec, T_key_true: np.ndarray):
@@ -64,12 +65,24 @@ class _Trackable:
 
     def __call__(self, T_true: np.ndarray, t: float) -> bool:
         cover = self.spec.cover_cue_s
-        if not (len(cover) == 2 and cover[0] <= t < cover[1]) and \
-                self._in_view(T_true, self.cue).sum() >= len(self.cue) / 2:
+        covered = len(cover) == 2 and cover[0] <= t < cover[1]
+        if not covered and self._in_view(T_true, self.cue).sum() >= len(self.cue) / 2:
             return True
+        return self.surface_seen(T_true, t) >= SURFACE_VISIBLE
+
+    def surface_seen(self, T_true: np.ndarray, t: float) -> int:
+        """How many of the organ's sample points face the camera in view, and are not
+        under the occluder, at ``t`` seconds."""
         facing = np.einsum('ij,ij->i', transform_points(T_true, self.points),
                            self.normals @ T_true[:3, :3].T) < 0
-        return int((facing & self._in_view(T_true, self.points)).sum()) >= SURFACE_VISIBLE
+        seen = facing & self._in_view(T_true, self.points)
+        cover = self.spec.cover_cue_s
+        if len(cover) == 2 and cover[0] <= t < cover[1]:
+            centre, radius = occluder_disc(self.spec, project_points(self.camera, T_true,
+                                                                      self.cue)[0])
+            uv, _ = project_points(self.camera, T_true, self.points)
+            seen &= np.linalg.norm(uv - centre, axis=1) > radius
+        return int(seen.sum())
 
 
 def suite_spec(seed: int, *, width: int = 640, height: int = 360,
@@ -125,7 +138,7 @@ def judge_run(run_path, case_path, spec: SurgerySpec) -> dict:
 
     Returns:
         ``frames``, ``posed`` (share of frames with a pose), ``trackable`` (share of
-        frames that show enough to track, :class:`_Trackable`), ``posed_trackable``
+        frames that show enough to track, :class:`Trackable`), ``posed_trackable``
         (share of those with a pose), ``tre_p50`` / ``tre_p90``
         (where posed), ``keyframe_tre`` (the key frame's own error: the floor),
         ``recovery_frames`` (after the occluder leaves, frames until a REGISTERED pose
@@ -137,7 +150,7 @@ def judge_run(run_path, case_path, spec: SurgerySpec) -> dict:
     run = read_run(run_path)
     targets = target_points(case.targets[0].mesh, 500)
     key = run.frames[0]
-    trackable = _Trackable(case, spec, key.T_true)
+    trackable = Trackable(case, spec, key.T_true)
     rows = []
     for f in run.frames:
         tre = (tre_mm(f.T_est, f.T_true, targets)
@@ -164,7 +177,7 @@ def replay_cores(recording_dir, spec: SurgerySpec, *, features: int = 160) -> di
     session.set_camera(camera)
     registrar = PnPRegistrar(np.concatenate(cast_cue_points(case, camera)),
                              case.keyframe_T_cam_model)
-    trackable = _Trackable(case, spec, pose_from_msg(truth[stamps[0]].pose))
+    trackable = Trackable(case, spec, pose_from_msg(truth[stamps[0]].pose))
     rows = []
     for stamp, msg in zip(stamps, images):
         outcome = session.process(frame_to_gray(msg), stamp)

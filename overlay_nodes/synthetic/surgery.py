@@ -21,7 +21,8 @@ from .conditions import Breathing, Smoke, exposure_gain, motion_blur, smoke_opac
 from .endoscope import EndoscopeOptics, SceneObject, render_frame
 from .texture import make_tissues
 
-__all__ = ['SurgerySpec', 'camera_path', 'instrument_pose', 'make_surgery', 'STRUCTURE_COLORS']
+__all__ = ['SurgerySpec', 'camera_path', 'instrument_pose', 'make_surgery', 'occluder_disc',
+           'STRUCTURE_COLORS']
 
 STRUCTURE_COLORS = {
     'prostate': [0.95, 0.55, 0.25],
@@ -355,6 +356,14 @@ def _misaligned(T: np.ndarray, error: tuple[float, float], rng) -> np.ndarray:
     return make_pose(R @ T[:3, :3], T[:3, 3] + shift / np.linalg.norm(shift) * mm * 1e-3)
 
 
+def occluder_disc(spec: SurgerySpec, cue_uv: np.ndarray) -> tuple[np.ndarray, float]:
+    """The occluder's disc over a cue whose points are seen at ``cue_uv`` (N, 2): its
+    centre and radius in pixels."""
+    centre = cue_uv.mean(0)
+    return centre, float(1.35 * np.max(np.linalg.norm(cue_uv - centre, axis=1))
+                         + 0.02 * spec.width)
+
+
 def _cover(spec: SurgerySpec, camera: CameraModel, T_key: np.ndarray, case):
     """A function that paints an occluder (a dull grey, textured instrument-like disc)
     over every cue of a frame at its true pose ``T``."""
@@ -364,8 +373,7 @@ def _cover(spec: SurgerySpec, camera: CameraModel, T_key: np.ndarray, case):
 
     def paint(rgb: np.ndarray, T: np.ndarray) -> None:
         uv, _ = project_points(camera, T, points)
-        centre = uv.mean(0)
-        radius = 1.35 * np.max(np.linalg.norm(uv - centre, axis=1)) + 0.02 * spec.width
+        centre, radius = occluder_disc(spec, uv)
         yy, xx = np.ogrid[:spec.height, :spec.width]
         inside = (xx - centre[0]) ** 2 + (yy - centre[1]) ** 2 <= radius ** 2
         rgb[inside] = texture[inside, None].astype(np.uint8)

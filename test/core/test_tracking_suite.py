@@ -6,10 +6,13 @@ registered by the cores, every frame.
 It holds the suite's targets but one: the median TRE is held within 0.5 mm of the key
 frame's own error, where the target is 0.3 mm (this recording: about 0.4). The whole
 suite's figures, most of them short of the targets, are in docs/benchmarks.md."""
+import dataclasses
+
 import pytest
 
-from overlay_nodes.evaluation.suite import SPLITS, replay_cores, suite_spec
-from overlay_nodes.synthetic.surgery import make_surgery
+from overlay_nodes.case import load_case
+from overlay_nodes.evaluation.suite import SPLITS, Trackable, replay_cores, suite_spec
+from overlay_nodes.synthetic.surgery import camera_path, make_surgery
 
 SEED = 1      # split A: the tuning split
 
@@ -42,3 +45,17 @@ def test_without_surface_features_the_occluded_cue_loses_the_pose(recording):
     figures = replay_cores(out, spec, features=0)
     hidden = (spec.cover_cue_s[1] - spec.cover_cue_s[0]) / spec.seconds
     assert figures['posed'] <= 1 - 0.8 * hidden, figures
+
+
+def test_what_lies_under_the_occluder_is_not_counted_as_seen(recording):
+    """A frame counts as trackable by the organ's points in view; under the occluder they
+    are not seen."""
+    out, spec = recording
+    case = load_case(out / 'case' / 'case.yaml')
+    t = sum(spec.cover_cue_s) / 2
+    T_key, T = camera_path(spec, 0.0), camera_path(spec, t)
+    seen = Trackable(case, spec, T_key).surface_seen(T, t)
+    uncovered = Trackable(case, dataclasses.replace(spec, cover_cue_s=()), T_key)
+    assert 0 < seen < uncovered.surface_seen(T, t)
+    assert Trackable(case, spec, T_key).surface_seen(T, spec.cover_cue_s[1]) == \
+        uncovered.surface_seen(T, spec.cover_cue_s[1])
