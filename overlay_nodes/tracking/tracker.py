@@ -230,8 +230,8 @@ class KeypointTracker:
             # The frame-to-frame estimates misled the homography (e.g. after a jump), or
             # the pose's prediction did not lock on: the cue is searched around where it
             # was last seen. While a hint stands in for the cue (it is under an
-            # instrument), that search runs on every REDETECT_EVERY-th miss only: it
-            # doubles a hidden cue's frame time.
+            # instrument), that search runs on every REDETECT_EVERY-th miss only: each
+            # try adds a refinement to a hidden cue's frame.
             H2 = None
             if hint_H is not None and H is not hint_H:
                 H2 = hint_H
