@@ -58,16 +58,15 @@ class Trackable:
         self.points, faces = trimesh.sample.sample_surface(mesh, SURFACE_SAMPLES, seed=0)
         self.normals = mesh.face_normals[faces]
 
-    def _in_view(self, T: np.ndarray, points: np.ndarray) -> np.ndarray:
-        uv, depth = project_points(self.camera, T, points)
+    def _in_view(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
         w, h = self.camera.width, self.camera.height
         return (depth > 0) & np.all((uv >= 0) & (uv <= [w - 1, h - 1]), axis=1)
 
     def __call__(self, T_true: np.ndarray, t: float) -> bool:
-        cover = self.spec.cover_cue_s
-        covered = len(cover) == 2 and cover[0] <= t < cover[1]
-        if not covered and self._in_view(T_true, self.cue).sum() >= len(self.cue) / 2:
-            return True
+        if not self.spec.cue_covered(t):
+            cue_seen = self._in_view(*project_points(self.camera, T_true, self.cue))
+            if cue_seen.sum() >= len(self.cue) / 2:
+                return True
         return self.surface_seen(T_true, t) >= SURFACE_VISIBLE
 
     def surface_seen(self, T_true: np.ndarray, t: float) -> int:
@@ -75,12 +74,11 @@ class Trackable:
         under the occluder, at ``t`` seconds."""
         facing = np.einsum('ij,ij->i', transform_points(T_true, self.points),
                            self.normals @ T_true[:3, :3].T) < 0
-        seen = facing & self._in_view(T_true, self.points)
-        cover = self.spec.cover_cue_s
-        if len(cover) == 2 and cover[0] <= t < cover[1]:
+        uv, depth = project_points(self.camera, T_true, self.points)
+        seen = facing & self._in_view(uv, depth)
+        if self.spec.cue_covered(t):
             centre, radius = occluder_disc(self.spec, project_points(self.camera, T_true,
                                                                       self.cue)[0])
-            uv, _ = project_points(self.camera, T_true, self.points)
             seen &= np.linalg.norm(uv - centre, axis=1) > radius
         return int(seen.sum())
 

@@ -85,6 +85,11 @@ class SurgerySpec:
     def num_frames(self) -> int:
         return int(round(self.seconds * self.fps))
 
+    def cue_covered(self, t: float) -> bool:
+        """Whether the occluder is over the cue at ``t`` seconds (``cover_cue_s``)."""
+        cover = self.cover_cue_s
+        return len(cover) == 2 and cover[0] <= t < cover[1]
+
     def camera(self) -> CameraModel:
         """The camera of the images as they are written (distorted unless rectified)."""
         f = self.focal_px or 0.82 * self.width
@@ -253,7 +258,7 @@ def make_surgery(out_dir, spec: SurgerySpec = SurgerySpec(),
                              right_names))
             for T_eye, tool_eye, eye_header, eye_info, names in eyes:
                 rgb = draw(T_eye, tool_eye, lambda v: breathing(v, t), _optics(spec, T_eye))
-                if len(spec.cover_cue_s) == 2 and spec.cover_cue_s[0] <= t < spec.cover_cue_s[1]:
+                if spec.cue_covered(t):
                     cover(rgb, T_eye)
                 rgb = effects(rgb, t)
                 _write_frame(bag, spec, t_ns, eye_header, rgb, eye_info, names)
