@@ -47,6 +47,13 @@ class FrameResult:
 JUMP_RADIUS_M = 0.03   # lever arm turning a rotation into metres, as in PnP's continuity
 
 
+def spread_m(camera: CameraModel, T: np.ndarray, points: np.ndarray) -> float:
+    """How far the pose that ``points`` give spreads at 1 px (:func:`pose_spread_m` at
+    :data:`JUMP_RADIUS_M`): what ``join_spread_mm`` and ``doubt_spread_mm`` are
+    compared with."""
+    return pose_spread_m(camera, T, points, radius=JUMP_RADIUS_M)
+
+
 class _Continuity:
     """The previous pose and the judgement of a new one against it (points 3 cm from the
     model origin measure the motion).
@@ -121,10 +128,6 @@ class PnPRegistrar:
         self.join_spread_m = settings.join_spread_mm * 1e-3
         self.doubt_spread_m = settings.doubt_spread_mm * 1e-3
 
-    @staticmethod
-    def _spread_m(camera: CameraModel, T: np.ndarray, points: np.ndarray) -> float:
-        return pose_spread_m(camera, T, points, radius=JUMP_RADIUS_M)
-
     def register(self, points_2d: np.ndarray, visible: np.ndarray, camera: CameraModel,
                  features: tuple[np.ndarray, np.ndarray] | None = None) -> FrameResult:
         """Register one frame from its tracked key points (N, 2) and visibility (N,), and
@@ -158,7 +161,7 @@ class PnPRegistrar:
             except RegistrationError as exc:
                 error = exc
             if res is not None and len(fpx):
-                cue_spread = self._spread_m(camera, res.T_cam_model, obj[res.inliers])
+                cue_spread = spread_m(camera, res.T_cam_model, obj[res.inliers])
             joined = len(fpx) > 0 and (res is None or cue_spread > self.join_spread_m)
         if joined:
             try:
@@ -180,7 +183,7 @@ class PnPRegistrar:
         on_features = res.inliers[res.inliers >= w * k] - w * k if m else np.zeros(0, int)
         inliers, feature_inliers = len(on_cue), len(on_features)
         # The cue's own pose was measured already when the features did not join it.
-        spread = cue_spread if cue_spread is not None and not m else self._spread_m(
+        spread = cue_spread if cue_spread is not None and not m else spread_m(
             camera, res.T_cam_model, np.vstack([obj[on_cue], fpts[on_features]]))
         loose = spread > self.doubt_spread_m
         # Without the cue the pose is the features' alone: they cover a wide area of the

@@ -23,8 +23,8 @@ import numpy as np
 
 from ..case import Case, cast_cue_points
 from ..errors import OverlayError
-from ..geometry import (CameraModel, invert_pose, pose_distance, pose_spread_m, project_points,
-                        transform_points)
+from ..geometry import CameraModel, invert_pose, pose_distance, project_points, transform_points
+from ..registration.frames import JUMP_RADIUS_M, spread_m
 from ..registration.pnp import PnPSettings
 from ..render.lens import lens_map
 from .resume_state import ResumeState
@@ -46,7 +46,6 @@ WELL_CONSTRAINED_M = PnPSettings.join_spread_mm * 1e-3
 # the model origin, as the registration's jumps are measured): more means one of the two
 # poses was wrong when they were compared.
 MAX_CORRECTION_M = 0.005
-CORRECTION_RADIUS_M = 0.03
 
 
 class TrackingState(enum.IntEnum):
@@ -303,7 +302,7 @@ class TrackingSession:
         surface = self.surface.track(gray, stamp_ns)
         if T_cue is not None and surface.T_cam_model is not None:
             D = invert_pose(surface.T_cam_model) @ T_cue
-            far = pose_distance(np.eye(4), D, radius=CORRECTION_RADIUS_M) > MAX_CORRECTION_M
+            far = pose_distance(np.eye(4), D, radius=JUMP_RADIUS_M) > MAX_CORRECTION_M
             self.correction = None if far else D
         if surface.redetected:
             self.correction = None       # found again from the bank: another frame
@@ -332,8 +331,7 @@ class TrackingSession:
         points = self._cue_3d()[visible]
         T = fit_pose(points, result.points[visible], self.camera, prior,
                      max_rms_px=WELL_TRACKED_RMS_PX)
-        if T is None or pose_spread_m(self.camera, T, points,
-                                      radius=CORRECTION_RADIUS_M) > WELL_CONSTRAINED_M:
+        if T is None or spread_m(self.camera, T, points) > WELL_CONSTRAINED_M:
             return None
         return T
 
