@@ -8,10 +8,12 @@ surface.features: 160); with --compare-without-features each is also replayed wi
 off, as they are by default. Prints a table, writes OUT/suite_<split>.json and a plot.
 With --cores the recordings are tracked and registered by the cores in this process,
 every frame in turn: the method's figures, whatever the machine's speed (through the
-graph a busy tracker skips frames).
+graph a busy tracker skips frames). --seeds runs other seeds instead, to tune on more
+than split A (never split B's).
 
     python bench/tracking_suite.py --split B --out out/suite      # about 1 min a recording
     python bench/tracking_suite.py --split B --out out/suite --cores
+    python bench/tracking_suite.py --seeds 9 10 11 12 13 14 15 16 --out out/suite --cores
 """
 from __future__ import annotations
 
@@ -48,6 +50,9 @@ def main(argv=None) -> int:
     p.add_argument('--split', choices=sorted(SPLITS), default='B')
     p.add_argument('--out', default='out/suite')
     p.add_argument('--limit', type=int, default=0, help='first N recordings only (0: all)')
+    p.add_argument('--seeds', type=int, nargs='+', default=None,
+                   help="these seeds instead of the split's (e.g. more to tune on; "
+                   "never split B's)")
     p.add_argument('--compare-without-features', action='store_true')
     p.add_argument('--cores', action='store_true',
                    help='track and register in this process, every frame (no graph)')
@@ -59,7 +64,9 @@ def main(argv=None) -> int:
     variants = {'features': features}
     if a.compare_without_features:
         variants['cue only'] = None
-    seeds = list(SPLITS[a.split])[:a.limit or None]
+    if a.seeds and set(a.seeds) & set(SPLITS['B']):
+        p.error("--seeds: split B's seeds are reported, not tuned on: use --split B")
+    seeds = (a.seeds or list(SPLITS[a.split]))[:a.limit or None]
     results = []
     for k, seed in enumerate(seeds):
         spec = suite_spec(seed)
@@ -105,9 +112,9 @@ def main(argv=None) -> int:
               f"{int((back <= 3).sum())}/{len(rs)}, p95 {np.percentile(back, 95):.0f}; "
               f"median TRE over the key frame's {np.median(excess):+.2f} mm; "
               f"wrong REGISTERED {100 * max(r['wrong_registered'] for r in rs):.1f}% at most")
-    stem = f'suite_{a.split}' + ('_cores' if a.cores else '')
+    stem = ('suite_seeds' if a.seeds else f'suite_{a.split}') + ('_cores' if a.cores else '')
     (out / f'{stem}.json').write_text(json.dumps(results, indent=2))
-    _plot(results, out / f'{stem}.png', a.split)
+    _plot(results, out / f'{stem}.png', 'of --seeds' if a.seeds else a.split)
     print(f'results: {out / f"{stem}.json"}, plot: {out / f"{stem}.png"}')
     return 0
 
