@@ -27,16 +27,23 @@ __all__ = ['RegistrationSession', 'method_settings']
 
 def method_settings(pnp: PnPSettings, silhouette) -> object:
     """The per-frame options of every method: one sharp level from the previous pose
-    (``silhouette`` is :class:`overlay_nodes.settings.SilhouetteSettings`)."""
+    (``silhouette`` is :class:`overlay_nodes.settings.SilhouetteSettings`).
+
+    In a sequence ``hybrid`` runs one level whether PnP finds a pose or not (then from the
+    previous pose) and does not retry: the frame's time is one level's, and a pose that
+    agrees poorly is judged by the registrar (its IoU limits and the jump check). Its mask
+    is drawn from the tracked points, so it has no unknown occluder to look for.
+    """
     from .single import MethodSettings   # torch only where a silhouette method runs
     base = MethodSettings()
     level = ((silhouette.grid_px, silhouette.sigma, silhouette.iterations),)
+    hybrid = dataclasses.replace(base.hybrid, levels=level, occlusion_from_level=1)
     return MethodSettings(
         pnp=pnp,
         adam=dataclasses.replace(base.adam, grid_px=silhouette.grid_px,
                                  sigma=silhouette.sigma, steps=silhouette.adam_steps),
-        lm=dataclasses.replace(base.lm, levels=level, align_moments=False),
-        hybrid=dataclasses.replace(base.hybrid, levels=level))
+        lm=dataclasses.replace(base.lm, levels=level, align_centroid=False),
+        hybrid=hybrid, hybrid_retry_iou=0.0, hybrid_from_start=hybrid)
 
 
 class RegistrationSession:

@@ -74,8 +74,9 @@ class LMSettings:
     margin: float = 0.3
     occlusion_px: float = 2.0        # an unexplained empty region this deep (grid px) inside
                                      # the cue's silhouette is taken for an occluder
+    occlusion_from_level: int = 1    # looked for from this level on (once the cue is near)
     min_step: float = 1e-7           # stop a level when the step is this small (rad or m)
-    align_moments: bool = True       # start by matching the silhouette's centroid and area
+    align_centroid: bool = True      # start by turning the silhouette's centroid onto the mask's
     fd_step: float = 2e-5            # finite-difference step of the Jacobian (rad, m)
     matched_target: bool = True      # compare with the mask given the render's edge profile
 
@@ -374,47 +375,34 @@ def _lm_level(res: _Residuals, settings: LMSettings, iterations: int
     return _pose(R, t), cost, renders
 
 
-def _moments(image: np.ndarray, grid: Grid) -> tuple[float, np.ndarray, np.ndarray]:
-    """Area (grid px), centroid (image px) and 2x2 covariance (grid px^2) of a coverage."""
+def _centroid(image: np.ndarray, grid: Grid) -> np.ndarray:
+    """Centroid (image px) of a coverage on ``grid``."""
     m = cv2.moments(image.astype(np.float32))
     if m['m00'] <= 1e-6:
         raise RegistrationError('the cue projects to no pixel at the start pose')
-    centroid = grid.to_image(np.array([[m['m10'] / m['m00'], m['m01'] / m['m00']]]))[0]
-    cov = np.array([[m['mu20'], m['mu11']], [m['mu11'], m['mu02']]]) / m['m00']
-    return m['m00'], centroid, cov
+    return grid.to_image(np.array([[m['m10'] / m['m00'], m['m01'] / m['m00']]]))[0]
 
 
-def align_moments(problem: SilhouetteProblem, T: np.ndarray, *, grid_px: int = 96,
-                  sigma: float = 0.5) -> np.ndarray:
-    """Move ``T`` so that the cue's silhouette has the mask's centroid, area and axes.
+def align_centroid(problem: SilhouetteProblem, T: np.ndarray, *, grid_px: int = 96,
+                   sigma: float = 0.5) -> np.ndarray:
+    """Turn the camera about its centre until the cue's silhouette has the mask's centroid,
+    both measured over the pixels :meth:`SilhouetteProblem.trusted` keeps.
 
-    The camera turns about its centre until the silhouette's centroid is on the mask's;
-    the cue slides along its viewing ray until the areas agree; if both are elongated,
-    it turns about that ray until the principal axes agree (the smaller of the two turns).
-    Both are measured over the pixels :meth:`SilhouetteProblem.trusted` keeps.
+    Only the centroid: the mask may be a part of the cue (hidden by the organ, an
+    instrument or the border), and then its area and principal axes are not the cue's;
+    matching them too moved partly hidden cues' starts far off.
     """
     grid = problem.grid(T, grid_px, 0.3)
     trusted = problem.trusted(T, grid, sigma)
-    a_r, c_r, cov_r = _moments(problem.render_at(T, grid, sigma).numpy() * trusted, grid)
-    a_t, c_t, cov_t = _moments(problem.target(grid).numpy() * trusted, grid)
+    c_r = _centroid(problem.render_at(T, grid, sigma).numpy() * trusted, grid)
+    c_t = _centroid(problem.target(grid).numpy() * trusted, grid)
     Kinv = np.linalg.inv(problem.K)
     r_r, r_t = (Kinv @ np.r_[c, 1.0] for c in (c_r, c_t))
     r_r, r_t = r_r / np.linalg.norm(r_r), r_t / np.linalg.norm(r_t)
     axis = np.cross(r_r, r_t)
     angle = np.arctan2(np.linalg.norm(axis), r_r @ r_t)
     turn = cv2.Rodrigues(axis / max(np.linalg.norm(axis), 1e-12) * angle)[0]
-    T = make_pose(turn @ T[:3, :3], turn @ T[:3, 3])
-    c = T[:3, :3] @ problem.centroid + T[:3, 3]
-    T[:3, 3] += (np.sqrt(a_r / a_t) - 1.0) * c
-    e_r, v_r = np.linalg.eigh(cov_r)
-    e_t, v_t = np.linalg.eigh(cov_t)
-    if e_r[1] > 2.0 * e_r[0] and e_t[1] > 2.0 * e_t[0]:
-        d = np.arctan2(v_t[1, 1], v_t[0, 1]) - np.arctan2(v_r[1, 1], v_r[0, 1])
-        d = (d + np.pi / 2) % np.pi - np.pi / 2        # an axis has no sign
-        ray = c / np.linalg.norm(c)
-        spin = cv2.Rodrigues(ray * d)[0]
-        T = make_pose(spin @ T[:3, :3], spin @ (T[:3, 3] - c) + c)
-    return T
+    return make_pose(turn @ T[:3, :3], turn @ T[:3, 3])
 
 
 def fit_lm(problem: SilhouetteProblem, T_init: np.ndarray,
@@ -426,16 +414,17 @@ def fit_lm(problem: SilhouetteProblem, T_init: np.ndarray,
     """
     T = T_prior = np.asarray(T_init, dtype=np.float64)
     renders, history = 0, []
-    if settings.align_moments:
-        T = align_moments(problem, T)
+    if settings.align_centroid:
+        T = align_centroid(problem, T)
         renders += 1
     grid = res = None
     for level, (long_side, sigma, iterations) in enumerate(settings.levels):
         grid = problem.grid(T, long_side, settings.margin)
-        # Unknown occluders are looked for once the first level has brought the cue near.
+        # Unknown occluders are looked for once the cue is near (from a far start, after
+        # the first level).
         res = _Residuals(problem, T, grid, sigma, settings, T_prior,
-                         unexplained=settings.occlusion_px * long_side
-                         / settings.levels[0][0] if level else 0.0)
+                         unexplained=settings.occlusion_px * long_side / settings.levels[0][0]
+                         if level >= settings.occlusion_from_level else 0.0)
         T, cost, n = _lm_level(res, settings, iterations)
         renders += n
         history.append(cost)

@@ -47,9 +47,16 @@ class MethodSettings:
     pnp: PnPSettings = PnPSettings()
     adam: AdamSettings = AdamSettings()
     lm: LMSettings = LMSettings()
-    # From a PnP start one sharp level is enough; the key points replace the prior.
+    # From a PnP start one sharp level is enough; the key points replace the prior, and an
+    # unknown occluder is looked for at once (the start is near).
     hybrid: LMSettings = LMSettings(levels=((160, 0.5, 2),), prior_weight=0.0,
-                                    align_moments=False)
+                                    align_centroid=False, occlusion_px=6.0,
+                                    occlusion_from_level=0)
+    # Where PnP finds no pose, or its refined silhouette agrees poorly with the mask (few or
+    # wrong key points), ``hybrid`` also runs the whole coarse-to-fine refinement from the
+    # start pose, key points included, and keeps the pose whose silhouette agrees better.
+    hybrid_retry_iou: float = 0.8
+    hybrid_from_start: LMSettings = LMSettings()
 
 
 @dataclass(frozen=True)
@@ -96,13 +103,26 @@ def register_frame(method: str, frame: FrameInput,
     elif method == 'lm':
         fit = fit_lm(_problem(frame, keypoints=False), T_init, settings.lm)
     else:
-        start, rms = T_init, float('nan')
-        try:
-            pnp = solve_pnp(frame.keypoints_3d, frame.keypoints_2d, frame.camera,
-                            previous=T_init, settings=settings.pnp)
-            start, rms = pnp.T_cam_model, pnp.rms_px
-        except RegistrationError:
-            pass    # too few or inconsistent key points: the silhouette starts at T_init
-        fit = fit_lm(_problem(frame, keypoints=True), start, settings.hybrid)
-        return SingleResult(fit.T_cam_model, method, fit.loss, fit.iou, rms, fit.renders)
+        return _hybrid(frame, T_init, settings)
     return SingleResult(fit.T_cam_model, method, fit.loss, fit.iou, renders=fit.renders)
+
+
+def _hybrid(frame: FrameInput, T_init: np.ndarray, settings: MethodSettings) -> SingleResult:
+    """PnP, then one sharp silhouette level from its pose; from the start pose through every
+    level instead where PnP failed or its silhouette agrees poorly (IoU on the trusted
+    pixels), keeping the better-agreeing pose."""
+    problem = _problem(frame, keypoints=True)
+    fit, rms, renders = None, float('nan'), 0
+    try:
+        pnp = solve_pnp(frame.keypoints_3d, frame.keypoints_2d, frame.camera,
+                        previous=T_init, settings=settings.pnp)
+        fit, rms = fit_lm(problem, pnp.T_cam_model, settings.hybrid), pnp.rms_px
+        renders = fit.renders
+    except RegistrationError:
+        pass    # too few or inconsistent key points
+    if fit is None or fit.iou < settings.hybrid_retry_iou:
+        alt = fit_lm(problem, T_init, settings.hybrid_from_start)
+        renders += alt.renders
+        if fit is None or alt.iou > fit.iou:
+            fit, rms = alt, float('nan')
+    return SingleResult(fit.T_cam_model, 'hybrid', fit.loss, fit.iou, rms, renders)

@@ -68,7 +68,7 @@ class VariedSplit:
 
 
 VARIED_SPLITS = {
-    'param': VariedSplit(scenes=30, repeats=2, seed=3001),
+    'param': VariedSplit(scenes=150, repeats=2, seed=3001),
     'test': VariedSplit(scenes=80, repeats=2, seed=4004),
 }
 

@@ -176,6 +176,28 @@ def test_round_trip_recovers_the_pose(seed):
     assert adam.loss < adam.history[0]
 
 
+def test_the_hybrid_falls_back_on_the_silhouette_where_pnp_has_too_few_points():
+    rng = np.random.default_rng(14)
+    scene = make_scene(rng)
+    while scene is None:
+        scene = make_scene(rng)
+    T_world_cam = _look_from(scene, 0.08)
+    T_true = invert_pose(T_world_cam)
+    mask = rasterize(CAMERA, transform_points(T_true, scene.cue.vertices), scene.cue.faces,
+                     cull_backfaces=False).face_index[0] >= 0
+    T_init = _perturbed(T_world_cam, SPLITS['test'], rng)
+    pts = target_points(scene.organ, 100, seed=14)
+    # Three key points, one of them 30 px off: PnP needs four.
+    k3 = np.ascontiguousarray(scene.boundary[:3], dtype=np.float64)
+    k2 = project_points(CAMERA, T_true, k3)[0] + [[30.0, 0.0], [0, 0], [0, 0]]
+    frame = FrameInput(CAMERA, scene.cue.vertices, scene.cue.faces, mask, k3, k2, T_init)
+    start = tre_mm(T_init, T_true, pts)
+    assert start > 2.0
+    fit = register_frame('hybrid', frame)
+    assert tre_mm(fit.T_cam_model, T_true, pts) < min(0.5, start / 5)
+    assert fit.iou > 0.9
+
+
 def _registrar(scene, method='hybrid'):
     """A ``method`` registrar whose key frame is ``scene`` seen from 7 cm; (registrar, pose,
     the key frame's drawing (N, 2)). Its mask is the drawn ring, its mesh the whole patch:
