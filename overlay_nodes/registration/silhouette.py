@@ -72,7 +72,7 @@ class LMSettings:
     huber_px: float = 2.0            # key point residuals beyond this (grid px) count linearly
     damping: float = 1e-3            # initial lambda, relative to diag(J^T J)
     margin: float = 0.3
-    occlusion_px: float = 2.0        # an unexplained empty region this deep (grid px) inside
+    occlusion_px: float = 0.5        # an unexplained empty region this deep (grid px) inside
                                      # the cue's silhouette is taken for an occluder
     occlusion_from_level: int = 1    # looked for from this level on (once the cue is near)
     min_step: float = 1e-7           # stop a level when the step is this small (rad or m)

@@ -55,7 +55,7 @@ class MethodSettings:
     # Where PnP finds no pose, or its refined silhouette agrees poorly with the mask (few or
     # wrong key points), ``hybrid`` also runs the whole coarse-to-fine refinement from the
     # start pose, key points included, and keeps the pose whose silhouette agrees better.
-    hybrid_retry_iou: float = 0.8
+    hybrid_retry_iou: float = 0.9
     hybrid_from_start: LMSettings = LMSettings()
 
 
