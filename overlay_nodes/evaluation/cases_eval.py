@@ -19,9 +19,11 @@ from .breakdown import breakdown, format_breakdown, read_factors
 from .cases_io import read_cases, read_results, read_truth
 from .metrics import camera_errors, tre_mm
 
-__all__ = ['FAIL_TRE_MM', 'PAPER', 'evaluate', 'summary', 'main']
+__all__ = ['FAIL_TRE_MM', 'NEAR_START_MM', 'PAPER', 'evaluate', 'summary', 'main']
 
 FAIL_TRE_MM = 10.0
+# A start this near (TRE) should be improved on by any method worth running.
+NEAR_START_MM = 6.0
 # Bender et al. 2025, synthetic experiment (median): initial -> aligned.
 PAPER = {'translation_mm': (4.86, 3.04), 'rotation_deg': (3.66, 1.43), 'tre_mm': (None, 6.11)}
 
@@ -59,7 +61,8 @@ def evaluate(cases_path, results: dict[str, np.ndarray | None]) -> dict[str, np.
 
 
 def summary(errors: dict[str, np.ndarray]) -> dict:
-    """Medians, p75, p90 per error; the failure rate."""
+    """Medians, p75, p90 per error; the failure rate; the share of the cases starting
+    within ``NEAR_START_MM`` TRE that the method brought nearer (None if there are none)."""
     out = {'cases': int(len(errors['ids']))}
     for key in ('translation_mm', 'rotation_deg', 'tre_mm'):
         for stage in ('init', 'est'):
@@ -69,7 +72,14 @@ def summary(errors: dict[str, np.ndarray]) -> dict:
                                      for q, p in (('p50', 50), ('p75', 75), ('p90', 90))}
     tre = errors['est_tre_mm']
     out['failure_rate'] = round(float(np.mean(~(tre <= FAIL_TRE_MM))), 4)
+    near = errors['init_tre_mm'] < NEAR_START_MM
+    out['improved_near_start'] = round(float(np.mean(tre[near] < errors['init_tre_mm'][near])),
+                                       4) if near.any() else None
     return out
+
+
+def _share(value: float | None) -> str:
+    return '-' if value is None else f'{100 * value:.1f}%'
 
 
 def _times(path) -> list[float]:
@@ -133,7 +143,7 @@ def main(argv=None) -> int:
     (out / 'summary.json').write_text(json.dumps(report, indent=2))
     _plot(per_method, out / 'boxplot.png')
     print(f'{"method":<12}{"cases":>7}{"t init":>8}{"t est":>8}{"r init":>8}{"r est":>8}'
-          f'{"TRE in":>8}{"TRE":>8}{"TRE p90":>9}{"fail":>7}{"s/case":>8}')
+          f'{"TRE in":>8}{"TRE":>8}{"TRE p90":>9}{"fail":>7}{"s/case":>8}{"better":>8}')
     for name, r in report.items():
         if name == 'paper':
             continue
@@ -142,9 +152,11 @@ def main(argv=None) -> int:
               f'{r["est_rotation_deg"]["p50"]:>8.2f}{r["init_tre_mm"]["p50"]:>8.2f}'
               f'{r["est_tre_mm"]["p50"]:>8.2f}'
               f'{r["est_tre_mm"]["p90"]:>9.2f}{100 * r["failure_rate"]:>6.1f}%'
-              f'{r["time_s_p50"]:>8.3f}')
+              f'{r["time_s_p50"]:>8.3f}{_share(r["improved_near_start"]):>8}')
     print(f'{"paper":<12}{"":>7}{4.86:>8.2f}{3.04:>8.2f}{3.66:>8.2f}{1.43:>8.2f}{"":>8}'
           f'{6.11:>8.2f}')
+    print(f'better: the share of the cases starting within {NEAR_START_MM:g} mm TRE that '
+          'ended nearer')
     for name, rows in tables.items():
         for r in rows:
             print(format_breakdown(name, r))

@@ -119,7 +119,7 @@ def _hybrid(frame: FrameInput, T_init: np.ndarray, settings: MethodSettings) -> 
         fit, rms = fit_lm(problem, pnp.T_cam_model, settings.hybrid), pnp.rms_px
         renders = fit.renders
     except RegistrationError:
-        pass    # too few or inconsistent key points
+        pass    # no PnP pose (too few or inconsistent key points), or no refinement from it
     if fit is None or fit.iou < settings.hybrid_retry_iou:
         alt = fit_lm(problem, T_init, settings.hybrid_from_start)
         renders += alt.renders

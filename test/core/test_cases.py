@@ -48,6 +48,7 @@ def test_true_pose_has_zero_error_and_init_does_not(cases, tmp_path):
         assert np.max(errors[key]) < 1e-4, key   # arccos near 1 limits the rotation
     assert np.min(errors['init_tre_mm']) > 0.1
     assert summary(errors)['failure_rate'] == 0
+    assert summary(errors)['improved_near_start'] == 1.0
 
 
 def test_register_cases_writes_a_line_per_case_and_names_bad_ones(cases, tmp_path):
