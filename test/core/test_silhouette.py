@@ -295,6 +295,45 @@ def test_lm_fits_the_visible_part_when_the_occluder_is_known():
     assert known.iou > 0.9       # over the pixels it could trust
 
 
+def _strip(length=0.025, width=0.003, n=40):
+    """A thin curved strip (an open ribbon mesh), centred on the origin, facing +z."""
+    x = np.linspace(-length / 2, length / 2, n)
+    y = np.array([-width / 2, 0.0, width / 2])
+    X, Y = np.meshgrid(x, y, indexing='ij')
+    V = np.column_stack([X.ravel(), Y.ravel(), 0.004 * np.cos(X.ravel() / 0.01) - 0.004])
+    idx = np.arange(n * 3).reshape(n, 3)
+    F = [f for i in range(n - 1) for j in range(2)
+         for f in ((idx[i, j], idx[i + 1, j], idx[i + 1, j + 1]),
+                   (idx[i, j], idx[i + 1, j + 1], idx[i, j + 1]))]
+    return V, np.array(F)
+
+
+def test_lm_takes_an_instruments_gap_across_a_thin_strip_for_an_occluder():
+    # An instrument across a strip a few pixels wide leaves a gap that is never far from
+    # the strip's outline: fitting the strip into the gap's shape would move it.
+    V, F = _strip()
+    rng = np.random.default_rng(41)
+    T_true = make_pose(Rotation.from_euler('xyz', [200, 15, 30], degrees=True).as_matrix(),
+                       [0.004, -0.002, 0.08])
+    mask = rasterize(CAMERA, transform_points(T_true, V), F,
+                     cull_backfaces=False).face_index[0] >= 0
+    centre = project_points(CAMERA, T_true, V[[len(V) // 2]])[0][0]
+    u, v = np.meshgrid(np.arange(1280), np.arange(720))
+    # A shaft 25 px wide across the strip, a third of the way along it.
+    along = project_points(CAMERA, T_true, V[[1, -2]])[0]
+    d = (along[1] - along[0]) / np.linalg.norm(along[1] - along[0])
+    p = np.stack([u - centre[0], v - centre[1]], -1) @ d - 0.15 * np.linalg.norm(
+        along[1] - along[0])
+    gapped = mask & (np.abs(p) > 12.5)
+    assert 0.05 < 1 - gapped.sum() / mask.sum() < 0.3
+    pts = np.vstack([V, V + [0, 0, 0.01]])
+    T_init = T_true @ make_pose(Rotation.from_rotvec(rng.normal(size=3) * 0.02).as_matrix(),
+                                rng.uniform(-0.002, 0.002, 3))
+    start = tre_mm(T_init, T_true, pts)
+    fit = fit_lm(SilhouetteProblem(V, F, K, gapped), T_init)
+    assert tre_mm(fit.T_cam_model, T_true, pts) < min(0.5, start / 4)
+
+
 def test_lm_leaves_out_what_lies_beyond_the_image_border():
     rng, scene, T_world_cam, T_true = _scene_view(32, 0.06)
     cue = scene.cue
