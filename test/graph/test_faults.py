@@ -88,8 +88,8 @@ def _input_stall_end(run, restart_ns: int) -> int | None:
                                   'recorder'])
 def test_killed_node_is_restarted_and_the_graph_recovers(long_surgery, tmp_path, node):
     """SIGKILL one node 2.5 s into the replay. The launcher restarts it; within 1 s of the
-    restart, frames are registered and overlaid again, and the poses after that are as
-    accurate as the graph's target."""
+    restart (of the input's return, after the middleware's stall), frames are registered
+    and overlaid again, and the poses after that are as accurate as the graph's target."""
     bag, case, spec = long_surgery
     out, logs = tmp_path / 'rec', tmp_path / 'logs'
     proc = subprocess.Popen([sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag', str(bag),
