@@ -45,6 +45,12 @@ def _pid_of(node: str, marker: str) -> int | None:
     return None
 
 
+def _input_times(run) -> np.ndarray:
+    """When the recorder received each input image (ns, sorted)."""
+    return np.sort([t for f in run.frames for topic, t in f.log_ns.items()
+                    if topic in INPUT_TOPICS])
+
+
 def _stalls(diagnostics, restart_ns: int, run=None) -> str:
     """What the ingest published each second around the restart, and the longest pauses
     between the input images that the recorder received, to tell a slow restart from the
@@ -57,8 +63,7 @@ def _stalls(diagnostics, restart_ns: int, run=None) -> str:
             if name == graph.status_name('ingest') and -2e9 < t - restart_ns < 4e9]
     text = f'ingest images out (s from the restart, total): {seen}'
     if run is not None:
-        times = np.sort([t for f in run.frames for topic, t in f.log_ns.items()
-                         if topic in INPUT_TOPICS])
+        times = _input_times(run)
         gaps = np.diff(times)
         longest = sorted(np.argsort(gaps)[-3:])
         text += '; longest pauses between input images (s from the restart, s): ' + str(
@@ -77,8 +82,7 @@ def _input_stall_end(run, restart_ns: int) -> int | None:
     """When the input images came again after a stall of the ingest's publishing that
     began around the kill (``STALL_S`` or longer, starting within ``STALL_NEAR_S`` of
     the restart), or None if there was none."""
-    times = np.sort([t for f in run.frames for topic, t in f.log_ns.items()
-                     if topic in INPUT_TOPICS])
+    times = _input_times(run)
     gaps = np.diff(times)
     stalled = (gaps >= STALL_S * 1e9) & (np.abs(times[:-1] - restart_ns) <= STALL_NEAR_S * 1e9)
     return int(times[1:][stalled][-1]) if stalled.any() else None
