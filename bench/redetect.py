@@ -36,7 +36,7 @@ VARIANTS = (('orb', 360), ('orb', 180), ('sift', 360), ('sift', 180))
 
 
 def _inliers(gray, view, camera, settings, describer) -> int:
-    points, pixels = match_views(gray, [view], settings, describer)
+    points, pixels = match_views(gray, [view], settings, describer)[0]
     if len(points) < 6:
         return 0
     found = _ransac_pose(points, pixels, camera, None,

@@ -32,7 +32,7 @@ from ..geometry import (CameraModel, invert_pose, pose_from_rvec_tvec, project_p
                         reprojection_rms_px, rvec_tvec_from_pose)
 from ..errors import TrackingError
 from .reacquire import roi
-from .tracker import highpass
+from .tracker import _ncc, highpass
 from .views import DESCRIPTORS, Describer, ModelSurface, ReferenceView, make_view, match_views
 
 __all__ = ['SurfaceSettings', 'SurfaceResult', 'SurfaceTracker', 'predict_pose', 'fit_pose']
@@ -40,6 +40,8 @@ __all__ = ['SurfaceSettings', 'SurfaceResult', 'SurfaceTracker', 'predict_pose',
 # The first refinement of features placed by another pose may move them this many times
 # anchor_px.
 PLACED_REACH = 3
+# Half the side of the patch an anchored feature is compared on with its view.
+ANCHOR_PATCH_HALF = 5
 
 
 @dataclass(frozen=True)
@@ -55,6 +57,7 @@ class SurfaceSettings:
     backward_check: bool = False   # Lucas-Kanade back again (else RANSAC alone rejects)
     anchor: bool = True            # refine the features against their views (no drift)
     anchor_px: float = 4.0         # ... which may move a feature this far at most
+    anchor_ncc: float = 0.2        # ... and must then look like its view (correlation)
     fb_threshold_px: float = 1.0   # forward-backward error above which a feature is dropped
     ransac_px: float = 3.0         # PnP-RANSAC inlier threshold
     min_inliers: int = 12          # fewer agreeing features: the pose is lost
@@ -237,10 +240,28 @@ class SurfaceTracker:
         self._pending = self._redetecting = None
         return True
 
-    def _view(self, gray, raw, T) -> ReferenceView | None:
-        """A reference view (in the helper thread)."""
-        return make_view(gray, raw, self.camera, T, self.surface, self.settings,
-                         self._describe_helper)
+    def _view(self, bank, gray, raw, T) -> ReferenceView | None:
+        """A reference view (in the helper thread) at the pose the bank gives the frame:
+        a view's model points take the error of the pose they are cast with, and a pose
+        from the cue (fitted to a few points, on tissue that breathes) may be off the
+        bank's by millimetres, which every later pose from that view would carry. None
+        when the bank does not find the frame."""
+        T = self._bank_pose(bank, gray, T)
+        return None if T is None else make_view(gray, raw, self.camera, T, self.surface,
+                                                self.settings, self._describe_helper)
+
+    def _bank_pose(self, bank, gray: np.ndarray, T: np.ndarray) -> np.ndarray | None:
+        """The pose of ``gray`` (prepared) from the corners of the bank's view nearest
+        ``T``, matched from where ``T`` puts them; None when too few agree."""
+        s = self.settings
+        view = min(bank, key=lambda v: v.turned_from(T))
+        uv, depth = project_points(self.camera, T, view.corner_points)
+        h, w = gray.shape
+        inside = (depth > 0) & np.all((uv >= 0) & (uv <= [w - 1, h - 1]), axis=1)
+        pixels, good = self._match_view(view, view.corners[inside], uv[inside], uv[inside],
+                                        gray, PLACED_REACH * s.anchor_px)
+        T_bank, agree = self._pose(view.corner_points[inside][good], pixels[good], T)
+        return T_bank if agree.sum() >= 2 * s.min_inliers else None
 
     def follow(self, gray: np.ndarray, stamp_ns: int, T_cam_model: np.ndarray) -> None:
         """A frame whose pose is known otherwise (the cue, well tracked): the features are
@@ -299,6 +320,12 @@ class SurfaceTracker:
             reach = self.settings.anchor_px * (PLACED_REACH if self._placed else 1)
             pixels, ok = self._anchor(gray, T, pixels, ok, reach)
             T, inliers = self._pose(self._points[ok], pixels[ok], T)
+        if T is not None and self._placed and predicted is not None:
+            # The poses before were another's (the cue's, a re-detection's), which differ
+            # from the features' by the hand alignment's error: carried into the features'
+            # frame, so that the next prediction extrapolates the motion, not that error.
+            E = invert_pose(predicted) @ T
+            self.poses = [(t, P @ E) for t, P in self.poses]
         self._placed = False
         return T, pixels, ok, inliers
 
@@ -333,23 +360,31 @@ class SurfaceTracker:
 
     def _refill(self, T: np.ndarray, agree: np.ndarray) -> None:
         """Too few features agree (they left the view, or went under an instrument):
-        keep those that do and add the corners of the bank's view nearest ``T`` that are
-        not followed yet, placed by ``T``. Their model points come from confident views,
-        so the pose's own error does not enter them."""
+        keep those that do and add the corners of the bank's views that are not followed
+        yet, nearest view to ``T`` first, placed by ``T``. Their model points come from
+        confident views, so the pose's own error does not enter them."""
         s = self.settings
         h, w = self.camera.height, self.camera.width
         keep = np.flatnonzero(agree)
         owners = [self._owners[i] for i in keep]
         followed = {(id(o), tuple(p)) for o, p in zip(owners, self._seeds[keep])}
-        view = min(self.bank, key=lambda v: v.turned_from(T))
-        fresh = [i for i, p in enumerate(view.corners) if (id(view), tuple(p)) not in followed]
-        uv, depth = project_points(self.camera, T, view.corner_points[fresh])
-        inside = (depth > 0) & np.all((uv >= 0) & (uv <= [w - 1, h - 1]), axis=1)
-        fresh = np.array(fresh, int)[inside][:max(0, s.features - len(keep))]
-        self._points = np.vstack([self._points[keep], view.corner_points[fresh]])
-        self._pixels = np.vstack([self._pixels[keep], uv[inside][:len(fresh)]])
-        self._owners = owners + [view] * len(fresh)
-        self._seeds = np.vstack([self._seeds[keep], view.corners[fresh]])
+        points, pixels, seeds = [self._points[keep]], [self._pixels[keep]], [self._seeds[keep]]
+        room = s.features - len(keep)
+        for view in sorted(self.bank, key=lambda v: v.turned_from(T)):
+            if room <= 0:
+                break
+            fresh = [i for i, p in enumerate(view.corners)
+                     if (id(view), tuple(p)) not in followed]
+            uv, depth = project_points(self.camera, T, view.corner_points[fresh])
+            inside = (depth > 0) & np.all((uv >= 0) & (uv <= [w - 1, h - 1]), axis=1)
+            fresh = np.array(fresh, int)[inside][:room]
+            points.append(view.corner_points[fresh])
+            pixels.append(uv[inside][:len(fresh)])
+            seeds.append(view.corners[fresh])
+            owners += [view] * len(fresh)
+            room -= len(fresh)
+        self._points, self._pixels = np.vstack(points), np.vstack(pixels)
+        self._owners, self._seeds = owners, np.vstack(seeds)
 
     def _flow(self, gray, predicted):
         """Lucas-Kanade from the previous frame with the prediction as the start, and the
@@ -387,45 +422,54 @@ class SurfaceTracker:
 
     def _anchor(self, gray: np.ndarray, T: np.ndarray, pixels: np.ndarray, ok: np.ndarray,
                 anchor_px: float):
-        """Refine the features from their views: each view, warped into this frame by
-        the homography that the pose ``T`` gives its features, is matched by Lucas-Kanade
-        around where the flow put them; a feature the refinement moves more than
-        ``anchor_px`` is dropped. ``(pixels, usable)``."""
-        s = self.settings
-        h, w = gray.shape
+        """Refine the features from their views (:meth:`_match_view`, starting where the
+        flow put them); a feature the refinement moves more than ``anchor_px``, or that
+        no longer looks like its view, is dropped. ``(pixels, usable)``."""
         out, keep = pixels.copy(), ok.copy()
         projected, depth = project_points(self.camera, T, self._points)
         groups: dict[int, list[int]] = {}
         for i in np.flatnonzero(ok & (depth > 0)):
             groups.setdefault(id(self._owners[i]), []).append(i)
-        reach = 4 * (s.win_size // 2 + 2) + int(np.ceil(anchor_px))
         for members in groups.values():
             idx = np.array(members)
-            if len(idx) < 4:
-                keep[idx] = False
-                continue
-            view = self._owners[idx[0]]
-            found = _cv(cv2.findHomography, self._seeds[idx], projected[idx], 0)
-            H = None if found is None else found[0]
-            if H is None or not np.all(np.isfinite(H)):
-                keep[idx] = False
-                continue
-            x0, y0, x1, y1 = roi(np.vstack([projected[idx], pixels[idx]]), reach, (h, w))
-            shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64)
-            warped = cv2.warpPerspective(view.gray, shift @ H, (x1 - x0, y1 - y0),
-                                         flags=cv2.INTER_LINEAR,
-                                         borderMode=cv2.BORDER_REPLICATE)
-            start = cv2.perspectiveTransform(self._seeds[idx].reshape(-1, 1, 2), shift @ H)
-            guess = (pixels[idx] - [x0, y0]).astype(np.float32).reshape(-1, 1, 2)
-            new, st, _ = cv2.calcOpticalFlowPyrLK(
-                warped, gray[y0:y1, x0:x1], start.astype(np.float32), guess,
-                flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **dict(self._lk, maxLevel=2))
-            new = new.reshape(-1, 2).astype(np.float64) + [x0, y0]
-            good = (st.ravel() == 1) & (np.linalg.norm(new - pixels[idx], axis=1)
-                                        <= anchor_px)
+            new, good = self._match_view(self._owners[idx[0]], self._seeds[idx],
+                                         projected[idx], pixels[idx], gray, anchor_px)
             out[idx[good]] = new[good]
             keep[idx[~good]] = False
         return out, keep
+
+    def _match_view(self, view: ReferenceView, seeds: np.ndarray, projected: np.ndarray,
+                    guess: np.ndarray, gray: np.ndarray, max_move: float):
+        """Lucas-Kanade of ``view``'s texture at its pixels ``seeds`` (N, 2) into ``gray``
+        (prepared), the view warped by the homography that takes ``seeds`` to
+        ``projected`` (where a pose puts them), from ``guess``. A point is good when it
+        moved at most ``max_move`` from ``guess`` and correlates with the view at least
+        ``anchor_ncc``. ``(pixels (N, 2), good (N,))``."""
+        s = self.settings
+        h, w = gray.shape
+        if len(seeds) < 4:
+            return guess, np.zeros(len(seeds), bool)
+        found = _cv(cv2.findHomography, seeds, projected, 0)
+        H = None if found is None else found[0]
+        if H is None or not np.all(np.isfinite(H)):
+            return guess, np.zeros(len(seeds), bool)
+        reach = 4 * (s.win_size // 2 + 2) + int(np.ceil(max_move))
+        x0, y0, x1, y1 = roi(np.vstack([projected, guess]), reach, (h, w))
+        shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64)
+        warped = cv2.warpPerspective(view.gray, shift @ H, (x1 - x0, y1 - y0),
+                                     flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        start = cv2.perspectiveTransform(seeds.reshape(-1, 1, 2), shift @ H)
+        crop = gray[y0:y1, x0:x1]
+        new, st, _ = cv2.calcOpticalFlowPyrLK(
+            warped, crop, start.astype(np.float32),
+            (guess - [x0, y0]).astype(np.float32).reshape(-1, 1, 2),
+            flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **dict(self._lk, maxLevel=2))
+        local = new.reshape(-1, 2).astype(np.float64)
+        good = (st.ravel() == 1) & (np.linalg.norm(local + [x0, y0] - guess, axis=1)
+                                    <= max_move)
+        good &= _ncc(warped, start.reshape(-1, 2), crop, local, ANCHOR_PATCH_HALF) >= \
+            s.anchor_ncc
+        return local + [x0, y0], good
 
     def _pose(self, points, pixels, prior):
         """PnP-RANSAC on the features, refined on its inliers; ``(T or None, inlier mask
@@ -448,19 +492,20 @@ class SurfaceTracker:
         return T, agree
 
     def _redetect(self, raw: np.ndarray, bank) -> np.ndarray | None:
-        """The pose on which the descriptor matches of ``raw`` against ``bank`` (reference
-        views) agree, or None."""
+        """The pose on which the most descriptor matches of ``raw`` against one view of
+        ``bank`` (reference views) agree, or None."""
         s = self.settings
         describe = self._describe_helper
-        points, pixels = match_views(raw, bank, s, describe)
-        if len(points) < s.redetect_inliers:
-            return None
-        found = _ransac_pose(np.ascontiguousarray(points), np.ascontiguousarray(pixels),
-                             self.camera, None, describe.ransac_px(2 * s.ransac_px),
-                             iterations=500, min_inliers=s.redetect_inliers)
-        if found is None or found[0][2, 3] <= 0:
-            return None
-        return found[0]
+        best, most = None, s.redetect_inliers - 1
+        for points, pixels in match_views(raw, bank, s, describe):
+            if len(points) <= most:
+                continue
+            found = _ransac_pose(np.ascontiguousarray(points), np.ascontiguousarray(pixels),
+                                 self.camera, None, describe.ransac_px(2 * s.ransac_px),
+                                 iterations=500, min_inliers=most + 1)
+            if found is not None and found[0][2, 3] > 0:
+                best, most = found[0], len(found[1])
+        return best
 
     def _reseed(self, T: np.ndarray) -> None:
         """Follow the features of the view nearest ``T`` (and the key frame's)."""
@@ -489,7 +534,8 @@ class SurfaceTracker:
             return
         self._since_added = 0
         frame = self._prepare(self._prev_raw) if gray is None else gray
-        self._pending = self._pool().submit(self._view, frame.copy(), self._prev_raw.copy(), T)
+        self._pending = self._pool().submit(self._view, tuple(self.bank), frame.copy(),
+                                            self._prev_raw.copy(), T)
 
     def _pool(self) -> ThreadPoolExecutor:
         if self._executor is None:

@@ -161,27 +161,26 @@ def make_view(gray: np.ndarray, raw: np.ndarray, camera: CameraModel, T_cam_mode
 
 
 def match_views(raw: np.ndarray, views, settings,
-                describer: Describer) -> tuple[np.ndarray, np.ndarray]:
-    """Descriptor matches of the frame ``raw`` (as it came) against every view: (model
-    points (N, 3), pixels (N, 2)). Each frame key point keeps its best match over all
-    views that passes the ratio test.
+                describer: Describer) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Descriptor matches of the frame ``raw`` (as it came) against each view that pass
+    the ratio test: per view, ``(model points (N, 3), pixels (N, 2))``.
+
+    Each view's model points come from its own pose, whose error differs from view to
+    view: matches are verified per view, not pooled.
     """
     pixels, descriptors = describer.describe(raw)
+    none = (np.zeros((0, 3)), np.zeros((0, 2)))
     if descriptors is None or not len(pixels):
-        return np.zeros((0, 3)), np.zeros((0, 2))
-    matcher = describer.matcher
-    best: dict[int, tuple[float, np.ndarray]] = {}
+        return [none for _ in views]
+    matched = []
     for view in views:
         if view.descriptors is None or len(view.descriptors) < 2:
+            matched.append(none)
             continue
-        for pair in matcher.knnMatch(descriptors, view.descriptors, k=2):
-            if len(pair) < 2:
-                continue
-            m, n = pair
-            if m.distance < settings.match_ratio * n.distance and \
-                    m.distance < best.get(m.queryIdx, (np.inf,))[0]:
-                best[m.queryIdx] = (m.distance, view.described_points[m.trainIdx])
-    if not best:
-        return np.zeros((0, 3)), np.zeros((0, 2))
-    idx = np.fromiter(best, int)
-    return np.array([best[i][1] for i in idx]), pixels[idx]
+        pairs = [pair[0] for pair in describer.matcher.knnMatch(descriptors, view.descriptors,
+                                                                  k=2)
+                 if len(pair) == 2 and pair[0].distance < settings.match_ratio *
+                 pair[1].distance]
+        matched.append((view.described_points[[m.trainIdx for m in pairs]].reshape(-1, 3),
+                        pixels[[m.queryIdx for m in pairs]].reshape(-1, 2)))
+    return matched

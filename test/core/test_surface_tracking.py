@@ -122,6 +122,34 @@ def test_the_organ_is_found_again_beside_the_frames(covered_surgery):
     assert after.T_cam_model is not None and not after.redetected
 
 
+def test_a_view_joins_the_bank_at_the_pose_the_bank_gives_its_frame(covered_surgery):
+    """A reference view's model points take the error of the pose they are cast with. A
+    view offered at a pose 2 mm off (a cue fitted on breathing tissue) is cast at the pose
+    that the bank's own features give its frame, so no later pose from it carries the
+    2 mm; a frame the bank does not find (black) gives no view."""
+    from overlay_nodes.geometry import invert_pose, pose_distance
+    bag, case_path = covered_surgery
+    case = load_case(case_path)
+    images, info, truth_msgs = read_stream(bag)
+    camera = CameraModel.from_info(info)
+    stamps = [bagio.stamp_ns(m.header.stamp) for m in images]
+    truth = [pose_from_msg(truth_msgs[stamp].pose) for stamp in stamps]
+    tracker = SurfaceTracker(ModelSurface.from_structures(case.structures), camera,
+                             SurfaceSettings(features=160))
+    assert tracker.start(frame_to_gray(images[0]), stamps[0], case.keyframe_T_cam_model)
+    k = 20
+    # The pose in the key frame's own frame (its hand alignment's error included).
+    T_bank = truth[k] @ invert_pose(truth[0]) @ case.keyframe_T_cam_model
+    T_off = T_bank.copy()
+    T_off[:3, 3] += [0.0015, -0.0012, 0.0005]
+    raw = frame_to_gray(images[k])
+    view = tracker._view(tuple(tracker.bank), tracker._prepare(raw), raw, T_off)
+    assert pose_distance(T_off, T_bank, radius=0.03) > 1.9e-3
+    assert pose_distance(view.T_cam_model, T_bank, radius=0.03) < 0.5e-3
+    black = np.zeros_like(raw)
+    assert tracker._view(tuple(tracker.bank), black, black, T_off) is None
+
+
 def test_constant_velocity_prediction():
     from overlay_nodes.geometry import make_pose
     import cv2
