@@ -60,8 +60,8 @@ class TrackerSettings:
     relocate_ncc: float = 0.5       # correlation needed to accept a relocation
     resume_radius_px: int = 80      # per-point search radius when resuming after a restart
     resume_ncc: float = 0.6         # correlation needed for a point found that way
-    hint_px: float = 3.0            # a point this near the surface pose's prediction needs
-                                    # only relocate_ncc
+    hint_px: float = 3.0            # a point this near the surface pose's prediction,
+                                    # once shifted as the others, needs only relocate_ncc
 
     def __post_init__(self):
         if self.win_size < 5 or self.win_size % 2 == 0:
@@ -90,6 +90,8 @@ class TrackResult:
         return self.status != PointStatus.LOST
 
 
+# A hinted refinement's common motion is measured from this many likely points at least.
+HINT_AGREEING = 3
 # Pyramid levels above the base in the anchored refinement (see KeypointTracker._anchor).
 _ANCHOR_LEVELS = 2
 # While a hinted cue does not lock on, its point-by-point search runs this often (frames):
@@ -316,7 +318,20 @@ class KeypointTracker:
         accept = (fb < s.fb_threshold_px) & (ncc >= s.min_ncc)
         accept &= good | (moved <= s.recover_radius_px)
         if hinted:
-            accept |= (fb < s.fb_threshold_px) & (ncc >= s.relocate_ncc) & (moved <= s.hint_px)
+            # The surface pose places the cue only as well as that pose is known: its
+            # error shifts, turns and scales the cue region as a whole. Points that moved
+            # from that prediction as the others did (one similarity within hint_px) need
+            # only relocate_ncc.
+            likely = (fb < s.fb_threshold_px) & (ncc >= s.relocate_ncc)
+            agree = moved <= s.hint_px
+            if likely.sum() >= HINT_AGREEING:
+                idx = np.flatnonzero(likely)
+                M, inl = cv2.estimateAffinePartial2D(
+                    pred[idx].astype(np.float32), points[idx].astype(np.float32),
+                    method=cv2.RANSAC, ransacReprojThreshold=s.hint_px)
+                if M is not None and inl.sum() >= HINT_AGREEING:
+                    agree[idx[inl.ravel() == 1]] = True
+            accept |= likely & agree
         return accept
 
     def _keep_recent(self, gray, H, points, accept) -> None:
