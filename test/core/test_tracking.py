@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from overlay_nodes.errors import TrackingError
-from overlay_nodes.tracking.tracker import (KeypointTracker, PointStatus, draw_cue_mask,
-                                   homography_between)
+from overlay_nodes.tracking.tracker import (KeypointTracker, PointStatus, TrackerSettings,
+                                           draw_cue_mask, homography_between)
 
 
 def _texture(size=(360, 480), seed=0):
@@ -182,7 +182,6 @@ def test_the_cue_is_held_while_the_view_turns_far_from_the_key_frame(tmp_path):
     from overlay_nodes.io import bagio
     from overlay_nodes.synthetic.surgery import SurgerySpec, make_surgery
     from overlay_nodes.tracking.session import TrackingSession
-    from overlay_nodes.tracking.tracker import TrackerSettings
     bag, case_path = make_surgery(tmp_path, SurgerySpec(width=480, height=270, seconds=4.0,
                                                         fps=30.0, seed=21, motion=1.8,
                                                         instrument=False))
@@ -203,3 +202,28 @@ def test_the_cue_is_held_while_the_view_turns_far_from_the_key_frame(tmp_path):
         errors.extend(np.linalg.norm(result.points - true, axis=1)[result.visible])
     assert np.mean(held) >= 0.95, np.mean(held)
     assert np.median(errors) < 1.0 and np.percentile(errors, 95) < 2.0
+
+
+def test_a_hinted_point_that_moved_with_the_others_needs_only_the_relocation_correlation():
+    """The surface pose predicts the cue with that pose's own error: the whole region
+    shifted and turned a little. Points the refinement found moved from that prediction
+    alike, and at a correlation below min_ncc (the view has changed since the key frame)
+    they are accepted; one that moved otherwise, or that correlates less than
+    relocate_ncc, is not; without the hint none of them is."""
+    s = TrackerSettings()
+    tracker = KeypointTracker(s)
+    rng = np.random.default_rng(3)
+    pred = rng.uniform(100, 300, (12, 2))
+    angle = np.radians(1.5)
+    R = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    centre = pred.mean(0)
+    points = (pred - centre) @ R.T + centre + [9.0, -6.0] + rng.normal(0, 0.3, (12, 2))
+    points[11] += [7.0, 5.0]                   # moved otherwise
+    fb = np.full(12, 0.2)
+    ncc = np.full(12, 0.6)                     # between relocate_ncc and min_ncc
+    ncc[10] = 0.3                              # below relocate_ncc
+    assert s.relocate_ncc < 0.6 < s.min_ncc
+    good = np.zeros(12, bool)
+    hinted = tracker._passes(points, fb, ncc, pred, good, True)
+    assert hinted[:10].all() and not hinted[10] and not hinted[11]
+    assert not tracker._passes(points, fb, ncc, pred, good, False).any()
