@@ -1,19 +1,23 @@
 """Tracking suite: generated recordings in two splits through the whole graph, judged.
 
-Split A is for tuning, split B for reporting (other seeds: other anatomy, texture, cue,
-camera path, occluder, cut and key-frame error; see overlay_nodes/evaluation/suite.py).
+Split A (seeds 1-32) is for tuning, split B (seeds 101-124) for reporting (other seeds:
+other anatomy, texture, cue, camera path, occluder, cut and key-frame error; see
+overlay_nodes/evaluation/suite.py).
 Every recording is rendered once into OUT/recordings/, replayed with overlay-launch, and
 judged against its ground truth, with the surface features on (tracker
 surface.features: 160); with --compare-without-features each is also replayed with them
 off, as they are by default. Prints a table, writes OUT/suite_<split>.json and a plot.
 With --cores the recordings are tracked and registered by the cores in this process,
 every frame in turn: the method's figures, whatever the machine's speed (through the
-graph a busy tracker skips frames). --seeds runs other seeds instead, to tune on more
-than split A (never split B's).
+graph a busy tracker skips frames). --seeds runs other seeds instead (a part of split
+A, or seeds of neither split; never split B's).
 
-    python bench/tracking_suite.py --split B --out out/suite      # about 1 min a recording
+Rendering takes about a minute a recording, once; then a recording takes about 15 s
+through the graph and 5-10 s on the cores.
+
+    python bench/tracking_suite.py --split B --out out/suite
     python bench/tracking_suite.py --split B --out out/suite --cores
-    python bench/tracking_suite.py --seeds 9 10 11 12 13 14 15 16 --out out/suite --cores
+    python bench/tracking_suite.py --seeds 17 18 19 20 --out out/suite --cores
 """
 from __future__ import annotations
 

@@ -5,8 +5,8 @@ turns (up to 35°), zoom and a fast pan, an occluder over the whole cue for 1–
 of 5–10 frames, a key frame off by up to 3 mm / 3°, the instrument, smoke, motion blur,
 exposure changes, breathing, low-contrast tissue, the cue's shape (a loop, an open
 stroke, two loops) and point count (4–6 or 12–16), the JPEG quality, and the anatomy and
-tissue texture that the seed draws anyway. Split ``A`` is the one to tune on;
-split ``B`` (other seeds) is the one to report. :func:`judge_run` computes the figures of
+tissue texture that the seed draws anyway. Split ``A`` (seeds 1–32) is the one to tune
+on; split ``B`` (seeds 101–124) is the one to report. :func:`judge_run` computes the figures of
 one replayed recording against its ground truth; :func:`replay_cores` computes the same
 figures from the tracking and registration cores run in one process on every frame, the
 method's figures whatever the machine's speed (in the graph, a busy tracker skips
@@ -37,7 +37,10 @@ from .runs import read_run
 
 __all__ = ['SPLITS', 'Trackable', 'suite_spec', 'judge_run', 'replay_cores']
 
-SPLITS = {'A': range(1, 9), 'B': range(101, 109)}
+# Dozens of recordings a split: one recording's figures swing widely under small changes,
+# and two halves of the tuning split differ widely at one build (docs/benchmarks.md), so
+# a split of a few recordings cannot tell a change of a few percent.
+SPLITS = {'A': range(1, 33), 'B': range(101, 125)}
 REGISTERED = 1
 # A frame is trackable (the issue's "at least half of the cue or 30 surface features
 # visible") when half of the cue's points are in view and not under the occluder, or when
