@@ -18,9 +18,16 @@ __all__ = ['roi', 'best_match', 'relocate', 'search_points', 'match_point', 'Cue
 
 
 def roi(points: np.ndarray, margin: int, shape) -> tuple[int, int, int, int]:
+    """``(x0, y0, x1, y1)``: the box around ``points`` (N, 2) grown by ``margin``, clipped
+    to an image of ``shape`` ``(h, w)``; never empty: points predicted off the image give
+    the strip at its nearest edge, and without a finite point the box is the image."""
     h, w = shape
-    x0, y0 = np.maximum(np.floor(points.min(0)).astype(int) - margin, 0)
-    x1, y1 = np.minimum(np.ceil(points.max(0)).astype(int) + margin + 1, [w, h])
+    points = np.asarray(points, np.float64).reshape(-1, 2)
+    points = points[np.all(np.isfinite(points), axis=1)]
+    if not len(points):
+        return 0, 0, int(w), int(h)
+    x0, y0 = np.clip(np.floor(points.min(0)) - margin, 0, [w - 1, h - 1]).astype(int)
+    x1, y1 = np.clip(np.ceil(points.max(0)) + margin + 1, 0, [w, h]).astype(int)
     return int(x0), int(y0), int(max(x1, x0 + 1)), int(max(y1, y0 + 1))
 
 

@@ -227,3 +227,18 @@ def test_a_hinted_point_that_moved_with_the_others_needs_only_the_relocation_cor
     hinted = tracker._passes(points, fb, ncc, pred, good, True)
     assert hinted[:10].all() and not hinted[10] and not hinted[11]
     assert not tracker._passes(points, fb, ncc, pred, good, False).any()
+
+
+def test_the_search_region_of_points_predicted_off_the_image_is_not_empty():
+    """A cue predicted far outside the frame (a fast pan while it was hidden) left an
+    empty region to high-pass, and the frame failed with an OpenCV error."""
+    from overlay_nodes.tracking.reacquire import roi
+    for points in ([[900.0, 50.0], [950.0, 80.0]], [[-300.0, -200.0], [-250.0, -150.0]],
+                   [[np.nan, 10.0], [np.inf, 20.0]], [[100.0, 900.0], [120.0, 950.0]]):
+        x0, y0, x1, y1 = roi(np.array(points), 16, (360, 640))
+        assert 0 <= x0 < x1 <= 640 and 0 <= y0 < y1 <= 360, (points, (x0, y0, x1, y1))
+    assert roi(np.array([[100.0, 50.0], [200.0, 80.0]]), 10, (360, 640)) == (90, 40, 211, 91)
+    tracker = KeypointTracker(TrackerSettings())
+    gray = np.random.default_rng(0).integers(0, 255, (360, 640)).astype(np.uint8)
+    out = tracker._prepare(gray, around=np.array([[2000.0, 100.0], [2100.0, 150.0]]))
+    assert out.shape == gray.shape
