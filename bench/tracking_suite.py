@@ -129,7 +129,7 @@ def _plot(results, path: Path, split: str) -> None:
     import matplotlib.pyplot as plt
     variants = sorted({r['variant'] for r in results})
     seeds = sorted({r['seed'] for r in results})
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    fig, axes = plt.subplots(1, 2, figsize=(max(11.0, 0.5 * len(seeds)), 3.8))
     width = 0.8 / len(variants)
     for i, name in enumerate(variants):
         rs = {r['seed']: r for r in results if r['variant'] == name}
@@ -137,7 +137,8 @@ def _plot(results, path: Path, split: str) -> None:
         axes[0].bar(x, [100 * rs[s]['posed'] for s in seeds], width, label=name)
         axes[1].bar(x, [rs[s]['tre_p50'] or 0 for s in seeds], width, label=name)
     for ax, title in zip(axes, ('frames posed (%)', 'median TRE where posed (mm)')):
-        ax.set_xticks(np.arange(len(seeds)) + 0.4 - width / 2, [str(s) for s in seeds])
+        ax.set_xticks(np.arange(len(seeds)) + 0.4 - width / 2, [str(s) for s in seeds],
+                      rotation=90, fontsize=8)
         ax.set_xlabel('recording (seed)')
         ax.set_title(f'split {split}: {title}')
         ax.legend()
