@@ -256,8 +256,7 @@ class SurfaceTracker:
         s = self.settings
         view = min(bank, key=lambda v: v.turned_from(T))
         uv, depth = project_points(self.camera, T, view.corner_points)
-        h, w = gray.shape
-        inside = (depth > 0) & np.all((uv >= 0) & (uv <= [w - 1, h - 1]), axis=1)
+        inside = self._in_view(uv, depth)
         pixels, good = self._match_view(view, view.corners[inside], uv[inside], uv[inside],
                                         gray, PLACED_REACH * s.anchor_px)
         T_bank, agree = self._pose(view.corner_points[inside][good], pixels[good], T)
@@ -358,13 +357,17 @@ class SurfaceTracker:
             if job is not None:
                 job.exception()
 
+    def _in_view(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """Which projected points lie in front of the camera and inside the image."""
+        w, h = self.camera.width, self.camera.height
+        return (depth > 0) & np.all((uv >= 0) & (uv <= [w - 1, h - 1]), axis=1)
+
     def _refill(self, T: np.ndarray, agree: np.ndarray) -> None:
         """Too few features agree (they left the view, or went under an instrument):
         keep those that do and add the corners of the bank's views that are not followed
         yet, nearest view to ``T`` first, placed by ``T``. Their model points come from
         confident views, so the pose's own error does not enter them."""
         s = self.settings
-        h, w = self.camera.height, self.camera.width
         keep = np.flatnonzero(agree)
         owners = [self._owners[i] for i in keep]
         followed = {(id(o), tuple(p)) for o, p in zip(owners, self._seeds[keep])}
@@ -376,7 +379,7 @@ class SurfaceTracker:
             fresh = [i for i, p in enumerate(view.corners)
                      if (id(view), tuple(p)) not in followed]
             uv, depth = project_points(self.camera, T, view.corner_points[fresh])
-            inside = (depth > 0) & np.all((uv >= 0) & (uv <= [w - 1, h - 1]), axis=1)
+            inside = self._in_view(uv, depth)
             fresh = np.array(fresh, int)[inside][:room]
             points.append(view.corner_points[fresh])
             pixels.append(uv[inside][:len(fresh)])
@@ -402,7 +405,7 @@ class SurfaceTracker:
         # cost more than the flow itself.
         both = np.vstack([self._pixels, guess])
         margin = 2 ** s.max_level * (s.win_size // 2 + 2)
-        x0, y0, x1, y1 = roi(both[np.all(np.isfinite(both), axis=1)], margin, (h, w))
+        x0, y0, x1, y1 = roi(both, margin, (h, w))
         off = np.array([x0, y0], np.float32)
         a, b = self._prev[y0:y1, x0:x1], gray[y0:y1, x0:x1]
         p0 = (self._pixels - off).astype(np.float32).reshape(-1, 1, 2)
@@ -496,13 +499,14 @@ class SurfaceTracker:
         ``bank`` (reference views) agree, or None."""
         s = self.settings
         describe = self._describe_helper
+        threshold = describe.ransac_px(2 * s.ransac_px)
         best, most = None, s.redetect_inliers - 1
         for points, pixels in match_views(raw, bank, s, describe):
             if len(points) <= most:
                 continue
             found = _ransac_pose(np.ascontiguousarray(points), np.ascontiguousarray(pixels),
-                                 self.camera, None, describe.ransac_px(2 * s.ransac_px),
-                                 iterations=500, min_inliers=most + 1)
+                                 self.camera, None, threshold, iterations=500,
+                                 min_inliers=most + 1)
             if found is not None and found[0][2, 3] > 0:
                 best, most = found[0], len(found[1])
         return best
