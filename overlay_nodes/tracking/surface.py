@@ -32,7 +32,7 @@ from ..geometry import (CameraModel, invert_pose, pose_from_rvec_tvec, project_p
                         reprojection_rms_px, rvec_tvec_from_pose)
 from ..errors import TrackingError
 from .reacquire import roi
-from .tracker import _ncc, highpass
+from .tracker import _ncc, at_detail, highpass, homography_scale
 from .views import DESCRIPTORS, Describer, ModelSurface, ReferenceView, make_view, match_views
 
 __all__ = ['SurfaceSettings', 'SurfaceResult', 'SurfaceTracker', 'predict_pose', 'fit_pose']
@@ -246,19 +246,21 @@ class SurfaceTracker:
         from the cue (fitted to a few points, on tissue that breathes) may be off the
         bank's by millimetres, which every later pose from that view would carry. None
         when the bank does not find the frame."""
-        T = self._bank_pose(bank, gray, T)
+        T = self._bank_pose(bank, gray, raw, T)
         return None if T is None else make_view(gray, raw, self.camera, T, self.surface,
                                                 self.settings, self._describe_helper)
 
-    def _bank_pose(self, bank, gray: np.ndarray, T: np.ndarray) -> np.ndarray | None:
-        """The pose of ``gray`` (prepared) from the corners of the bank's view nearest
-        ``T``, matched from where ``T`` puts them; None when too few agree."""
+    def _bank_pose(self, bank, gray: np.ndarray, raw: np.ndarray,
+                   T: np.ndarray) -> np.ndarray | None:
+        """The pose of ``gray`` (prepared; ``raw`` as it came) from the corners of the
+        bank's view nearest ``T``, matched from where ``T`` puts them; None when too few
+        agree."""
         s = self.settings
         view = min(bank, key=lambda v: v.turned_from(T))
         uv, depth = project_points(self.camera, T, view.corner_points)
         inside = self._in_view(uv, depth)
         pixels, good = self._match_view(view, view.corners[inside], uv[inside], uv[inside],
-                                        gray, PLACED_REACH * s.anchor_px)
+                                        gray, raw, PLACED_REACH * s.anchor_px)
         T_bank, agree = self._pose(view.corner_points[inside][good], pixels[good], T)
         return T_bank if agree.sum() >= 2 * s.min_inliers else None
 
@@ -278,7 +280,7 @@ class SurfaceTracker:
         self._prev_raw = raw = gray
         gray = self._prepare(gray)
         redetected = self._take_redetection()
-        T, pixels, ok, inliers = self._step(gray, stamp_ns)
+        T, pixels, ok, inliers = self._step(gray, raw, stamp_ns)
         if T is None:
             self._prev, self._pixels = gray, pixels
             # Matching the whole frame against the bank costs several frames' time: it runs
@@ -304,9 +306,10 @@ class SurfaceTracker:
         self._maybe_add_view(gray, T, int(agree.sum()) // 2)
         return result
 
-    def _step(self, gray: np.ndarray, stamp_ns: int):
+    def _step(self, gray: np.ndarray, raw: np.ndarray, stamp_ns: int):
         """Flow, pose, anchoring and the pose again from the previous frame into ``gray``
-        (prepared); ``(T or None, pixels, usable, inliers among the usable)``."""
+        (prepared; ``raw`` as it came); ``(T or None, pixels, usable, inliers among the
+        usable)``."""
         predicted = predict_pose(self.poses, stamp_ns)
         pixels, ok = self._flow(gray, predicted)
         T, inliers = self._pose(self._points[ok], pixels[ok], predicted)
@@ -317,7 +320,7 @@ class SurfaceTracker:
             # that pose puts them, not on their texture: the first refinement may move
             # them further.
             reach = self.settings.anchor_px * (PLACED_REACH if self._placed else 1)
-            pixels, ok = self._anchor(gray, T, pixels, ok, reach)
+            pixels, ok = self._anchor(gray, raw, T, pixels, ok, reach)
             T, inliers = self._pose(self._points[ok], pixels[ok], T)
         if T is not None and self._placed and predicted is not None:
             # The poses before were another's (the cue's, a re-detection's), which differ
@@ -423,8 +426,8 @@ class SurfaceTracker:
         ok &= np.all((new >= 0) & (new <= [w - 1, h - 1]), axis=1)
         return new, ok
 
-    def _anchor(self, gray: np.ndarray, T: np.ndarray, pixels: np.ndarray, ok: np.ndarray,
-                anchor_px: float):
+    def _anchor(self, gray: np.ndarray, raw: np.ndarray, T: np.ndarray, pixels: np.ndarray,
+                ok: np.ndarray, anchor_px: float):
         """Refine the features from their views (:meth:`_match_view`, starting where the
         flow put them); a feature the refinement moves more than ``anchor_px``, or that
         no longer looks like its view, is dropped. ``(pixels, usable)``."""
@@ -436,18 +439,21 @@ class SurfaceTracker:
         for members in groups.values():
             idx = np.array(members)
             new, good = self._match_view(self._owners[idx[0]], self._seeds[idx],
-                                         projected[idx], pixels[idx], gray, anchor_px)
+                                         projected[idx], pixels[idx], gray, raw, anchor_px)
             out[idx[good]] = new[good]
             keep[idx[~good]] = False
         return out, keep
 
     def _match_view(self, view: ReferenceView, seeds: np.ndarray, projected: np.ndarray,
-                    guess: np.ndarray, gray: np.ndarray, max_move: float):
+                    guess: np.ndarray, gray: np.ndarray, raw: np.ndarray | None,
+                    max_move: float):
         """Lucas-Kanade of ``view``'s texture at its pixels ``seeds`` (N, 2) into ``gray``
         (prepared), the view warped by the homography that takes ``seeds`` to
-        ``projected`` (where a pose puts them), from ``guess``. A point is good when it
-        moved at most ``max_move`` from ``guess`` and correlates with the view at least
-        ``anchor_ncc``. ``(pixels (N, 2), good (N,))``."""
+        ``projected`` (where a pose puts them), from ``guess``. Where that homography
+        enlarges the view, the frame is compared at the view's detail
+        (:func:`.tracker.at_detail`, from ``raw``, the frame as it came, when given). A
+        point is good when it moved at most ``max_move`` from ``guess`` and correlates
+        with the view at least ``anchor_ncc``. ``(pixels (N, 2), good (N,))``."""
         s = self.settings
         h, w = gray.shape
         if len(seeds) < 4:
@@ -462,7 +468,8 @@ class SurfaceTracker:
         warped = cv2.warpPerspective(view.gray, shift @ H, (x1 - x0, y1 - y0),
                                      flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         start = cv2.perspectiveTransform(seeds.reshape(-1, 1, 2), shift @ H)
-        crop = gray[y0:y1, x0:x1]
+        crop = at_detail(gray, raw, (x0, y0, x1, y1), homography_scale(H, seeds.mean(axis=0)),
+                         s.highpass_px)
         new, st, _ = cv2.calcOpticalFlowPyrLK(
             warped, crop, start.astype(np.float32),
             (guess - [x0, y0]).astype(np.float32).reshape(-1, 1, 2),

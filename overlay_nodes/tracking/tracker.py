@@ -97,6 +97,10 @@ _ANCHOR_LEVELS = 2
 # While a hinted cue does not lock on, its point-by-point search runs this often (frames):
 # it costs several frames' tracking time.
 SEARCH_EVERY = 15
+# A template (the key frame, a recent view, a reference view) enlarged this many times or
+# more into a frame is compared with it at the template's detail (at_detail); below, the
+# frame prepared as usual correlated better on the synthetic surgeries.
+DETAIL_FROM_SCALE = 1.5
 # A recent view of the cue is kept at most this often (frames), from a frame where at
 # least this share of the cue was confirmed, and so many are kept: each renewal can add a
 # little drift, and a point lost in the newest view may still be held by an older one.
@@ -141,6 +145,7 @@ class KeypointTracker:
         self._lost_frames = 0      # frames in a row with the cue lost
         self._recent: list[_View] = []   # the cue's recent views, newest first
         self._since_recent = 0
+        self._raw = None           # the frame being tracked, as it came
 
     @property
     def initialised(self) -> bool:
@@ -196,6 +201,7 @@ class KeypointTracker:
                                 f'{self._key_gray.shape[::-1]}')
         s = self.settings
         raw, gray = gray, self._prepare(gray, around=self._prev_points)
+        self._raw = raw
         n = len(self._key_points)
         estimate = self._prev_points.copy()
         good = np.zeros(n, bool)
@@ -443,11 +449,11 @@ class KeypointTracker:
         n = len(pred)
         fb, ncc = np.full(n, np.inf), np.full(n, -1.0)
         h, w = gray.shape
-        template, start = self._key_gray, pred
+        template, start, template_points = self._key_gray, pred, self._key_points
         if view is not None:
             # The view's own positions, carried by the same motion: where its texture lies
             # once warped.
-            template, H = view.gray, H @ view.to_key
+            template, H, template_points = view.gray, H @ view.to_key, view.points
             start = cv2.perspectiveTransform(view.points.reshape(-1, 1, 2), H).reshape(-1, 2)
         inside = np.all((pred >= 0) & (pred <= [w - 1, h - 1]), axis=1)
         if wanted is not None:
@@ -471,12 +477,18 @@ class KeypointTracker:
         # The guess is within a few pixels, a recovered point's within recover_radius_px:
         # two pyramid levels above the base. With one, the default bag's instrument
         # occlusion left 3 of 8 points in three frames (4 or more with two).
-        crop = gray[y0:y1, x0:x1]
+        crop = self._at_key_detail(gray, H, template_points, (x0, y0, x1, y1))
         new, err = self._flow(warped, crop, (x0, y0), start[idx], guess[idx],
                               max_level=_ANCHOR_LEVELS)
         points[idx], fb[idx] = new, err
         ncc[idx] = _ncc(warped, start[idx] - [x0, y0], crop, new - [x0, y0], s.patch_px // 2)
         return points, fb, ncc
+
+    def _at_key_detail(self, gray, H, template_points, box):
+        """The box of the frame prepared at the detail of the template that ``H`` takes
+        into it (:func:`at_detail`), the cue's scale measured at its middle."""
+        k = homography_scale(H, template_points[:self._num_cue].mean(axis=0))
+        return at_detail(gray, self._raw, box, k, self.settings.highpass_px)
 
 
 @dataclass(frozen=True)
@@ -508,6 +520,35 @@ def homography_between(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     if H is None or not np.all(np.isfinite(H)):
         raise TrackingError('the points do not determine a homography (collinear?)')
     return H
+
+
+def at_detail(prepared: np.ndarray, raw: np.ndarray | None, box, k: float,
+              highpass_px: int) -> np.ndarray:
+    """The box ``(x0, y0, x1, y1)`` of a frame, prepared to be compared with a template
+    (prepared with ``highpass_px``) that is enlarged ``k`` times into it: ``prepared``
+    (the frame high-passed as usual) below DETAIL_FROM_SCALE or without ``raw``, else
+    ``raw`` (the frame as it came) blurred to the template's resolution and high-passed
+    over as many pixels as the template's high-pass spans once enlarged. A nearer camera
+    shows finer texture than the template holds and moves its shading's scale: the
+    enlarged template no longer correlates with the frame prepared as usual."""
+    x0, y0, x1, y1 = box
+    if raw is None or highpass_px <= 1 or not k >= DETAIL_FROM_SCALE:
+        return prepared[y0:y1, x0:x1]
+    k = min(k, 8.0)      # blurred further, a crop holds too little texture to compare
+    crop = cv2.GaussianBlur(raw[y0:y1, x0:x1], (0, 0), 0.5 * np.sqrt(k * k - 1))
+    return highpass(crop, int(round(highpass_px * k)) | 1)
+
+
+def homography_scale(H: np.ndarray, point: np.ndarray) -> float:
+    """How many times ``H`` enlarges lengths around ``point`` (u, v): the square root of
+    its Jacobian's determinant there."""
+    x, y = point
+    d = H[2, 0] * x + H[2, 1] * y + H[2, 2]
+    u = (H[0, 0] * x + H[0, 1] * y + H[0, 2]) / d
+    v = (H[1, 0] * x + H[1, 1] * y + H[1, 2]) / d
+    J = np.array([[H[0, 0] - u * H[2, 0], H[0, 1] - u * H[2, 1]],
+                  [H[1, 0] - v * H[2, 0], H[1, 1] - v * H[2, 1]]]) / d
+    return float(np.sqrt(abs(np.linalg.det(J))))
 
 
 def _patches(gray, centers, half):

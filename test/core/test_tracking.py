@@ -242,3 +242,43 @@ def test_the_search_region_of_points_predicted_off_the_image_is_not_empty():
     gray = np.random.default_rng(0).integers(0, 255, (360, 640)).astype(np.uint8)
     out = tracker._prepare(gray, around=np.array([[2000.0, 100.0], [2100.0, 150.0]]))
     assert out.shape == gray.shape
+
+
+def _tissue(shape, pixel_m, seed=5):
+    """The synthetic surgeries' prostate tissue on a plane facing the camera, grey, a
+    pixel ``pixel_m`` across (2x2 samples a pixel): a nearer camera, smaller pixels."""
+    from overlay_nodes.synthetic.texture import make_tissues
+    tissue = make_tissues(np.random.default_rng(seed))['prostate']
+    h, w = shape
+    v, u = np.mgrid[0:2 * h, 0:2 * w]
+    points = np.column_stack([(u.ravel() + 0.5) / 2 - w / 2, (v.ravel() + 0.5) / 2 - h / 2,
+                              np.zeros(u.size)]) * pixel_m + 0.03
+    gray = tissue.albedo(points).mean(axis=1).reshape(2 * h, 2 * w)
+    gray = gray.reshape(h, 2, w, 2).mean(axis=(1, 3))
+    return np.clip(255 * gray, 0, 255).astype(np.uint8)
+
+
+def test_the_cue_is_found_again_three_times_as_near_as_on_the_key_frame(monkeypatch):
+    """The camera came three times as near while the cue was hidden: the frame shows
+    texture finer than the key frame holds, and the key frame's high-pass spans a third
+    as much of it. Predicted exactly where it lies, the cue is confirmed at the key
+    frame's detail; compared with the frame prepared as usual, the enlarged key frame no
+    longer correlates and too few points are accepted to find the cue."""
+    from overlay_nodes.tracking import tracker as module
+    key = _tissue((360, 480), 1.5e-4)
+    frame = _tissue((360, 480), 0.5e-4)                    # three times as near
+    H = np.array([[3.0, 0, -479], [0, 3.0, -359], [0, 0, 1]])  # key frame into the frame
+    points = np.array([[200, 150], [260, 140], [280, 190], [260, 220], [210, 215],
+                       [190, 180]], np.float64)
+    truth = cv2.perspectiveTransform(points.reshape(-1, 1, 2), H).reshape(-1, 2)
+
+    def track():
+        tracker = KeypointTracker()
+        tracker.resume(key, points, H)      # the view predicted exactly, every point lost
+        return tracker.track(frame)
+
+    res = track()
+    assert res.visible.all(), res.status
+    assert np.linalg.norm(res.points - truth, axis=1).max() < 1.0
+    monkeypatch.setattr(module, 'DETAIL_FROM_SCALE', np.inf)   # prepared as usual
+    assert track().visible.sum() < 4
