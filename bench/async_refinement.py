@@ -15,19 +15,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from overlay_nodes.case import cast_cue_points, cue_ribbon, load_case
-from overlay_nodes.evaluation.load import read_stream
+from overlay_nodes.case import cast_cue_points, cue_ribbon
 from overlay_nodes.evaluation.metrics import target_points, tre_mm
-from overlay_nodes.geometry import CameraModel, pose_from_msg
-from overlay_nodes.imaging import frame_to_gray
-from overlay_nodes.io import bagio
+from overlay_nodes.evaluation.replay import open_replay
 from overlay_nodes.registration.async_hybrid import AsyncHybridRegistrar
 from overlay_nodes.registration.frames import PnPRegistrar, SilhouetteRegistrar
 from overlay_nodes.registration.pnp import PnPSettings
 from overlay_nodes.registration.session import method_settings
 from overlay_nodes.settings import SilhouetteSettings
-from overlay_nodes.tracking.session import TrackingSession
-from overlay_nodes.tracking.tracker import TrackerSettings
 
 
 def _tre(result, T_true, targets) -> float:
@@ -43,31 +38,28 @@ def main() -> int:
     a = p.parse_args()
     torch.set_num_threads(1)
     recording = Path(a.recording)
-    case = load_case(recording / 'case' / 'case.yaml')
-    images, info, truth = read_stream(recording / 'bag', a.frames or None)
-    camera = CameraModel.from_info(info)
+    replay = open_replay(recording / 'bag', recording / 'case' / 'case.yaml',
+                         frames=a.frames or None)
+    case, camera = replay.case, replay.camera
     targets = target_points(case.targets[0].mesh, 500)
-    stamps = [bagio.stamp_ns(m.header.stamp) for m in images]
-    session = TrackingSession(case, TrackerSettings(), keyframe_stamp_ns=stamps[0])
-    session.set_camera(camera)
     points_3d = np.concatenate(cast_cue_points(case, camera))
-    pnp = PnPRegistrar(points_3d, case.keyframe_T_cam_model)
+    pnp = replay.registrar
     refiner = SilhouetteRegistrar('hybrid', cue_ribbon(case, camera), points_3d, case.cues,
                                   case.keyframe_T_cam_model,
                                   settings=method_settings(PnPSettings(), SilhouetteSettings()))
     refiner.warm_up(camera)
     hybrid = AsyncHybridRegistrar(PnPRegistrar(points_3d, case.keyframe_T_cam_model), refiner)
     rows = []
-    for k, (stamp, msg) in enumerate(zip(stamps, images)):
-        tracked = session.process(frame_to_gray(msg), stamp).result
-        session.settle()
-        T_true = pose_from_msg(truth[stamp].pose)
+    for k, (stamp, gray) in enumerate(replay.frames()):
+        tracked = replay.session.process(gray, stamp).result
+        replay.session.settle()
+        T_true = replay.truth[stamp]
         a_res = pnp.register(tracked.points, tracked.visible, camera)
         b_res = hybrid.register(tracked.points, tracked.visible, camera)
         hybrid.wait_idle(10.0)
         rows.append((_tre(a_res, T_true, targets), _tre(b_res, T_true, targets)))
         if (k + 1) % 50 == 0:
-            print(f'frame {k + 1}/{len(images)}', file=sys.stderr, flush=True)
+            print(f'frame {k + 1}/{len(replay.images)}', file=sys.stderr, flush=True)
     tre = np.array(rows)
     print(f'{len(rows)} frames of {recording}; TRE median / p90 (mm), frames posed')
     for name, col in (('pnp', tre[:, 0]), ('async_hybrid', tre[:, 1])):

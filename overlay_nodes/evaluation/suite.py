@@ -22,17 +22,13 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from ..case import Case, cast_cue_points, cast_rays, load_case
-from ..geometry import CameraModel, pose_from_msg, project_points, transform_points
-from ..imaging import frame_to_gray
-from ..io import bagio
-from ..registration import PnPRegistrar, RegistrationState
+from ..case import Case, cast_rays, load_case
+from ..geometry import project_points, transform_points
+from ..registration import RegistrationState
 from ..synthetic.surgery import SurgerySpec, occluder_disc
-from ..tracking.session import TrackingSession
 from ..tracking.surface import SurfaceSettings
-from ..tracking.tracker import TrackerSettings
-from .load import read_stream
 from .metrics import target_points, tre_mm
+from .replay import open_replay
 from .runs import read_run
 
 __all__ = ['SPLITS', 'Trackable', 'suite_spec', 'judge_run', 'replay_cores']
@@ -168,34 +164,27 @@ def replay_cores(recording_dir, spec: SurgerySpec, *, features: int = 160) -> di
     """The figures of :func:`judge_run` for a recording (``overlay-make-surgery``'s
     folder) tracked and registered with PnP by the cores, every frame in turn."""
     recording = Path(recording_dir)
-    case = load_case(recording / 'case' / 'case.yaml')
-    images, info, truth = read_stream(recording / 'bag')
-    camera = CameraModel.from_info(info)
+    replay = open_replay(recording / 'bag', recording / 'case' / 'case.yaml',
+                         surface=SurfaceSettings(features=features))
+    case, camera, session, truth = replay.case, replay.camera, replay.session, replay.truth
     targets = target_points(case.targets[0].mesh, 500)
-    stamps = [bagio.stamp_ns(m.header.stamp) for m in images]
-    session = TrackingSession(case, TrackerSettings(), keyframe_stamp_ns=stamps[0],
-                              surface=SurfaceSettings(features=features))
-    session.set_camera(camera)
-    registrar = PnPRegistrar(np.concatenate(cast_cue_points(case, camera)),
-                             case.keyframe_T_cam_model)
-    trackable = Trackable(case, spec, pose_from_msg(truth[stamps[0]].pose))
+    first = replay.stamps[0]
+    trackable = Trackable(case, spec, truth[first])
     rows = []
-    for stamp, msg in zip(stamps, images):
-        outcome = session.process(frame_to_gray(msg), stamp)
+    for stamp, gray in replay.frames():
+        outcome = session.process(gray, stamp)
         session.settle()
         surface = outcome.surface
-        result = registrar.register(outcome.result.points, outcome.result.visible, camera,
-                                    None if surface is None else
-                                    (surface.pixels, surface.points))
+        result = replay.registrar.register(outcome.result.points, outcome.result.visible,
+                                           camera, None if surface is None else
+                                           (surface.pixels, surface.points))
         if result.state == RegistrationState.REGISTERED:
             session.set_confident_pose(result.T_cam_model, stamp / 1e9)
-        T_true = pose_from_msg(truth[stamp].pose)
-        tre = None if result.T_cam_model is None else tre_mm(result.T_cam_model, T_true,
-                                                             targets)
+        tre = None if result.T_cam_model is None else tre_mm(result.T_cam_model,
+                                                             truth[stamp], targets)
         rows.append((stamp, tre, int(result.state),
-                     trackable(T_true, (stamp - stamps[0]) / 1e9)))
-    keyframe_tre = tre_mm(case.keyframe_T_cam_model, pose_from_msg(truth[stamps[0]].pose),
-                          targets)
+                     trackable(truth[stamp], (stamp - first) / 1e9)))
+    keyframe_tre = tre_mm(case.keyframe_T_cam_model, truth[first], targets)
     return _figures(rows, keyframe_tre, spec)
 
 

@@ -9,6 +9,7 @@ import pytest
 from overlay_nodes.case import cast_cue_points, load_case
 from overlay_nodes.evaluation.load import read_stream
 from overlay_nodes.evaluation.metrics import target_points, tre_mm
+from overlay_nodes.evaluation.replay import open_replay
 from overlay_nodes.geometry import CameraModel, pose_from_msg
 from overlay_nodes.imaging import frame_to_gray
 from overlay_nodes.io import bagio
@@ -36,28 +37,21 @@ def covered_surgery(tmp_path_factory):
 def _replay(bag, case_path, surface: SurfaceSettings):
     """Per frame: (seconds, tracking state, visible cue points, TRE mm or None,
     registration result)."""
-    case = load_case(case_path)
-    images, info, truth_msgs = read_stream(bag)
-    camera = CameraModel.from_info(info)
-    truth = {stamp: pose_from_msg(msg.pose) for stamp, msg in truth_msgs.items()}
-    frames = [(bagio.stamp_ns(msg.header.stamp), frame_to_gray(msg)) for msg in images]
-    session = TrackingSession(case, TrackerSettings(), keyframe_stamp_ns=frames[0][0],
-                              surface=surface)
-    session.set_camera(camera)
-    registrar = PnPRegistrar(np.concatenate(cast_cue_points(case, camera)),
-                             case.keyframe_T_cam_model)
-    targets = target_points(case.targets[0].mesh, 300)
+    replay = open_replay(bag, case_path, surface=surface)
+    targets = target_points(replay.case.targets[0].mesh, 300)
     out = []
-    for stamp, gray in frames:
-        o = session.process(gray, stamp)
-        session.settle()
+    for stamp, gray in replay.frames():
+        o = replay.session.process(gray, stamp)
+        replay.session.settle()
         features = None
         if o.surface is not None:
             features = (o.surface.pixels, o.surface.points)
-        r = registrar.register(o.result.points, o.result.visible, camera, features)
-        tre = None if r.T_cam_model is None else tre_mm(r.T_cam_model, truth[stamp], targets)
-        out.append(((stamp - frames[0][0]) / 1e9, o.state, int(o.result.visible.sum()), tre,
-                    r))
+        r = replay.registrar.register(o.result.points, o.result.visible, replay.camera,
+                                      features)
+        tre = None if r.T_cam_model is None else tre_mm(r.T_cam_model, replay.truth[stamp],
+                                                        targets)
+        out.append(((stamp - replay.stamps[0]) / 1e9, o.state, int(o.result.visible.sum()),
+                    tre, r))
     return out
 
 
