@@ -13,6 +13,7 @@ from overlay_nodes import graph
 from overlay_nodes.case import load_case
 from overlay_nodes.evaluation.metrics import target_points, tre_mm
 from overlay_nodes.evaluation.runs import read_run
+from overlay_nodes.geometry import project_points
 from overlay_nodes.imaging import frame_to_rgb
 from overlay_nodes.io import bagio
 from overlay_nodes.render.overlay import OverlayModel, render_overlay
@@ -109,7 +110,8 @@ def test_a_stereo_pairs_second_eye_is_drawn_from_the_first_eyes_pose(tmp_path):
     frame drawn here at the pose the graph estimated, carried to the second eye through
     the stereo calibration, changes the same pixels. Against the true poses the registration's
     own error remains: seen from the second eye, an error along the first eye's line of
-    sight shows, so that comparison allows a few pixels."""
+    sight shows, so the drawn box may be a few pixels off; the model's vertices lie within
+    a pixel of their true projections in both eyes (median)."""
     from overlay_nodes.synthetic.surgery import RIGHT_EYE_NS, SurgerySpec, make_surgery
     spec = SurgerySpec(width=640, height=360, seconds=1.5, fps=30.0, seed=2,
                        instrument=False, stereo_baseline_mm=5.0)
@@ -120,6 +122,7 @@ def test_a_stereo_pairs_second_eye_is_drawn_from_the_first_eyes_pose(tmp_path):
     # many it keeps is the load benchmark's question, that it draws them right is this.
     assert np.isfinite(right).mean() >= 0.5
     model = OverlayModel.from_structures(load_case(case).structures)
+    verts = np.vstack([s.mesh.vertices for s in load_case(case).structures])
     camera, D = spec.camera(), spec.right_from_left()
     checked = 0
     for index in range(len(run.frames) // 3, len(run.frames)):
@@ -136,6 +139,12 @@ def test_a_stereo_pairs_second_eye_is_drawn_from_the_first_eyes_pose(tmp_path):
                 (eye, _centroid(drawn), _centroid(estimated))
             assert np.abs(_mask_box(drawn) - _mask_box(true)).max() <= 5, \
                 (eye, _mask_box(drawn), _mask_box(true))
+            # The model's vertices, projected at the estimated pose, lie within a pixel of
+            # their true projections (median; the worst a little further, by the pose's
+            # own error).
+            est, _ = project_points(camera, T_est, verts)
+            tru, _ = project_points(camera, T_true, verts)
+            assert np.median(np.linalg.norm(est - tru, axis=1)) <= 1.0, eye
         # The first eye's pose drawn unchanged would be off by the disparity.
         assert np.abs(_mask_box(_drawn_and_at(bag, tmp_path / 'rec', index, RIGHT_EYE_NS,
                                               camera, model, (frame.T_est,))[1])
