@@ -15,6 +15,7 @@ where the true pose puts them. Prints a row per recording and the totals.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -29,7 +30,9 @@ from overlay_nodes.imaging import frame_to_gray
 from overlay_nodes.io import bagio
 from overlay_nodes.synthetic.surgery import make_surgery
 from overlay_nodes.tracking.reacquire import CueDetector, roi
+from overlay_nodes.tracking.surface import SurfaceSettings
 from overlay_nodes.tracking.tracker import TrackerSettings, highpass
+from overlay_nodes.tracking.views import Describer
 
 DETECTORS = ('orb (tracker)', 'sift full', 'sift half')
 MIN_INLIERS = CueDetector.MIN_INLIERS
@@ -37,40 +40,31 @@ MIN_INLIERS = CueDetector.MIN_INLIERS
 
 class _Sift:
     """SIFT key points of the key frame's cue region matched into a frame (ratio test,
-    RANSAC homography), on CLAHE'd frames scaled by ``scale``."""
+    RANSAC homography), found as the surface features' re-detection finds them
+    (``views.Describer``: CLAHE'd, scaled to ``rows``)."""
 
-    def __init__(self, key: np.ndarray, mask: np.ndarray, scale: float):
-        self.scale = scale
-        self.sift = cv2.SIFT_create(1500)
-        self.clahe = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8))
-        keys, self.descriptors = self.sift.detectAndCompute(self._scaled(key), self._scaled(
-            mask, cv2.INTER_NEAREST))
-        self.points = self._full([k.pt for k in keys])
-
-    def _scaled(self, image, interpolation=cv2.INTER_AREA):
-        if image.dtype == np.uint8 and interpolation == cv2.INTER_AREA:
-            image = self.clahe.apply(image)
-        if self.scale == 1.0:
-            return image
-        return cv2.resize(image, None, fx=self.scale, fy=self.scale,
-                          interpolation=interpolation)
-
-    def _full(self, pts):
-        return (np.float32(pts).reshape(-1, 2) + 0.5) / self.scale - 0.5
+    def __init__(self, key: np.ndarray, mask: np.ndarray, rows: int):
+        self.settings = dataclasses.replace(SurfaceSettings(), descriptor='sift',
+                                            descriptor_features=1500,
+                                            descriptor_height_px=rows)
+        self.describer = Describer(self.settings, key.shape[0])
+        self.points, self.descriptors = self.describer.describe(key, mask)
 
     def find(self, gray: np.ndarray) -> np.ndarray | None:
         if self.descriptors is None or len(self.points) < MIN_INLIERS:
             return None
-        keys, descriptors = self.sift.detectAndCompute(self._scaled(gray), None)
-        if descriptors is None or len(keys) < 2:
+        pixels, descriptors = self.describer.describe(gray)
+        if descriptors is None or len(pixels) < 2:
             return None
-        pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(self.descriptors, descriptors, k=2)
-        good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < 0.8 * p[1].distance]
+        pairs = self.describer.matcher.knnMatch(self.descriptors, descriptors, k=2)
+        good = [p[0] for p in pairs
+                if len(p) == 2 and p[0].distance < self.settings.match_ratio * p[1].distance]
         if len(good) < MIN_INLIERS:
             return None
         src = self.points[[m.queryIdx for m in good]]
-        dst = self._full([keys[m.trainIdx].pt for m in good])
-        H, inliers = cv2.findHomography(src, dst, cv2.RANSAC, CueDetector.RANSAC_PX / self.scale)
+        dst = pixels[[m.trainIdx for m in good]]
+        H, inliers = cv2.findHomography(src, dst, cv2.RANSAC,
+                                        CueDetector.RANSAC_PX / self.describer.scale)
         if H is None or inliers is None or int(inliers.sum()) < MIN_INLIERS:
             return None
         return H
@@ -98,8 +92,9 @@ def _recording(out: Path, seed: int, every: int, px: float) -> tuple[int, list[i
     mask = np.zeros_like(key)
     mask[y0:y1, x0:x1] = 255
     orb = CueDetector(highpass(key, settings.highpass_px), cue, margin)
+    rows = camera.height
     finders = (lambda g: orb.find(highpass(g, settings.highpass_px)),
-               _Sift(key, mask, 1.0).find, _Sift(key, mask, 0.5).find)
+               _Sift(key, mask, rows).find, _Sift(key, mask, rows // 2).find)
     tried, found = 0, [0] * len(finders)
     for k in range(0, len(images), every):
         if (stamps[k] - stamps[0]) / 1e9 <= spec.cover_cue_s[1]:
