@@ -121,8 +121,9 @@ def test_a_stereo_pairs_second_eye_is_drawn_from_the_first_eyes_pose(tmp_path):
     # A third drawing process on two cores drops frames when the machine is busy; how
     # many it keeps is the load benchmark's question, that it draws them right is this.
     assert np.isfinite(right).mean() >= 0.5
-    model = OverlayModel.from_structures(load_case(case).structures)
-    verts = np.vstack([s.mesh.vertices for s in load_case(case).structures])
+    structures = load_case(case).structures
+    model = OverlayModel.from_structures(structures)
+    verts = np.vstack([s.mesh.vertices for s in structures])
     camera, D = spec.camera(), spec.right_from_left()
     checked = 0
     for index in range(len(run.frames) // 3, len(run.frames)):
