@@ -16,6 +16,7 @@ import dataclasses
 import enum
 import math
 from collections.abc import Callable
+from concurrent.futures import Future
 from dataclasses import dataclass
 
 import cv2
@@ -31,6 +32,7 @@ from .resume_state import ResumeState
 from .surface import SurfaceResult, SurfaceSettings, SurfaceTracker, fit_pose, predict_pose
 from .tracker import KeypointTracker, TrackerSettings, TrackResult, homography_between
 from .views import ModelSurface
+from .work_scale import FrameRefiner, WorkScale
 
 __all__ = ['TrackingSession', 'TrackingState', 'FrameOutcome', 'VIEW_KEEP_PERIOD_S']
 
@@ -102,6 +104,12 @@ class TrackingSession:
         self.state = ResumeState(state_dir, self.points_px) if state_dir else None
         self.view_saved = -math.inf      # monotonic time the view was last kept
         self.camera: CameraModel | None = None
+        # The frames' size, fixed by the first frame, and the size they are tracked at
+        # (.work_scale): the trackers, the features and the camera they see work there,
+        # and what leaves process() is in the frames' pixels.
+        self.work: WorkScale | None = None
+        self._work_camera: tuple[CameraModel, CameraModel] | None = None   # frames', work
+        self.refiner: FrameRefiner | None = None    # the cue in the frame's own pixels
         self.confident_T: np.ndarray | None = None
         self.resume_points_3d: np.ndarray | None = None   # the cue in 3D, for a resume
         self.cached_key = self._read_state()
@@ -110,7 +118,10 @@ class TrackingSession:
         self.frame_index = -1
         self.surface_settings = surface
         self.model_surface = ModelSurface.from_structures(case.structures)
+        if surface.features:
+            self.model_surface.warm_up()
         self.surface: SurfaceTracker | None = None
+        self._seeding: tuple[SurfaceTracker, Future] | None = None   # seeded beside
         self.surface_key: tuple[np.ndarray, int] | None = None   # key frame, its stamp
         self.cue_weak = False      # the last frame's cue did not give a pose on its own
         # The features' pose into the cue's, in the model frame (see _track_both); None
@@ -166,7 +177,46 @@ class TrackingSession:
             # not on the key frame. Without them nothing here needs it, and computing it
             # would hold up the frames that come with the first camera_info.
             if camera.distorted and self.surface_settings.features:
-                lens_map(camera)
+                shape = (camera.height, camera.width)
+                lens_map(WorkScale.for_frame(shape, self._work_height).camera(camera))
+
+    @property
+    def _work_height(self) -> int:
+        return self.tracker.settings.work_height_px
+
+    @property
+    def wcam(self) -> CameraModel | None:
+        """The camera of the working frames (None until the camera and a frame came)."""
+        if self.camera is None or self.work is None:
+            return None
+        if self._work_camera is None or self._work_camera[0] is not self.camera:
+            self._work_camera = (self.camera, self.work.camera(self.camera))
+        return self._work_camera[1]
+
+    def _to_work(self, gray: np.ndarray) -> np.ndarray:
+        """A frame at the working size; the first one fixes the frames' size.
+
+        Raises:
+            TrackingError: a frame of another size than the first.
+        """
+        if self.work is None:
+            self.work = WorkScale.for_frame(gray.shape, self._work_height)
+        return self.work.frame(gray)
+
+    def _in_frame(self, outcome: FrameOutcome, frame: np.ndarray) -> FrameOutcome:
+        """The outcome's pixels in the pixels of ``frame``, the cue refined there."""
+        result, surface = outcome.result, outcome.surface
+        if self.work is None or not self.work.resizes:
+            return outcome
+        if result is not None:
+            points = self.work.to_frame(result.points)
+            if self.refiner is not None:
+                points = self.refiner.refine(frame, points, result.visible,
+                                             self.tracker.homography)
+            result = dataclasses.replace(result, points=points)
+        if surface is not None:
+            surface = dataclasses.replace(surface, pixels=self.work.to_frame(surface.pixels))
+        return dataclasses.replace(outcome, result=result, surface=surface)
 
     def set_confident_pose(self, T_cam_model: np.ndarray, now_s: float) -> None:
         """The newest REGISTERED pose; kept for a restart at most every
@@ -195,9 +245,11 @@ class TrackingSession:
             T = self.case.keyframe_T_cam_model
         if self.camera is None or T is None:
             return None, 'resuming: waiting for camera_info and the last confident pose'
-        predicted, _ = project_points(self.camera, T, self._cue_3d())
-        self.tracker.resume(self.cached_key, self.points_px,
-                            homography_between(self.points_px, predicted))
+        predicted, _ = project_points(self.wcam, T, self._cue_3d())
+        points = self.work.to_work(self.points_px)
+        self.tracker.resume(self.work.frame(self.cached_key), points,
+                            homography_between(points, predicted))
+        self._refine_from(self.cached_key)
         self.cached_key = None
         result = self.tracker.track(gray, self._hint(seen))
         return result, (f'resumed: {int(result.visible.sum())}/{len(result.visible)} '
@@ -207,6 +259,8 @@ class TrackingSession:
         """Wait for the work the surface features do beside the frames (a reference view,
         a re-detection), so that it is ready for the next frame: a machine fast enough
         for it, for evaluation and tests."""
+        if self._seeding is not None:
+            self._seeding[1].exception()
         if self.surface is not None:
             self.surface.wait()
 
@@ -221,15 +275,21 @@ class TrackingSession:
             TrackingError: a frame the tracker cannot take.
         """
         self.frame_index += 1
+        frame, gray = gray, self._to_work(gray)
+        return self._in_frame(self._process(frame, gray, stamp_ns), frame)
+
+    def _process(self, frame: np.ndarray, gray: np.ndarray, stamp_ns: int) -> FrameOutcome:
+        """:meth:`process` on ``gray``, the ``frame`` at the working size."""
         log = error = ''
         surface = None
         if self._is_keyframe(stamp_ns):
-            result = self.tracker.initialise(gray, self.points_px)
+            result = self.tracker.initialise(gray, self.work.to_work(self.points_px))
             self.cached_key = None
-            self.surface, self.surface_key = None, (gray, stamp_ns)
-            self._start_surface()
+            self.surface, self.surface_key, self._seeding = None, (frame, stamp_ns), None
+            self._refine_from(frame)
+            self._start_surface(beside=True)
             if self.state is not None:
-                self._keep('key frame', self.state.save_keyframe, gray)
+                self._keep('key frame', self.state.save_keyframe, frame)
         elif self.tracker.initialised:
             result, surface = self._track_both(gray, stamp_ns)
         elif self.cached_key is not None:
@@ -254,14 +314,37 @@ class TrackingSession:
         return FrameOutcome(result, state, f'{visible}/{len(result.visible)} points, '
                             f'{features} surface features tracked', log, error, surface)
 
-    def _start_surface(self) -> None:
-        """Seed the surface features on the key frame once its camera is known."""
+    def _refine_from(self, key: np.ndarray) -> None:
+        """Refine the cue in the frames' pixels from the key frame ``key`` (as it came)."""
+        settings = self.tracker.settings
+        self.refiner = FrameRefiner(self.work, key, self.points_px, settings) \
+            if self.work.resizes and settings.refine_in_frame else None
+
+    def _start_surface(self, *, beside: bool = False) -> None:
+        """Seed the surface features on the key frame once its camera is known; ``beside``:
+        in the features' helper thread, joining on a later frame once seeded. The key
+        frame's view (the model's depth, corners, descriptors) takes several frames'
+        time, which would hold up the frames behind the key frame; the cue is tracked
+        alone meanwhile. A resume needs the features on its own frame: not beside."""
         if self.surface is not None or self.surface_key is None or self.camera is None or \
                 self.surface_settings.features == 0:
             return
-        gray, stamp = self.surface_key
-        tracker = SurfaceTracker(self.model_surface, self.camera, self.surface_settings)
-        if tracker.start(gray, stamp, self.case.keyframe_T_cam_model):
+        if self._seeding is not None:
+            tracker, job = self._seeding
+            if job.done():
+                self._seeding = None
+                self._seeded(tracker, job.result())
+            return
+        frame, stamp = self.surface_key
+        tracker = SurfaceTracker(self.model_surface, self.wcam, self.surface_settings)
+        args = (self.work.frame(frame), stamp, self.case.keyframe_T_cam_model)
+        if beside:
+            self._seeding = (tracker, tracker.beside(tracker.start, *args))
+        else:
+            self._seeded(tracker, tracker.start(*args))
+
+    def _seeded(self, tracker: SurfaceTracker, started: bool) -> None:
+        if started:
             self.surface = tracker
         else:
             self.warn('the model is not seen on the key frame: no surface features')
@@ -285,7 +368,7 @@ class TrackingSession:
         model frame, ``D = inv(T_features) @ T_cue``: the features' pose and their model
         points are carried into the cue's frame while the cue is weak, so that the cue is
         predicted where it reappears and the pose shown does not jump."""
-        self._start_surface()
+        self._start_surface(beside=True)
         hint = None
         if self.surface is not None and self.cue_weak:
             hint = self._hint(self._corrected(predict_pose(self.surface.poses, stamp_ns)))
@@ -329,9 +412,9 @@ class TrackingSession:
             return None
         prior = self.surface.poses[-1][1] if self.surface.poses else None
         points = self._cue_3d()[visible]
-        T = fit_pose(points, result.points[visible], self.camera, prior,
+        T = fit_pose(points, result.points[visible], self.wcam, prior,
                      max_rms_px=WELL_TRACKED_RMS_PX)
-        if T is None or spread_m(self.camera, T, points) > WELL_CONSTRAINED_M:
+        if T is None or spread_m(self.wcam, T, points) > WELL_CONSTRAINED_M:
             return None
         return T
 
@@ -339,7 +422,7 @@ class TrackingSession:
         """The key frame's cue in a frame at pose ``T`` (a homography), or None."""
         if T is None or self.camera is None:
             return None
-        predicted, depth = project_points(self.camera, T, self._cue_3d())
+        predicted, depth = project_points(self.wcam, T, self._cue_3d())
         if np.any(depth <= 0):
             return None
-        return homography_between(self.points_px, predicted)
+        return homography_between(self.work.to_work(self.points_px), predicted)

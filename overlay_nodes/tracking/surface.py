@@ -46,11 +46,9 @@ ANCHOR_PATCH_HALF = 5
 
 @dataclass(frozen=True)
 class SurfaceSettings:
-    """Surface-feature tracking options (``features`` 0, the default: off)."""
+    """Surface-feature tracking options."""
 
-    # Features followed at most; 0 (the default) turns surface tracking off: at 1080p60 its
-    # recovery work still costs more than an overloaded tracker has (160 turns it on).
-    features: int = 0
+    features: int = 160            # features followed at most; 0 turns them off
     win_size: int = 21             # Lucas-Kanade window, pixels
     highpass_px: int = 9           # box size of the shading removed first (0: off)
     max_level: int = 3             # pyramid levels above the base
@@ -352,6 +350,10 @@ class SurfaceTracker:
         self._prev, self._placed = gray, True
         self.poses = [(stamp, T)]
         return True
+
+    def beside(self, call, *args) -> Future:
+        """``call(*args)`` in the helper thread (where the views are made)."""
+        return self._pool().submit(call, *args)
 
     def wait(self) -> None:
         """Let the helper thread finish what it has (a view, a re-detection): a machine

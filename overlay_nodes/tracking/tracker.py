@@ -62,6 +62,10 @@ class TrackerSettings:
     resume_ncc: float = 0.6         # correlation needed for a point found that way
     hint_px: float = 3.0            # a point this near the surface pose's prediction,
                                     # once shifted as the others, needs only relocate_ncc
+    # Frames taller than this are tracked resized to this height (.work_scale), so that
+    # the pixel sizes above and the tracker's time per frame stay bounded; 0: as they come.
+    work_height_px: int = 720
+    refine_in_frame: bool = True    # ... and the cue refined in the frame itself
 
     def __post_init__(self):
         if self.win_size < 5 or self.win_size % 2 == 0:
@@ -75,6 +79,9 @@ class TrackerSettings:
             raise TrackingError('min_ncc must be in -1..1')
         if self.support_points < 0 or self.support_margin_px < 0:
             raise TrackingError('support_points and support_margin_px must be >= 0')
+        if self.work_height_px != 0 and self.work_height_px < 120:
+            raise TrackingError(f'work_height_px must be 0 (off) or >= 120, got '
+                                f'{self.work_height_px}')
 
 
 @dataclass(frozen=True)
@@ -150,6 +157,11 @@ class KeypointTracker:
     @property
     def initialised(self) -> bool:
         return self._key_gray is not None
+
+    @property
+    def homography(self) -> np.ndarray | None:
+        """Key frame -> frame: the newest homography that the texture confirmed."""
+        return self._last_H
 
     def initialise(self, gray: np.ndarray, points: np.ndarray) -> TrackResult:
         """Start tracking ``points`` (N, 2) drawn on the key frame ``gray``."""

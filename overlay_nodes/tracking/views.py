@@ -38,6 +38,16 @@ class ModelSurface:
         verts, faces, _ = flatten_meshes([s.mesh for s in structures])
         return ModelSurface(np.vstack(verts), faces)
 
+    def warm_up(self) -> None:
+        """Render a tiny view once: the rasterizer's first call initialises for most of a
+        second, which on the key frame would hold up the frames behind it."""
+        camera = CameraModel(np.array([[40.0, 0, 16], [0, 40.0, 12], [0, 0, 1]]),
+                             np.zeros(5), 32, 24)
+        centre = self.vertices.mean(axis=0)
+        T = np.eye(4)
+        T[:3, 3] = [-centre[0], -centre[1], 1.0 - centre[2]]     # 1 m in front
+        self.depth(camera, T)
+
     def depth(self, camera: CameraModel, T_cam_model: np.ndarray) -> np.ndarray:
         """(H, W) float32 camera-frame depth of the model at each raw pixel, inf where it
         is not seen."""

@@ -34,10 +34,11 @@ def covered_surgery(tmp_path_factory):
     return bag, case
 
 
-def _replay(bag, case_path, surface: SurfaceSettings):
+def _replay(bag, case_path, surface: SurfaceSettings,
+            tracking: TrackerSettings = TrackerSettings()):
     """Per frame: (seconds, tracking state, visible cue points, TRE mm or None,
     registration result)."""
-    replay = open_replay(bag, case_path, surface=surface)
+    replay = open_replay(bag, case_path, surface=surface, tracking=tracking)
     targets = target_points(replay.case.targets[0].mesh, 300)
     out = []
     for stamp, gray in replay.frames():
@@ -80,6 +81,53 @@ def test_without_surface_features_the_hidden_cue_loses_the_pose(covered_surgery)
     rows = _replay(*covered_surgery, SurfaceSettings(features=0))
     hidden = [r for r in rows if COVER_S[0] + 0.1 <= r[0] < COVER_S[1]]
     assert sum(r[3] is not None for r in hidden) < 0.2 * len(hidden)
+
+
+def test_frames_twice_the_working_height_are_posed_as_at_the_working_height(
+        covered_surgery):
+    """The same surgery filmed at twice the pixels (its frames, camera and cue scaled up)
+    is tracked at the working height of the original: the cue and the features leave the
+    session in the large frames' pixels, the camera, the features' views and the cue's
+    hints are mapped alike, and the registration at the large size poses the frames
+    under the cover and after it as the original size is posed."""
+    import cv2
+    import dataclasses
+    bag, case_path = covered_surgery
+
+    def replay(scale: float):
+        base = open_replay(bag, case_path)
+        camera = base.camera.scaled(scale)
+        case = dataclasses.replace(base.case, cues=[
+            dataclasses.replace(c, points_px=(c.points_px + 0.5) * scale - 0.5)
+            for c in base.case.cues])
+        session = TrackingSession(case, TrackerSettings(work_height_px=360),
+                                  keyframe_stamp_ns=base.stamps[0],
+                                  surface=SurfaceSettings(features=160))
+        session.set_camera(camera)
+        registrar = PnPRegistrar(np.concatenate(cast_cue_points(case, camera)),
+                                 case.keyframe_T_cam_model)
+        targets = target_points(case.targets[0].mesh, 300)
+        rows = []
+        for stamp, gray in base.frames():
+            if scale != 1:
+                gray = cv2.resize(gray, (camera.width, camera.height),
+                                  interpolation=cv2.INTER_CUBIC)
+            o = session.process(gray, stamp)
+            session.settle()
+            features = None if o.surface is None else (o.surface.pixels, o.surface.points)
+            r = registrar.register(o.result.points, o.result.visible, camera, features)
+            tre = None if r.T_cam_model is None else tre_mm(r.T_cam_model, base.truth[stamp],
+                                                            targets)
+            rows.append(((stamp - base.stamps[0]) / 1e9, int(o.result.visible.sum()), tre))
+        return rows
+
+    for rows in (replay(1.0), replay(2.0)):
+        hidden = [r for r in rows if COVER_S[0] + 0.1 <= r[0] < COVER_S[1]]
+        assert hidden and max(r[1] for r in hidden) < 4       # the cue is really gone
+        posed = [r[2] for r in hidden if r[2] is not None]
+        assert len(posed) >= 0.95 * len(hidden) and np.median(posed) < 1.0
+        seen = [r[2] for r in rows if r[0] < COVER_S[0] or r[0] >= COVER_S[1] + 0.1]
+        assert all(t is not None for t in seen) and np.median(seen) < 1.0, seen
 
 
 def test_the_organ_is_found_again_beside_the_frames(covered_surgery):
