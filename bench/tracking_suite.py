@@ -3,14 +3,17 @@
 Split A (seeds 1-32) is for tuning, split B (seeds 101-124) for reporting (other seeds:
 other anatomy, texture, cue, camera path, occluder, cut and key-frame error; see
 overlay_nodes/evaluation/suite.py).
-Every recording is rendered once into OUT/recordings/, replayed with overlay-launch, and
-judged against its ground truth, with the surface features on (tracker
-surface.features: 160); with --compare-without-features each is also replayed with them
-off, as they are by default. Prints a table, writes OUT/suite_<split>.json and a plot.
+Every recording is rendered once into OUT/recordings/, replayed with overlay-launch as a
+user would (the default parameters: the surface features on), and judged against its
+ground truth; with --compare-without-features each is also replayed with the features
+off (tracker surface.features: 0, "cue only"). Prints a table, writes
+OUT/suite_<split>.json and a plot.
 With --cores the recordings are tracked and registered by the cores in this process,
 every frame in turn: the method's figures, whatever the machine's speed (through the
 graph a busy tracker skips frames). --seeds runs other seeds instead (a part of split
-A, or seeds of neither split; never split B's).
+A, or seeds of neither split; never split B's). --size renders the same recordings at
+another frame size (a scope's resolution is one more thing that varies), and with
+--cores, --work-height tracks them at another working height than the tracker's.
 
 Rendering takes about a minute a recording, once; then a recording takes about 15 s
 through the graph and 5-10 s on the cores.
@@ -18,6 +21,7 @@ through the graph and 5-10 s on the cores.
     python bench/tracking_suite.py --split B --out out/suite
     python bench/tracking_suite.py --split B --out out/suite --cores
     python bench/tracking_suite.py --seeds 17 18 19 20 --out out/suite --cores
+    python bench/tracking_suite.py --seeds 1 2 3 4 5 6 --size 1280x720 --cores
 """
 from __future__ import annotations
 
@@ -32,9 +36,9 @@ import numpy as np
 
 from overlay_nodes.evaluation.suite import SPLITS, judge_run, replay_cores, suite_spec
 from overlay_nodes.synthetic.surgery import make_surgery
+from overlay_nodes.tracking.tracker import TrackerSettings
 
-FEATURES_ON = 160
-FEATURES = f'tracker:\n  ros__parameters:\n    surface:\n      features: {FEATURES_ON}\n'
+CUE_ONLY = 'tracker:\n  ros__parameters:\n    surface:\n      features: 0\n'
 
 
 def _replay(bag, case, out: Path, params: Path | None) -> None:
@@ -60,30 +64,50 @@ def main(argv=None) -> int:
     p.add_argument('--compare-without-features', action='store_true')
     p.add_argument('--cores', action='store_true',
                    help='track and register in this process, every frame (no graph)')
+    p.add_argument('--size', default='640x360',
+                   help='the recordings\' frame size, WIDTHxHEIGHT (another than the '
+                   'default: rendered into OUT/recordings_WIDTHxHEIGHT)')
+    p.add_argument('--work-height', type=int, default=None,
+                   help="with --cores: the tracker's work_height_px (default: its own)")
     a = p.parse_args(argv)
+    try:
+        width, height = (int(v) for v in a.size.lower().split('x'))
+    except ValueError:
+        p.error(f'--size {a.size!r} is not WIDTHxHEIGHT')
+    if a.work_height is not None and not a.cores:
+        p.error('--work-height needs --cores (through the graph: a --params file)')
+    tracking = TrackerSettings() if a.work_height is None else \
+        TrackerSettings(work_height_px=a.work_height)
+    folder = 'recordings' if (width, height) == (640, 360) else f'recordings_{width}x{height}'
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    features = out / 'features.yaml'
-    features.write_text(FEATURES)
-    variants = {'features': features}
+    variants: dict[str, Path | None] = {'features': None}
     if a.compare_without_features:
-        variants['cue only'] = None
+        variants['cue only'] = out / 'cue_only.yaml'
+        variants['cue only'].write_text(CUE_ONLY)
     if a.seeds and set(a.seeds) & set(SPLITS['B']):
         p.error("--seeds: split B's seeds are reported, not tuned on: use --split B")
     seeds = (a.seeds or list(SPLITS[a.split]))[:a.limit or None]
     results = []
     for k, seed in enumerate(seeds):
-        spec = suite_spec(seed)
-        rec = out / 'recordings' / f'seed_{seed}'
+        spec = suite_spec(seed, width=width, height=height)
+        rec = out / folder / f'seed_{seed}'
         if not (rec / 'case' / 'case.yaml').exists():
             print(f'[{k + 1}/{len(seeds)}] rendering seed {seed}', file=sys.stderr, flush=True)
-            make_surgery(rec, spec)
+            # Rendered aside and moved in whole: an interrupted rendering leaves nothing
+            # that a later run would take for a recording.
+            part = rec.with_name(rec.name + '.rendering')
+            shutil.rmtree(part, ignore_errors=True)
+            shutil.rmtree(rec, ignore_errors=True)
+            make_surgery(part, spec)
+            part.rename(rec)
         for name, params in variants.items():
             run_dir = out / 'runs' / f'seed_{seed}_{name.replace(" ", "_")}'
             print(f'[{k + 1}/{len(seeds)}] replaying seed {seed} ({name})', file=sys.stderr,
                   flush=True)
             if a.cores:
-                figures = replay_cores(rec, spec, features=0 if params is None else FEATURES_ON)
+                figures = replay_cores(rec, spec, tracking=tracking,
+                                       **({} if params is None else {'features': 0}))
             else:
                 shutil.rmtree(run_dir, ignore_errors=True)
                 _replay(rec / 'bag', rec / 'case' / 'case.yaml', run_dir, params)
@@ -116,7 +140,8 @@ def main(argv=None) -> int:
               f"{int((back <= 3).sum())}/{len(rs)}, p95 {np.percentile(back, 95):.0f}; "
               f"median TRE over the key frame's {np.median(excess):+.2f} mm; "
               f"wrong REGISTERED {100 * max(r['wrong_registered'] for r in rs):.1f}% at most")
-    stem = ('suite_seeds' if a.seeds else f'suite_{a.split}') + ('_cores' if a.cores else '')
+    stem = (('suite_seeds' if a.seeds else f'suite_{a.split}') + ('_cores' if a.cores else '')
+            + ('' if folder == 'recordings' else f'_{width}x{height}'))
     (out / f'{stem}.json').write_text(json.dumps(results, indent=2))
     _plot(results, out / f'{stem}.png', 'of --seeds' if a.seeds else a.split)
     print(f'results: {out / f"{stem}.json"}, plot: {out / f"{stem}.png"}')

@@ -44,9 +44,10 @@ class Replay:
 
 
 def open_replay(bag, case_path, *, surface: SurfaceSettings = SurfaceSettings(),
+                tracking: TrackerSettings = TrackerSettings(),
                 frames: int | None = None) -> Replay:
     """The first ``frames`` images (all when None) of ``bag`` with the case at
-    ``case_path``, tracked with the default tracker settings and ``surface``.
+    ``case_path``, tracked with ``tracking`` and ``surface``.
 
     Raises:
         BagError: the bag has no camera_info or no images.
@@ -56,7 +57,7 @@ def open_replay(bag, case_path, *, surface: SurfaceSettings = SurfaceSettings(),
     images, info, truth = read_stream(bag, frames)
     camera = CameraModel.from_info(info)
     stamps = [bagio.stamp_ns(m.header.stamp) for m in images]
-    session = TrackingSession(case, TrackerSettings(), keyframe_stamp_ns=stamps[0],
+    session = TrackingSession(case, tracking, keyframe_stamp_ns=stamps[0],
                               surface=surface)
     session.set_camera(camera)
     registrar = PnPRegistrar(np.concatenate(cast_cue_points(case, camera)),

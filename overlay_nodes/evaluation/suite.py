@@ -27,6 +27,7 @@ from ..geometry import project_points, transform_points
 from ..registration import RegistrationState
 from ..synthetic.surgery import SurgerySpec, occluder_disc
 from ..tracking.surface import SurfaceSettings
+from ..tracking.tracker import TrackerSettings
 from .metrics import target_points, tre_mm
 from .replay import open_replay
 from .runs import read_run
@@ -160,12 +161,15 @@ def judge_run(run_path, case_path, spec: SurgerySpec) -> dict:
     return _figures(rows, keyframe_tre, spec)
 
 
-def replay_cores(recording_dir, spec: SurgerySpec, *, features: int = 160) -> dict:
+def replay_cores(recording_dir, spec: SurgerySpec, *,
+                 features: int = SurfaceSettings.features,
+                 tracking: TrackerSettings = TrackerSettings()) -> dict:
     """The figures of :func:`judge_run` for a recording (``overlay-make-surgery``'s
-    folder) tracked and registered with PnP by the cores, every frame in turn."""
+    folder) tracked (with ``tracking`` and ``features``) and registered with PnP by the
+    cores, every frame in turn."""
     recording = Path(recording_dir)
     replay = open_replay(recording / 'bag', recording / 'case' / 'case.yaml',
-                         surface=SurfaceSettings(features=features))
+                         surface=SurfaceSettings(features=features), tracking=tracking)
     case, camera, session, truth = replay.case, replay.camera, replay.session, replay.truth
     targets = target_points(case.targets[0].mesh, 500)
     first = replay.stamps[0]
