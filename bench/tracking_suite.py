@@ -141,7 +141,8 @@ def main(argv=None) -> int:
               f"median TRE over the key frame's {np.median(excess):+.2f} mm; "
               f"wrong REGISTERED {100 * max(r['wrong_registered'] for r in rs):.1f}% at most")
     stem = (('suite_seeds' if a.seeds else f'suite_{a.split}') + ('_cores' if a.cores else '')
-            + ('' if folder == 'recordings' else f'_{width}x{height}'))
+            + ('' if folder == 'recordings' else f'_{width}x{height}')
+            + ('' if a.work_height is None else f'_work{a.work_height}'))
     (out / f'{stem}.json').write_text(json.dumps(results, indent=2))
     _plot(results, out / f'{stem}.png', 'of --seeds' if a.seeds else a.split)
     print(f'results: {out / f"{stem}.json"}, plot: {out / f"{stem}.png"}')
