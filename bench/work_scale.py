@@ -25,7 +25,6 @@ from overlay_nodes.evaluation.load import make_load_bag
 from overlay_nodes.evaluation.metrics import target_points, tre_mm
 from overlay_nodes.evaluation.replay import open_replay
 from overlay_nodes.geometry import project_points
-from overlay_nodes.registration import RegistrationState
 from overlay_nodes.tracking.surface import SurfaceSettings
 from overlay_nodes.tracking.tracker import TrackerSettings
 
@@ -56,12 +55,7 @@ def run(bag, case, work: int, refine: bool, features: int, step: int) -> str:
         outcome = session.process(gray, stamp)
         ms.append((time.perf_counter() - t0) * 1e3)
         session.settle()
-        surface = outcome.surface
-        result = replay.registrar.register(outcome.result.points, outcome.result.visible,
-                                           camera, None if surface is None else
-                                           (surface.pixels, surface.points))
-        if result.state == RegistrationState.REGISTERED:
-            session.set_confident_pose(result.T_cam_model, stamp / 1e9)
+        result = replay.register(stamp, outcome)
         if result.T_cam_model is not None:
             tre.append(tre_mm(result.T_cam_model, replay.truth[stamp], targets))
         if k:

@@ -16,8 +16,8 @@ from ..case import Case, cast_cue_points, load_case
 from ..geometry import CameraModel, pose_from_msg
 from ..imaging import frame_to_gray
 from ..io import bagio
-from ..registration import PnPRegistrar
-from ..tracking.session import TrackingSession
+from ..registration import FrameResult, PnPRegistrar, RegistrationState
+from ..tracking.session import FrameOutcome, TrackingSession
 from ..tracking.surface import SurfaceSettings
 from ..tracking.tracker import TrackerSettings
 from .load import read_stream
@@ -41,6 +41,18 @@ class Replay:
         """``(stamp ns, grey image)`` of every frame in turn, decoded as it is reached."""
         for stamp, msg in zip(self.stamps, self.images):
             yield stamp, frame_to_gray(msg)
+
+    def register(self, stamp: int, outcome: FrameOutcome) -> FrameResult:
+        """The frame stamped ``stamp``, tracked (``outcome``), registered by PnP on the cue
+        and the surface features as the registration node does it; a REGISTERED pose is
+        the tracking session's confident pose from then on."""
+        surface = outcome.surface
+        result = self.registrar.register(outcome.result.points, outcome.result.visible,
+                                         self.camera, None if surface is None else
+                                         (surface.pixels, surface.points))
+        if result.state == RegistrationState.REGISTERED:
+            self.session.set_confident_pose(result.T_cam_model, stamp / 1e9)
+        return result
 
 
 def open_replay(bag, case_path, *, surface: SurfaceSettings = SurfaceSettings(),

@@ -24,7 +24,6 @@ import trimesh
 
 from ..case import Case, cast_rays, load_case
 from ..geometry import project_points, transform_points
-from ..registration import RegistrationState
 from ..synthetic.surgery import SurgerySpec, occluder_disc
 from ..tracking.surface import SurfaceSettings
 from ..tracking.tracker import TrackerSettings
@@ -170,7 +169,7 @@ def replay_cores(recording_dir, spec: SurgerySpec, *,
     recording = Path(recording_dir)
     replay = open_replay(recording / 'bag', recording / 'case' / 'case.yaml',
                          surface=SurfaceSettings(features=features), tracking=tracking)
-    case, camera, session, truth = replay.case, replay.camera, replay.session, replay.truth
+    case, session, truth = replay.case, replay.session, replay.truth
     targets = target_points(case.targets[0].mesh, 500)
     first = replay.stamps[0]
     trackable = Trackable(case, spec, truth[first])
@@ -178,12 +177,7 @@ def replay_cores(recording_dir, spec: SurgerySpec, *,
     for stamp, gray in replay.frames():
         outcome = session.process(gray, stamp)
         session.settle()
-        surface = outcome.surface
-        result = replay.registrar.register(outcome.result.points, outcome.result.visible,
-                                           camera, None if surface is None else
-                                           (surface.pixels, surface.points))
-        if result.state == RegistrationState.REGISTERED:
-            session.set_confident_pose(result.T_cam_model, stamp / 1e9)
+        result = replay.register(stamp, outcome)
         tre = None if result.T_cam_model is None else tre_mm(result.T_cam_model,
                                                              truth[stamp], targets)
         rows.append((stamp, tre, int(result.state),

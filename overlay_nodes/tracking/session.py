@@ -108,7 +108,6 @@ class TrackingSession:
         # (.work_scale): the trackers, the features and the camera they see work there,
         # and what leaves process() is in the frames' pixels.
         self.work: WorkScale | None = None
-        self._work_camera: tuple[CameraModel, CameraModel] | None = None   # frames', work
         self.refiner: FrameRefiner | None = None    # the cue in the frame's own pixels
         self.confident_T: np.ndarray | None = None
         self.resume_points_3d: np.ndarray | None = None   # the cue in 3D, for a resume
@@ -189,9 +188,7 @@ class TrackingSession:
         """The camera of the working frames (None until the camera and a frame came)."""
         if self.camera is None or self.work is None:
             return None
-        if self._work_camera is None or self._work_camera[0] is not self.camera:
-            self._work_camera = (self.camera, self.work.camera(self.camera))
-        return self._work_camera[1]
+        return self.work.camera(self.camera)
 
     def _to_work(self, gray: np.ndarray) -> np.ndarray:
         """A frame at the working size; the first one fixes the frames' size.

@@ -44,11 +44,7 @@ def _replay(bag, case_path, surface: SurfaceSettings,
     for stamp, gray in replay.frames():
         o = replay.session.process(gray, stamp)
         replay.session.settle()
-        features = None
-        if o.surface is not None:
-            features = (o.surface.pixels, o.surface.points)
-        r = replay.registrar.register(o.result.points, o.result.visible, replay.camera,
-                                      features)
+        r = replay.register(stamp, o)
         tre = None if r.T_cam_model is None else tre_mm(r.T_cam_model, replay.truth[stamp],
                                                         targets)
         out.append(((stamp - replay.stamps[0]) / 1e9, o.state, int(o.result.visible.sum()),
@@ -104,18 +100,19 @@ def test_frames_twice_the_working_height_are_posed_as_at_the_working_height(
                                   keyframe_stamp_ns=base.stamps[0],
                                   surface=SurfaceSettings(features=160))
         session.set_camera(camera)
-        registrar = PnPRegistrar(np.concatenate(cast_cue_points(case, camera)),
-                                 case.keyframe_T_cam_model)
+        scaled = dataclasses.replace(base, case=case, camera=camera, session=session,
+                                     registrar=PnPRegistrar(
+                                         np.concatenate(cast_cue_points(case, camera)),
+                                         case.keyframe_T_cam_model))
         targets = target_points(case.targets[0].mesh, 300)
         rows = []
-        for stamp, gray in base.frames():
+        for stamp, gray in scaled.frames():
             if scale != 1:
                 gray = cv2.resize(gray, (camera.width, camera.height),
                                   interpolation=cv2.INTER_CUBIC)
             o = session.process(gray, stamp)
             session.settle()
-            features = None if o.surface is None else (o.surface.pixels, o.surface.points)
-            r = registrar.register(o.result.points, o.result.visible, camera, features)
+            r = scaled.register(stamp, o)
             tre = None if r.T_cam_model is None else tre_mm(r.T_cam_model, base.truth[stamp],
                                                             targets)
             rows.append(((stamp - base.stamps[0]) / 1e9, int(o.result.visible.sum()), tre))
