@@ -14,6 +14,8 @@ graph a busy tracker skips frames). --seeds runs other seeds instead (a part of 
 A, or seeds of neither split; never split B's). --size renders the same recordings at
 another frame size (a scope's resolution is one more thing that varies), and with
 --cores, --work-height tracks them at another working height than the tracker's.
+--method registers with another graph method than pnp (with --cores, async_hybrid's
+refinement is waited for after every frame: its best case).
 
 Rendering takes about a minute a recording, once; then a recording takes about 15 s
 through the graph and 5-10 s on the cores.
@@ -22,6 +24,7 @@ through the graph and 5-10 s on the cores.
     python bench/tracking_suite.py --split B --out out/suite --cores
     python bench/tracking_suite.py --seeds 17 18 19 20 --out out/suite --cores
     python bench/tracking_suite.py --seeds 1 2 3 4 5 6 --size 1280x720 --cores
+    python bench/tracking_suite.py --split B --out out/suite --method async_hybrid
 """
 from __future__ import annotations
 
@@ -35,15 +38,17 @@ from pathlib import Path
 import numpy as np
 
 from overlay_nodes.evaluation.suite import SPLITS, judge_run, replay_cores, suite_spec
+from overlay_nodes.registration.methods import GRAPH_METHODS
 from overlay_nodes.synthetic.surgery import make_surgery
 from overlay_nodes.tracking.tracker import TrackerSettings
 
 CUE_ONLY = 'tracker:\n  ros__parameters:\n    surface:\n      features: 0\n'
 
 
-def _replay(bag, case, out: Path, params: Path | None) -> None:
+def _replay(bag, case, out: Path, params: Path | None, method: str) -> None:
     cmd = [sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag', str(bag), '--case',
-           str(case), '--record', str(out / 'run'), '--log-dir', str(out / 'logs')]
+           str(case), '--record', str(out / 'run'), '--log-dir', str(out / 'logs'),
+           '--method', method]
     if params is not None:
         cmd += ['--params', str(params)]
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -69,6 +74,8 @@ def main(argv=None) -> int:
                    'default: rendered into OUT/recordings_WIDTHxHEIGHT)')
     p.add_argument('--work-height', type=int, default=None,
                    help="with --cores: the tracker's work_height_px (default: its own)")
+    p.add_argument('--method', choices=GRAPH_METHODS, default='pnp',
+                   help='the registration method (default pnp)')
     a = p.parse_args(argv)
     try:
         width, height = (int(v) for v in a.size.lower().split('x'))
@@ -102,17 +109,19 @@ def main(argv=None) -> int:
             make_surgery(part, spec)
             part.rename(rec)
         for name, params in variants.items():
-            run_dir = out / 'runs' / f'seed_{seed}_{name.replace(" ", "_")}'
+            run_dir = out / 'runs' / (f'seed_{seed}_{name.replace(" ", "_")}'
+                                      + ('' if a.method == 'pnp' else f'_{a.method}'))
             print(f'[{k + 1}/{len(seeds)}] replaying seed {seed} ({name})', file=sys.stderr,
                   flush=True)
             if a.cores:
-                figures = replay_cores(rec, spec, tracking=tracking,
+                figures = replay_cores(rec, spec, tracking=tracking, method=a.method,
                                        **({} if params is None else {'features': 0}))
             else:
                 shutil.rmtree(run_dir, ignore_errors=True)
-                _replay(rec / 'bag', rec / 'case' / 'case.yaml', run_dir, params)
+                _replay(rec / 'bag', rec / 'case' / 'case.yaml', run_dir, params, a.method)
                 figures = judge_run(run_dir / 'run', rec / 'case' / 'case.yaml', spec)
-            results.append({'seed': seed, 'variant': name, 'motion': spec.motion,
+            results.append({'seed': seed, 'variant': name, 'method': a.method,
+                            'motion': spec.motion,
                             'cover_s': spec.cover_cue_s, 'cut': spec.drop_frames,
                             'keyframe_error': spec.keyframe_error,
                             'cue_points': spec.cue_points, 'cue_shape': spec.cue_shape,
@@ -142,7 +151,8 @@ def main(argv=None) -> int:
               f"wrong REGISTERED {100 * max(r['wrong_registered'] for r in rs):.1f}% at most")
     stem = (('suite_seeds' if a.seeds else f'suite_{a.split}') + ('_cores' if a.cores else '')
             + ('' if folder == 'recordings' else f'_{width}x{height}')
-            + ('' if a.work_height is None else f'_work{a.work_height}'))
+            + ('' if a.work_height is None else f'_work{a.work_height}')
+            + ('' if a.method == 'pnp' else f'_{a.method}'))
     (out / f'{stem}.json').write_text(json.dumps(results, indent=2))
     _plot(results, out / f'{stem}.png', 'of --seeds' if a.seeds else a.split)
     print(f'results: {out / f"{stem}.json"}, plot: {out / f"{stem}.png"}')

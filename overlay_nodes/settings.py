@@ -137,12 +137,13 @@ class SilhouetteSettings:
     sigma: float = 0.7              # blur, squared grid pixels (every silhouette method)
     iterations: int = 2             # LM iterations per frame (lm, hybrid)
     adam_steps: int = 20            # Adam steps per frame (silhouette)
+    keypoint_weight: float = 30.0   # hybrid: a key point's residual against a mask pixel's
 
     def __post_init__(self):
         if self.grid_px < 16 or not self.sigma > 0 or self.iterations < 1 or \
-                self.adam_steps < 1:
+                self.adam_steps < 1 or not self.keypoint_weight >= 0:
             raise ConfigError('silhouette.grid_px >= 16, sigma > 0, iterations and '
-                              'adam_steps >= 1 are required')
+                              'adam_steps >= 1, keypoint_weight >= 0 are required')
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,5 @@
 """A recording set up for the cores to replay frame by frame, in one process: the tracking
-session and the PnP registrar as the nodes make them, and each frame's true pose. The
+session and the registration as the nodes make them, and each frame's true pose. The
 tracking suite (:func:`.suite.replay_cores`), the benchmarks that judge the method
 whatever the machine's speed, and the tests replay recordings this way; the graph's own
 run is ``overlay-launch``.
@@ -12,17 +12,23 @@ from typing import Iterator
 
 import numpy as np
 
-from ..case import Case, cast_cue_points, load_case
+from ..case import Case, load_case
 from ..geometry import CameraModel, pose_from_msg
 from ..imaging import frame_to_gray
 from ..io import bagio
-from ..registration import FrameResult, PnPRegistrar, RegistrationState
+from ..registration import FrameResult, RegistrationState
+from ..registration.async_hybrid import AsyncHybridRegistrar
+from ..registration.pnp import PnPSettings
+from ..registration.session import RegistrationSession
+from ..settings import RegistrationSettings, SilhouetteSettings
 from ..tracking.session import FrameOutcome, TrackingSession
 from ..tracking.surface import SurfaceSettings
 from ..tracking.tracker import TrackerSettings
 from .load import read_stream
 
 __all__ = ['Replay', 'open_replay']
+
+REFINE_WAIT_S = 60.0           # the longest one background refinement is waited for
 
 
 @dataclass
@@ -35,7 +41,12 @@ class Replay:
     stamps: list[int]          # their stamps, ns
     truth: dict[int, np.ndarray]   # stamp ns -> the true T_cam_model
     session: TrackingSession   # key frame: the first image; camera set
-    registrar: PnPRegistrar    # the case's cue, cast at the case's key-frame pose
+    registration: RegistrationSession   # the registration node's; camera set
+
+    @property
+    def registrar(self):
+        """The registration's registrar (:class:`..registration.PnPRegistrar` for pnp)."""
+        return self.registration.registrar
 
     def frames(self) -> Iterator[tuple[int, np.ndarray]]:
         """``(stamp ns, grey image)`` of every frame in turn, decoded as it is reached."""
@@ -43,13 +54,18 @@ class Replay:
             yield stamp, frame_to_gray(msg)
 
     def register(self, stamp: int, outcome: FrameOutcome) -> FrameResult:
-        """The frame stamped ``stamp``, tracked (``outcome``), registered by PnP on the cue
-        and the surface features as the registration node does it; a REGISTERED pose is
-        the tracking session's confident pose from then on."""
+        """The frame stamped ``stamp``, tracked (``outcome``), registered on the cue and
+        the surface features as the registration node does it; a REGISTERED pose is the
+        tracking session's confident pose from then on. ``async_hybrid``'s refinement of
+        the frame is waited for (every frame's correction there for the next: the graph's
+        best case, whatever the machine's speed)."""
         surface = outcome.surface
-        result = self.registrar.register(outcome.result.points, outcome.result.visible,
-                                         self.camera, None if surface is None else
-                                         (surface.pixels, surface.points))
+        result = self.registration.register(outcome.result.points, outcome.result.visible,
+                                            None if surface is None else
+                                            (surface.pixels, surface.points))
+        if isinstance(self.registrar, AsyncHybridRegistrar) and \
+                not self.registrar.wait_idle(REFINE_WAIT_S):
+            raise TimeoutError(f'no refinement within {REFINE_WAIT_S:g} s')
         if result.state == RegistrationState.REGISTERED:
             self.session.set_confident_pose(result.T_cam_model, stamp / 1e9)
         return result
@@ -57,9 +73,10 @@ class Replay:
 
 def open_replay(bag, case_path, *, surface: SurfaceSettings = SurfaceSettings(),
                 tracking: TrackerSettings = TrackerSettings(),
-                frames: int | None = None) -> Replay:
+                frames: int | None = None, method: str = 'pnp') -> Replay:
     """The first ``frames`` images (all when None) of ``bag`` with the case at
-    ``case_path``, tracked with ``tracking`` and ``surface``.
+    ``case_path``, tracked with ``tracking`` and ``surface``, registered by ``method``
+    (the graph's default settings).
 
     Raises:
         BagError: the bag has no camera_info or no images.
@@ -72,7 +89,8 @@ def open_replay(bag, case_path, *, surface: SurfaceSettings = SurfaceSettings(),
     session = TrackingSession(case, tracking, keyframe_stamp_ns=stamps[0],
                               surface=surface)
     session.set_camera(camera)
-    registrar = PnPRegistrar(np.concatenate(cast_cue_points(case, camera)),
-                             case.keyframe_T_cam_model)
+    registration = RegistrationSession(case, RegistrationSettings(method=method),
+                                       PnPSettings(), SilhouetteSettings())
+    registration.set_camera(camera)
     poses = {stamp: pose_from_msg(msg.pose) for stamp, msg in truth.items()}
-    return Replay(case, camera, images, stamps, poses, session, registrar)
+    return Replay(case, camera, images, stamps, poses, session, registration)

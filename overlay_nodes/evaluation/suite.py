@@ -162,13 +162,14 @@ def judge_run(run_path, case_path, spec: SurgerySpec) -> dict:
 
 def replay_cores(recording_dir, spec: SurgerySpec, *,
                  features: int = SurfaceSettings.features,
-                 tracking: TrackerSettings = TrackerSettings()) -> dict:
+                 tracking: TrackerSettings = TrackerSettings(), method: str = 'pnp') -> dict:
     """The figures of :func:`judge_run` for a recording (``overlay-make-surgery``'s
-    folder) tracked (with ``tracking`` and ``features``) and registered with PnP by the
-    cores, every frame in turn."""
+    folder) tracked (with ``tracking`` and ``features``) and registered by ``method``
+    (:meth:`.replay.Replay.register`) by the cores, every frame in turn."""
     recording = Path(recording_dir)
     replay = open_replay(recording / 'bag', recording / 'case' / 'case.yaml',
-                         surface=SurfaceSettings(features=features), tracking=tracking)
+                         surface=SurfaceSettings(features=features), tracking=tracking,
+                         method=method)
     case, session, truth = replay.case, replay.session, replay.truth
     targets = target_points(case.targets[0].mesh, 500)
     first = replay.stamps[0]

@@ -4,9 +4,14 @@ rate, with the refinement's correction carried forward.
 The hybrid method (PnP, then the silhouette and key points together) takes tens of
 milliseconds, so in a stream it poses only the frames it is free for. Here PnP poses every
 frame in the caller's thread; the newest frame is handed to a worker that refines it
-(latest frame wins). The refinement's correction is kept in the model frame,
-``D = inv(T_pnp) @ T_refined``: what it corrects is the cue's 3D points (cast once on the
-key frame), which move with the model. Each later frame is shown at ``T_pnp @ D``.
+(latest frame wins). The refinement starts from the pose shown and refines it by the
+silhouette and PnP's own points (``silhouette.keypoint_weight`` weighs them: the mask is
+drawn from those points, so where they are precise they should lead). Its correction is
+kept in the model frame, ``D = inv(T_pnp) @ T_refined``: what it corrects is the cue's 3D
+points (cast once on the key frame), which move with the model. Each later frame is shown
+at ``T_pnp @ D``. A frame whose cue is too little seen for PnP to solve it alone (PnP took
+the surface features) is not refined: a mask drawn from points mostly predicted is no
+evidence; the correction from before carries on.
 
 A correction larger than ``max_correction_m`` (points 3 cm from the model origin) is taken
 for a failed refinement and dropped; a frame PnP could not pose has no pose.
@@ -63,6 +68,8 @@ class AsyncHybridRegistrar:
         if res.T_cam_model is None:
             return res
         D = self.correction
+        if res.num_feature_inliers:       # the cue too little seen: nothing to refine
+            return dataclasses.replace(res, T_cam_model=res.T_cam_model @ D)
         with self._progress:
             self._submitted += 1
             if self.worker.submit((np.array(points_2d, np.float64), np.array(visible, bool),
@@ -80,8 +87,8 @@ class AsyncHybridRegistrar:
     def _refine(self, item) -> None:
         points_2d, visible, camera, T_pnp = item
         try:
-            self.refiner.continuity.previous = T_pnp @ self.correction
-            r = self.refiner.register(points_2d, visible, camera)
+            start = self.refiner.continuity.previous = T_pnp @ self.correction
+            r = self.refiner.register(points_2d, visible, camera, start=start)
             if r.T_cam_model is None or r.state != RegistrationState.REGISTERED:
                 self.dropped += 1
                 return

@@ -269,9 +269,12 @@ class SilhouetteRegistrar:
         self.register(self.key_points, np.ones(len(self.key_points), bool), camera)
         self.continuity.previous = previous
 
-    def register(self, points_2d: np.ndarray, visible: np.ndarray,
-                 camera: CameraModel) -> FrameResult:
-        """Register one frame from its tracked key points (N, 2) and visibility (N,)."""
+    def register(self, points_2d: np.ndarray, visible: np.ndarray, camera: CameraModel,
+                 start: np.ndarray | None = None) -> FrameResult:
+        """Register one frame from its tracked key points (N, 2) and visibility (N,).
+
+        ``start`` (``hybrid``): this frame's pose found already by PnP on the same points;
+        the silhouette and the points refine it instead of PnP solving again."""
         from .single import FrameInput, register_frame
         checked = _checked(points_2d, visible, len(self.points_3d))
         if isinstance(checked, FrameResult):
@@ -288,9 +291,10 @@ class SilhouetteRegistrar:
         # fringe is not the cue (a silhouette fit would widen the ribbon to cover it).
         mask = draw_cue_mask((camera.height, camera.width), cues, points_2d) >= 128
         frame = FrameInput(camera, self.vertices, self.faces, mask, self.points_3d[visible],
-                           points_2d[visible], self.continuity.previous)
+                           points_2d[visible],
+                           self.continuity.previous if start is None else start)
         try:
-            res = register_frame(self.method, frame, self.settings)
+            res = register_frame(self.method, frame, self.settings, solve=start is None)
         except RegistrationError as exc:
             return FrameResult(RegistrationState.LOST, None, message=str(exc), **counts)
         if not res.iou >= self.reject_iou:

@@ -37,7 +37,8 @@ def method_settings(pnp: PnPSettings, silhouette) -> object:
     from .single import MethodSettings   # torch only where a silhouette method runs
     base = MethodSettings()
     level = ((silhouette.grid_px, silhouette.sigma, silhouette.iterations),)
-    hybrid = dataclasses.replace(base.hybrid, levels=level, occlusion_from_level=1)
+    hybrid = dataclasses.replace(base.hybrid, levels=level, occlusion_from_level=1,
+                                 keypoint_weight=silhouette.keypoint_weight)
     return MethodSettings(
         pnp=pnp,
         adam=dataclasses.replace(base.adam, grid_px=silhouette.grid_px,

@@ -83,8 +83,12 @@ def _problem(frame: FrameInput, *, keypoints: bool, seamless: bool = True
 
 
 def register_frame(method: str, frame: FrameInput,
-                   settings: MethodSettings = MethodSettings()) -> SingleResult:
+                   settings: MethodSettings = MethodSettings(), *,
+                   solve: bool = True) -> SingleResult:
     """Register one frame with ``method`` (one of :data:`METHODS`).
+
+    ``solve=False``: ``hybrid`` takes ``T_init`` for its PnP pose (found already, on the
+    same key points) and only refines it.
 
     Raises:
         RegistrationError: the method found no pose (too few points, an empty mask...).
@@ -102,8 +106,11 @@ def register_frame(method: str, frame: FrameInput,
                        settings.adam)
     elif method == 'lm':
         fit = fit_lm(_problem(frame, keypoints=False), T_init, settings.lm)
-    else:
+    elif solve:
         return _hybrid(frame, T_init, settings)
+    else:
+        fit = fit_lm(_problem(frame, keypoints=True), T_init, settings.hybrid)
+        return SingleResult(fit.T_cam_model, method, fit.loss, fit.iou, renders=fit.renders)
     return SingleResult(fit.T_cam_model, method, fit.loss, fit.iou, renders=fit.renders)
 
 

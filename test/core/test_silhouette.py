@@ -379,11 +379,10 @@ def test_the_async_hybrid_poses_every_frame_and_carries_the_refinement_forward(
     np.testing.assert_allclose(first.T_cam_model, pnp_alone.register(
         frames[0], visible, camera).T_cam_model, atol=1e-9)
     assert reg.registrar.wait_idle(60) and reg.registrar.refined == 1
-    # The same refinement, done again from the same start, gives the correction.
+    # The same refinement, done again from the pose shown, gives the correction.
     again = session().registrar.refiner
-    again.continuity.previous = first.T_cam_model
-    D = invert_pose(first.T_cam_model) @ again.register(frames[0], visible,
-                                                        camera).T_cam_model
+    D = invert_pose(first.T_cam_model) @ again.register(
+        frames[0], visible, camera, start=first.T_cam_model).T_cam_model
     assert pose_distance(np.eye(4), D, radius=0.03) > 1e-6      # it corrected something
     np.testing.assert_allclose(reg.registrar.correction, D, atol=1e-5)
     # The next frames: PnP at once, corrected by the newest refinement.

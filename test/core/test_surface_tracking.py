@@ -14,6 +14,9 @@ from overlay_nodes.geometry import CameraModel, pose_from_msg
 from overlay_nodes.imaging import frame_to_gray
 from overlay_nodes.io import bagio
 from overlay_nodes.registration import PnPRegistrar, RegistrationState
+from overlay_nodes.registration.pnp import PnPSettings
+from overlay_nodes.registration.session import RegistrationSession
+from overlay_nodes.settings import RegistrationSettings, SilhouetteSettings
 from overlay_nodes.tracking.session import TrackingSession, TrackingState
 from overlay_nodes.tracking.surface import SurfaceSettings, SurfaceTracker, predict_pose
 from overlay_nodes.tracking.tracker import TrackerSettings
@@ -35,10 +38,10 @@ def covered_surgery(tmp_path_factory):
 
 
 def _replay(bag, case_path, surface: SurfaceSettings,
-            tracking: TrackerSettings = TrackerSettings()):
+            tracking: TrackerSettings = TrackerSettings(), method: str = 'pnp'):
     """Per frame: (seconds, tracking state, visible cue points, TRE mm or None,
     registration result)."""
-    replay = open_replay(bag, case_path, surface=surface, tracking=tracking)
+    replay = open_replay(bag, case_path, surface=surface, tracking=tracking, method=method)
     targets = target_points(replay.case.targets[0].mesh, 300)
     out = []
     for stamp, gray in replay.frames():
@@ -72,6 +75,23 @@ def test_the_surface_carries_the_pose_while_the_cue_is_hidden(covered_surgery):
     assert all(r[3] is not None and r[3] < 3.0 for r in cut), [r[3] for r in cut[:5]]
 
 
+def test_the_asynchronous_refinement_keeps_pnps_accuracy_through_a_cover(covered_surgery):
+    """``async_hybrid`` (its refinement waited for after each frame) against ``pnp``: the
+    mask is drawn from the tracked points, so the refinement can add nothing they do not
+    hold; it must not take away either, with the cue in view or hidden."""
+    runs = {m: _replay(*covered_surgery, SurfaceSettings(features=160), method=m)
+            for m in ('pnp', 'async_hybrid')}
+
+    def tre(rows, hidden: bool):
+        return [r[3] for r in rows if r[3] is not None and
+                (COVER_S[0] + 0.1 <= r[0] < COVER_S[1]) == hidden]
+
+    for hidden in (False, True):
+        pnp, hybrid = (tre(runs[m], hidden) for m in ('pnp', 'async_hybrid'))
+        assert len(hybrid) >= len(pnp) - 1
+        assert np.median(hybrid) <= 1.05 * np.median(pnp) + 0.01, (hidden, np.median(pnp))
+
+
 def test_without_surface_features_the_hidden_cue_loses_the_pose(covered_surgery):
     """The same recording with the features off: what the features are for."""
     rows = _replay(*covered_surgery, SurfaceSettings(features=0))
@@ -100,10 +120,11 @@ def test_frames_twice_the_working_height_are_posed_as_at_the_working_height(
                                   keyframe_stamp_ns=base.stamps[0],
                                   surface=SurfaceSettings(features=160))
         session.set_camera(camera)
+        registration = RegistrationSession(case, RegistrationSettings(), PnPSettings(),
+                                           SilhouetteSettings())
+        registration.set_camera(camera)
         scaled = dataclasses.replace(base, case=case, camera=camera, session=session,
-                                     registrar=PnPRegistrar(
-                                         np.concatenate(cast_cue_points(case, camera)),
-                                         case.keyframe_T_cam_model))
+                                     registration=registration)
         targets = target_points(case.targets[0].mesh, 300)
         rows = []
         for stamp, gray in scaled.frames():
