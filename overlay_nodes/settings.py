@@ -105,6 +105,7 @@ class RegistrationSettings:
     max_jump_m: float = 0.01        # a pose that moved more than this from the previous
     reject_jump_m: float = 0.03     # ... more than this: not shown until a frame confirms it
     reject_iou: float = 0.2         # silhouette methods: below this IoU, not shown
+    refine_period_s: float = 0.5    # async_hybrid: a frame refined at most this often
 
     def __post_init__(self):
         if self.method not in GRAPH_METHODS:
@@ -118,6 +119,8 @@ class RegistrationSettings:
                 not 0 <= self.reject_iou <= self.degraded_iou:
             raise ConfigError('reject_jump_m >= max_jump_m and 0 <= reject_iou <= '
                               'degraded_iou are required')
+        if not self.refine_period_s >= 0:
+            raise ConfigError('refine_period_s >= 0 is required')
 
 
 @dataclass(frozen=True)

@@ -62,7 +62,7 @@ class Replay:
         surface = outcome.surface
         result = self.registration.register(outcome.result.points, outcome.result.visible,
                                             None if surface is None else
-                                            (surface.pixels, surface.points))
+                                            (surface.pixels, surface.points), stamp / 1e9)
         if isinstance(self.registrar, AsyncHybridRegistrar) and \
                 not self.registrar.wait_idle(REFINE_WAIT_S):
             raise TimeoutError(f'no refinement within {REFINE_WAIT_S:g} s')

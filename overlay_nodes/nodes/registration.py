@@ -33,7 +33,7 @@ from ..registration.methods import INLINE_METHODS
 from ..registration.session import RegistrationSession
 from ..registration.worker import SKIPPED, LatestWorker
 from . import qos
-from .common import declare_node_settings, pose_to_msg, spin_node
+from .common import declare_node_settings, pose_to_msg, spin_node, stamp_ns
 from .diagnostics import OK, WARN, NodeDiagnostics
 
 DIAG = graph.DIAG
@@ -124,7 +124,8 @@ class RegistrationNode(Node):
             visible = np.array([k.status != k.STATUS_LOST for k in msg.keypoints], bool)
             features = (np.asarray(msg.feature_pixels, np.float64).reshape(-1, 2),
                         np.asarray(msg.feature_points, np.float64).reshape(-1, 3))
-            _fill(status, self.session.register(uv, visible, features))
+            _fill(status, self.session.register(uv, visible, features,
+                                                stamp_s=stamp_ns(msg.header.stamp) / 1e9))
         status.registration_time_ms = (time.perf_counter() - t0) * 1e3
         self.status_pub.publish(status)    # first: the compositor waits for it
         if status.pose_valid:

@@ -9,12 +9,17 @@ silhouette and PnP's own points (``silhouette.keypoint_weight`` weighs them: the
 drawn from those points, so where they are precise they should lead). Its correction is
 kept in the model frame, ``D = inv(T_pnp) @ T_refined``: what it corrects is the cue's 3D
 points (cast once on the key frame), which move with the model. Each later frame is shown
-at ``T_pnp @ D``. A frame whose cue is too little seen for PnP to solve it alone (PnP took
-the surface features) is not refined: a mask drawn from points mostly predicted is no
-evidence; the correction from before carries on.
+at ``T_pnp @ D``. Only a frame whose cue points are all tracked is refined: where some are
+predicted (hidden, lost), or PnP took the surface features, a mask drawn through them is
+no evidence; the correction from before carries on.
 
 A correction larger than ``max_correction_m`` (points 3 cm from the model origin) is taken
 for a failed refinement and dropped; a frame PnP could not pose has no pose.
+
+The correction follows the model's offset, which changes slowly, so a frame is refined at
+most every ``period_s`` of stream time (the frames' stamps): a refinement on every frame
+would take a core from the stages a display waits on. The refiner's first call (torch's
+set-up) runs in the worker too, so the first frames are posed by PnP meanwhile.
 """
 from __future__ import annotations
 
@@ -35,15 +40,20 @@ class AsyncHybridRegistrar:
         pnp: the per-frame registrar.
         refiner: a :class:`.frames.SilhouetteRegistrar` of method ``hybrid``.
         max_correction_m: the largest correction applied.
+        period_s: a frame is refined at most this often (stream seconds; 0: every frame
+            the worker is free for).
         nice: the worker thread's added niceness (it yields the cores to the display).
+        camera: where given, the refiner's first call is made in the worker first.
     """
 
     method = 'async_hybrid'
 
     def __init__(self, pnp: PnPRegistrar, refiner, *, max_correction_m: float = 0.005,
-                 nice: int = 5, on_error=lambda exc: None):
+                 period_s: float = 0.0, nice: int = 5, on_error=lambda exc: None,
+                 camera: CameraModel | None = None):
         self.pnp, self.refiner = pnp, refiner
-        self.max_correction_m = max_correction_m
+        self.max_correction_m, self.period_s = max_correction_m, period_s
+        self._last_s: float | None = None     # the stamp of the frame refined last
         self.points_3d = pnp.points_3d
         self._lock = threading.Lock()
         self._correction = np.eye(4)
@@ -52,7 +62,8 @@ class AsyncHybridRegistrar:
         self._progress = threading.Condition()
         self._submitted = self._finished = 0     # frames handed over; refined or replaced
         self._on_error = on_error
-        self.worker = LatestWorker(self._refine, self._failed, nice=nice)
+        self.worker = LatestWorker(self._refine, self._failed, nice=nice, setup=None if
+                                   camera is None else lambda: refiner.warm_up(camera))
         self.worker.start()
 
     @property
@@ -61,15 +72,21 @@ class AsyncHybridRegistrar:
             return self._correction.copy()
 
     def register(self, points_2d: np.ndarray, visible: np.ndarray, camera: CameraModel,
-                 features: tuple[np.ndarray, np.ndarray] | None = None) -> FrameResult:
+                 features: tuple[np.ndarray, np.ndarray] | None = None,
+                 stamp_s: float | None = None) -> FrameResult:
         """This frame's pose: PnP's, corrected by the newest refinement; the frame is then
-        handed to the refinement (replacing one that waits)."""
+        handed to the refinement (replacing one that waits) if ``period_s`` has passed
+        since the last one handed over (``stamp_s``: the frame's stamp; None: always)."""
         res = self.pnp.register(points_2d, visible, camera, features)
         if res.T_cam_model is None:
             return res
         D = self.correction
-        if res.num_feature_inliers:       # the cue too little seen: nothing to refine
+        due = stamp_s is None or self._last_s is None or \
+            not 0 <= stamp_s - self._last_s < self.period_s
+        # A mask drawn through predicted points is no evidence.
+        if res.num_feature_inliers or res.num_visible < res.num_points or not due:
             return dataclasses.replace(res, T_cam_model=res.T_cam_model @ D)
+        self._last_s = stamp_s
         with self._progress:
             self._submitted += 1
             if self.worker.submit((np.array(points_2d, np.float64), np.array(visible, bool),

@@ -109,9 +109,11 @@ class RegistrationSession:
                 settings=method_settings(self.pnp, self.silhouette),
                 degraded_iou=s.degraded_iou, max_jump_m=s.max_jump_m,
                 reject_jump_m=s.reject_jump_m, reject_iou=s.reject_iou)
-            registrar.warm_up(camera)
-            if pnp:
-                registrar = AsyncHybridRegistrar(pnp, registrar, on_error=self.on_error)
+            if pnp:    # its refiner's first call is made in its worker
+                registrar = AsyncHybridRegistrar(pnp, registrar, on_error=self.on_error,
+                                                 period_s=s.refine_period_s, camera=camera)
+            else:
+                registrar.warm_up(camera)
         self.camera, self.registrar = camera, registrar
         return warnings
 
@@ -120,9 +122,15 @@ class RegistrationSession:
         return 0 if self.registrar is None else len(self.registrar.points_3d)
 
     def register(self, points_px: np.ndarray, visible: np.ndarray,
-                 features: tuple[np.ndarray, np.ndarray] | None = None) -> FrameResult:
+                 features: tuple[np.ndarray, np.ndarray] | None = None,
+                 stamp_s: float | None = None) -> FrameResult:
         """One frame's pose from its key points (N, 2) and their visibility (N,), with
-        the surface features' ``(pixels (M, 2), model points (M, 3))`` for PnP."""
-        if isinstance(self.registrar, (PnPRegistrar, AsyncHybridRegistrar)):
+        the surface features' ``(pixels (M, 2), model points (M, 3))`` for PnP and the
+        frame's stamp (seconds; ``async_hybrid`` refines at most every
+        ``refine_period_s`` of it)."""
+        if isinstance(self.registrar, AsyncHybridRegistrar):
+            return self.registrar.register(points_px, visible, self.camera, features,
+                                           stamp_s)
+        if isinstance(self.registrar, PnPRegistrar):
             return self.registrar.register(points_px, visible, self.camera, features)
         return self.registrar.register(points_px, visible, self.camera)

@@ -26,12 +26,15 @@ class LatestWorker:
         on_error: called with the exception of a failed item.
         nice: added to the thread's scheduling niceness (Linux), so that a long
             computation yields the cores to the stages a display waits on.
+        setup: called first in the worker's thread (items submitted meanwhile wait, the
+            newest only); an exception goes to ``on_error``.
     """
 
     def __init__(self, process: Callable[[Any], None],
                  on_error: Callable[[Exception], None] = lambda exc: None, *,
-                 nice: int = 0):
+                 nice: int = 0, setup: Callable[[], None] | None = None):
         self._process, self._on_error, self._nice = process, on_error, nice
+        self._setup = setup
         self._mailbox: Any = None
         self._wake = threading.Condition()
         self._thread = threading.Thread(target=self._work, daemon=True)
@@ -53,6 +56,11 @@ class LatestWorker:
                                os.getpriority(os.PRIO_PROCESS, 0) + self._nice)
             except (OSError, AttributeError):
                 pass
+        if self._setup is not None:
+            try:
+                self._setup()
+            except Exception as exc:  # noqa: BLE001 (the items may still be processed)
+                self._on_error(exc)
         while True:
             with self._wake:
                 while self._mailbox is None:

@@ -396,6 +396,18 @@ def test_the_async_hybrid_poses_every_frame_and_carries_the_refinement_forward(
     assert reg.registrar.refined == 3
 
 
+def test_the_async_hybrid_refines_at_most_once_a_period_of_stream_time():
+    scene = make_scene(np.random.default_rng(5))
+    refiner, T, k2 = _registrar(scene)
+    async_reg = AsyncHybridRegistrar(PnPRegistrar(refiner.points_3d, T), refiner,
+                                     period_s=0.5)
+    frame = (k2.reshape(-1, 2), np.ones(len(refiner.points_3d), bool), CAMERA)
+    for stamp_s in (10.0, 10.1, 10.4, 10.5, 10.6, 11.2, 3.0):   # the last: a restart
+        assert async_reg.register(*frame, stamp_s=stamp_s).T_cam_model is not None
+        assert async_reg.wait_idle(60)
+    assert async_reg.refined + async_reg.dropped == 4        # at 10.0, 10.5, 11.2 and 3.0
+
+
 def test_the_async_hybrid_drops_a_correction_larger_than_its_bound():
     scene = make_scene(np.random.default_rng(5))
     refiner, T, k2 = _registrar(scene)
