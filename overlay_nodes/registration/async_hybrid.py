@@ -9,9 +9,10 @@ silhouette and PnP's own points (``silhouette.keypoint_weight`` weighs them: the
 drawn from those points, so where they are precise they should lead). Its correction is
 kept in the model frame, ``D = inv(T_pnp) @ T_refined``: what it corrects is the cue's 3D
 points (cast once on the key frame), which move with the model. Each later frame is shown
-at ``T_pnp @ D``. Only a frame whose cue points are all tracked is refined: where some are
-predicted (hidden, lost), or PnP took the surface features, a mask drawn through them is
-no evidence; the correction from before carries on.
+at ``T_pnp @ D``. Only a frame whose cue points are all tracked and all PnP's inliers is
+refined: where some are predicted (hidden, lost) or off (an outlier), or PnP took the
+surface features, a mask drawn through them is no evidence; the correction from before
+carries on.
 
 A correction larger than ``max_correction_m`` (points 3 cm from the model origin) is taken
 for a failed refinement and dropped; a frame PnP could not pose has no pose.
@@ -83,8 +84,9 @@ class AsyncHybridRegistrar:
         D = self.correction
         due = stamp_s is None or self._last_s is None or \
             not 0 <= stamp_s - self._last_s < self.period_s
-        # A mask drawn through predicted points is no evidence.
-        if res.num_feature_inliers or res.num_visible < res.num_points or not due:
+        # A mask drawn through predicted points, or through one PnP took for an outlier,
+        # is no evidence.
+        if res.num_feature_inliers or res.num_inliers < res.num_points or not due:
             return dataclasses.replace(res, T_cam_model=res.T_cam_model @ D)
         self._last_s = stamp_s
         with self._progress:

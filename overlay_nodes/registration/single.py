@@ -108,9 +108,8 @@ def register_frame(method: str, frame: FrameInput,
         fit = fit_lm(_problem(frame, keypoints=False), T_init, settings.lm)
     elif solve:
         return _hybrid(frame, T_init, settings)
-    else:
+    else:    # hybrid from its PnP pose, found already
         fit = fit_lm(_problem(frame, keypoints=True), T_init, settings.hybrid)
-        return SingleResult(fit.T_cam_model, method, fit.loss, fit.iou, renders=fit.renders)
     return SingleResult(fit.T_cam_model, method, fit.loss, fit.iou, renders=fit.renders)
 
 
