@@ -20,7 +20,7 @@ from pathlib import Path
 from ..errors import BagError, CaseError, ConfigError, LaunchError, OverlayError
 from ..io.bag_segments import has_segments, join_segments
 from ..registration.methods import GRAPH_METHODS
-from .live import camera_topic, recorded_images, with_camera_transport
+from .live import CalibrationCheck, camera_topic, recorded_images, with_camera_transport
 from .plan import GraphPlan, plan_graph, plan_live
 from .processes import Graph, join_graph, last_line, wait_ready
 from .restarts import INCOMPLETE_EXIT_CODE, describe_exit
@@ -110,11 +110,13 @@ def _run_live(plan, node, graph, supervisor, log_dir, progress) -> None:
     end = time.monotonic() + plan.duration_s if plan.duration_s else float('inf')
     progress(f'live on {camera_topic(plan)} (logs: {log_dir}); '
              + (f'for {plan.duration_s:g} s' if plan.duration_s else 'until interrupted'))
+    check_calibration = CalibrationCheck(node, plan)
     try:
         while time.monotonic() < end:
             graph.sample_cpu()
             supervisor.check()
             rclpy.spin_once(node, timeout_sec=0.1)
+            check_calibration()
     except KeyboardInterrupt:       # the normal end of a live run
         progress('stopping: interrupted')
 

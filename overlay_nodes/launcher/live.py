@@ -11,9 +11,10 @@ import time
 
 from .. import graph
 from ..errors import ConfigError, OverlayError
+from ..geometry import CameraModel
 from .plan import GraphPlan
 
-__all__ = ['with_camera_transport', 'camera_topic', 'recorded_images']
+__all__ = ['with_camera_transport', 'CalibrationCheck', 'camera_topic', 'recorded_images']
 
 
 def with_camera_transport(node, plan: GraphPlan, timeout_s: float, progress) -> GraphPlan:
@@ -35,6 +36,39 @@ def with_camera_transport(node, plan: GraphPlan, timeout_s: float, progress) -> 
                                            record_topics=topics)
     raise ConfigError(f'no camera publishes on {" or ".join(names.values())} '
                       f'(waited {timeout_s:.0f} s); check --camera-ns')
+
+
+class CalibrationCheck:
+    """The live camera's first camera_info, checked as a replay checks its bag's: a lens
+    the graph cannot draw through (``equidistant``) or no valid intrinsics end the run as
+    a configuration error, where the nodes alone would skip every frame.
+
+    Subscribed best effort (it matches reliable publishers too) once the graph runs, so
+    that a driver waiting for the graph's subscribers is not waited for in turn.
+    """
+
+    def __init__(self, node, plan: GraphPlan) -> None:
+        from rclpy.qos import qos_profile_sensor_data
+        from sensor_msgs.msg import CameraInfo
+        self._topic = graph.resolve(graph.CAMERA_INFO.path, plan.namespace)
+        self._rectified = plan.rectified
+        self._info = None
+        self._checked = False
+        self._sub = node.create_subscription(CameraInfo, self._topic, self._received,
+                                             qos_profile_sensor_data)
+
+    def _received(self, msg) -> None:
+        self._info = msg if self._info is None else self._info
+
+    def __call__(self) -> None:
+        """ConfigError once a received camera_info describes a camera the graph refuses."""
+        if self._checked or self._info is None:
+            return
+        self._checked = True
+        try:
+            CameraModel.from_info(self._info, rectified=self._rectified)
+        except OverlayError as exc:
+            raise ConfigError(f'{self._topic}: {exc}') from None
 
 
 def camera_topic(plan: GraphPlan) -> str:

@@ -1,12 +1,14 @@
-"""A live camera: a driver-like publisher (sensor-data QoS, best effort) sends a surgery on
+"""A live camera: a driver-like publisher (sensor-data QoS, best effort) sends a recording on
 ``/left/image_raw/compressed`` and ``/left/camera_info``; ``overlay-launch --live
---camera-ns /left`` poses it, records it under ``/left`` and stops on SIGINT with exit 0.
-A namespaced replay keeps the interface's names under the namespace."""
+--camera-ns /left`` poses it, records it under ``/left`` and stops after ``--seconds`` or
+on SIGINT with exit 0, and refuses a lens it cannot draw through. A namespaced replay
+keeps the interface's names under the namespace."""
 import signal
 import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +20,8 @@ from overlay_nodes.evaluation.runs import read_run
 from overlay_nodes.io import bagio
 
 pytestmark = pytest.mark.graph
+
+BAGS = Path(__file__).resolve().parents[2] / 'bags'
 
 # The camera: the bag's frames at their rate, best effort, once the graph's camera
 # subscriptions (tracker, compositor and recorder; camera_info also the registration)
@@ -32,7 +36,7 @@ CAMERA = textwrap.dedent('''
     from rclpy.serialization import deserialize_message
     from sensor_msgs.msg import CameraInfo, CompressedImage
     from overlay_nodes.io import bagio
-    bag, ns, skip = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    bag, ns, skip, lens = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
     rclpy.init()
     node = rclpy.create_node('camera_driver', namespace=ns)
     pubs = {'/endoscope/image_raw/compressed': node.create_publisher(
@@ -56,12 +60,15 @@ CAMERA = textwrap.dedent('''
         if images <= skip:         # frames before the camera is switched on
             continue
         first = t_ns if first is None else first
+        msg = deserialize_message(raw, types[topic])
+        if topic == '/endoscope/camera_info' and lens != 'as-recorded':
+            msg.distortion_model, msg.d = lens, [0.1, 0.01, 0.0, 0.0]
         wait = start + (t_ns - first) / 1e9 - time.monotonic()
         if wait > 0:
             time.sleep(wait)
         elif wait < -0.01:     # behind (the first publish sets up): a camera never bursts
             start -= wait
-        pubs[topic].publish(deserialize_message(raw, types[topic]))
+        pubs[topic].publish(msg)
     time.sleep(1.0)
     node.destroy_node()
     rclpy.shutdown()
@@ -87,29 +94,61 @@ def _with_key_image(bag, case, folder):
     return folder / case.name
 
 
-def _tre(run, case):
+def _camera(bag, skip=0, lens='as-recorded'):
+    return subprocess.Popen([sys.executable, '-c', CAMERA, str(bag), '/left', str(skip), lens],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _launch_live(case, tmp_path, *extra):
+    return subprocess.Popen(
+        [sys.executable, '-m', 'overlay_nodes.launcher.cli', '--live', '--camera-ns',
+         '/left', '--case', str(case), '--record', str(tmp_path / 'rec'), '--log-dir',
+         str(tmp_path / 'logs'), *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True)
+
+
+def _posed_and_tre(run, case, published):
+    """The share of the published frames posed, and the median TRE over them."""
     targets = target_points(load_case(case).targets[0].mesh, 500)
     errors = [tre_mm(f.T_est, f.T_true, targets) for f in run.frames
               if f.T_est is not None and f.T_true is not None]
-    return len(errors) / max(len(run.frames), 1), float(np.median(errors))
+    return len(errors) / published, float(np.median(errors))
 
 
-@pytest.mark.parametrize('key_image', [False, True])
-def test_a_live_best_effort_camera_under_a_namespace_is_posed(small_surgery, tmp_path,
-                                                             key_image):
-    """Without a key-frame image the key frame is the first image received; with one
-    (``overlay-init --live`` saves it) the camera starts 15 frames later, and tracking
-    starts from the image."""
+def _check_recording(tmp_path, case, published):
+    topics = bagio.inspect_bag(tmp_path / 'rec', require_camera=False).topics
+    assert '/left/registration/pose' in topics and '/left/overlay/image/compressed' in topics
+    return _posed_and_tre(read_run(tmp_path / 'rec'), case, published)
+
+
+def test_the_bundled_bag_from_a_live_best_effort_camera_is_posed(tmp_path):
+    """The bundled surgery (720p, 300 frames) from a sensor-data camera under ``/left``;
+    ``--seconds`` ends the run once the camera has sent it all."""
+    bag, case = BAGS / 'default' / 'bag', BAGS / 'default' / 'case' / 'case.yaml'
+    published = bagio.inspect_bag(bag).topics[graph.COMPRESSED.path][1]
+    camera, launch = _camera(bag), _launch_live(case, tmp_path, '--seconds', '20')
+    try:
+        _, camera_err = camera.communicate(timeout=180)
+        assert camera.returncode == 0, camera_err
+        assert launch.poll() is None, 'the run ended before the camera did'
+        _, err = launch.communicate(timeout=60)
+    finally:
+        for proc in (camera, launch):
+            if proc.poll() is None:
+                proc.kill()
+    assert launch.returncode == 0, err
+    assert 'live on /left/image_raw/compressed' in err and 'for 20 s' in err
+    posed, median = _check_recording(tmp_path, case, published)
+    assert posed >= 0.95 and median <= 1.0, (posed, median)
+
+
+def test_a_live_camera_from_its_key_frame_image_is_posed(small_surgery, tmp_path):
+    """The key-frame image (``overlay-init --live`` saves it) beside the case; the camera
+    starts 15 frames later, and tracking starts from the image. SIGINT ends the run."""
     bag, case, spec = small_surgery
-    skip = 0
-    if key_image:
-        case, skip = _with_key_image(bag, case, tmp_path / 'case'), 15
-    camera = subprocess.Popen([sys.executable, '-c', CAMERA, str(bag), '/left', str(skip)],
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    launch = subprocess.Popen(
-        [sys.executable, '-m', 'overlay_nodes.launcher.cli', '--live', '--camera-ns',
-         '/left', '--case', str(case), '--record', str(tmp_path / 'rec'), '--log-dir',
-         str(tmp_path / 'logs')], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    skip = 15
+    case = _with_key_image(bag, case, tmp_path / 'case')
+    camera, launch = _camera(bag, skip), _launch_live(case, tmp_path)
     try:
         _, camera_err = camera.communicate(timeout=180)
         assert camera.returncode == 0, camera_err
@@ -121,14 +160,28 @@ def test_a_live_best_effort_camera_under_a_namespace_is_posed(small_surgery, tmp
             if proc.poll() is None:
                 proc.kill()
     assert launch.returncode == 0, err
-    assert 'live on /left/image_raw/compressed' in err
-    topics = bagio.inspect_bag(tmp_path / 'rec', require_camera=False).topics
-    assert '/left/registration/pose' in topics and '/left/overlay/image/compressed' in topics
-    run = read_run(tmp_path / 'rec')
-    assert len(run.frames) >= 0.95 * (spec.num_frames - skip)
-    posed, median = _tre(run, case)
-    # From a key-frame image the first live frames go by while the cue is found again.
-    assert posed >= (0.9 if key_image else 0.95) and median <= 1.0, (posed, median)
+    assert 'live on /left/image_raw/compressed' in err and 'until interrupted' in err
+    posed, median = _check_recording(tmp_path, case, spec.num_frames - skip)
+    # The first live frames go by while the cue is found again.
+    assert posed >= 0.9 and median <= 1.0, (posed, median)
+
+
+def test_a_live_fisheye_camera_is_refused_in_one_line(small_surgery, tmp_path):
+    """An ``equidistant`` camera_info ends the live run with exit 2 and one line naming
+    the topic and the model, and the recording of what came is kept."""
+    bag, case, _ = small_surgery
+    camera, launch = _camera(bag, lens='equidistant'), _launch_live(case, tmp_path)
+    try:
+        _, err = launch.communicate(timeout=120)
+    finally:
+        for proc in (camera, launch):
+            if proc.poll() is None:
+                proc.kill()
+    assert launch.returncode == 2, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith('overlay-launch: /left/camera_info:') and "'equidistant'" in last, err
+    assert 'Traceback' not in err
+    assert (tmp_path / 'rec').exists()
 
 
 def test_a_live_run_without_a_camera_says_so(small_surgery, tmp_path):
@@ -156,3 +209,27 @@ def test_bad_namespaces_and_options_are_one_line_and_exit_2(small_surgery, tmp_p
         assert proc.returncode == 2 and expected in proc.stderr, proc.stderr
         assert proc.stderr.strip().count('\n') == 0 and 'Traceback' not in proc.stderr
     assert graph.resolve(graph.POSE.path, '/left') == '/left/registration/pose'
+
+
+def test_a_replayed_fisheye_bag_is_refused_in_one_line(small_surgery, tmp_path):
+    """A bag whose camera_info is ``equidistant``: exit 2 before anything starts, one line
+    naming the bag and the model, and no recording."""
+    bag, case, _ = small_surgery
+    fisheye = tmp_path / 'fisheye'
+    with bagio.BagWriter(fisheye) as out:
+        for topic, msgtype, t_ns, raw in bagio.iter_messages(bag):
+            if topic == graph.CAMERA_INFO.path:
+                msg = bagio.deserialize(raw, msgtype)
+                msg.distortion_model = 'equidistant'
+                msg.d = np.array([0.1, 0.01, 0.0, 0.0])
+                out.write(topic, t_ns, msg, msgtype)
+            else:
+                out.add_topic(topic, msgtype)
+                out.write_raw(topic, t_ns, raw)
+    proc = subprocess.run([sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag',
+                           str(fisheye), '--case', str(case), '--record', str(tmp_path / 'r')],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip().count('\n') == 0 and 'Traceback' not in proc.stderr
+    assert "'equidistant' is not supported" in proc.stderr and str(fisheye) in proc.stderr
+    assert not (tmp_path / 'r').exists()
