@@ -32,8 +32,10 @@ ROTATE_DEG_PER_PX = 0.25
 CUE_COLORS = [(40, 255, 80), (80, 200, 255), (255, 120, 255), (255, 220, 60)]
 
 
-def load_keyframe(bag, index: int) -> tuple[np.ndarray, CameraModel]:
-    """Image message ``index`` of a bag (RGB) and the camera_info nearest before it."""
+def load_keyframe(bag, index: int, *, rectified: bool = False
+                  ) -> tuple[np.ndarray, CameraModel]:
+    """Image message ``index`` of a bag (RGB) and the camera_info nearest before it
+    (``rectified``: the images are ``image_rect``, the camera is camera_info's ``P``)."""
     info = bagio.inspect_bag(bag)
     if not 0 <= index < info.image_count:
         raise OverlayError(f'--frame {index} is out of range: the bag has '
@@ -43,7 +45,7 @@ def load_keyframe(bag, index: int) -> tuple[np.ndarray, CameraModel]:
                                                              graph.CAMERA_INFO.path]):
         msg = bagio.deserialize(raw, msgtype)
         if topic == graph.CAMERA_INFO.path:
-            camera = CameraModel.from_info(msg)
+            camera = CameraModel.from_info(msg, rectified=rectified)
             continue
         n += 1
         if n == index:
@@ -52,7 +54,7 @@ def load_keyframe(bag, index: int) -> tuple[np.ndarray, CameraModel]:
     if camera is None:   # camera_info recorded after the image: take the first one
         for _, msgtype, _, raw in bagio.iter_messages(bag, [graph.CAMERA_INFO.path]):
             msg = bagio.deserialize(raw, msgtype)
-            camera = CameraModel.from_info(msg)
+            camera = CameraModel.from_info(msg, rectified=rectified)
             break
     if rgb.shape[:2] != (camera.height, camera.width):
         raise OverlayError(f'image {index} is {rgb.shape[1]}x{rgb.shape[0]} but camera_info '

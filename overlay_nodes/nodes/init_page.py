@@ -24,6 +24,9 @@ def main(argv=None) -> int:
                              '--camera-ns); it is saved beside the case as its key frame')
     p.add_argument('--camera-ns', default='', help='with --live: the camera\'s namespace')
     p.add_argument('--frame', type=int, default=0, help='index of the key frame (default 0)')
+    p.add_argument('--image-rect', action='store_true',
+                   help="the images are already rectified: use camera_info's P and do not "
+                        'apply its distortion d again (as overlay-launch --image-rect)')
     p.add_argument('--case', required=True, help='the case to update, or to create with '
                    '--model')
     p.add_argument('--model', help='create CASE with the model of this case file')
@@ -39,9 +42,9 @@ def main(argv=None) -> int:
             ns = check_camera_ns(a.camera_ns)
             print(f'overlay-init: waiting for a frame of the camera {ns or "/"}',
                   file=sys.stderr)
-            rgb, camera = capture_frame(ns)
+            rgb, camera = capture_frame(ns, rectified=a.image_rect)
         else:
-            rgb, camera = load_keyframe(a.bag, a.frame)
+            rgb, camera = load_keyframe(a.bag, a.frame, rectified=a.image_rect)
         session = InitSession(rgb, camera, 0 if a.live else a.frame, a.case,
                               model_from=a.model, save_image=a.live)
     except OverlayError as exc:

@@ -69,3 +69,59 @@ def test_a_frame_out_of_range_is_named(small_surgery):
     bag, _, spec = small_surgery
     with pytest.raises(OverlayError, match='out of range'):
         load_keyframe(bag, spec.num_frames + 5)
+
+
+def test_a_click_on_a_distorted_key_frame_lands_where_the_lens_shows_the_model(small_surgery,
+                                                                             tmp_path):
+    """Through a strong barrel lens: the model point that OpenCV projects to a pixel off
+    the centre is where a click there lands (read through ``K`` alone, a tenth of a
+    millimetre or more away, the more the further from the centre)."""
+    import cv2
+
+    from overlay_nodes.case import cast_rays
+    from overlay_nodes.geometry import CameraModel
+    bag, case, _ = small_surgery
+    shutil.copytree(case.parent, tmp_path / 'case')
+    rgb, pinhole = load_keyframe(bag, 0)
+    lens = CameraModel(pinhole.K, np.array([-0.35, 0.12, 0.0, 0.0, 0.0]), pinhole.width,
+                       pinhole.height)
+    s = InitSession(rgb, lens, 0, tmp_path / 'case' / case.name)
+    # Model points on the organ's surface around the cue, away from the image's centre.
+    original = load_case(case)
+    pixels = original.cues[0].points_px + [40.0, 25.0]
+    points = cast_rays(original.target_intersector, s.T, pinhole, pixels)
+    points = points[np.all(np.isfinite(points), axis=1)]
+    assert len(points) >= 3
+    T = s.T
+    uv, _ = cv2.projectPoints(points, cv2.Rodrigues(T[:3, :3])[0], T[:3, 3], lens.K, lens.dist)
+    s.clear_cues()
+    s.new_cue(closed=False)
+    for u, v in uv.reshape(-1, 2):
+        assert s.add_point(u, v), s.message
+    landed = s.landing()[0]
+    assert np.linalg.norm(landed - points, axis=1).max() < 1e-5
+    as_pinhole = cast_rays(original.target_intersector, T, pinhole, uv.reshape(-1, 2))
+    assert np.nanmax(np.linalg.norm(as_pinhole - points, axis=1)) > 1e-4
+
+
+def test_a_rectified_key_frame_takes_the_camera_from_p(small_surgery, tmp_path):
+    """``overlay-init --image-rect``: the key frame's camera is camera_info's ``P`` without
+    ``d``; without it, ``K`` and ``d``."""
+    from overlay_nodes import graph
+    from overlay_nodes.io import bagio
+    bag, _, _ = small_surgery
+    raw_bag = tmp_path / 'raw'
+    with bagio.BagWriter(raw_bag) as out:
+        for topic, msgtype, t_ns, raw in bagio.iter_messages(bag):
+            if topic == graph.CAMERA_INFO.path:
+                msg = bagio.deserialize(raw, msgtype)
+                msg.d = np.array([-0.3, 0.1, 0.0, 0.0, 0.0])
+                msg.p = np.asarray(msg.p, float) * np.r_[[0.9] * 8, [1.0] * 4]
+                out.write(topic, t_ns, msg, msgtype)
+            else:
+                out.add_topic(topic, msgtype)
+                out.write_raw(topic, t_ns, raw)
+    _, raw_camera = load_keyframe(raw_bag, 0)
+    _, rect_camera = load_keyframe(raw_bag, 0, rectified=True)
+    assert raw_camera.distorted and not rect_camera.distorted
+    np.testing.assert_allclose(rect_camera.K[:2, :3], 0.9 * raw_camera.K[:2, :3])

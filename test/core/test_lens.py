@@ -19,6 +19,10 @@ K = np.array([[0.82 * W, 0, (W - 1) / 2], [0, 0.82 * W, (H - 1) / 2], [0, 0, 1]]
 # A strong barrel lens as endoscopes have; k2 keeps the polynomial monotonic to the corners.
 BARREL = np.array([-0.35, 0.12, 0.0, 0.0, 0.0])
 CAMERA = CameraModel(K, BARREL, W, H)
+# rational_polynomial (k1 k2 p1 p2 k3 k4 k5 k6): a barrel with a denominator and a
+# decentred lens's tangential terms.
+RATIONAL = np.array([-0.25, 0.05, 0.001, -0.0005, 0.0, 0.1, 0.01, 0.0])
+LENSES = {'plumb_bob': BARREL, 'rational_polynomial': RATIONAL}
 
 
 class Info:
@@ -30,8 +34,8 @@ class Info:
         self.p = np.column_stack([K, np.zeros(3)]).ravel() if p is None else p
 
 
-def _projected(points):
-    uv, _ = cv2.projectPoints(np.asarray(points, float), np.zeros(3), np.zeros(3), K, BARREL)
+def _projected(points, dist=BARREL):
+    uv, _ = cv2.projectPoints(np.asarray(points, float), np.zeros(3), np.zeros(3), K, dist)
     return uv.reshape(-1, 2)
 
 
@@ -79,8 +83,24 @@ def _limb(centre, radius, n=4000):
     return c + r * (np.cos(t) * a + np.sin(t) * b)
 
 
+def _line_centre_error(intensity, truth, reach_px=2.0):
+    """For each true point: how far the intensity-weighted centre of the drawn pixels
+    within ``reach_px`` lies from it (inf where nothing is drawn there)."""
+    ys, xs = np.nonzero(intensity)
+    pixels, weight = np.column_stack([xs, ys]).astype(float), intensity[ys, xs].astype(float)
+    tree, errors = cKDTree(pixels), []
+    for q in truth:
+        near = tree.query_ball_point(q, reach_px)
+        centre = (pixels[near] * weight[near, None]).sum(0) / weight[near].sum() \
+            if near else np.full(2, np.inf)
+        errors.append(np.linalg.norm(centre - q))
+    return np.array(errors)
+
+
+@pytest.mark.parametrize('lens', sorted(LENSES))
 @pytest.mark.parametrize('corner', [(-1, -1), (1, 1), (1, -1)])
-def test_outlines_near_the_corners_follow_opencvs_projection_within_a_pixel(corner):
+def test_outlines_near_the_corners_follow_opencvs_projection_within_a_pixel(corner, lens):
+    camera = CameraModel.from_info(Info(LENSES[lens], lens))
     centre = np.array([0.048 * corner[0], 0.027 * corner[1], 0.1])
     sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.006)
     model = OverlayModel.from_structures(
@@ -88,21 +108,24 @@ def test_outlines_near_the_corners_follow_opencvs_projection_within_a_pixel(corn
         max_faces=0)
     style = OverlayStyle(render_scale=1.0, fill_alpha_visible=0, fill_alpha_hidden=0,
                          outline_px=1)
-    truth = _projected(_limb(centre, 0.006))
+    truth = _projected(_limb(centre, 0.006), LENSES[lens])
     T = make_pose(np.eye(3), centre)
-    out = render_overlay(np.zeros((H, W, 3), np.uint8), CAMERA, model, T, style)
+    out = render_overlay(np.zeros((H, W, 3), np.uint8), camera, model, T, style)
     ys, xs = np.nonzero(out[..., 2] > 160)            # the line's core, not its AA fringe
     drawn = np.column_stack([xs, ys])
     off, _ = cKDTree(truth).query(drawn)               # every drawn pixel near the truth
     gap, _ = cKDTree(drawn).query(truth)               # and the truth drawn all round
-    assert np.median(off) < 0.6 and np.percentile(off, 95) <= 1.0 and off.max() < 1.3
+    assert np.median(off) < 0.6 and np.percentile(off, 95) <= 1.0 and off.max() < 1.1
     assert gap.max() <= 1.0
+    # Where the line is, to a fraction of a pixel: its anti-aliased intensity's centre
+    # near every true point lies within a pixel of it.
+    assert _line_centre_error(out[..., 2], truth[::10]).max() <= 1.0
     # Drawn through K alone, the same outline is tens of pixels away: what the test guards.
-    pinhole = render_overlay(np.zeros((H, W, 3), np.uint8), CAMERA.pinhole(), model, T, style)
+    pinhole = render_overlay(np.zeros((H, W, 3), np.uint8), camera.pinhole(), model, T, style)
     ys, xs = np.nonzero(pinhole[..., 2] > 160)
     assert np.median(cKDTree(truth).query(np.column_stack([xs, ys]))[0]) > 20
     # At the default (reduced) resolution the outline stays within its raster's reach.
-    coarse = render_overlay(np.zeros((H, W, 3), np.uint8), CAMERA, model, T,
+    coarse = render_overlay(np.zeros((H, W, 3), np.uint8), camera, model, T,
                             OverlayStyle(fill_alpha_visible=0, fill_alpha_hidden=0,
                                          outline_px=1))
     ys, xs = np.nonzero(coarse[..., 2] > 160)
@@ -142,3 +165,22 @@ def test_raw_fragments_hold_the_depth_seen_at_each_raw_pixel(exact):
     inside = cv2.fillPoly(np.zeros((H, W), np.uint8), [np.round(rim).astype(np.int32)], 1)
     seen = frags.face_index[0] >= 0
     assert (seen & (inside > 0)).sum() / (seen | (inside > 0)).sum() > 0.95
+
+
+def test_pnp_poses_through_a_rational_polynomial_lens():
+    """Key points near a corner, projected by OpenCV through the 8-coefficient lens:
+    PnP on the camera read from camera_info finds the pose; through ``K`` alone it would
+    not."""
+    from overlay_nodes.geometry import pose_from_rvec_tvec, rotation_angle_deg
+    from overlay_nodes.registration import solve_pnp
+    camera = CameraModel.from_info(Info(RATIONAL, 'rational_polynomial'))
+    a = np.linspace(0, 2 * np.pi, 10, endpoint=False)
+    pts = 0.012 * np.column_stack([np.cos(a), np.sin(a), 0.3 * np.sin(2 * a)])
+    T = pose_from_rvec_tvec([0.2, -0.3, 0.1], [-0.045, -0.024, 0.1])
+    uv, _ = cv2.projectPoints(pts, cv2.Rodrigues(T[:3, :3])[0], T[:3, 3], K, RATIONAL)
+    uv = uv.reshape(-1, 2)
+    res = solve_pnp(pts, uv, camera)
+    assert np.linalg.norm(res.T_cam_model[:3, 3] - T[:3, 3]) < 1e-4
+    assert rotation_angle_deg(res.T_cam_model[:3, :3], T[:3, :3]) < 0.1 and res.rms_px < 0.05
+    pinhole = solve_pnp(pts, uv, camera.pinhole())
+    assert np.linalg.norm(pinhole.T_cam_model[:3, 3] - T[:3, 3]) > 2e-3

@@ -421,3 +421,45 @@ def test_the_async_hybrid_drops_a_correction_larger_than_its_bound():
     np.testing.assert_allclose(async_reg.correction, np.eye(4))
     np.testing.assert_allclose(pose, PnPRegistrar(refiner.points_3d, T).register(
         *frame).T_cam_model, atol=1e-9)
+
+
+def _perturbed_pose(T, shift_m, turn_deg):
+    """``T`` moved by ``shift_m`` along one axis and turned by ``turn_deg`` about another,
+    about the model's origin."""
+    return make_pose(Rotation.from_euler('y', turn_deg, degrees=True).as_matrix() @ T[:3, :3],
+                     T[:3, 3] + [shift_m, 0.0, 0.0])
+
+
+@pytest.mark.parametrize('method', ['lm', 'hybrid'])
+def test_the_graphs_silhouette_methods_register_through_a_distorted_lens(small_surgery,
+                                                                          method):
+    """The cue off the image's centre, its key points where OpenCV's projection through a
+    strong barrel lens puts them: the graph's silhouette methods (which register in ideal
+    pixels) come as near the true pose as on the same points seen without a lens; taken
+    for pinhole pixels the same points give a pose millimetres off, or none."""
+    _, case_path, spec = small_surgery
+    case = load_case(case_path)
+    pinhole = spec.camera()
+    lens = CameraModel(pinhole.K, np.array([-0.35, 0.12, 0.0, 0.0, 0.0]), pinhole.width,
+                       pinhole.height)
+    T_true = camera_path(spec, 0.3).copy()
+    T_true[:3, 3] += [0.03, 0.016, 0.0]            # towards a corner, where the lens bends
+    targets = target_points(case.targets[0].mesh, 500)
+    start = _perturbed_pose(T_true, 1.5e-3, 1.5)   # lm refines from the previous pose
+
+    def registered(seen_by, given):
+        session = RegistrationSession(case, RegistrationSettings(method=method),
+                                      PnPSettings(), SilhouetteSettings())
+        session.set_camera(given)
+        points_3d = session.registrar.points_3d
+        rvec, _ = cv2.Rodrigues(T_true[:3, :3])
+        uv, _ = cv2.projectPoints(points_3d, rvec, T_true[:3, 3], seen_by.K, seen_by.dist)
+        session.registrar.continuity.previous = start
+        res = session.register(uv.reshape(-1, 2), np.ones(len(points_3d), bool))
+        return np.inf if res.T_cam_model is None else tre_mm(res.T_cam_model, T_true, targets)
+
+    through_lens, without_lens = registered(lens, lens), registered(pinhole, pinhole)
+    assert through_lens < tre_mm(start, T_true, targets)
+    assert through_lens <= without_lens + 0.15, (through_lens, without_lens)
+    # Misread, the pose is not shown at all (lm) or far off.
+    assert registered(lens, pinhole) > through_lens + 1.0

@@ -49,9 +49,10 @@ def _posed_and_tre(run, case):
     return len(errors) / len(run.frames), float(np.median(errors))
 
 
-def _frames(bag, rec, index, eye=''):
-    """Image ``index`` of the eye under namespace ``eye`` (the first: ''): as it came in
-    and as the overlay drew it (RGB, int)."""
+def _frames(bag, rec, index, eye='', drawn_ns=None):
+    """Image ``index`` of the eye under namespace ``eye`` in the bag (the first: ''): as it
+    came in and as the overlay drew it (RGB, int), recorded under ``drawn_ns`` (default
+    ``eye``: the graph ran at the root)."""
     def image(path, topic):
         stamp = stamps[index]
         for _, msgtype, _, raw in bagio.iter_messages(path, [topic]):
@@ -61,7 +62,8 @@ def _frames(bag, rec, index, eye=''):
     stamps = [bagio.stamp_ns(bagio.deserialize(raw, t).header.stamp) for _, t, _, raw in
               bagio.iter_messages(bag, [graph.COMPRESSED.path])]
     return (image(bag, graph.resolve(graph.COMPRESSED.path, eye)),
-            image(rec, graph.resolve(graph.OVERLAY_COMPRESSED.path, eye)))
+            image(rec, graph.resolve(graph.OVERLAY_COMPRESSED.path,
+                                     eye if drawn_ns is None else drawn_ns)))
 
 
 def _changed_box(bag, rec, index, eye=''):
@@ -105,18 +107,21 @@ def test_a_rectified_surgery_with_its_raw_camera_info_runs_with_image_rect(tmp_p
     assert posed >= 0.98 and median <= 1.0, (posed, median)
 
 
-def test_a_stereo_pairs_second_eye_is_drawn_from_the_first_eyes_pose(tmp_path):
+@pytest.mark.parametrize('first_ns', ['', '/left'])
+def test_a_stereo_pairs_second_eye_is_drawn_from_the_first_eyes_pose(tmp_path, first_ns):
     """Each eye's overlay is the model drawn at that eye's pose within a pixel: the same
     frame drawn here at the pose the graph estimated, carried to the second eye through
     the stereo calibration, changes the same pixels. Against the true poses the registration's
     own error remains: seen from the second eye, an error along the first eye's line of
     sight shows, so the drawn box may be a few pixels off; the model's vertices lie within
-    a pixel of their true projections in both eyes (median)."""
+    a pixel of their true projections in both eyes (median). The first eye registers at
+    the root or, as a scope's driver names it, under ``/left`` beside ``/right``."""
     from overlay_nodes.synthetic.surgery import RIGHT_EYE_NS, SurgerySpec, make_surgery
     spec = SurgerySpec(width=640, height=360, seconds=1.5, fps=30.0, seed=2,
                        instrument=False, stereo_baseline_mm=5.0)
     bag, case = make_surgery(tmp_path / 'surgery', spec)
-    run = _replay(bag, case, tmp_path, '--stereo', RIGHT_EYE_NS)
+    run = _replay(bag, case, tmp_path, '--stereo', RIGHT_EYE_NS,
+                  *(('--camera-ns', first_ns) if first_ns else ()))
     right = run.log_times(graph.resolve(graph.OVERLAY_COMPRESSED.path, RIGHT_EYE_NS))
     # A third drawing process on two cores drops frames when the machine is busy; how
     # many it keeps is the load benchmark's question, that it draws them right is this.
@@ -130,10 +135,11 @@ def test_a_stereo_pairs_second_eye_is_drawn_from_the_first_eyes_pose(tmp_path):
         frame = run.frames[index]
         if frame.T_est is None or not np.isfinite(right[index]):
             continue
-        for eye, T_est, T_true in (('', frame.T_est, frame.T_true),
-                                   (RIGHT_EYE_NS, D @ frame.T_est, D @ frame.T_true)):
+        for eye, drawn_ns, T_est, T_true in (
+                ('', first_ns, frame.T_est, frame.T_true),
+                (RIGHT_EYE_NS, RIGHT_EYE_NS, D @ frame.T_est, D @ frame.T_true)):
             drawn, estimated, true = _drawn_and_at(bag, tmp_path / 'rec', index, eye, camera,
-                                                   model, (T_est, T_true))
+                                                   model, (T_est, T_true), drawn_ns)
             assert np.abs(_mask_box(drawn) - _mask_box(estimated)).max() <= 1, \
                 (eye, _mask_box(drawn), _mask_box(estimated))
             assert np.abs(_centroid(drawn) - _centroid(estimated)).max() <= 0.5, \
@@ -156,11 +162,11 @@ def test_a_stereo_pairs_second_eye_is_drawn_from_the_first_eyes_pose(tmp_path):
     assert checked == 3, checked
 
 
-def _drawn_and_at(bag, rec, index, eye, camera, model, poses):
+def _drawn_and_at(bag, rec, index, eye, camera, model, poses, drawn_ns=None):
     """The pixels the overlay changed in image ``index`` of the eye under namespace
-    ``eye``, then those that the model drawn here at each of ``poses`` on the same frame
-    changes."""
-    before, after = _frames(bag, rec, index, eye)
+    ``eye`` (drawn under ``drawn_ns``, as :func:`_frames`), then those that the model
+    drawn here at each of ``poses`` on the same frame changes."""
+    before, after = _frames(bag, rec, index, eye, drawn_ns)
     return (_changed(after, before), *(
         _changed(render_overlay(before.astype(np.uint8), camera, model, T).astype(int), before)
         for T in poses))

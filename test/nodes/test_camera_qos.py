@@ -1,6 +1,6 @@
 """A camera driver's QoS: a best-effort (sensor data) publisher is refused by the default
-reliable subscription, which says so once and names the override; with the override the
-frames arrive and are drawn."""
+reliable subscription, which says so once and names the override; with the overrides
+(reliability, depth) the frames arrive and are drawn."""
 import numpy as np
 import pytest
 
@@ -76,6 +76,7 @@ def test_a_best_effort_camera_is_reported_once_by_the_default_subscription(
 def test_with_the_override_a_best_effort_camera_is_drawn(ros, small_surgery, spinner,
                                                         camera_info):
     overrides = [Parameter(OVERRIDE, value='best_effort'),
+                 Parameter(f'qos_overrides.{graph.IMAGE.path}.subscription.depth', value=3),
                  Parameter(f'qos_overrides.{graph.CAMERA_INFO.path}.subscription.reliability',
                            value='best_effort')]
     node, out, spin_until, publish, handles = _run(small_surgery, spinner, camera_info,
@@ -90,6 +91,9 @@ def test_with_the_override_a_best_effort_camera_is_drawn(ros, small_surgery, spi
         spin_until(drawn)
         assert not getattr(node, 'qos_problems', {})
         assert out[0].height == handles[1].camera.height
+        depths = [sub.qos_profile.depth for sub in node.subscriptions
+                  if sub.topic_name == graph.IMAGE.path]
+        assert depths == [3]
     finally:
         _close(*handles)
 
