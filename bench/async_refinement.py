@@ -1,9 +1,9 @@
 """What the asynchronous hybrid's refinement can add to PnP in this graph, whatever the
 machine's speed: a recording is tracked by the cores, every frame in turn, once with
 ``pnp`` and once with ``async_hybrid``, as the registration node registers them (the
-surface features too); the refinement is waited for after every frame (so every frame's
-correction is there for the next: the best case of the graph, where the refinement runs
-behind and skips frames). Prints the median and p90 TRE of both, the frames posed and
+surface features too); the refinement is waited for after every frame it takes (so each
+correction is there for the next frame: the best case of the graph, where the refinement
+runs behind and may finish later). Prints the median and p90 TRE of both, the frames posed and
 those posed more than 10 mm off.
 
     python bench/async_refinement.py --recording bags/default [--frames 300]

@@ -57,8 +57,8 @@ class Replay:
         """The frame stamped ``stamp``, tracked (``outcome``), registered on the cue and
         the surface features as the registration node does it; a REGISTERED pose is the
         tracking session's confident pose from then on. ``async_hybrid``'s refinement of
-        the frame is waited for (every frame's correction there for the next: the graph's
-        best case, whatever the machine's speed)."""
+        the frame is waited for (each refinement finished before the next frame: the
+        graph's best case, whatever the machine's speed)."""
         surface = outcome.surface
         result = self.registration.register(outcome.result.points, outcome.result.visible,
                                             None if surface is None else

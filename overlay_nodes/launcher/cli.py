@@ -104,8 +104,9 @@ def _run_replay(plan, node, graph, supervisor, started, log_dir, progress) -> No
 
 
 def _run_live(plan, node, graph, supervisor, log_dir, progress) -> None:
-    """Until SIGINT / SIGTERM or ``plan.duration_s`` (0: no end); the graph is then
-    stopped by the caller, which ends the recording."""
+    """Until SIGINT / SIGTERM or ``plan.duration_s`` (0: no end), or a ConfigError when the
+    camera's camera_info describes a camera the graph refuses; the graph is then stopped
+    by the caller, which ends the recording."""
     import rclpy
     end = time.monotonic() + plan.duration_s if plan.duration_s else float('inf')
     progress(f'live on {camera_topic(plan)} (logs: {log_dir}); '

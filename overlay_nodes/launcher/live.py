@@ -39,36 +39,35 @@ def with_camera_transport(node, plan: GraphPlan, timeout_s: float, progress) -> 
 
 
 class CalibrationCheck:
-    """The live camera's first camera_info, checked as a replay checks its bag's: a lens
-    the graph cannot draw through (``equidistant``) or no valid intrinsics end the run as
-    a configuration error, where the nodes alone would skip every frame.
+    """The live camera's first camera_info (each eye's, with ``--stereo``), checked as a
+    replay checks its bag's: a lens the graph cannot draw through (``equidistant``) or no
+    valid intrinsics end the run as a configuration error, where the nodes alone would
+    skip every frame.
 
     Subscribed best effort (it matches reliable publishers too) once the graph runs, so
-    that a driver waiting for the graph's subscribers is not waited for in turn.
+    that a driver waiting for the graph's subscribers is not waited for in turn; each
+    subscription is closed once its first message is checked.
     """
 
     def __init__(self, node, plan: GraphPlan) -> None:
         from rclpy.qos import qos_profile_sensor_data
         from sensor_msgs.msg import CameraInfo
-        self._topic = graph.resolve(graph.CAMERA_INFO.path, plan.namespace)
-        self._rectified = plan.rectified
-        self._info = None
-        self._checked = False
-        self._sub = node.create_subscription(CameraInfo, self._topic, self._received,
-                                             qos_profile_sensor_data)
-
-    def _received(self, msg) -> None:
-        self._info = msg if self._info is None else self._info
+        self._node, self._rectified = node, plan.rectified
+        topics = [graph.resolve(graph.CAMERA_INFO.path, ns)
+                  for ns in (plan.namespace, *((plan.stereo,) if plan.stereo else ()))]
+        self._received: dict[str, object] = {}
+        self._subs = {t: node.create_subscription(
+            CameraInfo, t, lambda msg, t=t: self._received.setdefault(t, msg),
+            qos_profile_sensor_data) for t in topics}
 
     def __call__(self) -> None:
         """ConfigError once a received camera_info describes a camera the graph refuses."""
-        if self._checked or self._info is None:
-            return
-        self._checked = True
-        try:
-            CameraModel.from_info(self._info, rectified=self._rectified)
-        except OverlayError as exc:
-            raise ConfigError(f'{self._topic}: {exc}') from None
+        for topic in [t for t in self._subs if t in self._received]:
+            self._node.destroy_subscription(self._subs.pop(topic))
+            try:
+                CameraModel.from_info(self._received[topic], rectified=self._rectified)
+            except OverlayError as exc:
+                raise ConfigError(f'{topic}: {exc}') from None
 
 
 def camera_topic(plan: GraphPlan) -> str:

@@ -119,6 +119,12 @@ def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
         missing = [t for t in wanted if not info.topics.get(t, (0, 0))[1]]
         if missing:
             raise BagError(f'--stereo {second}: bag {bag} has no {" or ".join(missing)}')
+        for _, msgtype, _, raw in bagio.iter_messages(bag, [wanted[1]]):
+            try:      # the second eye's lens is drawn through as well
+                CameraModel.from_info(bagio.deserialize(raw, msgtype), rectified=rectified)
+            except OverlayError as exc:
+                raise BagError(f'{bag}: {wanted[1]}: {exc}') from None
+            break
     return _planned(GraphPlan(bag, case, method, _record(record), float(rate), (),
                               info.image_topic, len(stamps), stamps[case_obj.keyframe_index],
                               max(stamps), info.duration_s, (), '', bool(sim_time),

@@ -64,7 +64,7 @@ class AsyncHybridRegistrar:
         self._submitted = self._finished = 0     # frames handed over; refined or replaced
         self._on_error = on_error
         self.worker = LatestWorker(self._refine, self._failed, nice=nice, setup=None if
-                                   camera is None else lambda: refiner.warm_up(camera))
+                                   camera is None else lambda: self._warm_up(camera))
         self.worker.start()
 
     @property
@@ -75,9 +75,11 @@ class AsyncHybridRegistrar:
     def register(self, points_2d: np.ndarray, visible: np.ndarray, camera: CameraModel,
                  features: tuple[np.ndarray, np.ndarray] | None = None,
                  stamp_s: float | None = None) -> FrameResult:
-        """This frame's pose: PnP's, corrected by the newest refinement; the frame is then
-        handed to the refinement (replacing one that waits) if ``period_s`` has passed
-        since the last one handed over (``stamp_s``: the frame's stamp; None: always)."""
+        """This frame's pose: PnP's, corrected by the newest refinement. The frame is then
+        handed to the refinement (replacing one that waits) if its cue points are all
+        tracked and PnP's inliers, PnP did not take the surface features, and ``period_s``
+        has passed since the last one handed over (``stamp_s``: the frame's stamp; None:
+        always)."""
         res = self.pnp.register(points_2d, visible, camera, features)
         if res.T_cam_model is None:
             return res
@@ -122,6 +124,12 @@ class AsyncHybridRegistrar:
             with self._progress:
                 self._finished += 1
                 self._progress.notify_all()
+
+    def _warm_up(self, camera: CameraModel) -> None:
+        try:      # no refinement was asked for yet: a failure here drops none
+            self.refiner.warm_up(camera)
+        except Exception as exc:  # noqa: BLE001 (the refinements may still work)
+            self._on_error(exc)
 
     def _failed(self, exc: Exception) -> None:
         self.dropped += 1

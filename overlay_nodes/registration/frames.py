@@ -273,8 +273,9 @@ class SilhouetteRegistrar:
                  start: np.ndarray | None = None) -> FrameResult:
         """Register one frame from its tracked key points (N, 2) and visibility (N,).
 
-        ``start`` (``hybrid``): this frame's pose found already by PnP on the same points;
-        the silhouette and the points refine it instead of PnP solving again."""
+        ``start`` (``hybrid``): this frame's pose found already (the pose shown: PnP's on
+        the same points, corrected); the silhouette and the points refine it instead of
+        PnP solving again."""
         from .single import FrameInput, register_frame
         checked = _checked(points_2d, visible, len(self.points_3d))
         if isinstance(checked, FrameResult):

@@ -87,8 +87,8 @@ def register_frame(method: str, frame: FrameInput,
                    solve: bool = True) -> SingleResult:
     """Register one frame with ``method`` (one of :data:`METHODS`).
 
-    ``solve=False``: ``hybrid`` takes ``T_init`` for its PnP pose (found already, on the
-    same key points) and only refines it.
+    ``solve=False``: ``hybrid`` takes ``T_init`` for the pose found already (on the same
+    key points: PnP's, or the pose shown) and only refines it.
 
     Raises:
         RegistrationError: the method found no pose (too few points, an empty mask...).
