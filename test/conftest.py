@@ -17,3 +17,25 @@ def small_surgery(tmp_path_factory):
     spec = SurgerySpec(width=640, height=360, seconds=3.0, fps=30.0, seed=1)
     bag, case = make_surgery(out, spec)
     return bag, case, spec
+
+
+@pytest.fixture()
+def with_camera_info(tmp_path):
+    """``make(bag, edit)``: a copy of ``bag`` in the test's folder whose camera_info
+    messages ``edit(msg)`` has changed in place (every other message as it was)."""
+    from overlay_nodes import graph
+    from overlay_nodes.io import bagio
+
+    def make(bag, edit, name='edited'):
+        path = tmp_path / name
+        with bagio.BagWriter(path) as out:
+            for topic, msgtype, t_ns, raw in bagio.iter_messages(bag):
+                if topic == graph.CAMERA_INFO.path:
+                    msg = bagio.deserialize(raw, msgtype)
+                    edit(msg)
+                    out.write(topic, t_ns, msg, msgtype)
+                else:
+                    out.add_topic(topic, msgtype)
+                    out.write_raw(topic, t_ns, raw)
+        return path
+    return make

@@ -104,23 +104,15 @@ def test_a_click_on_a_distorted_key_frame_lands_where_the_lens_shows_the_model(s
     assert np.nanmax(np.linalg.norm(as_pinhole - points, axis=1)) > 1e-4
 
 
-def test_a_rectified_key_frame_takes_the_camera_from_p(small_surgery, tmp_path):
+def test_a_rectified_key_frame_takes_the_camera_from_p(small_surgery, with_camera_info):
     """``overlay-init --image-rect``: the key frame's camera is camera_info's ``P`` without
     ``d``; without it, ``K`` and ``d``."""
-    from overlay_nodes import graph
-    from overlay_nodes.io import bagio
     bag, _, _ = small_surgery
-    raw_bag = tmp_path / 'raw'
-    with bagio.BagWriter(raw_bag) as out:
-        for topic, msgtype, t_ns, raw in bagio.iter_messages(bag):
-            if topic == graph.CAMERA_INFO.path:
-                msg = bagio.deserialize(raw, msgtype)
-                msg.d = np.array([-0.3, 0.1, 0.0, 0.0, 0.0])
-                msg.p = np.asarray(msg.p, float) * np.r_[[0.9] * 8, [1.0] * 4]
-                out.write(topic, t_ns, msg, msgtype)
-            else:
-                out.add_topic(topic, msgtype)
-                out.write_raw(topic, t_ns, raw)
+
+    def raw_lens(msg):
+        msg.d = np.array([-0.3, 0.1, 0.0, 0.0, 0.0])
+        msg.p = np.asarray(msg.p, float) * np.r_[[0.9] * 8, [1.0] * 4]
+    raw_bag = with_camera_info(bag, raw_lens, 'raw')
     _, raw_camera = load_keyframe(raw_bag, 0)
     _, rect_camera = load_keyframe(raw_bag, 0, rectified=True)
     assert raw_camera.distorted and not rect_camera.distorted

@@ -402,10 +402,40 @@ def test_the_async_hybrid_refines_at_most_once_a_period_of_stream_time():
     async_reg = AsyncHybridRegistrar(PnPRegistrar(refiner.points_3d, T), refiner,
                                      period_s=0.5)
     frame = (k2.reshape(-1, 2), np.ones(len(refiner.points_3d), bool), CAMERA)
-    for stamp_s in (10.0, 10.1, 10.4, 10.5, 10.6, 11.2, 3.0):   # the last: a restart
+    # One a period, counted from the frame refined last; an earlier stamp (a restarted
+    # stream) is due at once.
+    stamps = (10.0, 10.1, 10.4, 10.5, 10.6, 11.2, 3.0)
+    due = (10.0, 10.5, 11.2, 3.0)
+    for stamp_s in stamps:
         assert async_reg.register(*frame, stamp_s=stamp_s).T_cam_model is not None
         assert async_reg.wait_idle(60)
-    assert async_reg.refined + async_reg.dropped == 4        # at 10.0, 10.5, 11.2 and 3.0
+    assert async_reg.refined + async_reg.dropped == len(due)
+
+
+def test_the_async_hybrid_refines_no_frame_whose_cue_is_not_all_tracked_inliers():
+    """A frame with a cue point predicted (not visible) or one PnP takes for an outlier is
+    posed by PnP with the correction from before, and not handed to the refinement: a
+    mask drawn through such points is no evidence."""
+    scene = make_scene(np.random.default_rng(5))
+    refiner, T, k2 = _registrar(scene)
+    pnp = PnPRegistrar(refiner.points_3d, T)
+    async_reg = AsyncHybridRegistrar(PnPRegistrar(refiner.points_3d, T), refiner)
+    n = len(refiner.points_3d)
+    uv = k2.reshape(-1, 2)
+    assert async_reg.register(uv, np.ones(n, bool), CAMERA).T_cam_model is not None
+    assert async_reg.wait_idle(60) and async_reg.refined + async_reg.dropped == 1
+    D = async_reg.correction
+    hidden = np.ones(n, bool)
+    hidden[0] = False
+    outlier = uv.copy()
+    outlier[1] += [25.0, -20.0]
+    for points, visible in ((uv, hidden), (outlier, np.ones(n, bool))):
+        res = async_reg.register(points, visible, CAMERA)
+        assert async_reg.wait_idle(60)
+        assert async_reg.refined + async_reg.dropped == 1     # not refined
+        np.testing.assert_allclose(res.T_cam_model, pnp.register(points, visible, CAMERA)
+                                   .T_cam_model @ D, atol=1e-9)
+    assert res.num_inliers < res.num_points                   # PnP took it for an outlier
 
 
 def test_the_async_hybrid_drops_a_correction_larger_than_its_bound():

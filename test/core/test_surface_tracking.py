@@ -38,10 +38,13 @@ def covered_surgery(tmp_path_factory):
 
 
 def _replay(bag, case_path, surface: SurfaceSettings,
-            tracking: TrackerSettings = TrackerSettings(), method: str = 'pnp'):
+            tracking: TrackerSettings = TrackerSettings(), method: str = 'pnp',
+            registrars: list | None = None):
     """Per frame: (seconds, tracking state, visible cue points, TRE mm or None,
-    registration result)."""
+    registration result); the registrar used is appended to ``registrars``."""
     replay = open_replay(bag, case_path, surface=surface, tracking=tracking, method=method)
+    if registrars is not None:
+        registrars.append(replay.registrar)
     targets = target_points(replay.case.targets[0].mesh, 300)
     out = []
     for stamp, gray in replay.frames():
@@ -79,8 +82,11 @@ def test_the_asynchronous_refinement_keeps_pnps_accuracy_through_a_cover(covered
     """``async_hybrid`` (its refinement waited for after each frame) against ``pnp``: the
     mask is drawn from the tracked points, so the refinement can add nothing they do not
     hold; it must not take away either, with the cue in view or hidden."""
-    runs = {m: _replay(*covered_surgery, SurfaceSettings(features=160), method=m)
+    registrars = []
+    runs = {m: _replay(*covered_surgery, SurfaceSettings(features=160), method=m,
+                       registrars=registrars)
             for m in ('pnp', 'async_hybrid')}
+    assert registrars[1].refined > 0       # it refined, and still kept PnP's accuracy
 
     def tre(rows, hidden: bool):
         return [r[3] for r in rows if r[3] is not None and

@@ -34,9 +34,11 @@ def _surgery(root, **lens):
 
 
 def _replay(bag, case, out, *args):
+    # At half speed: what is checked is where and how well the frames are drawn and posed,
+    # not how many a busy machine keeps up with (the load benchmark's question).
     proc = subprocess.run([sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag',
                            str(bag), '--case', str(case), '--record', str(out / 'rec'),
-                           '--log-dir', str(out / 'logs'), *args],
+                           '--log-dir', str(out / 'logs'), '--rate', '0.5', *args],
                           capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr
     return read_run(out / 'rec')

@@ -170,7 +170,10 @@ def test_a_live_fisheye_camera_is_refused_in_one_line(small_surgery, tmp_path):
     """An ``equidistant`` camera_info ends the live run with exit 2 and one line naming
     the topic and the model, and the recording of what came is kept."""
     bag, case, _ = small_surgery
-    camera, launch = _camera(bag, lens='equidistant'), _launch_live(case, tmp_path)
+    # --seconds: should the check miss the camera_info, the run ends and the test fails
+    # on its exit code instead of hanging.
+    camera, launch = _camera(bag, lens='equidistant'), _launch_live(case, tmp_path,
+                                                                    '--seconds', '30')
     try:
         _, err = launch.communicate(timeout=120)
     finally:
@@ -211,21 +214,15 @@ def test_bad_namespaces_and_options_are_one_line_and_exit_2(small_surgery, tmp_p
     assert graph.resolve(graph.POSE.path, '/left') == '/left/registration/pose'
 
 
-def test_a_replayed_fisheye_bag_is_refused_in_one_line(small_surgery, tmp_path):
+def test_a_replayed_fisheye_bag_is_refused_in_one_line(small_surgery, tmp_path,
+                                                        with_camera_info):
     """A bag whose camera_info is ``equidistant``: exit 2 before anything starts, one line
     naming the bag and the model, and no recording."""
     bag, case, _ = small_surgery
-    fisheye = tmp_path / 'fisheye'
-    with bagio.BagWriter(fisheye) as out:
-        for topic, msgtype, t_ns, raw in bagio.iter_messages(bag):
-            if topic == graph.CAMERA_INFO.path:
-                msg = bagio.deserialize(raw, msgtype)
-                msg.distortion_model = 'equidistant'
-                msg.d = np.array([0.1, 0.01, 0.0, 0.0])
-                out.write(topic, t_ns, msg, msgtype)
-            else:
-                out.add_topic(topic, msgtype)
-                out.write_raw(topic, t_ns, raw)
+
+    def fisheye_lens(msg):
+        msg.distortion_model, msg.d = 'equidistant', np.array([0.1, 0.01, 0.0, 0.0])
+    fisheye = with_camera_info(bag, fisheye_lens, 'fisheye')
     proc = subprocess.run([sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag',
                            str(fisheye), '--case', str(case), '--record', str(tmp_path / 'r')],
                           capture_output=True, text=True, timeout=120)
