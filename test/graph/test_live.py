@@ -37,6 +37,7 @@ CAMERA = textwrap.dedent('''
     from sensor_msgs.msg import CameraInfo, CompressedImage
     from overlay_nodes.io import bagio
     bag, ns, skip, lens = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
+    pace = float(sys.argv[5])       # of the recorded rate
     rclpy.init()
     node = rclpy.create_node('camera_driver', namespace=ns)
     pubs = {'/endoscope/image_raw/compressed': node.create_publisher(
@@ -63,7 +64,7 @@ CAMERA = textwrap.dedent('''
         msg = deserialize_message(raw, types[topic])
         if topic == '/endoscope/camera_info' and lens != 'as-recorded':
             msg.distortion_model, msg.d = lens, [0.1, 0.01, 0.0, 0.0]
-        wait = start + (t_ns - first) / 1e9 - time.monotonic()
+        wait = start + (t_ns - first) / 1e9 / pace - time.monotonic()
         if wait > 0:
             time.sleep(wait)
         elif wait < -0.01:     # behind (the first publish sets up): a camera never bursts
@@ -94,9 +95,10 @@ def _with_key_image(bag, case, folder):
     return folder / case.name
 
 
-def _camera(bag, skip=0, lens='as-recorded'):
-    return subprocess.Popen([sys.executable, '-c', CAMERA, str(bag), '/left', str(skip), lens],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+def _camera(bag, skip=0, lens='as-recorded', pace=1.0):
+    return subprocess.Popen([sys.executable, '-c', CAMERA, str(bag), '/left', str(skip), lens,
+                             str(pace)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
 
 
 def _launch_live(case, tmp_path, *extra):
@@ -123,10 +125,12 @@ def _check_recording(tmp_path, case, published):
 
 def test_the_bundled_bag_from_a_live_best_effort_camera_is_posed(tmp_path):
     """The bundled surgery (720p, 300 frames) from a sensor-data camera under ``/left``;
-    ``--seconds`` ends the run once the camera has sent it all."""
+    ``--seconds`` ends the run once the camera has sent it all. The camera sends at half
+    the recorded rate: what is checked is the live path (QoS, names, posing), not how
+    many 720p frames a busy two-core machine keeps up with (the load benchmarks')."""
     bag, case = BAGS / 'default' / 'bag', BAGS / 'default' / 'case' / 'case.yaml'
     published = bagio.inspect_bag(bag).topics[graph.COMPRESSED.path][1]
-    camera, launch = _camera(bag), _launch_live(case, tmp_path, '--seconds', '20')
+    camera, launch = _camera(bag, pace=0.5), _launch_live(case, tmp_path, '--seconds', '35')
     try:
         _, camera_err = camera.communicate(timeout=180)
         assert camera.returncode == 0, camera_err
@@ -137,7 +141,7 @@ def test_the_bundled_bag_from_a_live_best_effort_camera_is_posed(tmp_path):
             if proc.poll() is None:
                 proc.kill()
     assert launch.returncode == 0, err
-    assert 'live on /left/image_raw/compressed' in err and 'for 20 s' in err
+    assert 'live on /left/image_raw/compressed' in err and 'for 35 s' in err
     posed, median = _check_recording(tmp_path, case, published)
     assert posed >= 0.95 and median <= 1.0, (posed, median)
 
