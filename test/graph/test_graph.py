@@ -34,10 +34,10 @@ def graph_run(small_surgery, tmp_path_factory):
     bag, case, spec = small_surgery
     out = tmp_path_factory.mktemp('run') / 'recorded'
     before = _shm_segments()
-    # At half speed: that every frame is tracked, posed and drawn is the graph's logic;
+    # At a quarter speed: that every frame is tracked, posed and drawn is the graph's logic;
     # how many frames a busy machine keeps up with is the load benchmarks' question.
     proc = _launch('--bag', str(bag), '--case', str(case), '--record', str(out),
-                   '--log-dir', str(out.parent / 'logs'), '--rate', '0.5')
+                   '--log-dir', str(out.parent / 'logs'), '--rate', '0.25')
     assert proc.returncode == 0, proc.stderr
     _run_left_in_shm[:] = sorted(_shm_segments() - before)
     return read_run(out), load_case(case), spec
@@ -87,7 +87,7 @@ def test_a_raw_bag_runs_through_the_raw_transport(tmp_path_factory):
     root = tmp_path_factory.mktemp('raw_surgery')
     bag, case = make_surgery(root, spec)
     proc = _launch('--bag', str(bag), '--case', str(case), '--record', str(root / 'rec'),
-                   '--log-dir', str(root / 'logs'), '--rate', '0.5')   # as graph_run
+                   '--log-dir', str(root / 'logs'), '--rate', '0.5')   # graph_run's reason
     assert proc.returncode == 0, proc.stderr
     run = read_run(root / 'rec')
     assert graph.IMAGE.path in run.topics
