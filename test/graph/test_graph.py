@@ -96,9 +96,10 @@ def test_a_raw_bag_runs_through_the_raw_transport(tmp_path_factory):
     assert graph.IMAGE.path in run.topics
     assert graph.COMPRESSED.path not in run.topics
     assert len(run.frames) == spec.num_frames
-    # The compositor drops a frame it cannot draw in time (a stalled machine), and only then.
-    assert sum(graph.OVERLAY_COMPRESSED.path in f.log_ns for f in run.frames) >= \
-        0.95 * len(run.frames)
+    # As in graph_run: only the frames of the key frame's set-up may go without an overlay.
+    missing = [i for i, f in enumerate(run.frames)
+               if graph.OVERLAY_COMPRESSED.path not in f.log_ns]
+    assert set(missing) <= {1, 2, 3}, missing
     targets = target_points(load_case(case).targets[0].mesh, 500)
     errors = [tre_mm(f.T_est, f.T_true, targets) for f in run.frames
               if f.T_est is not None and f.T_true is not None]
