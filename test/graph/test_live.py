@@ -3,6 +3,7 @@
 --camera-ns /left`` poses it, records it under ``/left`` and stops after ``--seconds`` or
 on SIGINT with exit 0, and refuses a lens it cannot draw through. A namespaced replay
 keeps the interface's names under the namespace."""
+import contextlib
 import signal
 import subprocess
 import sys
@@ -95,6 +96,17 @@ def _with_key_image(bag, case, folder):
     return folder / case.name
 
 
+@contextlib.contextmanager
+def _ended(*procs):
+    """Kills each of ``procs`` still running when the block is left."""
+    try:
+        yield
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+
+
 def _camera(bag, skip=0, lens='as-recorded', pace=1.0):
     return subprocess.Popen([sys.executable, '-c', CAMERA, str(bag), '/left', str(skip), lens,
                              str(pace)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -131,15 +143,11 @@ def test_the_bundled_bag_from_a_live_best_effort_camera_is_posed(tmp_path):
     bag, case = BAGS / 'default' / 'bag', BAGS / 'default' / 'case' / 'case.yaml'
     published = bagio.inspect_bag(bag).topics[graph.COMPRESSED.path][1]
     camera, launch = _camera(bag, pace=0.5), _launch_live(case, tmp_path, '--seconds', '35')
-    try:
+    with _ended(camera, launch):
         _, camera_err = camera.communicate(timeout=180)
         assert camera.returncode == 0, camera_err
         assert launch.poll() is None, 'the run ended before the camera did'
         _, err = launch.communicate(timeout=60)
-    finally:
-        for proc in (camera, launch):
-            if proc.poll() is None:
-                proc.kill()
     assert launch.returncode == 0, err
     assert 'live on /left/image_raw/compressed' in err and 'for 35 s' in err
     posed, median = _check_recording(tmp_path, case, published)
@@ -153,16 +161,12 @@ def test_a_live_camera_from_its_key_frame_image_is_posed(small_surgery, tmp_path
     skip = 15
     case = _with_key_image(bag, case, tmp_path / 'case')
     camera, launch = _camera(bag, skip), _launch_live(case, tmp_path)
-    try:
+    with _ended(camera, launch):
         _, camera_err = camera.communicate(timeout=180)
         assert camera.returncode == 0, camera_err
         time.sleep(2.0)
         launch.send_signal(signal.SIGINT)
         _, err = launch.communicate(timeout=60)
-    finally:
-        for proc in (camera, launch):
-            if proc.poll() is None:
-                proc.kill()
     assert launch.returncode == 0, err
     assert 'live on /left/image_raw/compressed' in err and 'until interrupted' in err
     posed, median = _check_recording(tmp_path, case, spec.num_frames - skip)
@@ -178,12 +182,8 @@ def test_a_live_fisheye_camera_is_refused_in_one_line(small_surgery, tmp_path):
     # on its exit code instead of hanging.
     camera, launch = _camera(bag, lens='equidistant'), _launch_live(case, tmp_path,
                                                                     '--seconds', '30')
-    try:
+    with _ended(camera, launch):
         _, err = launch.communicate(timeout=120)
-    finally:
-        for proc in (camera, launch):
-            if proc.poll() is None:
-                proc.kill()
     assert launch.returncode == 2, err
     last = err.strip().splitlines()[-1]
     assert last.startswith('overlay-launch: /left/camera_info:') and "'equidistant'" in last, err
