@@ -71,12 +71,15 @@ class SurfaceSettings:
     descriptor: str = 'sift'       # re-detection's key points: 'sift' or 'orb' (views.py)
     descriptor_features: int = 800  # ... at most so many per view and per frame
     descriptor_height_px: int = 180  # ... found on the frame scaled to this height
+    view_descriptor_height_px: int = 360  # ... and on a reference view, finer
+    redetect_verify_inliers: int = 8  # fewer than redetect_inliers: the corners verify
     match_ratio: float = 0.8       # Lowe's ratio test of a descriptor match
 
     def __post_init__(self):
-        if self.features < 0 or self.min_inliers < 6 or self.redetect_inliers < 6:
-            raise TrackingError('surface.features >= 0, min_inliers and redetect_inliers '
-                                '>= 6 are required')
+        if self.features < 0 or self.min_inliers < 6 or \
+                not 6 <= self.redetect_verify_inliers <= self.redetect_inliers:
+            raise TrackingError('surface.features >= 0, min_inliers >= 6 and 6 <= '
+                                'redetect_verify_inliers <= redetect_inliers are required')
         if self.win_size < 5 or self.win_size % 2 == 0 or not 0 <= self.max_level <= 6:
             raise TrackingError('surface.win_size must be odd and >= 5, max_level 0..6')
         if not self.fb_threshold_px > 0 or not self.ransac_px > 0 or self.bank_size < 1:
@@ -84,9 +87,10 @@ class SurfaceSettings:
         if not 0 < self.match_ratio <= 1:
             raise TrackingError('surface.match_ratio must be in (0, 1]')
         if self.descriptor not in DESCRIPTORS or self.descriptor_features < 16 or \
-                self.descriptor_height_px < 64:
+                min(self.descriptor_height_px, self.view_descriptor_height_px) < 64:
             raise TrackingError(f'surface.descriptor must be one of {", ".join(DESCRIPTORS)}'
-                                ', descriptor_features >= 16, descriptor_height_px >= 64')
+                                ', descriptor_features >= 16, descriptor_height_px and '
+                                'view_descriptor_height_px >= 64')
 
 
 @dataclass(frozen=True)
@@ -207,9 +211,13 @@ class SurfaceTracker:
         self._pending: Future | None = None   # a view being made
         self._redetecting: Future | None = None   # a re-detection running
         self._placed = False                   # the features were placed by a pose
-        # Detectors are not shared between threads: one for the key frame, one for the
-        # helper thread (reference views, re-detections).
-        self._describe = Describer(settings, camera.height)
+        # Detectors are not shared between threads: one for the key frame's view, two in
+        # the helper thread (reference views; the frames re-detected). Views are described
+        # finer than frames: a camera that comes nearer sees their detail at the frame's
+        # scale.
+        rows = settings.view_descriptor_height_px
+        self._describe = Describer(settings, camera.height, rows)
+        self._describe_view = Describer(settings, camera.height, rows)
         self._describe_helper = Describer(settings, camera.height)
 
     @property
@@ -246,7 +254,7 @@ class SurfaceTracker:
         when the bank does not find the frame."""
         T = self._bank_pose(bank, gray, raw, T)
         return None if T is None else make_view(gray, raw, self.camera, T, self.surface,
-                                                self.settings, self._describe_helper)
+                                                self.settings, self._describe_view)
 
     def _bank_pose(self, bank, gray: np.ndarray, raw: np.ndarray,
                    T: np.ndarray) -> np.ndarray | None:
@@ -332,7 +340,7 @@ class SurfaceTracker:
     def _redetect_at(self, bank, raw: np.ndarray, gray: np.ndarray, stamp_ns: int):
         """The pose of one frame found against ``bank`` (in the helper thread), with that
         frame (prepared) and its stamp, or None."""
-        T = self._redetect(raw, bank)
+        T = self._redetect(raw, gray, bank)
         return None if T is None else (T, gray, stamp_ns)
 
     def _take_redetection(self) -> bool:
@@ -503,13 +511,17 @@ class SurfaceTracker:
             return None, np.zeros(m, bool)
         return T, agree
 
-    def _redetect(self, raw: np.ndarray, bank) -> np.ndarray | None:
-        """The pose on which the most descriptor matches of ``raw`` against one view of
-        ``bank`` (reference views) agree, or None."""
+    def _redetect(self, raw: np.ndarray, gray: np.ndarray, bank) -> np.ndarray | None:
+        """The pose on which the most descriptor matches of ``raw`` (``gray``
+        prepared) against one view of ``bank`` (reference views) agree, or None. Fewer
+        than ``redetect_inliers`` but at least ``redetect_verify_inliers`` count when
+        the bank's corners, matched from where that pose puts them, agree on it: on
+        smooth tissue a right pose often has few descriptor matches, and a wrong one
+        puts the corners on texture that is not theirs."""
         s = self.settings
         describe = self._describe_helper
         threshold = describe.ransac_px(2 * s.ransac_px)
-        best, most = None, s.redetect_inliers - 1
+        best, most = None, s.redetect_verify_inliers - 1
         for points, pixels in match_views(raw, bank, s, describe):
             if len(points) <= most:
                 continue
@@ -518,7 +530,9 @@ class SurfaceTracker:
                                  min_inliers=most + 1)
             if found is not None and found[0][2, 3] > 0:
                 best, most = found[0], len(found[1])
-        return best
+        if best is None or most >= s.redetect_inliers:
+            return best
+        return self._bank_pose(bank, gray, raw, best)
 
     def _reseed(self, T: np.ndarray) -> None:
         """Follow the features of the view nearest ``T`` (and the key frame's)."""

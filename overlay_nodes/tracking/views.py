@@ -111,8 +111,9 @@ class Describer:
     in the full frame's coordinates.
     """
 
-    def __init__(self, settings, height: int):
-        self.scale = min(1.0, settings.descriptor_height_px / height)
+    def __init__(self, settings, height: int, rows: int | None = None):
+        rows = settings.descriptor_height_px if rows is None else rows
+        self.scale = min(1.0, rows / height)
         n = settings.descriptor_features
         if settings.descriptor == 'sift':
             self.detector, norm = cv2.SIFT_create(n), cv2.NORM_L2

@@ -188,6 +188,36 @@ def test_the_organ_is_found_again_beside_the_frames(covered_surgery):
     assert after.T_cam_model is not None and not after.redetected
 
 
+def test_few_descriptor_matches_count_once_the_bank_corners_agree(covered_surgery):
+    """On smooth tissue a right re-detection often has few descriptor matches. Below
+    ``redetect_inliers`` a candidate counts only when the bank's corners, matched from
+    where it puts them, agree on the pose: with every candidate sent there the organ is
+    found again at the right pose, with none accepted otherwise it is not, and a pose
+    far off is not confirmed by the corners."""
+    bag, case_path = covered_surgery
+    case = load_case(case_path)
+    images, info, truth_msgs = read_stream(bag)
+    camera = CameraModel.from_info(info)
+    stamps = [bagio.stamp_ns(m.header.stamp) for m in images]
+    targets = target_points(case.targets[0].mesh, 300)
+    later = len(images) - 2
+    truth = pose_from_msg(truth_msgs[stamps[later]].pose)
+    raw = frame_to_gray(images[later])
+
+    def redetect(**settings):
+        tracker = SurfaceTracker(ModelSurface.from_structures(case.structures), camera,
+                                 SurfaceSettings(features=160, **settings))
+        assert tracker.start(frame_to_gray(images[0]), stamps[0], case.keyframe_T_cam_model)
+        return tracker, tracker._redetect(raw, tracker._prepare(raw), tuple(tracker.bank))
+
+    tracker, found = redetect(redetect_inliers=10_000, redetect_verify_inliers=8)
+    assert found is not None and tre_mm(found, truth, targets) < 2.0
+    assert redetect(redetect_inliers=10_000, redetect_verify_inliers=10_000)[1] is None
+    off = found.copy()
+    off[:3, 3] += [0.012, 0.0, 0.0]
+    assert tracker._bank_pose(tuple(tracker.bank), tracker._prepare(raw), raw, off) is None
+
+
 def test_a_view_joins_the_bank_at_the_pose_the_bank_gives_its_frame(covered_surgery):
     """A reference view's model points take the error of the pose they are cast with. A
     view offered at a pose 2 mm off (a cue fitted on breathing tissue) is cast at the pose
