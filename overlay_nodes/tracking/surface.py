@@ -71,7 +71,7 @@ class SurfaceSettings:
     descriptor: str = 'sift'       # re-detection's key points: 'sift' or 'orb' (views.py)
     descriptor_features: int = 800  # ... at most so many per view and per frame
     descriptor_height_px: int = 180  # ... found on the frame scaled to this height
-    view_descriptor_height_px: int = 360  # ... and on a reference view, finer
+    view_descriptor_height_px: int = 180  # ... and on a reference view (finer: see design)
     redetect_verify_inliers: int = 8  # fewer than redetect_inliers: the corners verify
     match_ratio: float = 0.8       # Lowe's ratio test of a descriptor match
 
@@ -212,9 +212,9 @@ class SurfaceTracker:
         self._redetecting: Future | None = None   # a re-detection running
         self._placed = False                   # the features were placed by a pose
         # Detectors are not shared between threads: one for the key frame's view, two in
-        # the helper thread (reference views; the frames re-detected). Views are described
-        # finer than frames: a camera that comes nearer sees their detail at the frame's
-        # scale.
+        # the helper thread (reference views; the frames re-detected). Views may be
+        # described finer than frames: a camera that comes nearer sees their detail at
+        # the frame's scale, at the cost of each view's description.
         rows = settings.view_descriptor_height_px
         self._describe = Describer(settings, camera.height, rows)
         self._describe_view = Describer(settings, camera.height, rows)
