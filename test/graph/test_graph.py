@@ -27,6 +27,15 @@ def _shm_segments() -> set[str]:
 
 
 _run_left_in_shm: list[str] = []     # segments the graph_run left behind
+# A slow machine may skip the frames right after the key frame while the tracker sets the
+# key frame up (latest frame wins; a newer posed frame supersedes them); every frame after
+# those comes out.
+KEY_FRAME_SET_UP = {1, 2, 3}
+
+
+def _without_overlay(run) -> list[int]:
+    """Indices of the recorded run's frames that got no compressed overlay."""
+    return [i for i, f in enumerate(run.frames) if graph.OVERLAY_COMPRESSED.path not in f.log_ns]
 
 
 @pytest.fixture(scope='module')
@@ -54,12 +63,8 @@ def test_a_run_leaves_nothing_in_shared_memory(graph_run):
 def test_every_frame_got_an_overlay(graph_run):
     run, _, spec = graph_run
     assert len(run.frames) == spec.num_frames
-    missing = [i for i, f in enumerate(run.frames)
-               if graph.OVERLAY_COMPRESSED.path not in f.log_ns]
-    # A slow machine may skip the frames right after the key frame while the tracker sets
-    # the key frame up (latest frame wins; a newer posed frame supersedes them); every
-    # frame after those comes out.
-    assert set(missing) <= {1, 2, 3}, missing
+    missing = _without_overlay(run)
+    assert set(missing) <= KEY_FRAME_SET_UP, missing
 
 
 def test_median_tre_below_2mm(graph_run):
@@ -96,10 +101,8 @@ def test_a_raw_bag_runs_through_the_raw_transport(tmp_path_factory):
     assert graph.IMAGE.path in run.topics
     assert graph.COMPRESSED.path not in run.topics
     assert len(run.frames) == spec.num_frames
-    # As in graph_run: only the frames of the key frame's set-up may go without an overlay.
-    missing = [i for i, f in enumerate(run.frames)
-               if graph.OVERLAY_COMPRESSED.path not in f.log_ns]
-    assert set(missing) <= {1, 2, 3}, missing
+    missing = _without_overlay(run)
+    assert set(missing) <= KEY_FRAME_SET_UP, missing
     targets = target_points(load_case(case).targets[0].mesh, 500)
     errors = [tre_mm(f.T_est, f.T_true, targets) for f in run.frames
               if f.T_est is not None and f.T_true is not None]
