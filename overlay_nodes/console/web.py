@@ -29,7 +29,9 @@ PAGE = """<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>overlay console</title>
 <style>
  body { margin: 0; background: #111; color: #eee; font: 15px system-ui, sans-serif; }
- header { display: flex; gap: 1.5em; padding: .5em 1em; align-items: baseline; }
+ header { display: flex; gap: 1.5em; padding: .5em 1em; align-items: baseline;
+          white-space: nowrap; overflow: hidden; }   /* one line: the views stay put */
+ #message { overflow: hidden; text-overflow: ellipsis; min-width: 0; }
  #state { font-weight: bold; padding: .1em .6em; border-radius: .3em; }
  .REGISTERED { background: #1b5e20; } .DEGRADED { background: #8d6e00; }
  .LOST, .INITIALISING, .NODATA { background: #8e1b1b; }

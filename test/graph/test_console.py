@@ -144,8 +144,11 @@ def test_console_shows_a_stereo_scopes_two_eyes_side_by_side(tmp_path, browser, 
                        for v in ('view', 'view_right'))
         wait_for(both, 90, 'both eyes shown')
         left, right = (driver.find_element('id', v) for v in ('view', 'view_right'))
-        assert left.location['y'] == right.location['y']                 # side by side
-        assert right.location['x'] >= left.location['x'] + left.size['width']
+        # Both boxes in one call: the page may change between two.
+        a, b = driver.execute_script(
+            'return [arguments[0], arguments[1]].map(e => e.getBoundingClientRect())'
+            '.map(r => [r.left, r.top, r.width]);', left, right)
+        assert a[1] == b[1] and b[0] >= a[0] + a[2], (a, b)                # side by side
         shots = [cv2.imdecode(np.frombuffer(v.screenshot_as_png, np.uint8), 1)
                  for v in (left, right)]
         assert shots[0].shape == shots[1].shape and all(s.std() > 5 for s in shots)

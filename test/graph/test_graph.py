@@ -1,4 +1,5 @@
 """The whole graph as separate processes on a generated bag, judged from what it recorded."""
+import ast
 import re
 import subprocess
 import sys
@@ -8,6 +9,7 @@ import numpy as np
 import pytest
 
 from overlay_nodes import graph
+from overlay_nodes.graph import DIAG
 from overlay_nodes.case import load_case
 from overlay_nodes.evaluation.metrics import target_points, tre_mm
 from overlay_nodes.evaluation.runs import read_run
@@ -27,15 +29,33 @@ def _shm_segments() -> set[str]:
 
 
 _run_left_in_shm: list[str] = []     # segments the graph_run left behind
-# A slow machine may skip the frames right after the key frame while the tracker sets the
-# key frame up (latest frame wins; a newer posed frame supersedes them); every frame after
-# those comes out.
-KEY_FRAME_SET_UP = {1, 2, 3}
 
 
 def _without_overlay(run) -> list[int]:
     """Indices of the recorded run's frames that got no compressed overlay."""
     return [i for i, f in enumerate(run.frames) if graph.OVERLAY_COMPRESSED.path not in f.log_ns]
+
+
+def _compositor_totals(log_dir: Path) -> dict[str, int]:
+    """The compositor's counters over the run, as it logs them when it stops."""
+    lines = [line for line in (log_dir / 'compositor.log').read_text().splitlines()
+             if ']: frames: {' in line]
+    assert lines, 'the compositor logged no totals'
+    return ast.literal_eval(lines[-1].split(']: frames: ', 1)[1])
+
+
+def assert_drawn_or_counted(run, log_dir: Path) -> None:
+    """Every frame reached the compositor and was drawn, or dropped and counted as such
+    (superseded by a newer posed frame, or past the age bound: latest frame wins, as the
+    contract's overload policy says). How many a busy machine drops is the load
+    benchmarks' question; a graph that loses a third of the frames of a half-rate replay
+    is broken, not slow."""
+    totals = _compositor_totals(log_dir)
+    missing = _without_overlay(run)
+    dropped = totals.get(DIAG.dropped_superseded, 0) + totals.get(DIAG.dropped_late, 0)
+    assert totals.get(DIAG.images_in) == len(run.frames), totals
+    assert len(missing) == dropped, (missing, totals)
+    assert len(missing) <= len(run.frames) // 3, (missing, totals)
 
 
 @pytest.fixture(scope='module')
@@ -60,11 +80,10 @@ def test_a_run_leaves_nothing_in_shared_memory(graph_run):
     assert _run_left_in_shm == []
 
 
-def test_every_frame_got_an_overlay(graph_run):
+def test_every_frame_is_drawn_or_counted_as_dropped(graph_run):
     run, _, spec = graph_run
     assert len(run.frames) == spec.num_frames
-    missing = _without_overlay(run)
-    assert set(missing) <= KEY_FRAME_SET_UP, missing
+    assert_drawn_or_counted(run, run.path.parent / 'logs')
 
 
 def test_median_tre_below_2mm(graph_run):
@@ -101,8 +120,7 @@ def test_a_raw_bag_runs_through_the_raw_transport(tmp_path_factory):
     assert graph.IMAGE.path in run.topics
     assert graph.COMPRESSED.path not in run.topics
     assert len(run.frames) == spec.num_frames
-    missing = _without_overlay(run)
-    assert set(missing) <= KEY_FRAME_SET_UP, missing
+    assert_drawn_or_counted(run, root / 'logs')
     targets = target_points(load_case(case).targets[0].mesh, 500)
     errors = [tre_mm(f.T_est, f.T_true, targets) for f in run.frames
               if f.T_est is not None and f.T_true is not None]
@@ -124,7 +142,7 @@ def test_simulated_time_and_rate(tmp_path):
     times stay wall-clock (contract). The surgery is recorded at 15 fps, so that twice its
     speed is the 30 fps of the other runs: at 60 fps this shared two-core machine is at
     its limit, and the graph drops frames by design when a stage falls behind (whether it
-    keeps up is the load benchmark's question, not this test's); nearly all must come out."""
+    keeps up is the load benchmark's question, not this test's): each is counted."""
     import time
 
     from overlay_nodes.synthetic.surgery import SurgerySpec, make_surgery
@@ -137,8 +155,7 @@ def test_simulated_time_and_rate(tmp_path):
     run = read_run(tmp_path / 'rec')
     overlay = run.log_times(graph.OVERLAY_COMPRESSED.path)
     assert len(overlay) == spec.num_frames
-    assert np.isfinite(overlay).mean() >= 0.95, \
-        (tmp_path / 'logs/compositor.log').read_text()[-2000:]
+    assert_drawn_or_counted(run, tmp_path / 'logs')
     overlay = overlay[np.isfinite(overlay)]
     assert start < overlay.min() and overlay.max() < time.time_ns()
     replayed = run.log_times(graph.COMPRESSED.path)
@@ -186,8 +203,9 @@ def test_recorded_bag_passes_mcap_validation_and_reads_in_rosbags(graph_run, tmp
     with AnyReader([run.path], default_typestore=bagio.typestore()) as reader:
         theirs = {c.topic: c.msgcount for c in reader.connections}
     assert counts == theirs
-    assert 0.95 * counts[graph.COMPRESSED.path] <= counts[graph.OVERLAY_COMPRESSED.path] \
-        <= counts[graph.COMPRESSED.path]
+    drawn = len(run.frames) - len(_without_overlay(run))
+    assert counts[graph.COMPRESSED.path] == len(run.frames)
+    assert counts[graph.OVERLAY_COMPRESSED.path] == drawn
 
 
 def test_every_node_reports_on_diagnostics(graph_run):

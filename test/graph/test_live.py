@@ -156,11 +156,12 @@ def test_the_bundled_bag_from_a_live_best_effort_camera_is_posed(tmp_path):
 
 def test_a_live_camera_from_its_key_frame_image_is_posed(small_surgery, tmp_path):
     """The key-frame image (``overlay-init --live`` saves it) beside the case; the camera
-    starts 15 frames later, and tracking starts from the image. SIGINT ends the run."""
+    starts 15 frames later, and tracking starts from the image. SIGINT ends the run. At
+    half the recorded rate, as the bundled bag's test and for its reason."""
     bag, case, spec = small_surgery
     skip = 15
     case = _with_key_image(bag, case, tmp_path / 'case')
-    camera, launch = _camera(bag, skip), _launch_live(case, tmp_path)
+    camera, launch = _camera(bag, skip, pace=0.5), _launch_live(case, tmp_path)
     with _ended(camera, launch):
         _, camera_err = camera.communicate(timeout=180)
         assert camera.returncode == 0, camera_err
