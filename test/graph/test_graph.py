@@ -165,19 +165,25 @@ def test_simulated_time_and_rate(tmp_path):
 
 def test_hybrid_silhouette_method_registers_the_run(small_surgery, tmp_path):
     """``--method hybrid`` (PnP, then the silhouette of the cue ribbon against the mask
-    drawn from the tracked points): nearly every frame posed, TRE within the target."""
+    drawn from the tracked points) on every frame it is free for: each frame gets a
+    status, posed or marked as skipped while the registration was busy with an earlier
+    one (latest frame wins: how many a busy machine skips is the load benchmarks'
+    question); what is posed is within the TRE target."""
+    from overlay_nodes.registration.worker import SKIPPED
     bag, case, spec = small_surgery
     proc = _launch('--bag', str(bag), '--case', str(case), '--record', str(tmp_path / 'rec'),
                    '--method', 'hybrid', '--rate', '0.3', '--log-dir', str(tmp_path / 'logs'))
     assert proc.returncode == 0, proc.stderr
     run = read_run(tmp_path / 'rec')
     assert len(run.frames) == spec.num_frames
-    statuses = [f.status for f in run.frames if f.status is not None]
-    assert statuses and all(s.method == 'hybrid' for s in statuses)
+    statuses = [f.status for f in run.frames[1:] if f.status is not None]
+    assert len(statuses) >= spec.num_frames - 3 and all(s.method == 'hybrid' for s in statuses)
+    unposed = [s.message for s in statuses if not s.pose_valid]
+    assert set(unposed) <= {SKIPPED}, unposed
     targets = target_points(load_case(case).targets[0].mesh, 500)
     errors = [tre_mm(f.T_est, f.T_true, targets) for f in run.frames
               if f.T_est is not None and f.T_true is not None]
-    assert len(errors) >= 0.9 * len(run.frames)
+    assert len(errors) >= 0.3 * len(run.frames)
     assert np.median(errors) < 3.0
 
 
