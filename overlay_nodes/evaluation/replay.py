@@ -73,10 +73,11 @@ class Replay:
 
 def open_replay(bag, case_path, *, surface: SurfaceSettings = SurfaceSettings(),
                 tracking: TrackerSettings = TrackerSettings(),
-                frames: int | None = None, method: str = 'pnp') -> Replay:
+                frames: int | None = None, method: str = 'pnp',
+                pnp: PnPSettings = PnPSettings()) -> Replay:
     """The first ``frames`` images (all when None) of ``bag`` with the case at
     ``case_path``, tracked with ``tracking`` and ``surface``, registered by ``method``
-    (the graph's default settings).
+    with ``pnp`` (the graph's default settings).
 
     Raises:
         BagError: the bag has no camera_info or no images.
@@ -90,7 +91,7 @@ def open_replay(bag, case_path, *, surface: SurfaceSettings = SurfaceSettings(),
                               surface=surface)
     session.set_camera(camera)
     registration = RegistrationSession(case, RegistrationSettings(method=method),
-                                       PnPSettings(), SilhouetteSettings())
+                                       pnp, SilhouetteSettings())
     registration.set_camera(camera)
     poses = {stamp: pose_from_msg(msg.pose) for stamp, msg in truth.items()}
     return Replay(case, camera, images, stamps, poses, session, registration)

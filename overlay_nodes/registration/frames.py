@@ -8,9 +8,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import RegistrationError
-from ..geometry import CameraModel, polyline_arc, pose_distance, pose_spread_m
+from ..geometry import (CameraModel, invert_pose, polyline_arc, pose_distance,
+                        pose_spread_m)
 from ..tracking.tracker import draw_cue_mask
-from .pnp import PnPSettings, solve_pnp
+from .pnp import WELL_TRACKED_RMS_PX, PnPResult, PnPSettings, solve_pnp, well_seen
 
 __all__ = ['RegistrationState', 'FrameResult', 'PnPRegistrar', 'SilhouetteRegistrar']
 
@@ -127,15 +128,55 @@ class PnPRegistrar:
         self.continuity = _Continuity(keyframe_T_cam_model, max_jump_m, reject_jump_m)
         self.join_spread_m = settings.join_spread_mm * 1e-3
         self.doubt_spread_m = settings.doubt_spread_mm * 1e-3
+        self._offset: np.ndarray | None = None   # the features' pose in the cue's frame
+        self._offset_age = 0                     # cue-alone frames since it was measured
+
+    def _beside_seen_cue(self, obj, img, fpx, fpts, camera, cue) -> PnPResult | None:
+        """Cue and features solved together where the cue is seen well (``cue``: its own
+        pose), each cue point weighted ``seen_cue_weight`` times; None unless most of the
+        cue agrees. A hand alignment a millimetre off, on tissue that breathes, fits the
+        few cue points at a pose that is millimetres off elsewhere on the organ; the
+        features span it. Their difference from the cue's pose is kept (``_offset``)
+        and carried onto the frames the cue is solved on without them."""
+        w, k = self.settings.seen_cue_weight, len(obj)
+        try:
+            res = solve_pnp(np.vstack([np.tile(obj, (w, 1)), fpts]),
+                            np.vstack([np.tile(img, (w, 1)), fpx]), camera,
+                            previous=cue.T_cam_model, settings=self.settings)
+        except RegistrationError:
+            return None
+        on_cue = np.unique(res.inliers[res.inliers < w * k] % k)
+        if len(on_cue) < max(4, 0.75 * k):
+            return None
+        self._offset = invert_pose(cue.T_cam_model) @ res.T_cam_model
+        self._offset_age = 0
+        return res
+
+    def _carried(self, res: PnPResult, *, seen: bool) -> PnPResult:
+        """``res`` (the cue's pose, or a hidden cue's from features placed in the cue's
+        frame) moved by the offset last measured beside the cue, while it holds: for
+        ``carry_frames`` frames of a ``seen`` cue without features, and through a hidden
+        cue (the tracker carries its features in the cue's frame meanwhile)."""
+        if self._offset is None:
+            return res
+        if seen:
+            self._offset_age += 1
+            if self._offset_age > self.settings.carry_frames:
+                self._offset = None
+                return res
+        return dataclasses.replace(res, T_cam_model=res.T_cam_model @ self._offset)
 
     def register(self, points_2d: np.ndarray, visible: np.ndarray, camera: CameraModel,
                  features: tuple[np.ndarray, np.ndarray] | None = None) -> FrameResult:
         """Register one frame from its tracked key points (N, 2) and visibility (N,), and
         the surface features' ``(pixels (M, 2), model points (M, 3))`` when there are any.
 
-        While at least half the cue is seen it is solved alone; with less, cue points and
-        features are solved together, each cue point weighted ``cue_weight`` times, and
-        enough agreeing features give a pose for the hidden cue, reported DEGRADED.
+        While at least half the cue is seen and pins the pose down, it is solved with the
+        features beside it, each cue point weighted ``seen_cue_weight`` times, or alone
+        (moved by the features' last difference from it) when there are none; with less,
+        cue points and features are solved together, each cue point weighted
+        ``cue_weight`` times, and enough agreeing features give a pose for the hidden
+        cue, reported DEGRADED.
         """
         n = len(self.points_3d)
         checked = _checked(points_2d, visible, n)
@@ -148,12 +189,13 @@ class PnPRegistrar:
             np.asarray(features[0], np.float64).reshape(-1, 2),
             np.asarray(features[1], np.float64).reshape(-1, 3))
         counts['num_features'] = len(fpx)
-        # The cue, anchored to the key frame, is the more accurate: the features drift a
-        # little over time. They join it when too little of it is seen, when it gives no
-        # pose, or when what is seen does not pin the pose down (a small cue, an open
-        # stroke: its pose fits it and is still far off elsewhere on the organ).
+        # The cue, anchored to the key frame, leads: the features drift a little over
+        # time. They join it at their own weight when too little of it is seen, when it
+        # gives no pose, or when what is seen does not pin the pose down (a small cue, an
+        # open stroke: its pose fits it and is still far off elsewhere on the organ).
         joined = len(fpx) > 0 and k < max(self.settings.min_inliers, n / 2)
         res = error = cue_spread = None
+        beside = None
         if not joined:
             try:
                 res = solve_pnp(obj, img, camera, previous=self.continuity.previous,
@@ -163,7 +205,12 @@ class PnPRegistrar:
             if res is not None and len(fpx):
                 cue_spread = spread_m(camera, res.T_cam_model, obj[res.inliers])
             joined = len(fpx) > 0 and (res is None or cue_spread > self.join_spread_m)
-        if joined:
+            if res is not None and len(fpx) and not joined and self.settings.seen_cue_weight \
+                    and well_seen(k, n) and res.rms_px <= WELL_TRACKED_RMS_PX:
+                beside = self._beside_seen_cue(obj, img, fpx, fpts, camera, res)
+                if beside is not None:
+                    res, joined, w, cue_spread = beside, True, self.settings.seen_cue_weight, None
+        if joined and beside is None:
             try:
                 res = solve_pnp(np.vstack([np.tile(obj, (w, 1)), fpts]),
                                 np.vstack([np.tile(img, (w, 1)), fpx]), camera,
@@ -172,10 +219,14 @@ class PnPRegistrar:
                 # The cue's own pose, if it had one, stands (doubted if it spreads).
                 joined, error = False, exc if res is None else error
         if res is None:
+            self._offset = None
             return FrameResult(RegistrationState.LOST, None, message=str(error), **counts)
+        if beside is None:
+            res = self._carried(res, seen=not joined)
         m = len(fpx) if joined else 0
         jump_factor, jump_message, rejected = self.continuity.judge(res.T_cam_model)
         if rejected:
+            self._offset = None
             return FrameResult(RegistrationState.LOST, None, message=jump_message,
                                rms_px=res.rms_px, **counts)
         on_cue = np.unique(res.inliers[res.inliers < w * k] % k) if m and k else \

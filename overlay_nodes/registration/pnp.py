@@ -17,7 +17,20 @@ from ..errors import RegistrationError
 from ..geometry import (CameraModel, pose_distance, pose_from_rvec_tvec, reprojection_rms_px,
                         rvec_tvec_from_pose)
 
-__all__ = ['PnPSettings', 'PnPResult', 'solve_pnp']
+__all__ = ['PnPSettings', 'PnPResult', 'solve_pnp', 'well_seen']
+
+
+# A cue seen this well (most of its points, fitting one pose within this many pixels
+# RMS) leads: the tracker places the surface features by its pose, and features beside
+# it join it only at seen_cue_weight. One definition for the tracker and the registration.
+WELL_SEEN_SHARE = 0.75
+WELL_SEEN_MIN_POINTS = 6
+WELL_TRACKED_RMS_PX = 2.0
+
+
+def well_seen(seen: int, total: int) -> bool:
+    """Whether ``seen`` of a cue's ``total`` points are enough for it to lead."""
+    return seen >= max(WELL_SEEN_MIN_POINTS, WELL_SEEN_SHARE * total)
 
 
 @dataclass(frozen=True)
@@ -36,6 +49,9 @@ class PnPSettings:
     continuity_radius_m: float = 0.03  # lever arm turning rotation into metres
     distinct_m: float = 0.002        # candidates closer than this are the same solution
     cue_weight: int = 3              # each cue point counts as this many surface features
+    seen_cue_weight: int = 0         # ... where the cue is seen well and features join it
+                                     # (0: they do not; tracker surface.beside_every sends them)
+    carry_frames: int = 15           # the cue's offset from the features holds this long
     min_feature_inliers: int = 20    # this many agreeing features pose a hidden cue
     # How well the points pin the pose down (geometry.pose_spread_m, at 1 px): a cue that
     # spreads more than join_spread_mm is solved with the surface features when there are
@@ -50,9 +66,11 @@ class PnPSettings:
             raise RegistrationError('min_points_with_prior must be in 3..min_inliers')
         if not self.ransac_threshold_px > 0 or not self.max_rms_px > 0:
             raise RegistrationError('PnP thresholds must be positive')
-        if self.cue_weight < 1 or self.min_feature_inliers < 4 or \
+        if self.cue_weight < 1 or self.seen_cue_weight < 0 or self.carry_frames < 0 or \
+                self.min_feature_inliers < 4 or \
                 not 0 < self.join_spread_mm <= self.doubt_spread_mm:
-            raise RegistrationError('cue_weight >= 1, min_feature_inliers >= 4 and '
+            raise RegistrationError('cue_weight >= 1, seen_cue_weight and carry_frames >= 0, '
+                                    'min_feature_inliers >= 4 and '
                                     '0 < join_spread_mm <= doubt_spread_mm are required')
 
 

@@ -26,7 +26,7 @@ from ..case import Case, cast_cue_points
 from ..errors import OverlayError
 from ..geometry import CameraModel, invert_pose, pose_distance, project_points, transform_points
 from ..registration.frames import JUMP_RADIUS_M, spread_m
-from ..registration.pnp import PnPSettings
+from ..registration.pnp import WELL_TRACKED_RMS_PX, PnPSettings, well_seen
 from ..render.lens import lens_map
 from .resume_state import ResumeState
 from .surface import SurfaceResult, SurfaceSettings, SurfaceTracker, fit_pose, predict_pose
@@ -39,10 +39,9 @@ __all__ = ['TrackingSession', 'TrackingState', 'FrameOutcome', 'VIEW_KEEP_PERIOD
 # The confident pose is kept at most this often: each write costs some of the tracker's
 # frame time, and a restart takes longer than this anyway.
 VIEW_KEEP_PERIOD_S = 0.2
-# A cue whose points fit one pose this well gives the pose alone (pixels RMS), unless
-# that pose is one the registration solves with the features (its join_spread_mm): a small
-# cue or an open stroke fits a pose that is still far off elsewhere on the organ.
-WELL_TRACKED_RMS_PX = 2.0
+# A well-seen cue (registration.pnp.well_seen) gives the pose alone, unless that pose is
+# one the registration solves with the features (its join_spread_mm): a small cue or an
+# open stroke fits a pose that is still far off elsewhere on the organ.
 WELL_CONSTRAINED_M = PnPSettings.join_spread_mm * 1e-3
 # The features' frame is corrected into the cue's by at most this much (points 3 cm from
 # the model origin, as the registration's jumps are measured): more means one of the two
@@ -123,6 +122,7 @@ class TrackingSession:
         self._seeding: tuple[SurfaceTracker, Future] | None = None   # seeded beside
         self.surface_key: tuple[np.ndarray, int] | None = None   # key frame, its stamp
         self.cue_weak = False      # the last frame's cue did not give a pose on its own
+        self._beside_in = 0        # well-tracked frames until the features are tracked too
         # The features' pose into the cue's, in the model frame (see _track_both); None
         # while the cue gives the pose, or when the two were never compared.
         self.correction: np.ndarray | None = None
@@ -375,8 +375,12 @@ class TrackingSession:
         T = self._cue_pose(result)
         was_weak, self.cue_weak = self.cue_weak, T is None
         if T is not None:
-            self.surface.follow(gray, stamp_ns, T)
             self.correction = None
+            every = self.surface_settings.beside_every
+            self._beside_in = (self._beside_in - 1) % every if every else 1
+            if self._beside_in == 0:
+                return result, self.surface.track_beside(gray, stamp_ns, T)
+            self.surface.follow(gray, stamp_ns, T)
             return result, None
         T_cue = None if was_weak else predict_pose(self.surface.poses, stamp_ns)
         surface = self.surface.track(gray, stamp_ns)
@@ -405,7 +409,7 @@ class TrackingSession:
         """The pose of a well-tracked cue (most points, fitting one pose that they pin
         down), or None."""
         visible = result.visible
-        if visible.sum() < max(6, 0.75 * len(visible)):
+        if not well_seen(int(visible.sum()), len(visible)):
             return None
         prior = self.surface.poses[-1][1] if self.surface.poses else None
         points = self._cue_3d()[visible]

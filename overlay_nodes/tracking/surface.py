@@ -49,6 +49,8 @@ class SurfaceSettings:
     """Surface-feature tracking options."""
 
     features: int = 160            # features followed at most; 0 turns them off
+    beside_every: int = 0          # a well-tracked cue: features tracked every so many frames
+                                   # too, for the registration to solve with it (0: never)
     win_size: int = 21             # Lucas-Kanade window, pixels
     highpass_px: int = 9           # box size of the shading removed first (0: off)
     max_level: int = 3             # pyramid levels above the base
@@ -76,10 +78,11 @@ class SurfaceSettings:
     match_ratio: float = 0.8       # Lowe's ratio test of a descriptor match
 
     def __post_init__(self):
-        if self.features < 0 or self.min_inliers < 6 or \
+        if self.features < 0 or self.beside_every < 0 or self.min_inliers < 6 or \
                 not 6 <= self.redetect_verify_inliers <= self.redetect_inliers:
-            raise TrackingError('surface.features >= 0, min_inliers >= 6 and 6 <= '
-                                'redetect_verify_inliers <= redetect_inliers are required')
+            raise TrackingError('surface.features and beside_every >= 0, min_inliers >= 6 '
+                                'and 6 <= redetect_verify_inliers <= redetect_inliers are '
+                                'required')
         if self.win_size < 5 or self.win_size % 2 == 0 or not 0 <= self.max_level <= 6:
             raise TrackingError('surface.win_size must be odd and >= 5, max_level 0..6')
         if not self.fb_threshold_px > 0 or not self.ransac_px > 0 or self.bank_size < 1:
@@ -278,6 +281,34 @@ class SurfaceTracker:
         self._placed = True
         self.poses = (self.poses + [(int(stamp_ns), T_cam_model)])[-2:]
         self._maybe_add_view(None, T_cam_model, len(self._points))
+
+    def track_beside(self, gray: np.ndarray, stamp_ns: int,
+                     T_cam_model: np.ndarray) -> SurfaceResult | None:
+        """A frame whose pose is known otherwise (the cue's), its features tracked all the
+        same, for the registration to solve with the cue. The known pose stays the
+        motion's (the next prediction's): it and the features' differ by the hand
+        alignment's error, not by motion. None where the features give no pose: the frame
+        is followed, and no re-detection starts (the cue holds the pose)."""
+        if self._prev is None:
+            self._prev = self._prepare(self._prev_raw)
+        raw, prepared = gray, self._prepare(gray)
+        poses = self.poses
+        T, pixels, ok, inliers = self._step(prepared, raw, stamp_ns)
+        if T is None:
+            self.poses = poses
+            self.follow(raw, stamp_ns, T_cam_model)
+            return None
+        agree = np.zeros(len(ok), bool)
+        agree[np.flatnonzero(ok)[inliers]] = True
+        projected, _ = project_points(self.camera, T, self._points)
+        self._pixels = np.where(agree[:, None], pixels, projected)
+        self._prev, self._prev_raw = prepared, raw
+        self.poses = (poses + [(int(stamp_ns), T_cam_model)])[-2:]
+        result = SurfaceResult(pixels[agree], self._points[agree], T)
+        if agree.sum() < self.settings.features // 2:
+            self._refill(T, agree)
+        self._maybe_add_view(prepared, T, int(agree.sum()) // 2)
+        return result
 
     def track(self, gray: np.ndarray, stamp_ns: int) -> SurfaceResult:
         """Follow the features into ``gray`` (stamped ``stamp_ns``) and estimate its pose."""

@@ -199,3 +199,36 @@ def test_a_cue_that_does_not_pin_the_pose_down_is_doubted_or_joined_by_features(
     assert joined.state == RegistrationState.REGISTERED, joined.message
     assert joined.num_feature_inliers == 60
     np.testing.assert_allclose(joined.T_cam_model, T, atol=1e-6)
+
+
+def test_features_beside_a_seen_cue_join_it_and_their_offset_is_carried():
+    """A small cue, well seen and tracked a pixel or so off, fits a pose that is off by
+    about half a millimetre across the organ; with surface features beside it the two
+    are solved together (``seen_cue_weight``), nearer the truth. Their difference from the
+    cue's own pose is carried onto the next frames of the cue alone, ``carry_frames`` of
+    them. Off (the default), the features beside a seen cue are not used."""
+    from overlay_nodes.registration.pnp import PnPSettings
+    cue = _cue(6, radius=0.005, bulge=0.001)
+    T = pose_from_rvec_tvec([0.3, -0.2, 0.05], [0.003, -0.002, 0.09])
+    surface = np.random.default_rng(4).uniform(-0.02, 0.02, (80, 3)) * [1, 1, 0.3]
+    rng = np.random.default_rng(1)
+    uv = project_points(CAM, T, cue)[0] + rng.normal(0, 0.7, (6, 2))
+    feature_px = project_points(CAM, T, surface)[0] + rng.normal(0, 0.7, (80, 2))
+
+    def off_mm(result):      # across the organ
+        moved = transform_points(result.T_cam_model, surface) - transform_points(T, surface)
+        return 1e3 * float(np.sqrt(np.mean(np.sum(moved ** 2, axis=1))))
+
+    seen = np.ones(6, bool)
+    alone = PnPRegistrar(cue, T).register(uv, seen, CAM)
+    registrar = PnPRegistrar(cue, T, settings=PnPSettings(seen_cue_weight=10, carry_frames=2))
+    joined = registrar.register(uv, seen, CAM, (feature_px, surface))
+    assert alone.state == joined.state == RegistrationState.REGISTERED
+    assert off_mm(alone) > 0.3 and off_mm(joined) < 0.2 * off_mm(alone)
+    ignored = PnPRegistrar(cue, T).register(uv, seen, CAM, (feature_px, surface))
+    assert ignored.num_feature_inliers == 0
+    np.testing.assert_allclose(ignored.T_cam_model, alone.T_cam_model, atol=1e-9)
+    assert joined.num_feature_inliers == 80 and joined.num_inliers == 6
+    carried = [registrar.register(uv, seen, CAM) for _ in range(3)]
+    np.testing.assert_allclose(carried[1].T_cam_model, joined.T_cam_model, atol=1e-9)
+    np.testing.assert_allclose(carried[2].T_cam_model, alone.T_cam_model, atol=1e-9)

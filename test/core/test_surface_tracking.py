@@ -39,10 +39,11 @@ def covered_surgery(tmp_path_factory):
 
 def _replay(bag, case_path, surface: SurfaceSettings,
             tracking: TrackerSettings = TrackerSettings(), method: str = 'pnp',
-            registrars: list | None = None):
+            registrars: list | None = None, pnp: PnPSettings = PnPSettings()):
     """Per frame: (seconds, tracking state, visible cue points, TRE mm or None,
     registration result); the registrar used is appended to ``registrars``."""
-    replay = open_replay(bag, case_path, surface=surface, tracking=tracking, method=method)
+    replay = open_replay(bag, case_path, surface=surface, tracking=tracking, method=method,
+                         pnp=pnp)
     if registrars is not None:
         registrars.append(replay.registrar)
     targets = target_points(replay.case.targets[0].mesh, 300)
@@ -77,6 +78,29 @@ def test_the_surface_carries_the_pose_while_the_cue_is_hidden(covered_surgery):
     cut = [r for r in rows if r[0] > (CUT[0] - 0.5) / 30.0]
     assert all(r[3] is not None and r[3] < 3.0 for r in cut), [r[3] for r in cut[:5]]
 
+
+
+def test_features_tracked_beside_a_well_tracked_cue_are_registered_with_it(covered_surgery):
+    """``beside_every`` and ``seen_cue_weight``: where the cue leads (tracked well, before
+    the cover; by default its pose places the features and the registration sees none),
+    the features are tracked on every second frame too and solved with it; the frames
+    between show the cue's pose moved by their carried difference."""
+    runs = {every: [r for r in _replay(*covered_surgery, SurfaceSettings(
+        features=160, beside_every=every), pnp=PnPSettings(seen_cue_weight=10 if every else 0))
+        if r[0] < COVER_S[0] - 0.1] for every in (0, 2)}
+    lead = [i for i, r in enumerate(runs[0]) if r[4].num_feature_inliers == 0][1:]
+    assert len(lead) >= 10
+    joined = [runs[2][i][4].num_feature_inliers for i in lead]
+    beside = [n > 0 for n in joined]
+    assert all(a != b for a, b in zip(beside, beside[1:])), joined    # every second frame
+    assert min(n for n in joined if n) >= 20, joined
+    for every, rows in runs.items():
+        assert all(rows[i][4].state == RegistrationState.REGISTERED for i in lead), every
+        assert np.median([rows[i][3] for i in lead]) < 1.0, every
+    # Carried: the frames between differ from the cue's own pose.
+    moved = [tre_mm(runs[0][i][4].T_cam_model, runs[2][i][4].T_cam_model, np.zeros((1, 3)))
+             for i, f in zip(lead, beside) if not f]
+    assert np.median(moved) > 0.01, moved
 
 def test_the_asynchronous_refinement_keeps_pnps_accuracy_through_a_cover(covered_surgery):
     """``async_hybrid`` (its refinement waited for after each frame) against ``pnp``: the
