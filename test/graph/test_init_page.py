@@ -83,7 +83,8 @@ def test_align_draw_and_save_make_a_case_the_graph_runs(small_surgery, tmp_path,
     assert np.abs(saved.cues[0].points_px - original.cues[0].points_px).max() < 1.5
     proc = subprocess.run([sys.executable, '-m', 'overlay_nodes.launcher.cli', '--bag', str(bag),
                            '--case', str(work), '--record', str(tmp_path / 'rec'),
-                           '--log-dir', str(tmp_path / 'logs')],
+                           '--log-dir', str(tmp_path / 'logs'),
+                           '--rate', '0.5'],      # the case is checked, not the machine
                           capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr
     run = read_run(tmp_path / 'rec')
