@@ -298,17 +298,9 @@ class SurfaceTracker:
             self.poses = poses
             self.follow(raw, stamp_ns, T_cam_model)
             return None
-        agree = np.zeros(len(ok), bool)
-        agree[np.flatnonzero(ok)[inliers]] = True
-        projected, _ = project_points(self.camera, T, self._points)
-        self._pixels = np.where(agree[:, None], pixels, projected)
         self._prev, self._prev_raw = prepared, raw
         self.poses = (poses + [(int(stamp_ns), T_cam_model)])[-2:]
-        result = SurfaceResult(pixels[agree], self._points[agree], T)
-        if agree.sum() < self.settings.features // 2:
-            self._refill(T, agree)
-        self._maybe_add_view(prepared, T, int(agree.sum()) // 2)
-        return result
+        return self._tracked(prepared, T, pixels, ok, inliers)
 
     def track(self, gray: np.ndarray, stamp_ns: int) -> SurfaceResult:
         """Follow the features into ``gray`` (stamped ``stamp_ns``) and estimate its pose."""
@@ -329,12 +321,18 @@ class SurfaceTracker:
                     int(stamp_ns))
             return SurfaceResult(np.zeros((0, 2)), np.zeros((0, 3)), None)
         self._prev = gray
+        self.poses = (self.poses + [(int(stamp_ns), T)])[-2:]
+        return self._tracked(gray, T, pixels, ok, inliers, redetected)
+
+    def _tracked(self, gray: np.ndarray, T: np.ndarray, pixels: np.ndarray, ok: np.ndarray,
+                 inliers: np.ndarray, redetected: bool = False) -> SurfaceResult:
+        """The features of a frame (``gray`` prepared) that ``T`` was found on
+        (:meth:`_step`'s ``pixels, usable, inliers``): those that agree, the others kept
+        at their projection (they may come back), refilled when too few agree."""
         agree = np.zeros(len(ok), bool)
         agree[np.flatnonzero(ok)[inliers]] = True
         projected, _ = project_points(self.camera, T, self._points)
-        # Features that disagree are kept at their projection: they may come back.
         self._pixels = np.where(agree[:, None], pixels, projected)
-        self.poses = (self.poses + [(int(stamp_ns), T)])[-2:]
         result = SurfaceResult(pixels[agree], self._points[agree], T, redetected)
         if agree.sum() < self.settings.features // 2:
             self._refill(T, agree)
