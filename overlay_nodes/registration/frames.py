@@ -55,6 +55,12 @@ def spread_m(camera: CameraModel, T: np.ndarray, points: np.ndarray) -> float:
     return pose_spread_m(camera, T, points, radius=JUMP_RADIUS_M)
 
 
+# A pose at most this many frames old is a prior to refine too few points from. From an
+# older one, the camera having moved on, three cue points converged to poses centimetres
+# off that agreed with each other frame after frame, and so were shown.
+FRESH_PRIOR_FRAMES = 3
+
+
 class _Continuity:
     """The previous pose and the judgement of a new one against it (points 3 cm from the
     model origin measure the motion).
@@ -69,6 +75,12 @@ class _Continuity:
         self.previous = np.asarray(T, dtype=np.float64)
         self.max_jump_m, self.reject_jump_m = max_jump_m, reject_jump_m
         self.candidate: np.ndarray | None = None
+        self.age = 0           # frames registered since the previous pose was shown
+
+    @property
+    def fresh(self) -> bool:
+        """Whether the previous pose is recent enough to refine too few points from."""
+        return self.age <= FRESH_PRIOR_FRAMES
 
     def judge(self, T: np.ndarray) -> tuple[float, str, bool]:
         """(confidence factor, message, rejected) of pose ``T``; a pose not rejected
@@ -83,7 +95,7 @@ class _Continuity:
                 return 0.0, f'pose not shown: {message}', True
             message += ', confirmed by two frames'
         self.candidate = None
-        self.previous = T
+        self.previous, self.age = T, 0
         return (0.5, message, False) if jump > self.max_jump_m else (1.0, '', False)
 
 
@@ -179,6 +191,7 @@ class PnPRegistrar:
         cue, reported DEGRADED.
         """
         n = len(self.points_3d)
+        self.continuity.age += 1
         checked = _checked(points_2d, visible, n)
         if isinstance(checked, FrameResult):
             return checked
@@ -199,6 +212,7 @@ class PnPRegistrar:
         if not joined:
             try:
                 res = solve_pnp(obj, img, camera, previous=self.continuity.previous,
+                                refine_previous=self.continuity.fresh,
                                 settings=self.settings)
             except RegistrationError as exc:
                 error = exc
@@ -214,7 +228,8 @@ class PnPRegistrar:
             try:
                 res = solve_pnp(np.vstack([np.tile(obj, (w, 1)), fpts]),
                                 np.vstack([np.tile(img, (w, 1)), fpx]), camera,
-                                previous=self.continuity.previous, settings=self.settings)
+                                previous=self.continuity.previous,
+                                refine_previous=self.continuity.fresh, settings=self.settings)
             except RegistrationError as exc:
                 # The cue's own pose, if it had one, stands (doubted if it spreads).
                 joined, error = False, exc if res is None else error

@@ -124,7 +124,7 @@ def _refine_previous(obj, img, camera, previous, index, settings) -> PnPResult:
 
 
 def solve_pnp(points_3d: np.ndarray, points_2d: np.ndarray, camera: CameraModel, *,
-              previous: np.ndarray | None = None,
+              previous: np.ndarray | None = None, refine_previous: bool = True,
               settings: PnPSettings = PnPSettings()) -> PnPResult:
     """Estimate ``T_cam_model`` from 2D-3D key-point correspondences.
 
@@ -134,6 +134,8 @@ def solve_pnp(points_3d: np.ndarray, points_2d: np.ndarray, camera: CameraModel,
         camera: intrinsics and distortion.
         previous: the previous frame's pose, for continuity (None on the first frame);
             with it, ``min_points_with_prior`` points are enough (refined from it).
+        refine_previous: False where ``previous`` is too old to refine from (the camera
+            moved on): too few points are then refused.
         settings: options.
 
     Returns:
@@ -150,7 +152,8 @@ def solve_pnp(points_3d: np.ndarray, points_2d: np.ndarray, camera: CameraModel,
     index = np.flatnonzero(finite)
     obj, img = obj[index], img[index]
     if len(index) < settings.min_inliers:
-        if previous is None or len(index) < settings.min_points_with_prior:
+        if previous is None or not refine_previous or \
+                len(index) < settings.min_points_with_prior:
             raise RegistrationError(f'{len(index)} usable key points, PnP needs '
                                     f'{settings.min_inliers}')
         return _refine_previous(obj, img, camera, previous, index, settings)

@@ -101,6 +101,29 @@ def test_a_long_loss_of_tracking_does_not_degrade_the_frames_after():
     assert np.linalg.norm(back.T_cam_model[:3, 3] - T[:3, 3]) < 1e-5
 
 
+def test_three_points_are_refined_only_from_a_recent_pose():
+    """After frames without a pose the camera has moved on: three points refined from
+    the last pose converge near it, not to where the camera is, and frame after frame
+    the same way (so a jump would be confirmed). They are refused then; a frame or two
+    after a shown pose they are refined as before."""
+    pts = _cue(8, bulge=0.004)
+    T0 = pose_from_rvec_tvec([0.2, -0.1, 0.05], [0.004, -0.002, 0.1])
+    T = pose_from_rvec_tvec([0.21, -0.1, 0.05], [0.0045, -0.002, 0.1])
+    three = np.zeros(8, bool)
+    three[:3] = True
+    for gap, shown in ((2, True), (10, False)):
+        registrar = PnPRegistrar(pts, T0)
+        uv0, _ = project_points(CAM, T0, pts)
+        assert registrar.register(uv0, np.ones(8, bool), CAM).T_cam_model is not None
+        for _ in range(gap):
+            registrar.register(np.full((8, 2), np.nan), np.zeros(8, bool), CAM)
+        uv, _ = project_points(CAM, T, pts)
+        res = registrar.register(uv, three, CAM)
+        assert (res.T_cam_model is not None) == shown, (gap, res.message)
+        if not shown:
+            assert res.state == RegistrationState.LOST and 'PnP needs' in res.message
+
+
 def test_a_jump_or_a_close_planar_call_lowers_the_confidence():
     """A pose that moved 2 cm in one frame is DEGRADED and says so; when the two planar
     solutions fit almost equally (continuity chose), the confidence is halved."""
