@@ -11,6 +11,7 @@ Keypoint2D[] keypoints     # all points of all cues, in case order
 float32 processing_time_ms # tracker compute time for this image
 # Surface features that agree with the tracker's pose, while the cue alone does not give
 # it (or beside a cue that does, with the tracker's surface.beside_every): texture
-# features on the model, flat arrays (cheap to pass, no object per feature).
+# features on the model, and beside it (surface.surroundings, triangulated in the model
+# frame), flat arrays (cheap to pass, no object per feature).
 float32[] feature_pixels   # u0, v0, u1, v1, ... in pixels, as the key points
 float32[] feature_points   # x0, y0, z0, ... their model points, model frame, metres

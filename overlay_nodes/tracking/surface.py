@@ -22,17 +22,20 @@ Convention: pixels ``(u, v)``; ``T_cam_model`` and model points in metres; stamp
 """
 from __future__ import annotations
 
+import dataclasses
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from ..geometry import (CameraModel, invert_pose, pose_from_rvec_tvec, project_points,
-                        reprojection_rms_px, rvec_tvec_from_pose)
+from ..geometry import (CameraModel, invert_pose, pose_distance, pose_from_rvec_tvec,
+                        project_points, reprojection_rms_px, rvec_tvec_from_pose)
 from ..errors import TrackingError
+from ..registration.frames import JUMP_RADIUS_M
 from .reacquire import roi
 from .tracker import _ncc, at_detail, highpass, homography_scale
+from .surroundings import described, surroundings_view
 from .views import DESCRIPTORS, Describer, ModelSurface, ReferenceView, make_view, match_views
 
 __all__ = ['SurfaceSettings', 'SurfaceResult', 'SurfaceTracker', 'predict_pose', 'fit_pose']
@@ -42,6 +45,15 @@ __all__ = ['SurfaceSettings', 'SurfaceResult', 'SurfaceTracker', 'predict_pose',
 PLACED_REACH = 3
 # Half the side of the patch an anchored feature is compared on with its view.
 ANCHOR_PATCH_HALF = 5
+# Fewer features on the model than this many times min_inliers agreeing do not hold the
+# pose alone: the surroundings are followed too, and a pose they carry is checked against
+# the bank by a re-detection beside the frames, and moved onto the bank's pose when the
+# two differ by more than CHECK_MOVE_M (at the registration's jump radius).
+CHECK_MODEL_FEATURES = 2
+CHECK_MOVE_M = 0.001
+# ... at most once in so many frames: each check is a whole frame's re-detection, and the
+# helper thread shares the cores with the graph.
+CHECK_EVERY = 10
 
 
 @dataclass(frozen=True)
@@ -66,6 +78,7 @@ class SurfaceSettings:
     bank_turn_deg: float = 12.0    # a confident view this far from every view is added
     bank_every: int = 15           # frames between two additions at least
     corners: int = 160             # Lucas-Kanade corners seeded per view, on the model only
+    surroundings: int = 60         # ... and beside it, triangulated against the bank (0: none)
     corner_quality: float = 0.01
     corner_spacing_px: float = 12.0
     edge_margin_px: int = 8        # corners keep this far inside the model's silhouette
@@ -79,8 +92,10 @@ class SurfaceSettings:
 
     def __post_init__(self):
         if self.features < 0 or self.beside_every < 0 or self.min_inliers < 6 or \
+                self.surroundings < 0 or \
                 not 6 <= self.redetect_verify_inliers <= self.redetect_inliers:
-            raise TrackingError('surface.features and beside_every >= 0, min_inliers >= 6 '
+            raise TrackingError('surface.features, beside_every and surroundings >= 0, '
+                                'min_inliers >= 6 '
                                 'and 6 <= redetect_verify_inliers <= redetect_inliers are '
                                 'required')
         if self.win_size < 5 or self.win_size % 2 == 0 or not 0 <= self.max_level <= 6:
@@ -214,6 +229,12 @@ class SurfaceTracker:
         self._pending: Future | None = None   # a view being made
         self._redetecting: Future | None = None   # a re-detection running
         self._placed = False                   # the features were placed by a pose
+        self._checking: np.ndarray | None = None   # the pose a re-detection checks
+        self._lost = False                     # the last frame tracked gave no pose
+        self._model_agreeing = 0               # features on the model that agreed last
+        self._around_agreeing = 0              # ... and beside it
+        self._model_held = True                # ... enough to leave the surroundings out
+        self._since_check = CHECK_EVERY        # frames since a check was started
         # Detectors are not shared between threads: one for the key frame's view, two in
         # the helper thread (reference views; the frames re-detected). Views may be
         # described finer than frames: a camera that comes nearer sees their detail at
@@ -236,8 +257,7 @@ class SurfaceTracker:
         """Seed from the key frame (or a kept one) at its pose; False when the model is
         not seen there."""
         raw, gray = gray, self._prepare(gray)
-        view = make_view(gray, raw, self.camera, T_cam_model, self.surface, self.settings,
-                         self._describe)
+        view = self._made(gray, raw, T_cam_model, self._describe)
         if view is None:
             return False
         self.bank = [view]
@@ -256,8 +276,24 @@ class SurfaceTracker:
         bank's by millimetres, which every later pose from that view would carry. None
         when the bank does not find the frame."""
         T = self._bank_pose(bank, gray, raw, T)
-        return None if T is None else make_view(gray, raw, self.camera, T, self.surface,
-                                                self.settings, self._describe_view)
+        if T is None:
+            return None
+        view = self._made(gray, raw, T, self._describe_view)
+        if view is None:
+            return None
+        nearest = min(bank, key=lambda v: v.turned_from(T))
+        around = surroundings_view(view, nearest, self.camera, self.settings,
+                                   self._describe_view)
+        return view if around is None else dataclasses.replace(view, surroundings=around)
+
+    def _made(self, gray, raw, T, describer) -> ReferenceView | None:
+        """:func:`.views.make_view`, its surroundings described when they are followed."""
+        depth = self.surface.depth(self.camera, T)
+        view = make_view(gray, raw, self.camera, T, self.surface, self.settings, describer,
+                         depth)
+        if view is None or self.settings.surroundings == 0:
+            return view
+        return described(view, raw, depth, describer)
 
     def _bank_pose(self, bank, gray: np.ndarray, raw: np.ndarray,
                    T: np.ndarray) -> np.ndarray | None:
@@ -278,7 +314,7 @@ class SurfaceTracker:
         where that pose projects them, and no image work is done unless a view is due."""
         self._prev, self._prev_raw = None, gray
         self._pixels, _ = project_points(self.camera, T_cam_model, self._points)
-        self._placed = True
+        self._placed, self._checking = True, None
         self.poses = (self.poses + [(int(stamp_ns), T_cam_model)])[-2:]
         self._maybe_add_view(None, T_cam_model, len(self._points))
 
@@ -300,6 +336,7 @@ class SurfaceTracker:
             return None
         self._prev, self._prev_raw = prepared, raw
         self.poses = (poses + [(int(stamp_ns), T_cam_model)])[-2:]
+        self._checking = None
         return self._tracked(prepared, T, pixels, ok, inliers)
 
     def track(self, gray: np.ndarray, stamp_ns: int) -> SurfaceResult:
@@ -310,7 +347,9 @@ class SurfaceTracker:
         gray = self._prepare(gray)
         redetected = self._take_redetection()
         T, pixels, ok, inliers = self._step(gray, raw, stamp_ns)
+        self._lost = T is None
         if T is None:
+            self._model_held = False
             self._prev, self._pixels = gray, pixels
             # Matching the whole frame against the bank costs several frames' time: it runs
             # beside the frames, on the newest one whenever it is free, and its pose is
@@ -322,7 +361,18 @@ class SurfaceTracker:
             return SurfaceResult(np.zeros((0, 2)), np.zeros((0, 3)), None)
         self._prev = gray
         self.poses = (self.poses + [(int(stamp_ns), T)])[-2:]
-        return self._tracked(gray, T, pixels, ok, inliers, redetected)
+        result = self._tracked(gray, T, pixels, ok, inliers, redetected)
+        self._since_check += 1
+        if self._redetecting is None and self._around_agreeing and \
+                self._since_check >= CHECK_EVERY and \
+                self._model_agreeing < CHECK_MODEL_FEATURES * self.settings.min_inliers:
+            # The surroundings carry the pose: their points drift with the tissue around
+            # the organ and the pose with them, and a pose that does not get lost is
+            # never found again. The bank checks it.
+            self._checking, self._since_check = T, 0
+            self._redetecting = self._pool().submit(
+                self._redetect_at, tuple(self.bank), raw.copy(), gray.copy(), int(stamp_ns))
+        return result
 
     def _tracked(self, gray: np.ndarray, T: np.ndarray, pixels: np.ndarray, ok: np.ndarray,
                  inliers: np.ndarray, redetected: bool = False) -> SurfaceResult:
@@ -331,6 +381,10 @@ class SurfaceTracker:
         at their projection (they may come back), refilled when too few agree."""
         agree = np.zeros(len(ok), bool)
         agree[np.flatnonzero(ok)[inliers]] = True
+        around = sum(self._owners[i].beside_model for i in np.flatnonzero(agree))
+        self._model_agreeing, self._around_agreeing = int(agree.sum()) - around, around
+        self._model_held = self._model_agreeing >= CHECK_MODEL_FEATURES * \
+            self.settings.min_inliers
         projected, _ = project_points(self.camera, T, self._points)
         self._pixels = np.where(agree[:, None], pixels, projected)
         result = SurfaceResult(pixels[agree], self._points[agree], T, redetected)
@@ -346,8 +400,17 @@ class SurfaceTracker:
         (prepared; ``raw`` as it came); ``(T or None, pixels, usable, inliers among the
         usable)``."""
         predicted = predict_pose(self.poses, stamp_ns)
-        pixels, ok = self._flow(gray, predicted)
+        # The surroundings are followed only while the model's own features are too few
+        # to hold the pose (the last frame's, or this one's): they cost a frame's
+        # anchoring over the whole view, and the model's features are the more accurate.
+        around = np.array([o.beside_model for o in self._owners], bool)
+        enough = CHECK_MODEL_FEATURES * self.settings.min_inliers
+        pixels, ok = self._flow(gray, predicted, ~around if self._model_held else None)
         T, inliers = self._pose(self._points[ok], pixels[ok], predicted)
+        if self._model_held and around.any() and (T is None or inliers.sum() < enough):
+            more, also = self._flow(gray, predicted, around)
+            pixels, ok = np.where(around[:, None], more, pixels), ok | also
+            T, inliers = self._pose(self._points[ok], pixels[ok], predicted)
         if T is not None and self.settings.anchor:
             # Frame-to-frame flow drifts; each feature is refined against the view it was
             # seeded on, warped to this frame by the pose, and the pose solved again.
@@ -379,13 +442,31 @@ class SurfaceTracker:
         if self._redetecting is None or not self._redetecting.done():
             return False
         found, self._redetecting = self._redetecting.result(), None
-        # A pose found since (the cue came back) is newer than the re-detection's frame.
-        if found is None or (self.poses and self.poses[-1][0] >= found[2]):
+        checked, self._checking = self._checking, None
+        if found is None:
             return False
         T, gray, stamp = found
+        if checked is not None and not self._lost:
+            return self._take_check(checked, T)
+        # A pose found since (the cue came back) is newer than the re-detection's frame.
+        if self.poses and self.poses[-1][0] > stamp:
+            return False
         self._reseed(T)
         self._prev, self._placed = gray, True
         self.poses = [(stamp, T)]
+        return True
+
+    def _take_check(self, checked: np.ndarray, T: np.ndarray) -> bool:
+        """The bank's pose ``T`` of a frame whose tracked pose was ``checked``: where they
+        differ, the difference (model frame) moves the last pose, and the features are
+        placed again by it. True when it did."""
+        if not self.poses or pose_distance(checked, T, radius=JUMP_RADIUS_M) <= CHECK_MOVE_M:
+            return False
+        stamp, last = self.poses[-1]
+        moved = last @ invert_pose(checked) @ T
+        self._reseed(moved)
+        self._placed = True
+        self.poses = [(stamp, moved)]
         return True
 
     def beside(self, call, *args) -> Future:
@@ -408,61 +489,68 @@ class SurfaceTracker:
         """Too few features agree (they left the view, or went under an instrument):
         keep those that do and add the corners of the bank's views that are not followed
         yet, nearest view to ``T`` first, placed by ``T``. Their model points come from
-        confident views, so the pose's own error does not enter them."""
-        s = self.settings
+        confident views, so the pose's own error does not enter them; a view's
+        surroundings come after its own corners."""
         keep = np.flatnonzero(agree)
         owners = [self._owners[i] for i in keep]
         followed = {(id(o), tuple(p)) for o, p in zip(owners, self._seeds[keep])}
         points, pixels, seeds = [self._points[keep]], [self._pixels[keep]], [self._seeds[keep]]
-        room = s.features - len(keep)
-        for view in sorted(self.bank, key=lambda v: v.turned_from(T)):
-            if room <= 0:
+        around = sum(o.beside_model for o in owners)
+        room = {False: self.settings.features - (len(keep) - around),
+                True: self.settings.surroundings - around}
+        for view in (g for v in sorted(self.bank, key=lambda v: v.turned_from(T))
+                     for g in v.groups()):
+            if max(room.values()) <= 0:
                 break
             fresh = [i for i, p in enumerate(view.corners)
                      if (id(view), tuple(p)) not in followed]
             uv, depth = project_points(self.camera, T, view.corner_points[fresh])
             inside = self._in_view(uv, depth)
-            fresh = np.array(fresh, int)[inside][:room]
+            fresh = np.array(fresh, int)[inside][:max(room[view.beside_model], 0)]
             points.append(view.corner_points[fresh])
             pixels.append(uv[inside][:len(fresh)])
             seeds.append(view.corners[fresh])
             owners += [view] * len(fresh)
-            room -= len(fresh)
+            room[view.beside_model] -= len(fresh)
         self._points, self._pixels = np.vstack(points), np.vstack(pixels)
         self._owners, self._seeds = owners, np.vstack(seeds)
 
-    def _flow(self, gray, predicted):
+    def _flow(self, gray, predicted, use: np.ndarray | None = None):
         """Lucas-Kanade from the previous frame with the prediction as the start, and the
-        backward check; (pixels, usable)."""
+        backward check, for the features in ``use`` (all when None); (pixels, usable):
+        the others at the prediction, not usable."""
         s = self.settings
         n = len(self._points)
-        if n == 0:
-            return np.zeros((0, 2)), np.zeros(0, bool)
-        h, w = gray.shape[:2]
         guess = self._pixels
-        if predicted is not None:
+        if predicted is not None and n:
             guess, depth = project_points(self.camera, predicted, self._points)
             guess = np.where((depth > 0)[:, None], guess, self._pixels)
+        idx = np.arange(n) if use is None else np.flatnonzero(use)
+        new, ok = np.array(guess, np.float64).reshape(-1, 2), np.zeros(n, bool)
+        if not len(idx):
+            return new, ok
+        h, w = gray.shape[:2]
         # Only the region the features can reach is searched: a full HD frame's pyramids
         # cost more than the flow itself.
-        both = np.vstack([self._pixels, guess])
+        both = np.vstack([self._pixels[idx], guess[idx]])
         margin = 2 ** s.max_level * (s.win_size // 2 + 2)
         x0, y0, x1, y1 = roi(both, margin, (h, w))
         off = np.array([x0, y0], np.float32)
         a, b = self._prev[y0:y1, x0:x1], gray[y0:y1, x0:x1]
-        p0 = (self._pixels - off).astype(np.float32).reshape(-1, 1, 2)
-        p1 = (guess - off).astype(np.float32).reshape(-1, 1, 2)
+        p0 = (self._pixels[idx] - off).astype(np.float32).reshape(-1, 1, 2)
+        p1 = (guess[idx] - off).astype(np.float32).reshape(-1, 1, 2)
         p1, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p0, p1, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
                                              **self._lk)
-        ok = st.ravel() == 1
+        good = st.ravel() == 1
         if s.backward_check:
             back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, p1, p0.copy(),
                                                     flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
                                                     **self._lk)
             fb = np.linalg.norm((back - p0).reshape(-1, 2), axis=1)
-            ok &= (st2.ravel() == 1) & (fb < s.fb_threshold_px)
-        new = p1.reshape(-1, 2).astype(np.float64) + off
-        ok &= np.all((new >= 0) & (new <= [w - 1, h - 1]), axis=1)
+            good &= (st2.ravel() == 1) & (fb < s.fb_threshold_px)
+        moved = p1.reshape(-1, 2).astype(np.float64) + off
+        good &= np.all((moved >= 0) & (moved <= [w - 1, h - 1]), axis=1)
+        new[idx], ok[idx] = moved, good
         return new, ok
 
     def _anchor(self, gray: np.ndarray, raw: np.ndarray, T: np.ndarray, pixels: np.ndarray,
@@ -566,12 +654,12 @@ class SurfaceTracker:
     def _reseed(self, T: np.ndarray) -> None:
         """Follow the features of the view nearest ``T`` (and the key frame's)."""
         nearest = min(self.bank, key=lambda v: v.turned_from(T))
-        views = [nearest] + ([self.bank[0]] if nearest is not self.bank[0] else [])
-        keep = self.settings.features
-        self._points = np.vstack([v.corner_points for v in views])[:keep]
+        views = nearest.groups() + ([self.bank[0]] if nearest is not self.bank[0] else [])
+        self._points = np.vstack([v.corner_points for v in views])
         self._pixels, _ = project_points(self.camera, T, self._points)
-        self._owners = [v for v in views for _ in v.corners][:keep]
-        self._seeds = np.vstack([v.corners for v in views])[:keep]
+        self._owners = [v for v in views for _ in v.corners]
+        self._seeds = np.vstack([v.corners for v in views])
+        self._capped()
 
     def _maybe_add_view(self, gray: np.ndarray | None, T: np.ndarray, agreeing: int) -> None:
         """A confident view far from every view joins the bank and brings its features
@@ -606,8 +694,22 @@ class SurfaceTracker:
         self.bank.append(view)
         if len(self.bank) > s.bank_size:
             del self.bank[1]          # the oldest view but the key frame
-        pixels, _ = project_points(self.camera, T, view.corner_points)
-        self._points = np.vstack([view.corner_points, self._points])[:s.features]
-        self._pixels = np.vstack([pixels, self._pixels])[:s.features]
-        self._owners = ([view] * len(view.corners) + self._owners)[:s.features]
-        self._seeds = np.vstack([view.corners, self._seeds])[:s.features]
+        groups = view.groups()
+        points = np.vstack([g.corner_points for g in groups])
+        pixels, _ = project_points(self.camera, T, points)
+        self._points = np.vstack([points, self._points])
+        self._pixels = np.vstack([pixels, self._pixels])
+        self._owners = [g for g in groups for _ in g.corners] + self._owners
+        self._seeds = np.vstack([g.corners for g in groups] + [self._seeds])
+        self._capped()
+
+    def _capped(self) -> None:
+        """The first ``features`` of the features on the model and the first
+        ``surroundings`` of those beside it are followed, the rest dropped."""
+        around = np.array([o.beside_model for o in self._owners], bool)
+        keep = np.zeros(len(around), bool)
+        keep[np.flatnonzero(~around)[:self.settings.features]] = True
+        keep[np.flatnonzero(around)[:self.settings.surroundings]] = True
+        self._points, self._pixels = self._points[keep], self._pixels[keep]
+        self._seeds = self._seeds[keep]
+        self._owners = [o for o, k in zip(self._owners, keep) if k]

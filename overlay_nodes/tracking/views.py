@@ -65,6 +65,17 @@ class ReferenceView:
     corner_points: np.ndarray  # (M, 3) their model points
     described_points: np.ndarray   # (K, 3) model points of the described key points
     descriptors: np.ndarray | None  # (K, D): the Describer's
+    # corners beside the model, triangulated against another view (.surroundings) ...
+    surroundings: 'ReferenceView | None' = None
+    # ... from the described key points beside the model (K, 2) and their descriptors
+    around_pixels: np.ndarray | None = None
+    around_descriptors: np.ndarray | None = None
+    beside_model: bool = False      # this is a view's surroundings
+
+    def groups(self) -> list['ReferenceView']:
+        """This view, and its surroundings when it has them: each is anchored by a
+        homography of its own (the surroundings lie at another depth than the model)."""
+        return [self] if self.surroundings is None else [self, self.surroundings]
 
     def turned_from(self, T_cam_model: np.ndarray) -> float:
         """Degrees between this view's camera orientation and another's."""
@@ -145,7 +156,8 @@ class Describer:
 
 
 def make_view(gray: np.ndarray, raw: np.ndarray, camera: CameraModel, T_cam_model: np.ndarray,
-              surface: ModelSurface, settings, describer: Describer) -> ReferenceView | None:
+              surface: ModelSurface, settings, describer: Describer,
+              depth: np.ndarray | None = None) -> ReferenceView | None:
     """A reference view of a frame at ``T_cam_model``; None when the model is not seen.
 
     Args:
@@ -156,8 +168,10 @@ def make_view(gray: np.ndarray, raw: np.ndarray, camera: CameraModel, T_cam_mode
         surface: the model's surface.
         settings: :class:`.surface.SurfaceSettings` (``corners``, ``descriptor`` ...).
         describer: the re-detection's key points.
+        depth: the model's depth at ``T_cam_model`` when rendered already.
     """
-    depth = surface.depth(camera, T_cam_model)
+    if depth is None:
+        depth = surface.depth(camera, T_cam_model)
     mask = _usable_mask(depth, settings)
     if not mask.any():
         return None

@@ -10,7 +10,7 @@ from overlay_nodes.case import cast_cue_points, load_case
 from overlay_nodes.evaluation.load import read_stream
 from overlay_nodes.evaluation.metrics import target_points, tre_mm
 from overlay_nodes.evaluation.replay import open_replay
-from overlay_nodes.geometry import CameraModel, pose_from_msg
+from overlay_nodes.geometry import CameraModel, pose_from_msg, project_points
 from overlay_nodes.imaging import frame_to_gray
 from overlay_nodes.io import bagio
 from overlay_nodes.registration import PnPRegistrar, RegistrationState
@@ -326,3 +326,117 @@ def test_tracking_starts_from_a_key_frame_image_the_stream_never_shows(covered_s
                                  targets))
     assert len(errors) >= 0.9 * len(live), (len(errors), len(live))
     assert np.median(errors) < 1.0
+
+
+def test_the_surroundings_are_triangulated_onto_the_tissue_around_the_organ(
+        covered_surgery):
+    """A view that joins the bank brings corners beside the model, triangulated against
+    the view it was posed from: they must lie on the tissue bed the organ rests in (the
+    generator's own surface, which the case does not hold), and be followed with the
+    model's corners."""
+    import trimesh
+    from overlay_nodes.geometry import invert_pose
+    from overlay_nodes.synthetic.anatomy import make_anatomy
+    bag, case_path = covered_surgery
+    case = load_case(case_path)
+    images, info, truth_msgs = read_stream(bag)
+    camera = CameraModel.from_info(info)
+    stamps = [bagio.stamp_ns(m.header.stamp) for m in images]
+    truth = [pose_from_msg(truth_msgs[stamp].pose) for stamp in stamps]
+    settings = SurfaceSettings(features=160)
+    tracker = SurfaceTracker(ModelSurface.from_structures(case.structures), camera, settings)
+    assert tracker.start(frame_to_gray(images[0]), stamps[0], case.keyframe_T_cam_model)
+    k = 20
+    T_bank = truth[k] @ invert_pose(truth[0]) @ case.keyframe_T_cam_model
+    raw = frame_to_gray(images[k])
+    view = tracker._view(tuple(tracker.bank), tracker._prepare(raw), raw, T_bank)
+    around = view.surroundings
+    assert around is not None and around.beside_model
+    assert settings.min_inliers <= len(around.corners) <= settings.surroundings
+    # In the true model frame (the key frame's hand alignment undone).
+    points = (invert_pose(truth[0]) @ case.keyframe_T_cam_model @ np.column_stack(
+        [around.corner_points, np.ones(len(around.corner_points))]).T).T[:, :3]
+    bed = make_anatomy(5).bed
+    _, distance, _ = trimesh.proximity.closest_point(bed, points)
+    assert np.median(distance) < 2e-3 and np.percentile(distance, 90) < 4e-3, distance
+    # None of them on the model: they lie farther than its own corners.
+    depth_model = np.median((T_bank @ np.column_stack(
+        [view.corner_points, np.ones(len(view.corner_points))]).T)[2])
+    assert np.median((T_bank @ np.column_stack(
+        [around.corner_points, np.ones(len(around.corner_points))]).T)[2]) > depth_model
+    tracker._join(view, T_bank)
+    assert sum(o is around for o in tracker._owners) == len(around.corners)
+    # Off: the view comes without them.
+    alone = SurfaceTracker(ModelSurface.from_structures(case.structures), camera,
+                           SurfaceSettings(features=160, surroundings=0))
+    assert alone.start(frame_to_gray(images[0]), stamps[0], case.keyframe_T_cam_model)
+    view = alone._view(tuple(alone.bank), alone._prepare(raw), raw, T_bank)
+    assert view is not None and view.surroundings is None
+
+
+@pytest.fixture(scope='module')
+def half_hidden_organ(tmp_path_factory):
+    """A tuning recording of the suite, shortened: a small organ far from the camera,
+    whose occluder hides the cue and half of what is seen of the organ, on breathing
+    tissue, with the key frame off by a millimetre and a degree."""
+    import dataclasses
+    from overlay_nodes.evaluation.suite import suite_spec
+    from overlay_nodes.synthetic.surgery import make_surgery
+    spec = dataclasses.replace(suite_spec(4), seconds=3.0, cover_cue_s=HALF_COVER_S,
+                               drop_frames=(), haze=(), pan=())
+    return make_surgery(tmp_path_factory.mktemp('half_hidden'), spec)
+
+
+HALF_COVER_S = (1.2, 2.4)
+
+
+def test_the_surroundings_carry_the_pose_where_the_organ_is_half_hidden(half_hidden_organ):
+    """Too few features are left on the model beside the occluder to hold the pose; the
+    tissue around the organ, triangulated at the bank's views, holds it through the
+    cover, doubted (the cue is hidden) and never far off. Without it the pose is lost
+    for most of the cover."""
+    runs = {n: _replay(*half_hidden_organ, SurfaceSettings(surroundings=n)) for n in (60, 0)}
+    hidden = {n: [r for r in rows if HALF_COVER_S[0] + 0.1 <= r[0] < HALF_COVER_S[1]]
+              for n, rows in runs.items()}
+    assert max(r[2] for r in hidden[60]) < 3                  # the cue is really gone
+    posed = [r[3] for r in hidden[60] if r[3] is not None]
+    assert len(posed) >= 0.95 * len(hidden[60]), len(posed)
+    assert np.median(posed) < 5.0 and max(posed) < 10.0, posed
+    assert all(r[4].state == RegistrationState.DEGRADED for r in hidden[60])
+    assert not [r[3] for r in runs[60] if r[4].state == RegistrationState.REGISTERED
+                and r[3] > 5.0]
+    assert sum(r[3] is not None for r in hidden[0]) < len(hidden[0]) / 3
+
+
+def test_a_pose_the_surroundings_carry_is_moved_onto_the_banks(covered_surgery):
+    """The surroundings drift with the tissue around the organ, and a pose they carry is
+    never lost, so never found again: a re-detection checks it beside the frames. Where
+    the bank's pose of the checked frame differs, the last pose moves by the difference
+    and the features are placed again by it; a check that agrees changes nothing."""
+    from overlay_nodes.geometry import invert_pose, pose_distance
+    bag, case_path = covered_surgery
+    case = load_case(case_path)
+    images, info, truth_msgs = read_stream(bag)
+    camera = CameraModel.from_info(info)
+    stamps = [bagio.stamp_ns(m.header.stamp) for m in images]
+    truth = [pose_from_msg(truth_msgs[stamp].pose) for stamp in stamps]
+    tracker = SurfaceTracker(ModelSurface.from_structures(case.structures), camera,
+                             SurfaceSettings(features=160))
+    assert tracker.start(frame_to_gray(images[0]), stamps[0], case.keyframe_T_cam_model)
+    k = 12
+    T_bank = [truth[i] @ invert_pose(truth[0]) @ case.keyframe_T_cam_model for i in (k, k + 1)]
+    drift = np.eye(4)
+    drift[:3, 3] = [0.002, -0.001, 0.0]             # 2.2 mm, in the model frame
+    checked, last = T_bank[0] @ drift, T_bank[1] @ drift
+    tracker.poses = [(stamps[k], checked), (stamps[k + 1], last)]
+    assert tracker._take_check(checked, T_bank[0])
+    (stamp, moved), = tracker.poses
+    assert stamp == stamps[k + 1] and pose_distance(moved, T_bank[1], radius=0.03) < 1e-6
+    assert tracker._placed and len(tracker._points) > 0
+    uv, _ = project_points(camera, moved, tracker._points)
+    assert np.allclose(uv, tracker._pixels)
+    slightly = T_bank[0].copy()
+    slightly[:3, 3] += [0.0003, 0.0, 0.0]
+    tracker.poses = [(stamps[k + 1], T_bank[1])]
+    assert not tracker._take_check(slightly, T_bank[0])
+    assert tracker.poses[0][1] is T_bank[1]
