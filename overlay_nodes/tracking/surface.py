@@ -438,7 +438,8 @@ class SurfaceTracker:
     def _take_redetection(self) -> bool:
         """A re-detection that is ready replaces the lost features: they are placed on
         its frame by its pose and followed from that frame into the next as if it had
-        been the previous one. True when one did."""
+        been the previous one; one that checked a pose the surroundings carried moves
+        that pose instead (:meth:`_take_check`). True when one did."""
         if self._redetecting is None or not self._redetecting.done():
             return False
         found, self._redetecting = self._redetecting.result(), None
