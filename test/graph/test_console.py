@@ -78,14 +78,17 @@ def test_console_lays_the_layer_over_the_camera_frames_as_the_compositor_draws(
                 "return [v.dataset.stamp || '', v.toDataURL('image/png')];")
             if stamp and (_status(url) or {}).get('state') == 'REGISTERED':
                 canvases[int(stamp)] = png
-            return len(canvases) >= 3
-        wait_for(sample, 90, 'three registered frames drawn on the canvas')
+            return len(canvases) >= 5
+        wait_for(sample, 90, 'five registered frames drawn on the canvas')
 
     recorded = _recorded_jpegs(tmp_path / 'rec')
+    # The live status is the newest frame's; the canvas may show an older one, drawn
+    # doubtful (faded, another status line): compared are the frames recorded REGISTERED.
+    registered = _registered_stamps(tmp_path / 'rec')
     compared = 0
     for stamp, png in canvases.items():
         overlay, camera = recorded['overlay'].get(stamp), recorded['camera'].get(stamp)
-        if overlay is None or camera is None:
+        if overlay is None or camera is None or stamp not in registered:
             continue
         drawn = cv2.imdecode(np.frombuffer(base64.b64decode(png.split(',', 1)[1]), np.uint8),
                              cv2.IMREAD_COLOR)
@@ -110,6 +113,19 @@ def _status(url):
         return json.load(urllib.request.urlopen(url + 'status.json', timeout=1))
     except OSError:
         return None
+
+
+def _registered_stamps(run) -> set[int]:
+    """The stamps (ns) of the frames a recorded run shows REGISTERED."""
+    from overlay_nodes import graph
+    from overlay_nodes.io import bagio
+    from overlay_nodes.registration import RegistrationState
+    out = set()
+    for _, msgtype, _, raw in bagio.iter_messages(run, [graph.STATUS.path]):
+        msg = bagio.deserialize(raw, msgtype)
+        if msg.state == RegistrationState.REGISTERED and msg.pose_valid:
+            out.add(bagio.stamp_ns(msg.header.stamp))
+    return out
 
 
 def _recorded_jpegs(run):
