@@ -242,21 +242,27 @@ def test_few_descriptor_matches_count_once_the_bank_corners_agree(covered_surger
     assert tracker._bank_pose(tuple(tracker.bank), tracker._prepare(raw), raw, off) is None
 
 
-def test_a_view_joins_the_bank_at_the_pose_the_bank_gives_its_frame(covered_surgery):
-    """A reference view's model points take the error of the pose they are cast with. A
-    view offered at a pose 2 mm off (a cue fitted on breathing tissue) is cast at the pose
-    that the bank's own features give its frame, so no later pose from it carries the
-    2 mm; a frame the bank does not find (black) gives no view."""
-    from overlay_nodes.geometry import invert_pose, pose_distance
+def _started(covered_surgery, settings: SurfaceSettings = SurfaceSettings(features=160)):
+    """``(case, images, camera, stamps, true poses, tracker)`` by frame: a surface
+    tracker started on the recording's key frame at the case's pose."""
     bag, case_path = covered_surgery
     case = load_case(case_path)
     images, info, truth_msgs = read_stream(bag)
     camera = CameraModel.from_info(info)
     stamps = [bagio.stamp_ns(m.header.stamp) for m in images]
     truth = [pose_from_msg(truth_msgs[stamp].pose) for stamp in stamps]
-    tracker = SurfaceTracker(ModelSurface.from_structures(case.structures), camera,
-                             SurfaceSettings(features=160))
+    tracker = SurfaceTracker(ModelSurface.from_structures(case.structures), camera, settings)
     assert tracker.start(frame_to_gray(images[0]), stamps[0], case.keyframe_T_cam_model)
+    return case, images, camera, stamps, truth, tracker
+
+
+def test_a_view_joins_the_bank_at_the_pose_the_bank_gives_its_frame(covered_surgery):
+    """A reference view's model points take the error of the pose they are cast with. A
+    view offered at a pose 2 mm off (a cue fitted on breathing tissue) is cast at the pose
+    that the bank's own features give its frame, so no later pose from it carries the
+    2 mm; a frame the bank does not find (black) gives no view."""
+    from overlay_nodes.geometry import invert_pose, pose_distance
+    case, images, camera, stamps, truth, tracker = _started(covered_surgery)
     k = 20
     # The pose in the key frame's own frame (its hand alignment's error included).
     T_bank = truth[k] @ invert_pose(truth[0]) @ case.keyframe_T_cam_model
@@ -337,15 +343,8 @@ def test_the_surroundings_are_triangulated_onto_the_tissue_around_the_organ(
     import trimesh
     from overlay_nodes.geometry import invert_pose
     from overlay_nodes.synthetic.anatomy import make_anatomy
-    bag, case_path = covered_surgery
-    case = load_case(case_path)
-    images, info, truth_msgs = read_stream(bag)
-    camera = CameraModel.from_info(info)
-    stamps = [bagio.stamp_ns(m.header.stamp) for m in images]
-    truth = [pose_from_msg(truth_msgs[stamp].pose) for stamp in stamps]
     settings = SurfaceSettings(features=160)
-    tracker = SurfaceTracker(ModelSurface.from_structures(case.structures), camera, settings)
-    assert tracker.start(frame_to_gray(images[0]), stamps[0], case.keyframe_T_cam_model)
+    case, images, camera, stamps, truth, tracker = _started(covered_surgery, settings)
     k = 20
     T_bank = truth[k] @ invert_pose(truth[0]) @ case.keyframe_T_cam_model
     raw = frame_to_gray(images[k])
@@ -367,9 +366,7 @@ def test_the_surroundings_are_triangulated_onto_the_tissue_around_the_organ(
     tracker._join(view, T_bank)
     assert sum(o is around for o in tracker._owners) == len(around.corners)
     # Off: the view comes without them.
-    alone = SurfaceTracker(ModelSurface.from_structures(case.structures), camera,
-                           SurfaceSettings(features=160, surroundings=0))
-    assert alone.start(frame_to_gray(images[0]), stamps[0], case.keyframe_T_cam_model)
+    alone = _started(covered_surgery, SurfaceSettings(features=160, surroundings=0))[-1]
     view = alone._view(tuple(alone.bank), alone._prepare(raw), raw, T_bank)
     assert view is not None and view.surroundings is None
 
@@ -414,15 +411,7 @@ def test_a_pose_the_surroundings_carry_is_moved_onto_the_banks(covered_surgery):
     the bank's pose of the checked frame differs, the last pose moves by the difference
     and the features are placed again by it; a check that agrees changes nothing."""
     from overlay_nodes.geometry import invert_pose, pose_distance
-    bag, case_path = covered_surgery
-    case = load_case(case_path)
-    images, info, truth_msgs = read_stream(bag)
-    camera = CameraModel.from_info(info)
-    stamps = [bagio.stamp_ns(m.header.stamp) for m in images]
-    truth = [pose_from_msg(truth_msgs[stamp].pose) for stamp in stamps]
-    tracker = SurfaceTracker(ModelSurface.from_structures(case.structures), camera,
-                             SurfaceSettings(features=160))
-    assert tracker.start(frame_to_gray(images[0]), stamps[0], case.keyframe_T_cam_model)
+    case, images, camera, stamps, truth, tracker = _started(covered_surgery)
     k = 12
     T_bank = [truth[i] @ invert_pose(truth[0]) @ case.keyframe_T_cam_model for i in (k, k + 1)]
     drift = np.eye(4)
