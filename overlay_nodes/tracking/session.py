@@ -47,6 +47,10 @@ WELL_CONSTRAINED_M = PnPSettings.join_spread_mm * 1e-3
 # the model origin, as the registration's jumps are measured): more means one of the two
 # poses was wrong when they were compared.
 MAX_CORRECTION_M = 0.005
+# Lucas-Kanade starts from the cue's predicted motion only where the prediction moves it
+# at least this far (working pixels): nearer, it converges from the last positions, and
+# the velocity of a poorly constrained cue's pose would only add its noise.
+PREDICT_MOTION_PX = 6.0
 
 
 class TrackingState(enum.IntEnum):
@@ -123,6 +127,7 @@ class TrackingSession:
         self.surface_key: tuple[np.ndarray, int] | None = None   # key frame, its stamp
         self.cue_weak = False      # the last frame's cue did not give a pose on its own
         self._beside_in = 0        # well-tracked frames until the features are tracked too
+        self._cue_led = 0          # frames in a row the cue gave the pose on its own
         # The features' pose into the cue's, in the model frame (see _track_both); None
         # while the cue gives the pose, or when the two were never compared.
         self.correction: np.ndarray | None = None
@@ -283,6 +288,7 @@ class TrackingSession:
             result = self.tracker.initialise(gray, self.work.to_work(self.points_px))
             self.cached_key = None
             self.surface, self.surface_key, self._seeding = None, (frame, stamp_ns), None
+            self._cue_led = 0
             self._refine_from(frame)
             self._start_surface(beside=True)
             if self.state is not None:
@@ -292,7 +298,7 @@ class TrackingSession:
         elif self.cached_key is not None:
             surface = self._track_surface(gray, stamp_ns)
             result, log = self._resume(gray, surface)
-            self.cue_weak = True
+            self.cue_weak, self._cue_led = True, 0
         else:
             result = None
             if self.keyframe_stamp and stamp_ns > self.keyframe_stamp:
@@ -366,14 +372,17 @@ class TrackingSession:
         points are carried into the cue's frame while the cue is weak, so that the cue is
         predicted where it reappears and the pose shown does not jump."""
         self._start_surface(beside=True)
-        hint = None
+        hint = motion = None
         if self.surface is not None and self.cue_weak:
             hint = self._hint(self._corrected(predict_pose(self.surface.poses, stamp_ns)))
-        result = self.tracker.track(gray, hint)
+        elif self.surface is not None and self._cue_led >= 2:
+            motion = self._motion(stamp_ns)
+        result = self.tracker.track(gray, hint, motion)
         if self.surface is None:
             return result, None
         T = self._cue_pose(result)
         was_weak, self.cue_weak = self.cue_weak, T is None
+        self._cue_led = 0 if T is None else self._cue_led + 1
         if T is not None:
             self.correction = None
             every = self.surface_settings.beside_every
@@ -391,6 +400,28 @@ class TrackingSession:
         if surface.redetected:
             self.correction = None       # found again from the bank: another frame
         return result, self._correct(surface)
+
+    def _motion(self, stamp_ns: int) -> np.ndarray | None:
+        """The cue's image motion from the last frame to this one (working pixels, a
+        similarity) at the constant velocity of the cue's last two poses, or None.
+
+        Lucas-Kanade from the last positions follows a few pixels a frame; a fast pan, or
+        a tracker behind its stream that skips frames, moves the cue further, and points
+        lost that way cost a frame of features and a search. A similarity, as an open
+        stroke's points do not determine a homography."""
+        poses = self.surface.poses
+        predicted = predict_pose(poses, stamp_ns)
+        if len(poses) < 2 or predicted is None:
+            return None
+        points = self._cue_3d()
+        before, d0 = project_points(self.wcam, poses[-1][1], points)
+        after, d1 = project_points(self.wcam, predicted, points)
+        ok = (d0 > 0) & (d1 > 0)
+        if ok.sum() < 2 or np.median(np.linalg.norm(after[ok] - before[ok], axis=1)) < \
+                PREDICT_MOTION_PX:
+            return None
+        A, _ = cv2.estimateAffinePartial2D(before[ok], after[ok], method=cv2.LMEDS)
+        return None if A is None else np.vstack([A, [0.0, 0.0, 1.0]])
 
     def _corrected(self, T: np.ndarray | None) -> np.ndarray | None:
         """The features' pose ``T`` in the cue's frame."""

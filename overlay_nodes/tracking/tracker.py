@@ -200,11 +200,15 @@ class KeypointTracker:
         self._prev_visible[:] = False
         self._resuming = True
 
-    def track(self, gray: np.ndarray, hint_H: np.ndarray | None = None) -> TrackResult:
+    def track(self, gray: np.ndarray, hint_H: np.ndarray | None = None,
+              motion_H: np.ndarray | None = None) -> TrackResult:
         """Follow the points into the next frame ``gray``.
 
         ``hint_H``: where the key frame lies in this frame by other means (the pose of the
-        surface features); used instead of searching when the cue itself was lost."""
+        surface features); used instead of searching when the cue itself was lost.
+        ``motion_H``: the image motion predicted from the last frame to this one (the
+        pose's constant velocity), where Lucas-Kanade starts from; without it, from the
+        last positions."""
         if not self.initialised:
             raise TrackingError('tracker is not initialised (no key frame yet)')
         _check_gray(gray)
@@ -219,11 +223,14 @@ class KeypointTracker:
         good = np.zeros(n, bool)
         idx = np.flatnonzero(self._prev_visible)
         if idx.size:
-            x0, y0, x1, y1 = roi(self._prev_points[idx], s.roi_margin_px, gray.shape)
+            guess = _moved(self._prev_points[idx], motion_H)
+            x0, y0, x1, y1 = roi(self._prev_points[idx] if guess is None else
+                                 np.vstack([self._prev_points[idx], guess]),
+                                 s.roi_margin_px, gray.shape)
             # Estimates only: the RANSAC homography and the anchored refinement check them,
             # so this pass skips its own backward check.
             new, err = self._flow(self._prev_gray[y0:y1, x0:x1], gray[y0:y1, x0:x1], (x0, y0),
-                                  self._prev_points[idx], None, backward=False)
+                                  self._prev_points[idx], guess, backward=False)
             ok = err < s.fb_threshold_px
             estimate[idx[ok]] = new[ok]
             good[idx[ok]] = True
@@ -583,6 +590,16 @@ def _ncc(img_a, centers_a, img_b, centers_b, half) -> np.ndarray:
     b -= b.mean(1, keepdims=True)
     denom = np.sqrt((a * a).sum(1) * (b * b).sum(1))
     return np.where(denom > 0, (a * b).sum(1) / np.maximum(denom, 1e-12), -1.0)
+
+
+def _moved(points: np.ndarray, H: np.ndarray | None) -> np.ndarray | None:
+    """``points`` (N, 2) carried by homography ``H``; None without ``H`` or where it
+    does not map them to finite pixels."""
+    if H is None:
+        return None
+    moved = cv2.perspectiveTransform(points.reshape(-1, 1, 2).astype(np.float64),
+                                     np.asarray(H, np.float64)).reshape(-1, 2)
+    return moved if np.all(np.isfinite(moved)) else None
 
 
 def _check_gray(gray) -> None:

@@ -429,3 +429,31 @@ def test_a_pose_the_surroundings_carry_is_moved_onto_the_banks(covered_surgery):
     tracker.poses = [(stamps[k + 1], T_bank[1])]
     assert not tracker._take_check(slightly, T_bank[0])
     assert tracker.poses[0][1] is T_bank[1]
+
+
+def _skipping(step: int, predicted: bool):
+    """The bundled surgery tracked on every ``step``-th frame only, as by a tracker behind
+    its stream: per frame (cue points seen of all, registration state)."""
+    bundled = Path(__file__).resolve().parents[2] / 'bags' / 'default'
+    replay = open_replay(bundled / 'bag', bundled / 'case' / 'case.yaml')
+    if not predicted:       # the control: Lucas-Kanade from the last positions
+        replay.session._motion = lambda stamp_ns: None
+    out = []
+    for k, (stamp, gray) in enumerate(replay.frames()):
+        if k % step == 0:
+            o = replay.session.process(gray, stamp)
+            replay.session.settle()
+            out.append((o.result.visible.mean(), replay.register(stamp, o).state))
+    return out
+
+
+def test_a_tracker_that_skips_frames_starts_the_cue_where_the_poses_motion_takes_it():
+    # Every eighth frame: the cue moves up to several times Lucas-Kanade's reach between
+    # two, and a point lost costs the frame a search and the surface features.
+    with_motion, without = _skipping(8, True), _skipping(8, False)
+    seen = [sum(share == 1 for share, _ in run) for run in (with_motion, without)]
+    registered = [sum(state == RegistrationState.REGISTERED for _, state in run)
+                  for run in (with_motion, without)]
+    assert len(with_motion) == 38
+    assert registered[0] >= 32 and registered[0] >= registered[1] + 5, registered
+    assert seen[0] >= seen[1] + 5, seen
