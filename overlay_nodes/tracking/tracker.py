@@ -216,14 +216,16 @@ class KeypointTracker:
             raise TrackingError(f'frame size {gray.shape[::-1]} differs from the key frame '
                                 f'{self._key_gray.shape[::-1]}')
         s = self.settings
-        raw, gray = gray, self._prepare(gray, around=self._prev_points)
+        idx = np.flatnonzero(self._prev_visible)
+        guess = _moved(self._prev_points[idx], motion_H) if idx.size else None
+        # The searches start from the last positions and from where the motion takes them.
+        raw, gray = gray, self._prepare(gray, around=self._prev_points if guess is None else
+                                        np.vstack([self._prev_points, guess]))
         self._raw = raw
         n = len(self._key_points)
         estimate = self._prev_points.copy()
         good = np.zeros(n, bool)
-        idx = np.flatnonzero(self._prev_visible)
         if idx.size:
-            guess = _moved(self._prev_points[idx], motion_H)
             x0, y0, x1, y1 = roi(self._prev_points[idx] if guess is None else
                                  np.vstack([self._prev_points[idx], guess]),
                                  s.roi_margin_px, gray.shape)
@@ -594,7 +596,7 @@ def _ncc(img_a, centers_a, img_b, centers_b, half) -> np.ndarray:
 
 def _moved(points: np.ndarray, H: np.ndarray | None) -> np.ndarray | None:
     """``points`` (N, 2) carried by homography ``H``; None without ``H`` or where it
-    does not map them to finite pixels."""
+    does not map them to finite pixels (a start that Lucas-Kanade cannot take)."""
     if H is None:
         return None
     moved = cv2.perspectiveTransform(points.reshape(-1, 1, 2).astype(np.float64),

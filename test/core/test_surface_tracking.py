@@ -448,8 +448,9 @@ def _skipping(step: int, predicted: bool):
 
 
 def test_a_tracker_that_skips_frames_starts_the_cue_where_the_poses_motion_takes_it():
-    # Every eighth frame: the cue moves up to several times Lucas-Kanade's reach between
-    # two, and a point lost costs the frame a search and the surface features.
+    # As by a tracker far behind its stream: between two processed frames the cue moves
+    # beyond where Lucas-Kanade converges from its last positions, and a point lost costs
+    # the frame a search and the surface features.
     with_motion, without = _skipping(8, True), _skipping(8, False)
     seen = [sum(share == 1 for share, _ in run) for run in (with_motion, without)]
     registered = [sum(state == RegistrationState.REGISTERED for _, state in run)
