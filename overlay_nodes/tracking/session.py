@@ -405,8 +405,8 @@ class TrackingSession:
         """The cue's image motion from the last frame to this one (working pixels, a
         similarity) at the constant velocity of the cue's last two poses, or None.
 
-        Lucas-Kanade from the last positions follows a few pixels a frame; a fast pan, or
-        a tracker behind its stream that skips frames, moves the cue further, and points
+        Lucas-Kanade converges only so far from the last positions; a fast pan, or a
+        tracker behind its stream that skips frames, moves the cue further, and points
         lost that way cost a frame of features and a search. A similarity, as an open
         stroke's points do not determine a homography."""
         poses = self.surface.poses
