@@ -410,12 +410,11 @@ class TrackingSession:
         lost that way cost a frame of features and a search. A similarity, as an open
         stroke's points do not determine a homography."""
         poses = self.surface.poses
-        predicted = predict_pose(poses, stamp_ns)
-        if len(poses) < 2 or predicted is None:
+        if len(poses) < 2:
             return None
         points = self._cue_3d()
         before, d0 = project_points(self.wcam, poses[-1][1], points)
-        after, d1 = project_points(self.wcam, predicted, points)
+        after, d1 = project_points(self.wcam, predict_pose(poses, stamp_ns), points)
         ok = (d0 > 0) & (d1 > 0)
         if ok.sum() < 2 or np.median(np.linalg.norm(after[ok] - before[ok], axis=1)) < \
                 PREDICT_MOTION_PX:

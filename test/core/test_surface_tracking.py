@@ -39,16 +39,20 @@ def covered_surgery(tmp_path_factory):
 
 def _replay(bag, case_path, surface: SurfaceSettings,
             tracking: TrackerSettings = TrackerSettings(), method: str = 'pnp',
-            registrars: list | None = None, pnp: PnPSettings = PnPSettings()):
-    """Per frame: (seconds, tracking state, visible cue points, TRE mm or None,
-    registration result); the registrar used is appended to ``registrars``."""
+            registrars: list | None = None, pnp: PnPSettings = PnPSettings(),
+            every: int = 1):
+    """Per frame (every ``every``-th only, as by a tracker behind its stream): (seconds,
+    tracking state, visible cue points, TRE mm or None, registration result); the
+    registrar used is appended to ``registrars``."""
     replay = open_replay(bag, case_path, surface=surface, tracking=tracking, method=method,
                          pnp=pnp)
     if registrars is not None:
         registrars.append(replay.registrar)
     targets = target_points(replay.case.targets[0].mesh, 300)
     out = []
-    for stamp, gray in replay.frames():
+    for k, (stamp, gray) in enumerate(replay.frames()):
+        if k % every:
+            continue
         o = replay.session.process(gray, stamp)
         replay.session.settle()
         r = replay.register(stamp, o)
@@ -431,30 +435,22 @@ def test_a_pose_the_surroundings_carry_is_moved_onto_the_banks(covered_surgery):
     assert tracker.poses[0][1] is T_bank[1]
 
 
-def _skipping(step: int, predicted: bool):
-    """The bundled surgery tracked on every ``step``-th frame only, as by a tracker behind
-    its stream: per frame (cue points seen of all, registration state)."""
-    bundled = Path(__file__).resolve().parents[2] / 'bags' / 'default'
-    replay = open_replay(bundled / 'bag', bundled / 'case' / 'case.yaml')
-    if not predicted:       # the control: Lucas-Kanade from the last positions
-        replay.session._motion = lambda stamp_ns: None
-    out = []
-    for k, (stamp, gray) in enumerate(replay.frames()):
-        if k % step == 0:
-            o = replay.session.process(gray, stamp)
-            replay.session.settle()
-            out.append((o.result.visible.mean(), replay.register(stamp, o).state))
-    return out
-
-
-def test_a_tracker_that_skips_frames_starts_the_cue_where_the_poses_motion_takes_it():
+def test_a_tracker_that_skips_frames_starts_the_cue_where_the_poses_motion_takes_it(
+        monkeypatch):
     # As by a tracker far behind its stream: between two processed frames the cue moves
     # beyond where Lucas-Kanade converges from its last positions, and a point lost costs
     # the frame a search and the surface features.
-    with_motion, without = _skipping(8, True), _skipping(8, False)
-    seen = [sum(share == 1 for share, _ in run) for run in (with_motion, without)]
-    registered = [sum(state == RegistrationState.REGISTERED for _, state in run)
-                  for run in (with_motion, without)]
+    bundled = Path(__file__).resolve().parents[2] / 'bags' / 'default'
+    bag, case_path = bundled / 'bag', bundled / 'case' / 'case.yaml'
+    n = sum(len(cue.points_px) for cue in load_case(case_path).cues)
+    with_motion = _replay(bag, case_path, SurfaceSettings(), every=8)
+    # The control: Lucas-Kanade from the last positions.
+    monkeypatch.setattr(TrackingSession, '_motion', lambda self, stamp_ns: None)
+    without = _replay(bag, case_path, SurfaceSettings(), every=8)
+    runs = (with_motion, without)
+    seen = [sum(visible == n for _, _, visible, _, _ in run) for run in runs]
+    registered = [sum(r.state == RegistrationState.REGISTERED for *_, r in run)
+                  for run in runs]
     assert len(with_motion) == 38
     assert registered[0] >= 32 and registered[0] >= registered[1] + 5, registered
     assert seen[0] >= seen[1] + 5, seen
