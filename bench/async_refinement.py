@@ -27,10 +27,7 @@ def _run(recording: Path, method: str, frames: int | None):
                          frames=frames, method=method)
     targets = target_points(replay.case.targets[0].mesh, 500)
     tre = []
-    for k, (stamp, gray) in enumerate(replay.frames()):
-        outcome = replay.session.process(gray, stamp)
-        replay.session.settle()
-        res = replay.register(stamp, outcome)
+    for k, (stamp, _, res) in enumerate(replay.run()):
         tre.append(float('nan') if res.T_cam_model is None else
                    tre_mm(res.T_cam_model, replay.truth[stamp], targets))
         if (k + 1) % 50 == 0:

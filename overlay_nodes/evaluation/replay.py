@@ -53,6 +53,17 @@ class Replay:
         for stamp, msg in zip(self.stamps, self.images):
             yield stamp, frame_to_gray(msg)
 
+    def run(self, every: int = 1) -> Iterator[tuple[int, FrameOutcome, FrameResult]]:
+        """``(stamp ns, tracking outcome, registration result)`` of every ``every``-th
+        frame in turn (the others skipped, as by a tracker behind its stream): tracked,
+        its features' helper work settled, and registered (:meth:`register`)."""
+        for k, (stamp, gray) in enumerate(self.frames()):
+            if k % every:
+                continue
+            outcome = self.session.process(gray, stamp)
+            self.session.settle()
+            yield stamp, outcome, self.register(stamp, outcome)
+
     def register(self, stamp: int, outcome: FrameOutcome) -> FrameResult:
         """The frame stamped ``stamp``, tracked (``outcome``), registered on the cue and
         the surface features as the registration node does it; a REGISTERED pose is the

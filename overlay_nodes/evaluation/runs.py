@@ -9,6 +9,7 @@ import numpy as np
 from .. import graph
 from ..io import bagio
 from ..geometry import pose_from_msg
+from .metrics import tre_mm
 
 __all__ = ['FrameRecord', 'RecordedRun', 'read_run', 'read_diagnostics', 'INPUT_TOPICS',
            'recorded_namespace']
@@ -38,6 +39,12 @@ class RecordedRun:
     def log_times(self, topic: str) -> np.ndarray:
         """(N,) log time of ``topic`` per frame, NaN where it is missing."""
         return np.array([f.log_ns.get(topic, np.nan) for f in self.frames], dtype=np.float64)
+
+    def tre_mm(self, targets: np.ndarray) -> list[float]:
+        """The TRE (mm, over ``targets`` in the model frame) of every frame that has both
+        an estimate and a true pose, in stamp order."""
+        return [tre_mm(f.T_est, f.T_true, targets) for f in self.frames
+                if f.T_est is not None and f.T_true is not None]
 
 
 def recorded_namespace(topics) -> str:

@@ -170,15 +170,12 @@ def replay_cores(recording_dir, spec: SurgerySpec, *,
     replay = open_replay(recording / 'bag', recording / 'case' / 'case.yaml',
                          surface=SurfaceSettings(features=features), tracking=tracking,
                          method=method)
-    case, session, truth = replay.case, replay.session, replay.truth
+    case, truth = replay.case, replay.truth
     targets = target_points(case.targets[0].mesh, 500)
     first = replay.stamps[0]
     trackable = Trackable(case, spec, truth[first])
     rows = []
-    for stamp, gray in replay.frames():
-        outcome = session.process(gray, stamp)
-        session.settle()
-        result = replay.register(stamp, outcome)
+    for stamp, _, result in replay.run():
         tre = None if result.T_cam_model is None else tre_mm(result.T_cam_model,
                                                              truth[stamp], targets)
         rows.append((stamp, tre, int(result.state),

@@ -50,12 +50,7 @@ def _replay(bag, case_path, surface: SurfaceSettings,
         registrars.append(replay.registrar)
     targets = target_points(replay.case.targets[0].mesh, 300)
     out = []
-    for k, (stamp, gray) in enumerate(replay.frames()):
-        if k % every:
-            continue
-        o = replay.session.process(gray, stamp)
-        replay.session.settle()
-        r = replay.register(stamp, o)
+    for stamp, o, r in replay.run(every):
         tre = None if r.T_cam_model is None else tre_mm(r.T_cam_model, replay.truth[stamp],
                                                         targets)
         out.append(((stamp - replay.stamps[0]) / 1e9, o.state, int(o.result.visible.sum()),

@@ -10,7 +10,7 @@ import pytest
 
 from overlay_nodes import graph
 from overlay_nodes.case import load_case
-from overlay_nodes.evaluation.metrics import target_points, tre_mm
+from overlay_nodes.evaluation.metrics import target_points
 from overlay_nodes.evaluation.runs import read_run
 from overlay_nodes.graph import DIAG
 
@@ -89,8 +89,7 @@ def test_every_frame_is_drawn_or_counted_as_dropped(graph_run):
 def test_median_tre_below_2mm(graph_run):
     run, case, _ = graph_run
     targets = target_points(case.targets[0].mesh, 500)
-    errors = [tre_mm(f.T_est, f.T_true, targets) for f in run.frames
-              if f.T_est is not None and f.T_true is not None]
+    errors = run.tre_mm(targets)
     assert len(errors) >= 0.9 * len(run.frames)
     assert np.median(errors) < 2.0
     assert run.frames[0].T_est is not None          # the key frame gets a pose too
@@ -122,8 +121,7 @@ def test_a_raw_bag_runs_through_the_raw_transport(tmp_path_factory):
     assert len(run.frames) == spec.num_frames
     assert_drawn_or_counted(run, root / 'logs')
     targets = target_points(load_case(case).targets[0].mesh, 500)
-    errors = [tre_mm(f.T_est, f.T_true, targets) for f in run.frames
-              if f.T_est is not None and f.T_true is not None]
+    errors = run.tre_mm(targets)
     assert len(errors) >= 0.9 * len(run.frames) and np.median(errors) < 2.0
 
 
@@ -181,8 +179,7 @@ def test_hybrid_silhouette_method_registers_the_run(small_surgery, tmp_path):
     unposed = [s.message for s in statuses if not s.pose_valid]
     assert set(unposed) <= {SKIPPED}, unposed
     targets = target_points(load_case(case).targets[0].mesh, 500)
-    errors = [tre_mm(f.T_est, f.T_true, targets) for f in run.frames
-              if f.T_est is not None and f.T_true is not None]
+    errors = run.tre_mm(targets)
     assert len(errors) >= 0.3 * len(run.frames)
     assert np.median(errors) < 3.0
 

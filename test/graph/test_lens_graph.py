@@ -11,7 +11,7 @@ import pytest
 
 from overlay_nodes import graph
 from overlay_nodes.case import load_case
-from overlay_nodes.evaluation.metrics import target_points, tre_mm
+from overlay_nodes.evaluation.metrics import target_points
 from overlay_nodes.evaluation.runs import read_run
 from overlay_nodes.geometry import project_points
 from overlay_nodes.imaging import frame_to_rgb
@@ -46,8 +46,7 @@ def _replay(bag, case, out, *args):
 
 def _posed_and_tre(run, case):
     targets = target_points(load_case(case).targets[0].mesh, 500)
-    errors = [tre_mm(f.T_est, f.T_true, targets) for f in run.frames
-              if f.T_est is not None and f.T_true is not None]
+    errors = run.tre_mm(targets)
     return len(errors) / len(run.frames), float(np.median(errors))
 
 

@@ -16,7 +16,7 @@ import pytest
 
 from overlay_nodes import graph
 from overlay_nodes.case import load_case
-from overlay_nodes.evaluation.metrics import target_points, tre_mm
+from overlay_nodes.evaluation.metrics import target_points
 from overlay_nodes.evaluation.runs import read_run
 from overlay_nodes.io import bagio
 
@@ -124,8 +124,7 @@ def _launch_live(case, tmp_path, *extra):
 def _posed_and_tre(run, case, published):
     """The share of the published frames posed, and the median TRE over them."""
     targets = target_points(load_case(case).targets[0].mesh, 500)
-    errors = [tre_mm(f.T_est, f.T_true, targets) for f in run.frames
-              if f.T_est is not None and f.T_true is not None]
+    errors = run.tre_mm(targets)
     return len(errors) / published, float(np.median(errors))
 
 
