@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import trimesh
 
 from ..case import Case, cast_cue_points
 from ..errors import OverlayError
@@ -51,6 +52,10 @@ MAX_CORRECTION_M = 0.005
 # at least this far (working pixels): nearer, it converges from the last positions, and
 # the velocity of a poorly constrained cue's pose would only add its noise.
 PREDICT_MOTION_PX = 6.0
+# Half the side of the square on the organ's tangent plane at a cue point whose corners
+# give that point's own homography (_local_warps): about the Lucas-Kanade window's reach
+# on the organ at the suite's scale; the plane is the same whatever its size.
+TANGENT_HALF_M = 0.0015
 
 
 class TrackingState(enum.IntEnum):
@@ -128,6 +133,8 @@ class TrackingSession:
         self.cue_weak = False      # the last frame's cue did not give a pose on its own
         self._beside_in = 0        # well-tracked frames until the features are tracked too
         self._cue_led = 0          # frames in a row the cue gave the pose on its own
+        self._cue_frames: tuple[np.ndarray, np.ndarray] | None = None   # 3D points, normals
+        self._cue_seen = True      # at least half the cue was tracked on the last frame
         # The features' pose into the cue's, in the model frame (see _track_both); None
         # while the cue gives the pose, or when the two were never compared.
         self.correction: np.ndarray | None = None
@@ -372,12 +379,15 @@ class TrackingSession:
         points are carried into the cue's frame while the cue is weak, so that the cue is
         predicted where it reappears and the pose shown does not jump."""
         self._start_surface(beside=True)
-        hint = motion = None
+        hint = motion = local = None
         if self.surface is not None and self.cue_weak:
-            hint = self._hint(self._corrected(predict_pose(self.surface.poses, stamp_ns)))
+            T_hint = self._corrected(predict_pose(self.surface.poses, stamp_ns))
+            hint = self._hint(T_hint)
+            local = None if hint is None or self._cue_seen else self._local_warps(T_hint)
         elif self.surface is not None and self._cue_led >= 2:
             motion = self._motion(stamp_ns)
-        result = self.tracker.track(gray, hint, motion)
+        result = self.tracker.track(gray, hint, motion, local)
+        self._cue_seen = well_seen(int(result.visible.sum()), len(result.visible))
         if self.surface is None:
             return result, None
         T = self._cue_pose(result)
@@ -448,6 +458,31 @@ class TrackingSession:
         if T is None or spread_m(self.wcam, T, points) > WELL_CONSTRAINED_M:
             return None
         return T
+
+    def _local_warps(self, T: np.ndarray) -> np.ndarray | None:
+        """For each cue point, the key frame into a working frame at pose ``T`` through
+        the model's tangent plane at the point (K, 3, 3), or None where a corner of a
+        plane falls behind a camera."""
+        points = self._cue_3d()
+        if self._cue_frames is None or self._cue_frames[0] is not points:
+            mesh = self.case.target_intersector.mesh
+            _, _, faces = trimesh.proximity.closest_point(mesh, points)
+            self._cue_frames = (points, mesh.face_normals[faces])
+        normals = self._cue_frames[1]
+        # Two directions in each tangent plane (across the axis least along the normal);
+        # the corners of a square around the point.
+        a = np.cross(normals, np.eye(3)[np.argmin(np.abs(normals), axis=1)])
+        a /= np.linalg.norm(a, axis=1, keepdims=True)
+        b = np.cross(normals, a)
+        corners = points[:, None] + TANGENT_HALF_M * np.stack([a + b, a - b, -a - b, -a + b], 1)
+        flat = corners.reshape(-1, 3)
+        src, d0 = project_points(self.wcam, self.case.keyframe_T_cam_model, flat)
+        dst, d1 = project_points(self.wcam, T, flat)
+        if np.any(d0 <= 0) or np.any(d1 <= 0):
+            return None
+        src, dst = src.reshape(-1, 4, 2), dst.reshape(-1, 4, 2)
+        return np.stack([cv2.getPerspectiveTransform(s.astype(np.float32), t.astype(np.float32))
+                         for s, t in zip(src, dst)])
 
     def _hint(self, T: np.ndarray | None) -> np.ndarray | None:
         """The key frame's cue in a frame at pose ``T`` (a homography), or None."""

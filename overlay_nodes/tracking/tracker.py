@@ -153,6 +153,9 @@ class KeypointTracker:
         self._recent: list[_View] = []   # the cue's recent views, newest first
         self._since_recent = 0
         self._raw = None           # the frame being tracked, as it came
+        # Key frame -> this frame for each cue point, where a pose predicts the frame (the
+        # model's tangent plane at the point's 3D position), or None.
+        self._local_H: np.ndarray | None = None
 
     @property
     def initialised(self) -> bool:
@@ -201,20 +204,27 @@ class KeypointTracker:
         self._resuming = True
 
     def track(self, gray: np.ndarray, hint_H: np.ndarray | None = None,
-              motion_H: np.ndarray | None = None) -> TrackResult:
+              motion_H: np.ndarray | None = None,
+              local_H: np.ndarray | None = None) -> TrackResult:
         """Follow the points into the next frame ``gray``.
 
         ``hint_H``: where the key frame lies in this frame by other means (the pose of the
         surface features); used instead of searching when the cue itself was lost.
         ``motion_H``: the image motion predicted from the last frame to this one (the
         pose's constant velocity), where Lucas-Kanade starts from; without it, from the
-        last positions."""
+        last positions. ``local_H`` (K, 3, 3): for each cue point, the key frame into this
+        frame by the pose behind ``hint_H``, through the organ's tangent plane at that
+        point; a point that the key frame warped by ``hint_H`` does not confirm is also
+        refined against the key frame warped by its own, and the better correlated result
+        kept (a curved organ seen from a turned view is warped unevenly: one homography of
+        the whole cue predicts the texture poorly away from the cue's middle)."""
         if not self.initialised:
             raise TrackingError('tracker is not initialised (no key frame yet)')
         _check_gray(gray)
         if gray.shape != self._key_gray.shape:
             raise TrackingError(f'frame size {gray.shape[::-1]} differs from the key frame '
                                 f'{self._key_gray.shape[::-1]}')
+        self._local_H = _local_warps(local_H, self._num_cue)
         s = self.settings
         idx = np.flatnonzero(self._prev_visible)
         guess = _moved(self._prev_points[idx], motion_H) if idx.size else None
@@ -465,7 +475,9 @@ class KeypointTracker:
 
     def _anchor(self, gray, H, pred, guess, view: _View | None = None, wanted=None):
         """Refine from the key frame (or ``view``) warped into this frame by ``H`` (from
-        the key frame); (points, fb error, ncc). ``wanted``: the points to refine (all)."""
+        the key frame); (points, fb error, ncc). ``wanted``: the points to refine (all).
+        A cue point that the key frame so warped does not confirm is also refined from
+        the key frame warped by its own homography (``_local_H``) where there is one."""
         s = self.settings
         n = len(pred)
         fb, ncc = np.full(n, np.inf), np.full(n, -1.0)
@@ -503,7 +515,31 @@ class KeypointTracker:
                               max_level=_ANCHOR_LEVELS)
         points[idx], fb[idx] = new, err
         ncc[idx] = _ncc(warped, start[idx] - [x0, y0], crop, new - [x0, y0], s.patch_px // 2)
+        if view is None and self._local_H is not None:
+            # Each cue point's own warp where it correlates better than the cue's.
+            confirmed = (fb < s.fb_threshold_px) & (ncc >= s.min_ncc)
+            for i in idx[(idx < self._num_cue) & ~confirmed[idx]]:
+                p, e, c = self._anchor_point(gray, i, guess[i], reach)
+                if np.isfinite(e) and (c > ncc[i] or not np.isfinite(fb[i])):
+                    points[i], fb[i], ncc[i] = p, e, c
         return points, fb, ncc
+
+    def _anchor_point(self, gray, i: int, guess: np.ndarray, reach: int):
+        """Cue point ``i`` refined from the key frame warped by its own homography
+        (``_local_H``), from ``guess``; (point, fb error, ncc)."""
+        s = self.settings
+        H = self._local_H[i]
+        start = cv2.perspectiveTransform(self._key_points[i].reshape(1, 1, 2), H).reshape(1, 2)
+        box = x0, y0, x1, y1 = roi(np.vstack([start, guess[None]]), reach, gray.shape)
+        shift = np.array([[1, 0, -x0], [0, 1, -y0], [0, 0, 1]], np.float64)
+        warped = cv2.warpPerspective(self._key_gray, shift @ H, (x1 - x0, y1 - y0),
+                                     flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        crop = at_detail(gray, self._raw, box, homography_scale(H, self._key_points[i]),
+                         s.highpass_px)
+        new, err = self._flow(warped, crop, (x0, y0), start, guess[None],
+                              max_level=_ANCHOR_LEVELS)
+        ncc = _ncc(warped, start - [x0, y0], crop, new - [x0, y0], s.patch_px // 2)
+        return new[0], err[0], ncc[0]
 
     def _at_key_detail(self, gray, H, template_points, box):
         """The box of the frame prepared at the detail of the template that ``H`` takes
@@ -592,6 +628,17 @@ def _ncc(img_a, centers_a, img_b, centers_b, half) -> np.ndarray:
     b -= b.mean(1, keepdims=True)
     denom = np.sqrt((a * a).sum(1) * (b * b).sum(1))
     return np.where(denom > 0, (a * b).sum(1) / np.maximum(denom, 1e-12), -1.0)
+
+
+def _local_warps(local_H, k: int) -> np.ndarray | None:
+    """``local_H`` as (k, 3, 3) finite homographies, or None."""
+    if local_H is None:
+        return None
+    local_H = np.asarray(local_H, np.float64)
+    if local_H.shape != (k, 3, 3):
+        raise TrackingError(f'{local_H.shape[0]} local homographies for a cue of {k} points'
+                            if local_H.ndim == 3 else 'local homographies must be (K, 3, 3)')
+    return local_H if np.all(np.isfinite(local_H)) else None
 
 
 def _moved(points: np.ndarray, H: np.ndarray | None) -> np.ndarray | None:

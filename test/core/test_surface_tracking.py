@@ -449,3 +449,40 @@ def test_a_tracker_that_skips_frames_starts_the_cue_where_the_poses_motion_takes
     assert len(with_motion) == 38
     assert registered[0] >= 32 and registered[0] >= registered[1] + 5, registered
     assert seen[0] >= seen[1] + 5, seen
+
+
+@pytest.fixture(scope='module')
+def turned_under_cover(tmp_path_factory):
+    """A recording of the tuning split: a loop of 14 points hidden for 1.5 s while the
+    camera turns round a curved organ, on breathing tissue."""
+    from overlay_nodes.evaluation.suite import SPLITS, suite_spec
+    from overlay_nodes.synthetic.surgery import make_surgery
+    assert 17 in SPLITS['A']
+    spec = suite_spec(17)
+    return make_surgery(tmp_path_factory.mktemp('turned'), spec), spec.cover_cue_s
+
+
+def _back(rows, cover_end_s: float) -> int:
+    """Frames from the cover's end to the first REGISTERED pose within 5 mm."""
+    after = [r for r in rows if r[0] >= cover_end_s]
+    return next((k for k, (_, _, _, tre, r) in enumerate(after)
+                 if r.state == RegistrationState.REGISTERED and tre is not None and tre <= 5),
+                len(after))
+
+
+def test_the_cue_is_found_again_through_its_tangent_planes(turned_under_cover, monkeypatch):
+    """When the cover leaves, the view has turned: the key frame warped by one homography
+    of the whole cue no longer looks like the organ around most of its points, and fewer
+    than half are found again while the features' pose is right (the pose is doubted).
+    Each point warped through the model's tangent plane at it is found again: the cue
+    leads within 3 frames of the cover's end, with the pose as accurate as before."""
+    (bag, case_path), cover = turned_under_cover
+    rows = _replay(bag, case_path, SurfaceSettings())
+    # The control: the cue's one homography only.
+    monkeypatch.setattr(TrackingSession, '_local_warps', lambda self, T: None)
+    control = _replay(bag, case_path, SurfaceSettings())
+    backs = [_back(run, cover[1]) for run in (rows, control)]
+    assert backs[0] <= 3 and backs[1] >= 10, backs
+    posed = [r[3] for r in rows if r[3] is not None]
+    assert len(posed) >= 0.98 * len(rows) and np.median(posed) < 2.0
+    assert not [r for r in rows if r[4].state == RegistrationState.REGISTERED and r[3] > 5]
