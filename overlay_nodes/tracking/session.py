@@ -134,7 +134,7 @@ class TrackingSession:
         self._beside_in = 0        # well-tracked frames until the features are tracked too
         self._cue_led = 0          # frames in a row the cue gave the pose on its own
         self._cue_frames: tuple[np.ndarray, np.ndarray] | None = None   # 3D points, normals
-        self._cue_seen = True      # at least half the cue was tracked on the last frame
+        self._cue_seen = True      # the cue was well seen on the last frame (well_seen)
         # The features' pose into the cue's, in the model frame (see _track_both); None
         # while the cue gives the pose, or when the two were never compared.
         self.correction: np.ndarray | None = None

@@ -214,10 +214,11 @@ class KeypointTracker:
         pose's constant velocity), where Lucas-Kanade starts from; without it, from the
         last positions. ``local_H`` (K, 3, 3): for each cue point, the key frame into this
         frame by the pose behind ``hint_H``, through the organ's tangent plane at that
-        point; a point that the key frame warped by ``hint_H`` does not confirm is also
-        refined against the key frame warped by its own, and the better correlated result
-        kept (a curved organ seen from a turned view is warped unevenly: one homography of
-        the whole cue predicts the texture poorly away from the cue's middle)."""
+        point; in every refinement against the key frame this frame, a cue point that the
+        key frame so warped does not confirm is also refined against the key frame warped
+        by its own, and the better correlated result kept (a curved organ seen from a
+        turned view is warped unevenly: one homography of the whole cue predicts the
+        texture poorly away from the cue's middle)."""
         if not self.initialised:
             raise TrackingError('tracker is not initialised (no key frame yet)')
         _check_gray(gray)

@@ -475,7 +475,8 @@ def test_the_cue_is_found_again_through_its_tangent_planes(turned_under_cover, m
     of the whole cue no longer looks like the organ around most of its points, and fewer
     than half are found again while the features' pose is right (the pose is doubted).
     Each point warped through the model's tangent plane at it is found again: the cue
-    leads within 3 frames of the cover's end, with the pose as accurate as before."""
+    leads within 3 frames of the cover's end (the control, one homography only: 10 frames
+    or more), and the pose stays accurate."""
     (bag, case_path), cover = turned_under_cover
     rows = _replay(bag, case_path, SurfaceSettings())
     # The control: the cue's one homography only.
