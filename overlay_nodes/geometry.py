@@ -241,6 +241,8 @@ def project_points(camera: CameraModel, T_cam_model: np.ndarray,
             xy = p_cam[:, :2] / depth[:, None]
         uv = xy @ camera.K[:2, :2].T + camera.K[:2, 2]
         return uv, depth
+    if not len(depth):                # OpenCV returns no array for no points
+        return np.zeros((0, 2)), depth
     rvec, tvec = rvec_tvec_from_pose(T_cam_model)
     uv, _ = cv2.projectPoints(np.asarray(points_model, dtype=np.float64).reshape(-1, 1, 3),
                               rvec, tvec, camera.K, camera.dist)

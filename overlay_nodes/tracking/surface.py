@@ -36,6 +36,7 @@ from ..registration.frames import JUMP_RADIUS_M
 from .reacquire import roi
 from .tracker import _ncc, at_detail, highpass, homography_scale
 from .surroundings import described, surroundings_view
+from .novel_views import NovelViews, novel_views
 from .views import DESCRIPTORS, Describer, ModelSurface, ReferenceView, make_view, match_views
 
 __all__ = ['SurfaceSettings', 'SurfaceResult', 'SurfaceTracker', 'predict_pose', 'fit_pose']
@@ -89,6 +90,8 @@ class SurfaceSettings:
     view_descriptor_height_px: int = 180  # ... and on a reference view (finer: see design)
     redetect_verify_inliers: int = 8  # fewer than redetect_inliers: the corners verify
     match_ratio: float = 0.8       # Lowe's ratio test of a descriptor match
+    novel_views: bool = True       # re-detection matches the key frame re-rendered from
+                                   # virtual cameras around it too (novel_views.py)
 
     def __post_init__(self):
         if self.features < 0 or self.beside_every < 0 or self.min_inliers < 6 or \
@@ -228,6 +231,9 @@ class SurfaceTracker:
         self._executor: ThreadPoolExecutor | None = None
         self._pending: Future | None = None   # a view being made
         self._redetecting: Future | None = None   # a re-detection running
+        self._novel: Future | None = None     # the key frame's novel views, being made
+        self._novel_key = None                 # ... from (key frame, pose), until needed
+        self.novel_error: str | None = None    # why they could not be made
         self._placed = False                   # the features were placed by a pose
         self._checking: np.ndarray | None = None   # the pose a re-detection checks
         self._lost = False                     # the last frame tracked gave no pose
@@ -267,7 +273,20 @@ class SurfaceTracker:
         self.poses = [(int(stamp_ns), np.asarray(T_cam_model, np.float64))]
         self._since_added = 0
         self._pending = self._redetecting = None
+        self._novel = None
+        self._novel_key = (raw.copy(), self.poses[0][1]) if self.settings.novel_views else None
         return True
+
+    def _make_novel_views(self) -> None:
+        """Start making the key frame's novel views (once, in the helper thread) the first
+        time a re-detection is wanted: they cost the helper seconds of work, which a stream
+        whose organ is never lost need not spend, and which beside the first frames after
+        a start held them up. The re-detection that wanted them runs before, without."""
+        if self._novel_key is not None:
+            raw, T = self._novel_key
+            self._novel_key = None
+            self._novel = self._pool().submit(novel_views, raw, T, self.camera, self.surface,
+                                              self.settings)
 
     def _view(self, bank, gray, raw, T) -> ReferenceView | None:
         """A reference view (in the helper thread) at the pose the bank gives the frame:
@@ -356,8 +375,9 @@ class SurfaceTracker:
             # carried into the frame it is ready on (_take_redetection).
             if self._redetecting is None:
                 self._redetecting = self._pool().submit(
-                    self._redetect_at, tuple(self.bank), raw.copy(), gray.copy(),
+                    self._redetect_at, self._searched(), raw.copy(), gray.copy(),
                     int(stamp_ns))
+                self._make_novel_views()
             return SurfaceResult(np.zeros((0, 2)), np.zeros((0, 3)), None)
         self._prev = gray
         self.poses = (self.poses + [(int(stamp_ns), T)])[-2:]
@@ -371,7 +391,9 @@ class SurfaceTracker:
             # never found again. The bank checks it.
             self._checking, self._since_check = T, 0
             self._redetecting = self._pool().submit(
-                self._redetect_at, tuple(self.bank), raw.copy(), gray.copy(), int(stamp_ns))
+                self._redetect_at, self._searched(), raw.copy(), gray.copy(), int(stamp_ns),
+                True)
+            self._make_novel_views()
         return result
 
     def _tracked(self, gray: np.ndarray, T: np.ndarray, pixels: np.ndarray, ok: np.ndarray,
@@ -429,29 +451,51 @@ class SurfaceTracker:
         self._placed = False
         return T, pixels, ok, inliers
 
-    def _redetect_at(self, bank, raw: np.ndarray, gray: np.ndarray, stamp_ns: int):
-        """The pose of one frame found against ``bank`` (in the helper thread), with that
-        frame (prepared) and its stamp, or None."""
-        T = self._redetect(raw, gray, bank)
-        return None if T is None else (T, gray, stamp_ns)
+    def _searched(self) -> tuple:
+        """What a re-detection searches: the bank as it is now, and the future of the key
+        frame's novel views once started (done before a re-detection submitted after it
+        runs: one helper thread), else None."""
+        return tuple(self.bank), self._novel
+
+    def _redetect_at(self, searched, raw: np.ndarray, gray: np.ndarray, stamp_ns: int,
+                     checking: bool = False):
+        """The pose of one frame found against ``searched`` (:meth:`_searched`, in the
+        helper thread), with that frame (prepared), its stamp and a view of it, or None.
+        The view (None when not made, and never for ``checking``, a check of a pose the
+        surroundings carry) is of a frame found turned at least ``bank_turn_deg`` from
+        every view of the bank (by the novel views, or by a view it is turned from): the
+        features that follow it then start from this frame's own texture, not from a view
+        turned far from it, which they would not match. Novel views that could not be
+        made are left out (``novel_error`` says why)."""
+        bank, novel = searched
+        if novel is not None and novel.exception() is not None:
+            self.novel_error, novel = repr(novel.exception()), None
+        T = self._redetect(raw, gray, bank, None if novel is None else novel.result())
+        if T is None:
+            return None
+        far = not checking and \
+            min(v.turned_from(T) for v in bank) >= self.settings.bank_turn_deg
+        return T, gray, stamp_ns, self._made(gray, raw, T, self._describe_view) if far else None
 
     def _take_redetection(self) -> bool:
         """A re-detection that is ready replaces the lost features: they are placed on
         its frame by its pose and followed from that frame into the next as if it had
         been the previous one; one that checked a pose the surroundings carried moves
-        that pose instead (:meth:`_take_check`). True when one did."""
+        that pose instead (:meth:`_take_check`). A view made of its frame joins the bank
+        first. True when one did."""
         if self._redetecting is None or not self._redetecting.done():
             return False
         found, self._redetecting = self._redetecting.result(), None
         checked, self._checking = self._checking, None
         if found is None:
             return False
-        T, gray, stamp = found
+        T, gray, stamp, view = found
         if checked is not None and not self._lost:
             return self._take_check(checked, T)
         # A pose found since (the cue came back) is newer than the re-detection's frame.
         if self.poses and self.poses[-1][0] > stamp:
             return False
+        self._join(view, T)
         self._reseed(T)
         self._prev, self._placed = gray, True
         self.poses = [(stamp, T)]
@@ -629,9 +673,11 @@ class SurfaceTracker:
             return None, np.zeros(m, bool)
         return T, agree
 
-    def _redetect(self, raw: np.ndarray, gray: np.ndarray, bank) -> np.ndarray | None:
+    def _redetect(self, raw: np.ndarray, gray: np.ndarray, bank,
+                  novel: NovelViews | None = None) -> np.ndarray | None:
         """The pose on which the most descriptor matches of ``raw`` (``gray``
-        prepared) against one view of ``bank`` (reference views) agree, or None. Fewer
+        prepared) against one view of ``bank`` (reference views), or against the key
+        frame's ``novel`` views pooled, agree, or None. Fewer
         than ``redetect_inliers`` but at least ``redetect_verify_inliers`` count when
         the bank's corners, matched from where that pose puts them, agree on it: on
         smooth tissue a right pose often has few descriptor matches, and a wrong one
@@ -640,13 +686,18 @@ class SurfaceTracker:
         describe = self._describe_helper
         threshold = describe.ransac_px(2 * s.ransac_px)
         best, most = None, s.redetect_verify_inliers - 1
-        for points, pixels in match_views(raw, bank, s, describe):
+        described = describe.describe(raw)
+        candidates = [(*m, None) for m in match_views(raw, bank, s, describe, described)]
+        if novel is not None:
+            candidates.append((*novel.match(*described, s.match_ratio), novel.reaches))
+        for points, pixels, plausible in candidates:
             if len(points) <= most:
                 continue
             found = _ransac_pose(np.ascontiguousarray(points), np.ascontiguousarray(pixels),
                                  self.camera, None, threshold, iterations=500,
                                  min_inliers=most + 1)
-            if found is not None and found[0][2, 3] > 0:
+            if found is not None and found[0][2, 3] > 0 and \
+                    (plausible is None or plausible(found[0])):
                 best, most = found[0], len(found[1])
         if best is None or most >= s.redetect_inliers:
             return best

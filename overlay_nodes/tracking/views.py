@@ -130,7 +130,7 @@ class Describer:
             self.detector, norm = cv2.SIFT_create(n), cv2.NORM_L2
         else:
             self.detector, norm = cv2.ORB_create(n), cv2.NORM_HAMMING
-        self.matcher = cv2.BFMatcher(norm)
+        self.norm, self.matcher = norm, cv2.BFMatcher(norm)
         self.clahe = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8))
 
     def _scaled(self, image: np.ndarray, interpolation) -> np.ndarray:
@@ -185,15 +185,16 @@ def make_view(gray: np.ndarray, raw: np.ndarray, camera: CameraModel, T_cam_mode
                          _model_points(camera, T_cam_model, depth, described), descriptors)
 
 
-def match_views(raw: np.ndarray, views, settings,
-                describer: Describer) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Descriptor matches of the frame ``raw`` (as it came) against each view that pass
-    the ratio test: per view, ``(model points (N, 3), pixels (N, 2))``.
+def match_views(raw: np.ndarray, views, settings, describer: Describer,
+                described=None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Descriptor matches of the frame ``raw`` (as it came; or its ``described``
+    ``(pixels, descriptors)`` when already described) against each view that pass the
+    ratio test: per view, ``(model points (N, 3), pixels (N, 2))``.
 
     Each view's model points come from its own pose, whose error differs from view to
     view: matches are verified per view, not pooled.
     """
-    pixels, descriptors = describer.describe(raw)
+    pixels, descriptors = describer.describe(raw) if described is None else described
     none = (np.zeros((0, 3)), np.zeros((0, 2)))
     if descriptors is None or not len(pixels):
         return [none for _ in views]
