@@ -279,9 +279,9 @@ class SurfaceTracker:
 
     def _make_novel_views(self) -> None:
         """Start making the key frame's novel views (once, in the helper thread) the first
-        time a re-detection is wanted: they cost the helper seconds of work, which a stream
-        whose organ is never lost need not spend, and which beside the first frames after
-        a start held them up. The re-detection that wanted them runs before, without."""
+        time the bank alone did not find a frame: they cost the helper seconds of work,
+        which a stream whose organ the bank finds need not spend, and which beside the
+        frames of a busy graph held them up."""
         if self._novel_key is not None:
             raw, T = self._novel_key
             self._novel_key = None
@@ -377,7 +377,6 @@ class SurfaceTracker:
                 self._redetecting = self._pool().submit(
                     self._redetect_at, self._searched(), raw.copy(), gray.copy(),
                     int(stamp_ns))
-                self._make_novel_views()
             return SurfaceResult(np.zeros((0, 2)), np.zeros((0, 3)), None)
         self._prev = gray
         self.poses = (self.poses + [(int(stamp_ns), T)])[-2:]
@@ -393,7 +392,6 @@ class SurfaceTracker:
             self._redetecting = self._pool().submit(
                 self._redetect_at, self._searched(), raw.copy(), gray.copy(), int(stamp_ns),
                 True)
-            self._make_novel_views()
         return result
 
     def _tracked(self, gray: np.ndarray, T: np.ndarray, pixels: np.ndarray, ok: np.ndarray,
@@ -482,12 +480,13 @@ class SurfaceTracker:
         its frame by its pose and followed from that frame into the next as if it had
         been the previous one; one that checked a pose the surroundings carried moves
         that pose instead (:meth:`_take_check`). A view made of its frame joins the bank
-        first. True when one did."""
+        first; one that found nothing starts the novel views. True when one did."""
         if self._redetecting is None or not self._redetecting.done():
             return False
         found, self._redetecting = self._redetecting.result(), None
         checked, self._checking = self._checking, None
         if found is None:
+            self._make_novel_views()
             return False
         T, gray, stamp, view = found
         if checked is not None and not self._lost:
