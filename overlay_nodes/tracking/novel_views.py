@@ -19,6 +19,7 @@ Convention: pixels ``(u, v)``; poses ``T_cam_model`` in metres; images grey uint
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import cv2
@@ -48,7 +49,7 @@ class NovelView:
 
     T_cam_model: np.ndarray        # the virtual camera's pose
     described_points: np.ndarray   # (K, 3) model points of the key points
-    descriptors: np.ndarray | None  # (K, D): the Describer's
+    descriptors: np.ndarray        # (K, D): the Describer's
 
 
 class NovelViews:
@@ -140,12 +141,8 @@ def novel_poses(T_key: np.ndarray, centre_model: np.ndarray) -> list[np.ndarray]
 def _virtual_camera(camera: CameraModel, rows: int) -> CameraModel:
     """The camera without its lens, scaled to at most ``rows`` rows: the views are
     described at ``rows``, and a finer render costs without adding key points."""
-    s = min(1.0, rows / camera.height)
-    K = camera.K.copy()
-    K[:2, :2] *= s
-    K[:2, 2] = (K[:2, 2] + 0.5) * s - 0.5
-    return CameraModel(K, np.zeros(5), max(1, round(camera.width * s)),
-                       max(1, round(camera.height * s)))
+    return dataclasses.replace(camera.scaled(min(1.0, rows / camera.height)),
+                               dist=np.zeros(5))
 
 
 def rerender(key_raw: np.ndarray, key_depth: np.ndarray, T_key: np.ndarray,

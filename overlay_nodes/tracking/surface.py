@@ -233,7 +233,6 @@ class SurfaceTracker:
         self._redetecting: Future | None = None   # a re-detection running
         self._novel: Future | None = None     # the key frame's novel views, being made
         self._novel_key = None                 # ... from (key frame, pose), until needed
-        self.novel_error: str | None = None    # why they could not be made
         self._placed = False                   # the features were placed by a pose
         self._checking: np.ndarray | None = None   # the pose a re-detection checks
         self._lost = False                     # the last frame tracked gave no pose
@@ -464,10 +463,10 @@ class SurfaceTracker:
         every view of the bank (by the novel views, or by a view it is turned from): the
         features that follow it then start from this frame's own texture, not from a view
         turned far from it, which they would not match. Novel views that could not be
-        made are left out (``novel_error`` says why)."""
+        made are left out (the job keeps its exception)."""
         bank, novel = searched
         if novel is not None and novel.exception() is not None:
-            self.novel_error, novel = repr(novel.exception()), None
+            novel = None
         T = self._redetect(raw, gray, bank, None if novel is None else novel.result())
         if T is None:
             return None
