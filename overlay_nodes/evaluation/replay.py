@@ -57,10 +57,8 @@ class Replay:
         """``(stamp ns, tracking outcome, registration result)`` of every ``every``-th
         frame in turn (the others skipped, as by a tracker behind its stream): tracked,
         its features' helper work settled, and registered (:meth:`register`)."""
-        for k, (stamp, gray) in enumerate(self.frames()):
-            if k % every:
-                continue
-            outcome = self.session.process(gray, stamp)
+        for stamp, msg in list(zip(self.stamps, self.images))[::every]:
+            outcome = self.session.process(frame_to_gray(msg), stamp)
             self.session.settle()
             yield stamp, outcome, self.register(stamp, outcome)
 

@@ -261,6 +261,7 @@ class TrackingSession:
         self._refine_from(self.cached_key)
         self.cached_key = None
         result = self.tracker.track(gray, self._hint(seen))
+        self._cue_seen = well_seen(int(result.visible.sum()), len(result.visible))
         return result, (f'resumed: {int(result.visible.sum())}/{len(result.visible)} '
                         'key points found again')
 
@@ -346,7 +347,8 @@ class TrackingSession:
                 self._seeded(tracker, job.result())
             return
         frame, stamp = self.surface_key
-        tracker = SurfaceTracker(self.model_surface, self.wcam, self.surface_settings)
+        tracker = SurfaceTracker(self.model_surface, self.wcam, self.surface_settings,
+                                 warn=self.warn)
         args = (self.work.frame(frame), stamp, self.case.keyframe_T_cam_model)
         if beside:
             self._seeding = (tracker, tracker.beside(tracker.start, *args))

@@ -23,6 +23,7 @@ Convention: pixels ``(u, v)``; ``T_cam_model`` and model points in metres; stamp
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -212,11 +213,15 @@ class SurfaceTracker:
         surface: the model's surface.
         camera: the camera of every frame.
         settings: options.
+        warn: called (on the frames' thread) with a message when a part of the
+            re-detection cannot be had and it goes on without it.
     """
 
     def __init__(self, surface: ModelSurface, camera: CameraModel,
-                 settings: SurfaceSettings = SurfaceSettings()):
+                 settings: SurfaceSettings = SurfaceSettings(), *,
+                 warn: Callable[[str], None] = lambda message: None):
         self.surface, self.camera, self.settings = surface, camera, settings
+        self.warn = warn
         self._lk = dict(winSize=(settings.win_size,) * 2, maxLevel=settings.max_level,
                         criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
         self.bank: list[ReferenceView] = []
@@ -463,7 +468,7 @@ class SurfaceTracker:
         every view of the bank (by the novel views, or by a view it is turned from): the
         features that follow it then start from this frame's own texture, not from a view
         turned far from it, which they would not match. Novel views that could not be
-        made are left out (the job keeps its exception)."""
+        made are left out (:meth:`_take_redetection` says so)."""
         bank, novel = searched
         if novel is not None and novel.exception() is not None:
             novel = None
@@ -483,6 +488,11 @@ class SurfaceTracker:
         if self._redetecting is None or not self._redetecting.done():
             return False
         found, self._redetecting = self._redetecting.result(), None
+        if self._novel is not None and self._novel.done() and \
+                self._novel.exception() is not None:
+            self.warn('the organ is searched for against the real views only: the key '
+                      f'frame\'s novel views could not be made ({self._novel.exception()})')
+            self._novel = None
         checked, self._checking = self._checking, None
         if found is None:
             self._make_novel_views()

@@ -143,6 +143,14 @@ def test_a_frame_far_from_every_view_is_found_by_the_novel_views(turned_and_near
     assert tracker._take_redetection()
     assert tracker.bank[-1] is view and len(tracker.bank) == 2
     assert tracker._owners[0] is view
+    # Novel views that could not be made are said once, and searched no more.
+    said, failed, nothing = [], Future(), Future()
+    failed.set_exception(MemoryError('no memory for the views'))
+    nothing.set_result(None)
+    tracker.warn, tracker._novel, tracker._redetecting = said.append, failed, nothing
+    assert not tracker._take_redetection()
+    assert tracker._searched()[1] is None
+    assert len(said) == 1 and 'novel views could not be made (no memory' in said[0], said
 
 
 def test_a_virtual_camera_that_sees_no_model_gives_no_view(bundled):
