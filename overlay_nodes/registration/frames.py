@@ -9,7 +9,7 @@ import numpy as np
 
 from ..errors import RegistrationError
 from ..geometry import (CameraModel, invert_pose, polyline_arc, pose_distance,
-                        pose_spread_m)
+                        pose_spread_m, project_points)
 from ..tracking.tracker import draw_cue_mask
 from .pnp import WELL_TRACKED_RMS_PX, PnPResult, PnPSettings, solve_pnp, well_seen
 
@@ -164,6 +164,22 @@ class PnPRegistrar:
         self._offset_age = 0
         return res
 
+    def _cue_confirms(self, obj, img, camera: CameraModel, T: np.ndarray) -> bool:
+        """Whether the cue points seen (``obj`` model, ``img`` pixels) confirm the
+        features' pose ``T``: at least ``confirm_cue_points`` of them, each within
+        ``confirm_cue_mm`` (at its depth) of where ``T`` puts it.
+
+        The tracker finds a point of a weak cue only where its texture matches the key
+        frame's near where the features' pose predicts it; points found there are the
+        user's own marks agreeing with that pose."""
+        if len(obj) < self.settings.confirm_cue_points:
+            return False
+        projected, depth = project_points(camera, T, obj)
+        if np.any(depth <= 0):
+            return False
+        off_m = np.linalg.norm((projected - img) / np.diag(camera.K)[:2], axis=1) * depth
+        return bool(np.all(off_m <= self.settings.confirm_cue_mm * 1e-3))
+
     def _carried(self, res: PnPResult, *, seen: bool) -> PnPResult:
         """``res`` (the cue's pose, or a hidden cue's from features placed in the cue's
         frame) moved by the offset last measured beside the cue, while it holds: for
@@ -254,10 +270,13 @@ class PnPRegistrar:
         loose = spread > self.doubt_spread_m
         # Without the cue the pose is the features' alone: they cover a wide area of the
         # model, where a hand alignment that is off (or a model that does not fit the
-        # tissue) shows as the view turns. Such a pose is drawn, doubted.
+        # tissue) shows as the view turns. Such a pose is drawn, doubted, unless the part
+        # of the cue that is seen confirms it.
         cue_short = inliers < max(4, n / 2)
-        cue_hidden = cue_short and feature_inliers >= self.settings.min_feature_inliers
-        few = res.rms_px > self.degraded_rms_px or (cue_short and not cue_hidden)
+        from_features = cue_short and feature_inliers >= self.settings.min_feature_inliers
+        confirmed = from_features and self._cue_confirms(obj, img, camera, res.T_cam_model)
+        cue_hidden = from_features and not confirmed
+        few = res.rms_px > self.degraded_rms_px or (cue_short and not from_features)
         ambiguous = res.num_candidates > 1 and res.margin < self.settings.ambiguity_ratio
         share = (inliers + feature_inliers) / (n + m)
         confidence = share * float(np.clip(1 - res.rms_px / self.settings.max_rms_px, 0, 1)) \
@@ -267,6 +286,9 @@ class PnPRegistrar:
             else []
         if cue_hidden:
             messages.append(f'cue hidden: pose from {feature_inliers} surface features')
+        elif confirmed:
+            messages.append(f'cue partly seen: {k} of its points confirm the pose of '
+                            f'{feature_inliers} surface features')
         if loose:
             messages.append(f'pose poorly constrained: {spread * 1e3:.1f} mm at 1 px')
         messages += [jump_message] if jump_message else []

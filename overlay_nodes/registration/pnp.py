@@ -53,6 +53,10 @@ class PnPSettings:
                                      # (0: they do not; tracker surface.beside_every sends them)
     carry_frames: int = 15           # the cue's offset from the features holds this long
     min_feature_inliers: int = 20    # this many agreeing features pose a hidden cue
+    # A features' pose is REGISTERED, not doubted, when this many of the cue's points are
+    # seen, each within confirm_cue_mm of where the pose puts it.
+    confirm_cue_points: int = 2
+    confirm_cue_mm: float = 1.5
     # How well the points pin the pose down (geometry.pose_spread_m, at 1 px): a cue that
     # spreads more than join_spread_mm is solved with the surface features when there are
     # any, and a pose that spreads more than doubt_spread_mm is doubted.
@@ -67,10 +71,12 @@ class PnPSettings:
         if not self.ransac_threshold_px > 0 or not self.max_rms_px > 0:
             raise RegistrationError('PnP thresholds must be positive')
         if self.cue_weight < 1 or self.seen_cue_weight < 0 or self.carry_frames < 0 or \
-                self.min_feature_inliers < 4 or \
+                self.min_feature_inliers < 4 or self.confirm_cue_points < 1 or \
+                not self.confirm_cue_mm >= 0 or \
                 not 0 < self.join_spread_mm <= self.doubt_spread_mm:
             raise RegistrationError('cue_weight >= 1, seen_cue_weight and carry_frames >= 0, '
-                                    'min_feature_inliers >= 4 and '
+                                    'min_feature_inliers >= 4, confirm_cue_points >= 1, '
+                                    'confirm_cue_mm >= 0 and '
                                     '0 < join_spread_mm <= doubt_spread_mm are required')
 
 

@@ -255,3 +255,32 @@ def test_features_beside_a_seen_cue_join_it_and_their_offset_is_carried():
     carried = [registrar.register(uv, seen, CAM) for _ in range(3)]
     np.testing.assert_allclose(carried[1].T_cam_model, joined.T_cam_model, atol=1e-9)
     np.testing.assert_allclose(carried[2].T_cam_model, alone.T_cam_model, atol=1e-9)
+
+
+def test_a_features_pose_is_registered_where_the_seen_part_of_the_cue_confirms_it():
+    """With less than half the cue seen, the surface features give the pose; it is shown
+    REGISTERED when two or more of the cue's points are seen within ``confirm_cue_mm`` of
+    where it puts them, and doubted ("cue hidden") with one, or with one of them off."""
+    cue = _cue(8, radius=0.01, bulge=0.001)
+    T = pose_from_rvec_tvec([0.25, -0.15, 0.05], [0.003, -0.002, 0.1])
+    surface = np.random.default_rng(4).uniform(-0.02, 0.02, (60, 3)) * [1, 1, 0.3]
+    feature_px = project_points(CAM, T, surface)[0]
+    uv, depth = project_points(CAM, T, cue)
+
+    def register(seen, shifted_mm=0.0):
+        points = uv.copy()
+        points[np.flatnonzero(seen)[0], 0] += shifted_mm * 1e-3 * CAM.K[0, 0] / depth[0]
+        return PnPRegistrar(cue, T).register(points, seen, CAM, (feature_px, surface))
+
+    two = np.zeros(8, bool)
+    two[[0, 3]] = True
+    confirmed = register(two)
+    assert confirmed.state == RegistrationState.REGISTERED, confirmed.message
+    assert 'cue partly seen: 2 of its points confirm' in confirmed.message
+    assert confirmed.num_feature_inliers == 60
+    np.testing.assert_allclose(confirmed.T_cam_model, T, atol=1e-6)
+    assert register(two, shifted_mm=1.0).state == RegistrationState.REGISTERED
+    for result in (register(two, shifted_mm=2.5), register(np.eye(8, dtype=bool)[0])):
+        assert result.state == RegistrationState.DEGRADED, result.message
+        assert 'cue hidden: pose from 60 surface features' in result.message
+        np.testing.assert_allclose(result.T_cam_model, T, atol=1e-6)
