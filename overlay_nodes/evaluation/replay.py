@@ -6,6 +6,7 @@ run is ``overlay-launch``.
 """
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -57,7 +58,7 @@ class Replay:
         """``(stamp ns, tracking outcome, registration result)`` of every ``every``-th
         frame in turn (the others skipped, as by a tracker behind its stream): tracked,
         its features' helper work settled, and registered (:meth:`register`)."""
-        for stamp, msg in list(zip(self.stamps, self.images))[::every]:
+        for stamp, msg in itertools.islice(zip(self.stamps, self.images), 0, None, every):
             outcome = self.session.process(frame_to_gray(msg), stamp)
             self.session.settle()
             yield stamp, outcome, self.register(stamp, outcome)

@@ -31,11 +31,14 @@ from .common import (declare_node_settings, image_msg, msg_class, raw_image, ros
 from .diagnostics import OK, WARN, NodeDiagnostics
 
 DIAG = graph.DIAG
+WARN_PERIOD_S = 5.0     # the same tracking warning is logged at most this often
+WARNINGS_KEPT = 64      # distinct warnings remembered for that (then forgotten at once)
 
 
 class TrackerNode(Node):
     def __init__(self, **kwargs):
         super().__init__('tracker', **kwargs)
+        self._warned: dict[str, float] = {}     # message -> when it was last logged
         node, tracking, surface, self.camera_settings = declare_node_settings(self, 'tracker')
         self.frames = graph.image_topic(node.image_transport)
         # The endpoints come first, so that the graph discovers them while the node loads
@@ -60,7 +63,7 @@ class TrackerNode(Node):
         self.session = TrackingSession(
             self.case, tracking, keyframe_stamp_ns=node.keyframe_stamp_ns,
             min_points=node.min_points, state_dir=node.state_dir, surface=surface,
-            warn=lambda m: self.get_logger().warning(m, throttle_duration_sec=5.0))
+            warn=self._warn)
         warm_up()
         if self.session.from_key_image:
             self.get_logger().info(
@@ -72,6 +75,17 @@ class TrackerNode(Node):
                    if self.session.confident_T is not None else ''))
         self.get_logger().info(f'ready: {len(self.session.points_px)} key points in '
                                f'{len(self.case.cues)} cue(s)')
+
+    def _warn(self, message: str) -> None:
+        """A tracking session's warning: a new message at once, the same one again only
+        after WARN_PERIOD_S (some repeat on every frame while their cause lasts)."""
+        now = time.monotonic()
+        if now - self._warned.get(message, float('-inf')) < WARN_PERIOD_S:
+            return
+        if len(self._warned) >= WARNINGS_KEPT:
+            self._warned.clear()
+        self._warned[message] = now
+        self.get_logger().warning(message)
 
     def _subscribe_images(self) -> None:
         qos.camera_subscription(self, msg_class(self.frames.msgtype), self.frames.name,

@@ -118,8 +118,9 @@ class PnPRegistrar:
         points_3d: (N, 3) cue key points in the model frame (from the key frame's rays).
         keyframe_T_cam_model: the key frame's pose, the first frame's continuity prior.
         settings: PnP options.
-        degraded_rms_px: above this RMS (or with fewer than half the points as inliers) a
-            pose is reported DEGRADED rather than REGISTERED.
+        degraded_rms_px: above this RMS (or with fewer than half the points as inliers,
+            unless the surface features' pose is confirmed by the cue points seen) a pose
+            is reported DEGRADED rather than REGISTERED.
         max_jump_m: a pose that moved more than this from the previous one is DEGRADED.
         reject_jump_m: a pose that moved more than this is not shown (LOST) until a second
             frame confirms it.
@@ -165,19 +166,26 @@ class PnPRegistrar:
         return res
 
     def _cue_confirms(self, obj, img, camera: CameraModel, T: np.ndarray) -> bool:
-        """Whether the cue points seen (``obj`` model, ``img`` pixels) confirm the
-        features' pose ``T``: at least ``confirm_cue_points`` of them, each within
-        ``confirm_cue_mm`` (at its depth) of where ``T`` puts it.
+        """Whether the cue points seen (``obj`` model, ``img`` pixels) confirm the pose
+        shown ``T`` (the features', carried into the cue's frame): at least
+        ``confirm_cue_points`` of them, each within ``confirm_cue_mm`` (at its depth) of
+        where ``T`` puts it, whether or not RANSAC kept them (the two sets of model points
+        carry a hand alignment's error differently, by pixels).
 
-        The tracker finds a point of a weak cue only where its texture matches the key
-        frame's near where the features' pose predicts it; points found there are the
-        user's own marks agreeing with that pose."""
+        The tracker looks for a weak cue's points near where this pose predicts them and
+        keeps one only where it looks like the key frame there (correlation, forward-
+        backward check): not independent of the pose, but the user's own marks found at
+        it. How often that agreed with a wrong pose was measured on the tuning split (the
+        design notes)."""
         if len(obj) < self.settings.confirm_cue_points:
             return False
-        projected, depth = project_points(camera, T, obj)
+        # In ideal pixels (the lens taken off) a pixel offset over the focal length is a
+        # sideways distance at the point's depth.
+        projected, depth = project_points(camera.pinhole(), T, obj)
         if np.any(depth <= 0):
             return False
-        off_m = np.linalg.norm((projected - img) / np.diag(camera.K)[:2], axis=1) * depth
+        off = (projected - camera.ideal_pixels(img)) / np.diag(camera.K)[:2]
+        off_m = np.linalg.norm(off, axis=1) * depth
         return bool(np.all(off_m <= self.settings.confirm_cue_mm * 1e-3))
 
     def _carried(self, res: PnPResult, *, seen: bool) -> PnPResult:
@@ -204,7 +212,8 @@ class PnPRegistrar:
         (moved by the features' last difference from it) when there are none; with less,
         cue points and features are solved together, each cue point weighted
         ``cue_weight`` times, and enough agreeing features give a pose for the hidden
-        cue, reported DEGRADED.
+        cue, reported DEGRADED unless the cue points seen confirm it
+        (:meth:`_cue_confirms`).
         """
         n = len(self.points_3d)
         self.continuity.age += 1
@@ -287,8 +296,8 @@ class PnPRegistrar:
         if cue_hidden:
             messages.append(f'cue hidden: pose from {feature_inliers} surface features')
         elif confirmed:
-            messages.append(f'cue partly seen: {k} of its points confirm the pose of '
-                            f'{feature_inliers} surface features')
+            messages.append(f'{k} cue points seen where the pose of {feature_inliers} '
+                            'surface features puts them')
         if loose:
             messages.append(f'pose poorly constrained: {spread * 1e3:.1f} mm at 1 px')
         messages += [jump_message] if jump_message else []

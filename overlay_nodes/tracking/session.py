@@ -97,7 +97,8 @@ class TrackingSession:
         min_points: fewer visible points than this is LOST.
         state_dir: where a restart's state is kept ('' keeps nothing).
         surface: the surface features' options (:mod:`.surface`; ``features=0``: none).
-        warn: called with a message when the state cannot be kept or read.
+        warn: called with a message when the state cannot be kept or read, or a part
+            of the re-detection cannot be had.
     """
 
     def __init__(self, case: Case, settings: TrackerSettings, *, keyframe_stamp_ns: int = 0,

@@ -150,6 +150,8 @@ def test_a_frame_far_from_every_view_is_found_by_the_novel_views(turned_and_near
     tracker.warn, tracker._novel, tracker._redetecting = said.append, failed, nothing
     assert not tracker._take_redetection()
     assert tracker._searched()[1] is None
+    tracker._redetecting = nothing
+    assert not tracker._take_redetection()
     assert len(said) == 1 and 'novel views could not be made (no memory' in said[0], said
 
 

@@ -257,30 +257,35 @@ def test_features_beside_a_seen_cue_join_it_and_their_offset_is_carried():
     np.testing.assert_allclose(carried[2].T_cam_model, alone.T_cam_model, atol=1e-9)
 
 
-def test_a_features_pose_is_registered_where_the_seen_part_of_the_cue_confirms_it():
+@pytest.mark.parametrize('dist', [np.zeros(5), np.array([-0.35, 0.15, 0.0, 0.0, 0.0])],
+                         ids=['pinhole', 'lens'])
+def test_a_features_pose_is_registered_where_the_seen_part_of_the_cue_confirms_it(dist):
     """With less than half the cue seen, the surface features give the pose; it is shown
-    REGISTERED when two or more of the cue's points are seen within ``confirm_cue_mm`` of
-    where it puts them, and doubted ("cue hidden") with one, or with one of them off."""
+    REGISTERED when two or more of the cue's points are seen, each within ``confirm_cue_mm``
+    (1.5 mm, sideways at its depth) of where it puts them, and doubted ("cue hidden") with
+    one, or with one of them further off. Off the image's centre, behind a lens too."""
+    camera = CameraModel(CAM.K, dist, CAM.width, CAM.height)
     cue = _cue(8, radius=0.01, bulge=0.001)
-    T = pose_from_rvec_tvec([0.25, -0.15, 0.05], [0.003, -0.002, 0.1])
+    T = pose_from_rvec_tvec([0.25, -0.15, 0.05], [0.035, 0.02, 0.1])
     surface = np.random.default_rng(4).uniform(-0.02, 0.02, (60, 3)) * [1, 1, 0.3]
-    feature_px = project_points(CAM, T, surface)[0]
-    uv, depth = project_points(CAM, T, cue)
-
-    def register(seen, shifted_mm=0.0):
-        points = uv.copy()
-        points[np.flatnonzero(seen)[0], 0] += shifted_mm * 1e-3 * CAM.K[0, 0] / depth[0]
-        return PnPRegistrar(cue, T).register(points, seen, CAM, (feature_px, surface))
-
+    feature_px = project_points(camera, T, surface)[0]
     two = np.zeros(8, bool)
     two[[0, 3]] = True
+
+    def register(seen, shifted_mm=0.0):
+        moved = transform_points(T, cue)
+        moved[np.flatnonzero(seen)[0], 0] += shifted_mm * 1e-3     # sideways, in the camera
+        points = project_points(camera, np.eye(4), moved)[0]
+        return PnPRegistrar(cue, T).register(points, seen, camera, (feature_px, surface))
+
     confirmed = register(two)
     assert confirmed.state == RegistrationState.REGISTERED, confirmed.message
-    assert 'cue partly seen: 2 of its points confirm' in confirmed.message
+    assert '2 cue points seen where the pose of 60 surface features puts them' in \
+        confirmed.message
     assert confirmed.num_feature_inliers == 60
     np.testing.assert_allclose(confirmed.T_cam_model, T, atol=1e-6)
-    assert register(two, shifted_mm=1.0).state == RegistrationState.REGISTERED
-    for result in (register(two, shifted_mm=2.5), register(np.eye(8, dtype=bool)[0])):
+    assert register(two, shifted_mm=1.4).state == RegistrationState.REGISTERED
+    for result in (register(two, shifted_mm=1.6), register(np.eye(8, dtype=bool)[0])):
         assert result.state == RegistrationState.DEGRADED, result.message
         assert 'cue hidden: pose from 60 surface features' in result.message
         np.testing.assert_allclose(result.T_cam_model, T, atol=1e-6)
