@@ -503,7 +503,7 @@ class SurfaceTracker:
         # A pose found since (the cue came back) is newer than the re-detection's frame.
         if self.poses and self.poses[-1][0] > stamp:
             return False
-        self._join(view, T)
+        self._bank_add(view)      # _reseed then follows its corners: the view nearest T
         self._reseed(T)
         self._prev, self._placed = gray, True
         self.poses = [(stamp, T)]
@@ -746,14 +746,21 @@ class SurfaceTracker:
             self._executor = ThreadPoolExecutor(1, thread_name_prefix='views')
         return self._executor
 
-    def _join(self, view: ReferenceView | None, T: np.ndarray) -> None:
-        """A made view joins the bank; its corners come first among the features."""
+    def _bank_add(self, view: ReferenceView | None) -> bool:
+        """A made view with enough corners joins the bank (the oldest but the key frame
+        leaves a full one); True when it did."""
         s = self.settings
         if view is None or len(view.corners) < s.min_inliers:
-            return
+            return False
         self.bank.append(view)
         if len(self.bank) > s.bank_size:
-            del self.bank[1]          # the oldest view but the key frame
+            del self.bank[1]
+        return True
+
+    def _join(self, view: ReferenceView | None, T: np.ndarray) -> None:
+        """A made view joins the bank; its corners come first among the features."""
+        if not self._bank_add(view):
+            return
         groups = view.groups()
         points = np.vstack([g.corner_points for g in groups])
         pixels, _ = project_points(self.camera, T, points)
