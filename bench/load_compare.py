@@ -5,8 +5,10 @@ the composited overlay and this tree with the overlay layer (what ``overlay-cons
 --layer`` asks of the graph), one after the other, so that a slow period of the machine
 falls on all three. Every run is the load benchmark's (:mod:`overlay_nodes.launcher.load`,
 PnP) on the forth-and-back stream of the default surgery at that size; the other tree is
-put first on ``PYTHONPATH`` for its runs. Prints a table of latency p50 / p95 (overlays
-per second) and writes every run's figures.
+put first on ``PYTHONPATH`` for its runs, which run in its folder (a tree whose launcher
+predates the fork server's own folder would otherwise fork its nodes with the code of the
+folder it is run from). Prints a table of latency p50 / p95 (overlays per second) and
+writes every run's figures.
 
     git worktree add /tmp/main main
     python bench/load_compare.py --against /tmp/main --out out/compare
@@ -54,7 +56,7 @@ def main(argv=None) -> int:
         p.error('--against must name a checkout that holds overlay_nodes/')
     from overlay_nodes.errors import OverlayError
     from overlay_nodes.evaluation.load import make_load_bag
-    out = Path(a.out)
+    out = Path(a.out).resolve()
     try:
         bags = {size: make_load_bag(ROOT / 'bags/default/bag',
                                     ROOT / 'bags/default/case/case.yaml',
@@ -68,8 +70,9 @@ def main(argv=None) -> int:
     for round_ in range(1, a.rounds + 1):
         for size, (bag, case) in bags.items():
             for variant in VARIANTS:
-                env = dict(os.environ)
+                env, cwd = dict(os.environ), ROOT
                 if variant.startswith('against'):
+                    cwd = Path(a.against).resolve()
                     env['PYTHONPATH'] = os.pathsep.join(
                         [str(Path(a.against).resolve())]
                         + ([env['PYTHONPATH']] if env.get('PYTHONPATH') else []))
@@ -78,7 +81,7 @@ def main(argv=None) -> int:
                 run = subprocess.run(
                     [sys.executable, __file__, '--child', str(bag), str(case),
                      'layer' if variant.endswith('layer') else 'compressed',
-                     str(a.seconds), str(out / f'{name}.json')], env=env, cwd=ROOT)
+                     str(a.seconds), str(out / f'{name}.json')], env=env, cwd=cwd)
                 if run.returncode:
                     print(f'{name} failed (exit {run.returncode})', file=sys.stderr)
                     cell = 'failed'

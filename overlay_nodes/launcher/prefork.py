@@ -46,11 +46,23 @@ def start_fork_server(modules: list[str]):
     The server inherits this process's environment: the thread counts that numpy and torch
     read when imported must already be set here
     (:func:`overlay_nodes.launcher.processes.join_graph`).
+
+    It imports the code this process runs: the server's import path starts with its
+    working directory (it is started with ``python -c``, and this Python's server does not
+    take the caller's path), so it is started from the folder that holds this
+    ``overlay_nodes``; an ``overlay_nodes`` folder in the caller's directory (another
+    checkout) would otherwise be the graph's. Each node then works in the caller's
+    directory, as ``multiprocessing`` sets it in the child.
     """
     from multiprocessing import forkserver
     ctx = multiprocessing.get_context('forkserver')
     ctx.set_forkserver_preload(list(modules))      # no effect once the server runs
-    forkserver.ensure_running()
+    here = os.getcwd()
+    os.chdir(Path(__file__).resolve().parents[2])
+    try:
+        forkserver.ensure_running()
+    finally:
+        os.chdir(here)
     return ctx
 
 

@@ -37,3 +37,37 @@ def test_forked_node_runs_as_its_command_and_its_exit_is_seen(small_surgery, tmp
         node.kill()
     assert node.wait(10) == -signal.SIGKILL
     assert node.returncode == -signal.SIGKILL
+
+
+_FROM_ANOTHER_FOLDER = """
+import os, sys
+from overlay_nodes.launcher.prefork import start_fork_server
+os.chdir(sys.argv[1])               # holds another overlay_nodes, as another checkout would
+ctx = start_fork_server(['overlay_nodes.graph'])
+report = ("import os, overlay_nodes.graph as g; "
+          f"open({sys.argv[2]!r}, 'w').write(g.__file__ + chr(10) + os.getcwd())")
+child = ctx.Process(target=exec, args=(report,))
+child.start()
+child.join(60)
+sys.exit(child.exitcode)
+"""
+
+
+def test_the_fork_server_imports_the_launchers_code_not_the_working_folders(tmp_path):
+    """Started in a folder that holds another ``overlay_nodes`` (a second checkout), the
+    nodes still run the launcher's own code, and work in the caller's folder."""
+    import subprocess
+    import sys
+
+    import overlay_nodes
+    other = tmp_path / 'checkout'
+    (other / 'overlay_nodes').mkdir(parents=True)
+    (other / 'overlay_nodes' / '__init__.py').write_text('')
+    (other / 'overlay_nodes' / 'graph.py').write_text('')
+    report = tmp_path / 'report.txt'
+    run = subprocess.run([sys.executable, '-c', _FROM_ANOTHER_FOLDER, str(other), str(report)],
+                         capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert run.returncode == 0, run.stderr
+    module_file, cwd = report.read_text().splitlines()
+    assert Path(module_file).resolve().parent == Path(overlay_nodes.__file__).resolve().parent
+    assert Path(cwd).resolve() == other.resolve()
