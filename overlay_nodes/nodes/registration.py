@@ -51,9 +51,11 @@ class RegistrationNode(Node):
             from ..registration.silhouette import preload
             preload()
         # The silhouette methods' worker yields the cores to the display's stages when
-        # they are short (a third of their share), without being starved when they are not.
+        # they are short (a third of their share), without being starved when they are not;
+        # the whole process does (its main thread only hands frames over and says which
+        # were skipped), else the kernel's share per session would undo the thread's.
         self.worker = LatestWorker(self._register, lambda exc: self.get_logger().error(
-            f'frame skipped: {exc}', throttle_duration_sec=2.0), nice=5)
+            f'frame skipped: {exc}', throttle_duration_sec=2.0), nice=5, whole_process=True)
         self.pose_pub = self.create_publisher(PoseStamped, graph.POSE.name, qos.STATE)
         self.status_pub = self.create_publisher(RegistrationStatus, graph.STATUS.name,
                                                 qos.STATE)

@@ -26,14 +26,21 @@ class LatestWorker:
         on_error: called with the exception of a failed item.
         nice: added to the thread's scheduling niceness (Linux), so that a long
             computation yields the cores to the stages a display waits on.
+        whole_process: also give the process's own scheduling group that niceness, where
+            the process leads its session (a node the launcher starts): Linux shares the
+            cores between such groups (autogroups) before a thread's niceness counts within
+            one, so the thread's alone does not yield to the other nodes' processes. For a
+            process whose other threads do nothing the display waits long on.
         setup: called first in the worker's thread (items submitted meanwhile wait, the
             newest only); an exception goes to ``on_error``.
     """
 
     def __init__(self, process: Callable[[Any], None],
                  on_error: Callable[[Exception], None] = lambda exc: None, *,
-                 nice: int = 0, setup: Callable[[], None] | None = None):
+                 nice: int = 0, whole_process: bool = False,
+                 setup: Callable[[], None] | None = None):
         self._process, self._on_error, self._nice = process, on_error, nice
+        self._whole_process = whole_process
         self._setup = setup
         self._mailbox: Any = None
         self._wake = threading.Condition()
@@ -56,6 +63,8 @@ class LatestWorker:
                                os.getpriority(os.PRIO_PROCESS, 0) + self._nice)
             except (OSError, AttributeError):
                 pass
+            if self._whole_process:
+                _nice_own_autogroup(self._nice)
         if self._setup is not None:
             try:
                 self._setup()
@@ -70,3 +79,18 @@ class LatestWorker:
                 self._process(item)
             except Exception as exc:  # noqa: BLE001 (a bad item must not end the worker)
                 self._on_error(exc)
+
+
+def _nice_own_autogroup(nice: int) -> None:
+    """Raise the niceness of the process's autogroup (Linux), only where the group is its
+    own: a process that does not lead its session shares its group with the session's
+    others (a terminal's shell and what else runs from it), which must not slow down."""
+    if os.getsid(0) != os.getpid():
+        return
+    try:
+        with open('/proc/self/autogroup') as f:     # "/autogroup-N nice K"
+            current = int(f.read().split()[-1])
+        with open('/proc/self/autogroup', 'w') as f:
+            f.write(str(max(current, nice)))
+    except (OSError, ValueError, IndexError):       # no autogroups here: nothing to do
+        pass

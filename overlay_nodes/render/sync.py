@@ -15,11 +15,13 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ['DisplayQueue', 'StampMatcher', 'AUTO_MAX_WAIT_S']
+__all__ = ['DisplayQueue', 'StampMatcher', 'AUTO_MAX_AGE_S']
 
-# The automatic bound waits at most this long for a result: the longest a surgeon should
-# look at a frame behind the scope's motion before it is dropped instead.
-AUTO_MAX_WAIT_S = 0.1
+# The automatic bound waits for a slow result only as long as the frame, once drawn, is at
+# most this old: the longest a surgeon should look at a frame behind the scope's motion
+# before it is dropped instead. (Its drawing counts: a composited frame's decoding, drawing
+# and encoding are part of what the surgeon waits for.)
+AUTO_MAX_AGE_S = 0.1
 
 
 class StampMatcher:
@@ -127,8 +129,9 @@ class DisplayQueue:
 
     The bound is ``max_age_s``, or, when that is 0, the drawing's own time plus a wait for
     the result: two input frame periods, or, where results come later than that, their
-    median delay plus one period, at most :data:`AUTO_MAX_WAIT_S`; all measured
-    (:meth:`saw_image`, :meth:`drawn`, :meth:`saw_result`). At 60 fps a frame may wait for
+    median delay plus one period, as long as a frame drawn at the bound is done within
+    :data:`AUTO_MAX_AGE_S` of its arrival; all measured (:meth:`saw_image`, :meth:`drawn`,
+    :meth:`saw_result`). At 60 fps a frame may wait for
     one newer than it, and a pipeline whose results take longer than two periods still
     gets them shown, yet a stage that falls far behind cannot drag the display with it.
     :meth:`result_wait_s` is how long a frame can wait for its result and still be drawn
@@ -160,11 +163,12 @@ class DisplayQueue:
         if self.max_age_s > 0:
             return self.max_age_s
         period = self._period_s if self._period_s is not None else 1 / 30
+        draw = self._draw_s if self._draw_s is not None else period
         wait = 2 * period
         if self._result_delays:
-            wait = max(wait, min(AUTO_MAX_WAIT_S, float(np.median(self._result_delays))
-                                 + period))
-        return wait + (self._draw_s if self._draw_s is not None else period)
+            wait = max(wait, min(AUTO_MAX_AGE_S - 2 * draw,
+                                 float(np.median(self._result_delays)) + period))
+        return wait + draw
 
     def result_wait_s(self) -> float:
         """How long a frame may wait for its result and still be drawn within the bound."""

@@ -1,5 +1,5 @@
 """Image/result pairing by stamp: order, late results, timeouts; the display queue."""
-from overlay_nodes.render.sync import AUTO_MAX_WAIT_S, DisplayQueue, StampMatcher
+from overlay_nodes.render.sync import AUTO_MAX_AGE_S, DisplayQueue, StampMatcher
 
 SEC = 1_000_000_000
 
@@ -144,7 +144,23 @@ def test_the_automatic_bound_waits_for_results_that_take_longer_than_two_periods
     assert abs(q.result_wait_s() - (0.045 + 1 / 60)) < 2e-3
     for _ in range(30):
         q.saw_result(0.4)
-    assert abs(q.result_wait_s() - AUTO_MAX_WAIT_S) < 2e-3
+    assert abs(q.result_wait_s() - (AUTO_MAX_AGE_S - 2 * 0.002)) < 2e-3
+
+
+def test_a_slow_drawing_shortens_the_wait_for_slow_results():
+    """A frame drawn at the bound is done within the cap of its arrival: a composited
+    frame's drawing (decoding, drawing, encoding) is part of its age when shown; the wait
+    never falls below two periods."""
+    q = _queue(max_age_s=0.0)
+    for k in range(40):
+        q.saw_image(k / 60, k / 60)
+        q.drawn(0.015, posed=True, now=k / 60)
+    for _ in range(30):
+        q.saw_result(0.4)
+    assert abs(q.bound_s + 0.015 - AUTO_MAX_AGE_S) < 2e-3
+    for k in range(80):
+        q.drawn(0.04, posed=True, now=1.0)
+    assert abs(q.result_wait_s() - 2 / 60) < 2e-3
 
 
 def test_the_matcher_remembers_when_released_images_arrived():
