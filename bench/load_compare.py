@@ -5,8 +5,8 @@ the composited overlay and this tree with the overlay layer (what ``overlay-cons
 --layer`` asks of the graph), one after the other, so that a slow period of the machine
 falls on all three. Every run is the load benchmark's (:mod:`overlay_nodes.launcher.load`,
 PnP) on the forth-and-back stream of the default surgery at that size; the other tree is
-put first on ``PYTHONPATH`` for its runs, which run in its folder (a tree whose launcher
-predates the fork server's own folder would otherwise fork its nodes with the code of the
+put first on ``PYTHONPATH`` for its runs, which run in its folder (a tree from before the
+launcher started its fork server from its own folder forks its nodes with the code of the
 folder it is run from). Prints a table of latency p50 / p95 (overlays per second) and
 writes every run's figures.
 

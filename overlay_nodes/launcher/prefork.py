@@ -32,7 +32,12 @@ from pathlib import Path
 
 from .. import graph
 
-__all__ = ['NodeProcess', 'start_fork_server', 'node_module', 'die_with_parent']
+__all__ = ['NodeProcess', 'start_fork_server', 'node_module', 'die_with_parent',
+           'PACKAGE_PARENT']
+
+# The folder that holds the overlay_nodes this process runs (as imported: a link into
+# another tree is not followed).
+PACKAGE_PARENT = Path(__file__).absolute().parents[2]
 
 
 def node_module(name: str) -> str:
@@ -47,23 +52,29 @@ def start_fork_server(modules: list[str]):
     read when imported must already be set here
     (:func:`overlay_nodes.launcher.processes.join_graph`).
 
-    It imports the code this process runs: the server's import path starts with its
-    working directory (it is started with ``python -c``, and this Python's server does not
-    take the caller's path), so it is started from the folder that holds this
-    ``overlay_nodes``; an ``overlay_nodes`` folder in the caller's directory (another
-    checkout) would otherwise be the graph's. Each node then works in the caller's
-    directory, as ``multiprocessing`` sets it in the child.
+    It imports the code this process runs (:func:`_ensure_server`).
     """
-    from multiprocessing import forkserver
     ctx = multiprocessing.get_context('forkserver')
     ctx.set_forkserver_preload(list(modules))      # no effect once the server runs
+    _ensure_server()
+    return ctx
+
+
+def _ensure_server() -> None:
+    """Start the fork server unless it runs, from the folder that holds this
+    ``overlay_nodes``: the server's import path starts with its working directory (it is
+    started with ``python -c``, and Python 3.11's server does not take the caller's path),
+    so an ``overlay_nodes`` folder in the caller's directory (another checkout) would
+    otherwise be the graph's. Each node still works in the caller's directory, which
+    ``multiprocessing`` sets in the child from the parent's at the fork. (The directory
+    is the process's: nothing else here uses a relative path while it is changed.)"""
+    from multiprocessing import forkserver
     here = os.getcwd()
-    os.chdir(Path(__file__).resolve().parents[2])
+    os.chdir(PACKAGE_PARENT)
     try:
         forkserver.ensure_running()
     finally:
         os.chdir(here)
-    return ctx
 
 
 def die_with_parent() -> None:
@@ -119,6 +130,7 @@ class NodeProcess:
         self._proc = ctx.Process(target=_run_node, name=f'overlay-{name}',
                                  args=(name, list(args), str(log_path), dict(env)),
                                  daemon=True)
+        _ensure_server()     # a server that died is started again by start(): not there
         self._proc.start()
         self.pid = self._proc.pid
 

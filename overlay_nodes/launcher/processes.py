@@ -14,7 +14,8 @@ from ..errors import LaunchError
 from ..resources import config_dir
 from .participants import ParticipantIds
 from .plan import GraphPlan, node_arguments
-from .prefork import NodeProcess, die_with_parent, node_module, start_fork_server
+from .prefork import (PACKAGE_PARENT, NodeProcess, die_with_parent, node_module,
+                      start_fork_server)
 
 __all__ = ['Graph', 'graph_environment', 'join_graph', 'wait_ready', 'last_line']
 
@@ -105,9 +106,13 @@ class Graph:
         if self.plan.prefork:
             self.procs[name] = NodeProcess(self.fork_server, name, args, log, env)
             return
+        # -P: not the working folder first on the path (another checkout there would be
+        # the node's code), the folder of the launcher's own overlay_nodes instead.
+        env['PYTHONPATH'] = os.pathsep.join([str(PACKAGE_PARENT)] + (
+            [env['PYTHONPATH']] if env.get('PYTHONPATH') else []))
         with open(log, 'a') as f:
             self.procs[name] = subprocess.Popen(
-                [sys.executable, '-m', node_module(name), *args], stdout=f,
+                [sys.executable, '-P', '-m', node_module(name), *args], stdout=f,
                 stderr=subprocess.STDOUT, env=env, start_new_session=True,
                 preexec_fn=die_with_parent)
 

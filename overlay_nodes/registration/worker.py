@@ -6,8 +6,10 @@ replaced one is handed back to the caller to report as skipped.
 """
 from __future__ import annotations
 
+import errno
 import os
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -29,8 +31,8 @@ class LatestWorker:
         whole_process: also give the process's own scheduling group that niceness, where
             the process leads its session (a node the launcher starts): Linux shares the
             cores between such groups (autogroups) before a thread's niceness counts within
-            one, so the thread's alone does not yield to the other nodes' processes. For a
-            process whose other threads do nothing the display waits long on.
+            one, so the thread's alone does not yield to the other nodes' processes. Only
+            for a process whose other threads' work is short (they are slowed alike).
         setup: called first in the worker's thread (items submitted meanwhile wait, the
             newest only); an exception goes to ``on_error``.
     """
@@ -81,16 +83,30 @@ class LatestWorker:
                 self._on_error(exc)
 
 
-def _nice_own_autogroup(nice: int) -> None:
-    """Raise the niceness of the process's autogroup (Linux), only where the group is its
-    own: a process that does not lead its session shares its group with the session's
-    others (a terminal's shell and what else runs from it), which must not slow down."""
-    if os.getsid(0) != os.getpid():
-        return
+def _nice_own_autogroup(nice: int, tries: int = 5) -> bool:
+    """Raise the niceness of the process's autogroup (Linux) to ``nice``, only where the
+    group is its own: a process that does not lead its session shares its group with the
+    session's others (a terminal's shell and what else runs from it), which must not slow
+    down. Whether the group has that niceness now. Autogroups apply only to processes in
+    the root CPU cgroup: elsewhere (a container, a systemd slice with the CPU controller)
+    the write succeeds and changes nothing, as does the thread's niceness then. The kernel
+    refuses (EAGAIN) an unprivileged write within a tenth of a second of another
+    anywhere: tried again a few times."""
     try:
+        if os.getsid(0) != os.getpid():
+            return False
         with open('/proc/self/autogroup') as f:     # "/autogroup-N nice K"
-            current = int(f.read().split()[-1])
-        with open('/proc/self/autogroup', 'w') as f:
-            f.write(str(max(current, nice)))
-    except (OSError, ValueError, IndexError):       # no autogroups here: nothing to do
+            if int(f.read().split()[-1]) >= nice:
+                return True
+        for attempt in range(tries):
+            try:
+                with open('/proc/self/autogroup', 'w') as f:
+                    f.write(str(nice))
+                return True
+            except OSError as exc:
+                if exc.errno != errno.EAGAIN or attempt == tries - 1:
+                    raise
+                time.sleep(0.12)
+    except (OSError, ValueError, IndexError, AttributeError):   # no autogroups here
         pass
+    return False

@@ -130,8 +130,9 @@ class DisplayQueue:
     The bound is ``max_age_s``, or, when that is 0, the drawing's own time plus a wait for
     the result: two input frame periods, or, where results come later than that, their
     median delay plus one period, as long as a frame drawn at the bound is done within
-    :data:`AUTO_MAX_AGE_S` of its arrival; all measured (:meth:`saw_image`, :meth:`drawn`,
-    :meth:`saw_result`). At 60 fps a frame may wait for
+    :data:`AUTO_MAX_AGE_S` of its arrival (never less than the two periods: at 20 fps and
+    below, or with a long drawing, a frame may be older when done); all measured
+    (:meth:`saw_image`, :meth:`drawn`, :meth:`saw_result`). At 60 fps a frame may wait for
     one newer than it, and a pipeline whose results take longer than two periods still
     gets them shown, yet a stage that falls far behind cannot drag the display with it.
     :meth:`result_wait_s` is how long a frame can wait for its result and still be drawn
@@ -163,7 +164,7 @@ class DisplayQueue:
         if self.max_age_s > 0:
             return self.max_age_s
         period = self._period_s if self._period_s is not None else 1 / 30
-        draw = self._draw_s if self._draw_s is not None else period
+        draw = max(0.0, self._draw_s) if self._draw_s is not None else period
         wait = 2 * period
         if self._result_delays:
             wait = max(wait, min(AUTO_MAX_AGE_S - 2 * draw,

@@ -475,15 +475,16 @@ def test_the_cue_is_found_again_through_its_tangent_planes(turned_under_cover, m
     of the whole cue no longer looks like the organ around most of its points, and fewer
     than half are found again while the features' pose is right (the pose is doubted).
     Each point warped through the model's tangent plane at it is found again: the cue
-    leads within 3 frames of the cover's end (the control, one homography only: 10 frames
-    or more), and the pose stays accurate."""
+    leads within 3 frames of the cover's end (the control, one homography only: more than
+    twice as long: 10 frames or more on the machines it was written on, 9 on another CPU
+    with the same packages), and the pose stays accurate."""
     (bag, case_path), cover = turned_under_cover
     rows = _replay(bag, case_path, SurfaceSettings())
     # The control: the cue's one homography only.
     monkeypatch.setattr(TrackingSession, '_local_warps', lambda self, T: None)
     control = _replay(bag, case_path, SurfaceSettings())
     backs = [_back(run, cover[1]) for run in (rows, control)]
-    assert backs[0] <= 3 and backs[1] >= 10, backs
+    assert backs[0] <= 3 and backs[1] > 2 * 3, backs
     posed = [r[3] for r in rows if r[3] is not None]
     assert len(posed) >= 0.98 * len(rows) and np.median(posed) < 2.0
     assert not [r for r in rows if r[4].state == RegistrationState.REGISTERED and r[3] > 5]

@@ -43,14 +43,23 @@ print(open('/proc/self/autogroup').read().split()[-1])
 """
 
 
-@pytest.mark.skipif(not Path('/proc/self/autogroup').exists(), reason='no autogroups here')
+def _autogroup_nice() -> str | None:
+    """This process's autogroup niceness, None where there is none to read."""
+    try:
+        fields = Path('/proc/self/autogroup').read_text().split()
+        return fields[-1] if fields and fields[-1].lstrip('-').isdigit() else None
+    except OSError:
+        return None
+
+
+@pytest.mark.skipif(_autogroup_nice() is None, reason='no autogroups here')
 @pytest.mark.parametrize('own_session', [True, False])
 def test_a_whole_process_worker_nices_its_own_autogroup_only(own_session):
     """Led by a session of its own (as the launcher starts a node), the process's group
     takes the worker's niceness; sharing the session's group, it leaves the group alone."""
-    before = Path('/proc/self/autogroup').read_text().split()[-1]
+    before = _autogroup_nice()
     out = subprocess.run([sys.executable, '-c', _CHILD], capture_output=True, text=True,
                          timeout=60, start_new_session=own_session)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == ('5' if own_session else before)
-    assert Path('/proc/self/autogroup').read_text().split()[-1] == before
+    assert _autogroup_nice() == before

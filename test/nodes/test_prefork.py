@@ -49,7 +49,7 @@ report = ("import os, overlay_nodes.graph as g; "
 child = ctx.Process(target=exec, args=(report,))
 child.start()
 child.join(60)
-sys.exit(child.exitcode)
+sys.exit(1 if child.exitcode is None else child.exitcode)
 """
 
 
