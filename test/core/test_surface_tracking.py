@@ -58,6 +58,17 @@ def _replay(bag, case_path, surface: SurfaceSettings,
     return out
 
 
+def _doubted_or_confirmed(row, because: str = '') -> bool:
+    """A frame posed while the cue is hidden: DEGRADED (saying ``because``), or REGISTERED
+    with at least ``confirm_cue_points`` cue points seen where the features' pose puts
+    them (the cue's few points found again, as a frame's rounding may have it)."""
+    _, _, seen, _, result = row
+    if result.state == RegistrationState.REGISTERED:
+        return seen >= PnPSettings().confirm_cue_points and \
+            'cue points seen where the pose' in result.message
+    return result.state == RegistrationState.DEGRADED and because in result.message
+
+
 def test_the_surface_carries_the_pose_while_the_cue_is_hidden(covered_surgery):
     rows = _replay(*covered_surgery, SurfaceSettings(features=160))
     hidden = [r for r in rows if COVER_S[0] + 0.1 <= r[0] < COVER_S[1]]
@@ -66,9 +77,10 @@ def test_the_surface_carries_the_pose_while_the_cue_is_hidden(covered_surgery):
     assert len(posed) >= 0.95 * len(hidden)
     assert np.median([r[3] for r in posed]) < 1.0 and max(r[3] for r in posed) < 3.0
     assert all(r[1] == TrackingState.TRACKING for r in hidden)
-    # A pose from the features alone is shown doubted, and says why.
-    assert all(r[4].state == RegistrationState.DEGRADED and 'cue hidden' in r[4].message
-               for r in posed)
+    # A pose from the features alone is shown doubted, and says why, unless the seen part
+    # of the cue confirms it.
+    assert all(_doubted_or_confirmed(r, 'cue hidden') for r in posed), \
+        [(r[2], r[4].message) for r in posed]
     # The cue is back, REGISTERED, within three frames of the occluder leaving.
     after = [r for r in rows if r[0] >= COVER_S[1]]
     assert any(r[2] >= 6 and r[4].state == RegistrationState.REGISTERED
@@ -398,7 +410,8 @@ def test_the_surroundings_carry_the_pose_where_the_organ_is_half_hidden(half_hid
     posed = [r[3] for r in hidden[60] if r[3] is not None]
     assert len(posed) >= 0.95 * len(hidden[60]), len(posed)
     assert np.median(posed) < 5.0 and max(posed) < 10.0, posed
-    assert all(r[4].state == RegistrationState.DEGRADED for r in hidden[60])
+    assert all(_doubted_or_confirmed(r) for r in hidden[60]), \
+        [(r[2], r[4].state.name, r[4].message) for r in hidden[60]]
     assert not [r[3] for r in runs[60] if r[4].state == RegistrationState.REGISTERED
                 and r[3] > 5.0]
     assert sum(r[3] is not None for r in hidden[0]) < len(hidden[0]) / 3
