@@ -1,6 +1,8 @@
 """Node processes forked from the fork server: titled, detached, logged, exit codes seen."""
 import os
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -56,9 +58,6 @@ sys.exit(1 if child.exitcode is None else child.exitcode)
 def test_the_fork_server_imports_the_launchers_code_not_the_working_folders(tmp_path):
     """Started in a folder that holds another ``overlay_nodes`` (a second checkout), the
     nodes still run the launcher's own code, and work in the caller's folder."""
-    import subprocess
-    import sys
-
     import overlay_nodes
     other = tmp_path / 'checkout'
     (other / 'overlay_nodes').mkdir(parents=True)
