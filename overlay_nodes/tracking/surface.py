@@ -16,9 +16,7 @@ again anywhere by descriptor matching (SIFT, :class:`.views.Describer`) against 
 reference views with known poses (the key frame and views added while the pose was
 confident), verified by PnP-RANSAC. That search costs several frames' time: it runs in a
 helper thread on the newest lost frame, and the pose it finds is carried by the flow
-into the frame it is ready on, so that no frame waits for it. A pose the features carry
-is never lost, so never found again: the same search checks it beside the frames, every
-few frames, and moves it where the bank places the organ elsewhere.
+into the frame it is ready on, so that no frame waits for it.
 
 Convention: pixels ``(u, v)``; ``T_cam_model`` and model points in metres; stamps in ns.
 """
@@ -50,11 +48,10 @@ PLACED_REACH = 3
 # Half the side of the patch an anchored feature is compared on with its view.
 ANCHOR_PATCH_HALF = 5
 # Fewer features on the model than this many times min_inliers agreeing do not hold the
-# pose alone: the surroundings are followed too.
-HOLD_MODEL_FEATURES = 2
-# A pose the features carry is checked against the bank by a re-detection beside the
-# frames, and moved onto the bank's pose when the two differ by more than CHECK_MOVE_M
-# (at the registration's jump radius) ...
+# pose alone: the surroundings are followed too, and a pose they carry is checked against
+# the bank by a re-detection beside the frames, and moved onto the bank's pose when the
+# two differ by more than CHECK_MOVE_M (at the registration's jump radius).
+CHECK_MODEL_FEATURES = 2
 CHECK_MOVE_M = 0.001
 # ... at most once in so many frames: each check is a whole frame's re-detection, and the
 # helper thread shares the cores with the graph.
@@ -244,8 +241,9 @@ class SurfaceTracker:
         self._placed = False                   # the features were placed by a pose
         self._checking: np.ndarray | None = None   # the pose a re-detection checks
         self._lost = False                     # the last frame tracked gave no pose
-        self._model_held = True                # enough features on the model agreed last
-                                               # to leave the surroundings out
+        self._model_agreeing = 0               # features on the model that agreed last
+        self._around_agreeing = 0              # ... and beside it
+        self._model_held = True                # ... enough to leave the surroundings out
         self._since_check = CHECK_EVERY        # frames since a check was started
         # Detectors are not shared between threads: one for the key frame's view, two in
         # the helper thread (reference views; the frames re-detected). Views may be
@@ -388,11 +386,12 @@ class SurfaceTracker:
         self.poses = (self.poses + [(int(stamp_ns), T)])[-2:]
         result = self._tracked(gray, T, pixels, ok, inliers, redetected)
         self._since_check += 1
-        if self._redetecting is None and self._since_check >= CHECK_EVERY:
-            # The features carry the pose (the cue is hidden or weak): anchored to their
-            # views they drift little, but those under an instrument follow its texture,
-            # the surroundings follow the tissue around the organ, and a pose that does
-            # not get lost is never found again. The bank checks it.
+        if self._redetecting is None and self._around_agreeing and \
+                self._since_check >= CHECK_EVERY and \
+                self._model_agreeing < CHECK_MODEL_FEATURES * self.settings.min_inliers:
+            # The surroundings carry the pose: their points drift with the tissue around
+            # the organ and the pose with them, and a pose that does not get lost is
+            # never found again. The bank checks it.
             self._checking, self._since_check = T, 0
             self._redetecting = self._pool().submit(
                 self._redetect_at, self._searched(), raw.copy(), gray.copy(), int(stamp_ns),
@@ -407,7 +406,8 @@ class SurfaceTracker:
         agree = np.zeros(len(ok), bool)
         agree[np.flatnonzero(ok)[inliers]] = True
         around = sum(self._owners[i].beside_model for i in np.flatnonzero(agree))
-        self._model_held = int(agree.sum()) - around >= HOLD_MODEL_FEATURES * \
+        self._model_agreeing, self._around_agreeing = int(agree.sum()) - around, around
+        self._model_held = self._model_agreeing >= CHECK_MODEL_FEATURES * \
             self.settings.min_inliers
         projected, _ = project_points(self.camera, T, self._points)
         self._pixels = np.where(agree[:, None], pixels, projected)
@@ -428,7 +428,7 @@ class SurfaceTracker:
         # to hold the pose (the last frame's, or this one's): they cost a frame's
         # anchoring over the whole view, and the model's features are the more accurate.
         around = np.array([o.beside_model for o in self._owners], bool)
-        enough = HOLD_MODEL_FEATURES * self.settings.min_inliers
+        enough = CHECK_MODEL_FEATURES * self.settings.min_inliers
         pixels, ok = self._flow(gray, predicted, ~around if self._model_held else None)
         T, inliers = self._pose(self._points[ok], pixels[ok], predicted)
         if self._model_held and around.any() and (T is None or inliers.sum() < enough):
@@ -464,20 +464,15 @@ class SurfaceTracker:
         """The pose of one frame found against ``searched`` (:meth:`_searched`, in the
         helper thread), with that frame (prepared), its stamp and a view of it, or None.
         The view (None when not made, and never for ``checking``, a check of a pose the
-        features carry, whose pose is refined by the bank's corners) is of a frame found
-        turned at least ``bank_turn_deg`` from every view of the bank (by the novel views,
-        or by a view it is turned from): the features that follow it then start from this
-        frame's own texture, not from a view turned far from it, which they would not
-        match. Novel views that could not be made are left out (:meth:`_take_redetection`
-        says so)."""
+        surroundings carry) is of a frame found turned at least ``bank_turn_deg`` from
+        every view of the bank (by the novel views, or by a view it is turned from): the
+        features that follow it then start from this frame's own texture, not from a view
+        turned far from it, which they would not match. Novel views that could not be
+        made are left out (:meth:`_take_redetection` says so)."""
         bank, novel = searched
         if novel is not None and novel.exception() is not None:
             novel = None
         T = self._redetect(raw, gray, bank, None if novel is None else novel.result())
-        if T is not None and checking:
-            # A check compares poses within millimetres: the descriptors' pose (found at
-            # a fraction of the frame's rows) is refined by the nearest view's corners.
-            T = self._bank_pose(bank, gray, raw, T)
         if T is None:
             return None
         far = not checking and \
@@ -487,7 +482,7 @@ class SurfaceTracker:
     def _take_redetection(self) -> bool:
         """A re-detection that is ready replaces the lost features: they are placed on
         its frame by its pose and followed from that frame into the next as if it had
-        been the previous one; one that checked a pose the features carried moves
+        been the previous one; one that checked a pose the surroundings carried moves
         that pose instead (:meth:`_take_check`). A view made of its frame joins the bank
         first; one that found nothing starts the novel views. True when one did."""
         if self._redetecting is None or not self._redetecting.done():

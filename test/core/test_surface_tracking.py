@@ -443,27 +443,6 @@ def test_a_pose_the_surroundings_carry_is_moved_onto_the_banks(covered_surgery):
     assert tracker.poses[0][1] is T_bank[1]
 
 
-def test_a_pose_the_features_carry_is_checked_against_the_bank(covered_surgery):
-    """A pose the features carry is never lost, so never found again: every CHECK_EVERY
-    frames the bank re-detects a frame in the helper thread, its pose refined by the
-    nearest view's corners. On frames the features follow well the checks agree with the
-    tracked pose and move nothing."""
-    from overlay_nodes.geometry import pose_distance
-    from overlay_nodes.tracking.surface import CHECK_EVERY, CHECK_MOVE_M
-    case, images, camera, stamps, truth, tracker = _started(covered_surgery)
-    checks = []
-    take = tracker._take_check
-    tracker._take_check = lambda checked, T: checks.append((checked, T)) or take(checked, T)
-    frames = range(1, int(COVER_S[0] * 30))          # the features alone, before the cover
-    for k in frames:
-        assert tracker.track(frame_to_gray(images[k]), stamps[k]).T_cam_model is not None
-        tracker.wait()
-    assert len(checks) >= len(frames) // CHECK_EVERY
-    assert all(pose_distance(checked, T, radius=0.03) < CHECK_MOVE_M
-               for checked, T in checks), [pose_distance(c, T, radius=0.03)
-                                           for c, T in checks]
-
-
 def test_a_tracker_that_skips_frames_starts_the_cue_where_the_poses_motion_takes_it(
         monkeypatch):
     # As by a tracker far behind its stream: between two processed frames the cue moves
