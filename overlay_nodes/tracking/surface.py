@@ -78,6 +78,7 @@ class SurfaceSettings:
     redetect_inliers: int = 15     # a re-detection needs this many agreeing matches
     bank_size: int = 8             # reference views kept
     bank_turn_deg: float = 12.0    # a confident view this far from every view is added
+    surroundings_turn_deg: float = 6.0  # the key frame's surroundings, from a frame this far
     bank_every: int = 15           # frames between two additions at least
     corners: int = 160             # Lucas-Kanade corners seeded per view, on the model only
     surroundings: int = 60         # ... and beside it, triangulated against the bank (0: none)
@@ -104,8 +105,10 @@ class SurfaceSettings:
                                 'required')
         if self.win_size < 5 or self.win_size % 2 == 0 or not 0 <= self.max_level <= 6:
             raise TrackingError('surface.win_size must be odd and >= 5, max_level 0..6')
-        if not self.fb_threshold_px > 0 or not self.ransac_px > 0 or self.bank_size < 1:
-            raise TrackingError('surface thresholds must be positive, bank_size >= 1')
+        if not self.fb_threshold_px > 0 or not self.ransac_px > 0 or self.bank_size < 1 or \
+                not self.surroundings_turn_deg > 0:
+            raise TrackingError('surface thresholds and surroundings_turn_deg must be '
+                                'positive, bank_size >= 1')
         if not 0 < self.match_ratio <= 1:
             raise TrackingError('surface.match_ratio must be in (0, 1]')
         if self.descriptor not in DESCRIPTORS or self.descriptor_features < 16 or \
@@ -235,6 +238,8 @@ class SurfaceTracker:
         self._since_added = 0
         self._executor: ThreadPoolExecutor | None = None
         self._pending: Future | None = None   # a view being made
+        self._pending_around: Future | None = None   # the key frame's surroundings, too
+        self._key_tried = False               # ... asked for once
         self._redetecting: Future | None = None   # a re-detection running
         self._novel: Future | None = None     # the key frame's novel views, being made
         self._novel_key = None                 # ... from (key frame, pose), until needed
@@ -276,7 +281,8 @@ class SurfaceTracker:
         self._prev = view.gray
         self.poses = [(int(stamp_ns), np.asarray(T_cam_model, np.float64))]
         self._since_added = 0
-        self._pending = self._redetecting = None
+        self._pending = self._pending_around = self._redetecting = None
+        self._key_tried = False
         self._novel = None
         self._novel_key = (raw.copy(), self.poses[0][1]) if self.settings.novel_views else None
         return True
@@ -308,6 +314,16 @@ class SurfaceTracker:
         around = surroundings_view(view, nearest, self.camera, self.settings,
                                    self._describe_view)
         return view if around is None else dataclasses.replace(view, surroundings=around)
+
+    def _key_surroundings(self, bank, gray, raw, T) -> ReferenceView | None:
+        """The key frame's surroundings (in the helper thread), triangulated against a
+        view of this frame (``gray`` prepared, ``raw`` as it came) at the pose the bank
+        gives it; the view itself does not join the bank. None when not placed."""
+        T = self._bank_pose(bank, gray, raw, T)
+        view = None if T is None else self._made(gray, raw, T, self._describe_view)
+        return None if view is None else surroundings_view(bank[0], view, self.camera,
+                                                           self.settings,
+                                                           self._describe_view)
 
     def _made(self, gray, raw, T, describer) -> ReferenceView | None:
         """:func:`.views.make_view`, its surroundings described when they are followed."""
@@ -529,7 +545,7 @@ class SurfaceTracker:
     def wait(self) -> None:
         """Let the helper thread finish what it has (a view, a re-detection): a machine
         fast enough that its result is ready for the next frame (evaluation, tests)."""
-        for job in (self._pending, self._redetecting):
+        for job in (self._pending, self._pending_around, self._redetecting):
             if job is not None:
                 job.exception()
 
@@ -728,6 +744,7 @@ class SurfaceTracker:
         wait for it; it joins once made, its corners placed by the pose of that frame."""
         s = self.settings
         self._since_added += 1
+        self._maybe_key_surroundings(gray, T)
         if self._pending is not None:
             if self._pending.done():
                 view, self._pending = self._pending.result(), None
@@ -740,6 +757,39 @@ class SurfaceTracker:
         frame = self._prepare(self._prev_raw) if gray is None else gray
         self._pending = self._pool().submit(self._view, tuple(self.bank), frame.copy(),
                                             self._prev_raw.copy(), T)
+
+    def _maybe_key_surroundings(self, gray: np.ndarray | None, T: np.ndarray) -> None:
+        """The key frame has no surroundings (a view's are triangulated against the view
+        it was posed from, and it is the first): until a view with them joins, they are
+        triangulated for it against the first frame turned ``surroundings_turn_deg`` from
+        it, so that they are there when an occluder hides the organ before the camera has
+        turned far enough for a view to join."""
+        s, key = self.settings, self.bank[0]
+        if self._pending_around is not None:
+            if self._pending_around.done():
+                around, self._pending_around = self._pending_around.result(), None
+                if around is not None and key.surroundings is None:
+                    self._key_joins(around, T)
+            return
+        if s.surroundings == 0 or any(v.surroundings is not None for v in self.bank) or \
+                self._key_tried or key.turned_from(T) < s.surroundings_turn_deg:
+            return
+        self._key_tried = True
+        frame = self._prepare(self._prev_raw) if gray is None else gray
+        self._pending_around = self._pool().submit(self._key_surroundings, (key,),
+                                                   frame.copy(), self._prev_raw.copy(), T)
+
+    def _key_joins(self, around: ReferenceView, T: np.ndarray) -> None:
+        """The key frame's ``around`` (surroundings) are followed from now on."""
+        old = self.bank[0]
+        self.bank[0] = key = dataclasses.replace(old, surroundings=around)
+        self._owners = [key if o is old else o for o in self._owners]
+        pixels, _ = project_points(self.camera, T, around.corner_points)
+        self._points = np.vstack([around.corner_points, self._points])
+        self._pixels = np.vstack([pixels, self._pixels])
+        self._owners = [around] * len(around.corners) + self._owners
+        self._seeds = np.vstack([around.corners, self._seeds])
+        self._capped()
 
     def _pool(self) -> ThreadPoolExecutor:
         if self._executor is None:

@@ -417,6 +417,42 @@ def test_the_surroundings_carry_the_pose_where_the_organ_is_half_hidden(half_hid
     assert sum(r[3] is not None for r in hidden[0]) < len(hidden[0]) / 3
 
 
+@pytest.fixture(scope='module')
+def covered_before_turning(tmp_path_factory):
+    """A tuning recording of the suite, shortened: a loop of 5 on low-contrast tissue, the
+    camera pulling back and turning slowly, and an occluder over the cue and most of the
+    organ before the camera has turned as far as a view needs to join the bank."""
+    import dataclasses
+    from overlay_nodes.evaluation.suite import suite_spec
+    from overlay_nodes.synthetic.surgery import make_surgery
+    spec = dataclasses.replace(suite_spec(16), seconds=3.4, cover_cue_s=EARLY_COVER_S,
+                               drop_frames=(), haze=(), pan=())
+    return make_surgery(tmp_path_factory.mktemp('early_cover'), spec)
+
+
+EARLY_COVER_S = (1.6, 3.4)
+
+
+def test_the_key_frame_gets_surroundings_before_the_camera_turns_far(
+        covered_before_turning):
+    """The key frame has no surroundings of its own: a view's are triangulated against the
+    view it was posed from. They are triangulated for it against the first frame turned
+    ``surroundings_turn_deg`` from it, before the occluder comes, and the tissue around
+    the organ holds the pose through the cover; at the bank's own turn (no view has joined
+    by then) the pose is lost under the cover."""
+    runs = {name: _replay(*covered_before_turning, SurfaceSettings(surroundings_turn_deg=turn))
+            for name, turn in (('early', SurfaceSettings.surroundings_turn_deg),
+                               ('late', SurfaceSettings.bank_turn_deg))}
+    hidden = {name: [r for r in rows if EARLY_COVER_S[0] + 0.1 <= r[0]]
+              for name, rows in runs.items()}
+    assert max(r[2] for r in hidden['early']) < 3             # the cue is really gone
+    posed = [r[3] for r in hidden['early'] if r[3] is not None]
+    assert len(posed) >= 0.95 * len(hidden['early']), len(posed)
+    assert np.median(posed) < 5.0 and max(posed) < 10.0, posed
+    assert all(_doubted_or_confirmed(r) for r in hidden['early'])
+    assert sum(r[3] is not None for r in hidden['late']) < len(hidden['late']) / 2
+
+
 def test_a_pose_the_surroundings_carry_is_moved_onto_the_banks(covered_surgery):
     """The surroundings drift with the tissue around the organ, and a pose they carry is
     never lost, so never found again: a re-detection checks it beside the frames. Where
