@@ -760,10 +760,11 @@ class SurfaceTracker:
 
     def _maybe_key_surroundings(self, gray: np.ndarray | None, T: np.ndarray) -> None:
         """The key frame has no surroundings (a view's are triangulated against the view
-        it was posed from, and it is the first): until a view with them joins, they are
-        triangulated for it against the first frame turned ``surroundings_turn_deg`` from
-        it, so that they are there when an occluder hides the organ before the camera has
-        turned far enough for a view to join."""
+        it was posed from, and it is the first): unless a view with them has joined, they
+        are triangulated for it, once, against the first frame turned
+        ``surroundings_turn_deg`` from it, so that they are there when an occluder hides
+        the organ before the camera has turned far enough for a view to join. They join
+        when ready, beside a view's that joined meanwhile."""
         s, key = self.settings, self.bank[0]
         if self._pending_around is not None:
             if self._pending_around.done():
