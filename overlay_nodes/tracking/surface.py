@@ -772,8 +772,9 @@ class SurfaceTracker:
                 if around is not None and key.surroundings is None:
                     self._key_joins(around, T)
             return
-        if s.surroundings == 0 or any(v.surroundings is not None for v in self.bank) or \
-                self._key_tried or key.turned_from(T) < s.surroundings_turn_deg:
+        if self._key_tried or s.surroundings == 0 or \
+                any(v.surroundings is not None for v in self.bank) or \
+                key.turned_from(T) < s.surroundings_turn_deg:
             return
         self._key_tried = True
         frame = self._prepare(self._prev_raw) if gray is None else gray
@@ -785,12 +786,7 @@ class SurfaceTracker:
         old = self.bank[0]
         self.bank[0] = key = dataclasses.replace(old, surroundings=around)
         self._owners = [key if o is old else o for o in self._owners]
-        pixels, _ = project_points(self.camera, T, around.corner_points)
-        self._points = np.vstack([around.corner_points, self._points])
-        self._pixels = np.vstack([pixels, self._pixels])
-        self._owners = [around] * len(around.corners) + self._owners
-        self._seeds = np.vstack([around.corners, self._seeds])
-        self._capped()
+        self._follow_first([around], T)
 
     def _pool(self) -> ThreadPoolExecutor:
         if self._executor is None:
@@ -810,9 +806,12 @@ class SurfaceTracker:
 
     def _join(self, view: ReferenceView | None, T: np.ndarray) -> None:
         """A made view joins the bank; its corners come first among the features."""
-        if not self._bank_add(view):
-            return
-        groups = view.groups()
+        if self._bank_add(view):
+            self._follow_first(view.groups(), T)
+
+    def _follow_first(self, groups: list[ReferenceView], T: np.ndarray) -> None:
+        """The corners of ``groups`` (views or surroundings) are followed, first among
+        the features, placed by ``T``."""
         points = np.vstack([g.corner_points for g in groups])
         pixels, _ = project_points(self.camera, T, points)
         self._points = np.vstack([points, self._points])
