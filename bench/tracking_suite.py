@@ -15,7 +15,10 @@ A, or seeds of neither split; never split B's). --size renders the same recordin
 another frame size (a scope's resolution is one more thing that varies), and with
 --cores, --work-height tracks them at another working height than the tracker's.
 --method registers with another graph method than pnp (with --cores, async_hybrid's
-refinement is waited for after every frame: its best case).
+refinement is waited for after every frame: its best case). --every N (with --cores)
+tracks every N-th frame only, as a tracker behind its stream does, but the same frames on
+every machine: the shares are then of the frames tracked, and the frames until the pose
+is back are counted in the stream's frames.
 
 Rendering takes about a minute a recording, once; then a recording takes about 15 s
 through the graph and 5-10 s on the cores.
@@ -25,6 +28,7 @@ through the graph and 5-10 s on the cores.
     python bench/tracking_suite.py --seeds 17 18 19 20 --out out/suite --cores
     python bench/tracking_suite.py --seeds 1 2 3 4 5 6 --size 1280x720 --cores
     python bench/tracking_suite.py --split B --out out/suite --method async_hybrid
+    python bench/tracking_suite.py --split B --out out/suite --cores --every 2
 """
 from __future__ import annotations
 
@@ -76,6 +80,9 @@ def main(argv=None) -> int:
                    help="with --cores: the tracker's work_height_px (default: its own)")
     p.add_argument('--method', choices=GRAPH_METHODS, default='pnp',
                    help='the registration method (default pnp)')
+    p.add_argument('--every', type=int, default=1,
+                   help='with --cores: track every N-th frame only (a tracker behind its '
+                   'stream; default 1)')
     a = p.parse_args(argv)
     try:
         width, height = (int(v) for v in a.size.lower().split('x'))
@@ -83,6 +90,10 @@ def main(argv=None) -> int:
         p.error(f'--size {a.size!r} is not WIDTHxHEIGHT')
     if a.work_height is not None and not a.cores:
         p.error('--work-height needs --cores (through the graph: a --params file)')
+    if a.every < 1:
+        p.error(f'--every must be at least 1, got {a.every}')
+    if a.every != 1 and not a.cores:
+        p.error('--every needs --cores (through the graph the tracker skips what it must)')
     tracking = TrackerSettings() if a.work_height is None else \
         TrackerSettings(work_height_px=a.work_height)
     folder = 'recordings' if (width, height) == (640, 360) else f'recordings_{width}x{height}'
@@ -110,17 +121,20 @@ def main(argv=None) -> int:
             part.rename(rec)
         for name, params in variants.items():
             run_dir = out / 'runs' / (f'seed_{seed}_{name.replace(" ", "_")}'
-                                      + ('' if a.method == 'pnp' else f'_{a.method}'))
+                                      + ('' if a.method == 'pnp' else f'_{a.method}')
+            + ('' if a.every == 1 else f'_every{a.every}'))
             print(f'[{k + 1}/{len(seeds)}] replaying seed {seed} ({name})', file=sys.stderr,
                   flush=True)
             if a.cores:
                 figures = replay_cores(rec, spec, tracking=tracking, method=a.method,
+                                       every=a.every,
                                        **({} if params is None else {'features': 0}))
             else:
                 shutil.rmtree(run_dir, ignore_errors=True)
                 _replay(rec / 'bag', rec / 'case' / 'case.yaml', run_dir, params, a.method)
                 figures = judge_run(run_dir / 'run', rec / 'case' / 'case.yaml', spec)
             results.append({'seed': seed, 'variant': name, 'method': a.method,
+                            'every': a.every,
                             'motion': spec.motion,
                             'cover_s': spec.cover_cue_s, 'cut': spec.drop_frames,
                             'keyframe_error': spec.keyframe_error,
@@ -152,7 +166,8 @@ def main(argv=None) -> int:
     stem = (('suite_seeds' if a.seeds else f'suite_{a.split}') + ('_cores' if a.cores else '')
             + ('' if folder == 'recordings' else f'_{width}x{height}')
             + ('' if a.work_height is None else f'_work{a.work_height}')
-            + ('' if a.method == 'pnp' else f'_{a.method}'))
+            + ('' if a.method == 'pnp' else f'_{a.method}')
+            + ('' if a.every == 1 else f'_every{a.every}'))
     (out / f'{stem}.json').write_text(json.dumps(results, indent=2))
     _plot(results, out / f'{stem}.png', 'of --seeds' if a.seeds else a.split)
     print(f'results: {out / f"{stem}.json"}, plot: {out / f"{stem}.png"}')

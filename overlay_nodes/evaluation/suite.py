@@ -10,7 +10,8 @@ on; split ``B`` (seeds 101–124) is the one to report. :func:`judge_run` comput
 one replayed recording against its ground truth; :func:`replay_cores` computes the same
 figures from the tracking and registration cores run in one process on every frame, the
 method's figures whatever the machine's speed (in the graph, a busy tracker skips
-frames).
+frames), or on every n-th frame only: a tracker behind its stream, the same frames on
+every machine.
 
 Convention: TRE in millimetres over points inside the registration target; times in
 seconds from the first frame.
@@ -162,10 +163,16 @@ def judge_run(run_path, case_path, spec: SurgerySpec) -> dict:
 
 def replay_cores(recording_dir, spec: SurgerySpec, *,
                  features: int = SurfaceSettings.features,
-                 tracking: TrackerSettings = TrackerSettings(), method: str = 'pnp') -> dict:
+                 tracking: TrackerSettings = TrackerSettings(), method: str = 'pnp',
+                 every: int = 1) -> dict:
     """The figures of :func:`judge_run` for a recording (``overlay-make-surgery``'s
     folder) tracked (with ``tracking`` and ``features``) and registered by ``method``
-    (:meth:`.replay.Replay.register`) by the cores, every frame in turn."""
+    (:meth:`.replay.Replay.register`) by the cores, every frame in turn, or every
+    ``every``-th only (a tracker behind its stream, deterministically): the shares are
+    then of the frames tracked, the frames until the pose is back counted in the
+    stream's frames."""
+    if every < 1:
+        raise ValueError(f'every must be at least 1, got {every}')
     recording = Path(recording_dir)
     replay = open_replay(recording / 'bag', recording / 'case' / 'case.yaml',
                          surface=SurfaceSettings(features=features), tracking=tracking,
@@ -175,18 +182,18 @@ def replay_cores(recording_dir, spec: SurgerySpec, *,
     first = replay.stamps[0]
     trackable = Trackable(case, spec, truth[first])
     rows = []
-    for stamp, _, result in replay.run():
+    for stamp, _, result in replay.run(every):
         tre = None if result.T_cam_model is None else tre_mm(result.T_cam_model,
                                                              truth[stamp], targets)
         rows.append((stamp, tre, int(result.state),
                      trackable(truth[stamp], (stamp - first) / 1e9)))
     keyframe_tre = tre_mm(case.keyframe_T_cam_model, truth[first], targets)
-    return _figures(rows, keyframe_tre, spec)
+    return _figures(rows, keyframe_tre, spec, every)
 
 
-def _figures(rows, keyframe_tre: float, spec: SurgerySpec) -> dict:
+def _figures(rows, keyframe_tre: float, spec: SurgerySpec, every: int = 1) -> dict:
     """:func:`judge_run`'s figures from ``(stamp_ns, TRE or None, state, trackable)`` per
-    frame."""
+    frame, of every ``every``-th frame of the stream."""
     t0 = rows[0][0]
     seen = [r[3] for r in rows]
     rows = [((stamp - t0) / 1e9, tre, state) for stamp, tre, state, _ in rows]
@@ -204,7 +211,7 @@ def _figures(rows, keyframe_tre: float, spec: SurgerySpec) -> dict:
         'tre_p50': float(np.median(posed)) if posed else None,
         'tre_p90': float(np.percentile(posed, 90)) if posed else None,
         'keyframe_tre': float(keyframe_tre),
-        'recovery_frames': int(recovery),
+        'recovery_frames': int(recovery) * every,
         'wrong_registered': sum(r[2] == REGISTERED and r[1] is not None and r[1] > 5.0
                                 for r in rows) / n,
         'drawn_far': sum(r[1] is not None and r[1] > 10.0 for r in rows) / n,

@@ -1,7 +1,8 @@
 """A short version of the tracking suite (bench/tracking_suite.py): one recording drawn
 by the suite's generator — a fast camera path, zoom, breathing, low-contrast tissue, two
 loops of cue under an occluder, a key frame aligned by hand that is off — tracked and
-registered by the cores, every frame.
+registered by the cores, every frame (and every second frame: a tracker behind its
+stream).
 
 It holds the suite's targets but one: the median TRE is held within 0.5 mm of the key
 frame's own error, where the target is 0.3 mm (this recording: about 0.4). The whole
@@ -36,6 +37,17 @@ def test_a_suite_recording_keeps_its_pose_through_the_occluder(recording):
     assert figures['posed'] >= 0.98, figures
     assert figures['recovery_frames'] <= 3, figures
     assert figures['tre_p50'] <= figures['keyframe_tre'] + 0.5, figures
+    assert figures['wrong_registered'] == 0 and figures['drawn_far'] == 0, figures
+
+
+def test_a_tracker_behind_its_stream_keeps_the_pose_through_the_occluder(recording):
+    """Every second frame only, as a tracker that cannot keep up skips the others: each
+    frame is twice as far from the last, and the pose still holds through the cover."""
+    out, spec = recording
+    figures = replay_cores(out, spec, every=2)
+    assert figures['posed'] >= 0.98, figures
+    assert figures['recovery_frames'] <= 6, figures      # the stream's frames
+    assert figures['tre_p50'] <= figures['keyframe_tre'] + 1.0, figures
     assert figures['wrong_registered'] == 0 and figures['drawn_far'] == 0, figures
 
 
