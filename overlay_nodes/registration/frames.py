@@ -188,6 +188,22 @@ class PnPRegistrar:
         off_m = np.linalg.norm(off, axis=1) * depth
         return bool(np.all(off_m <= self.settings.confirm_cue_mm * 1e-3))
 
+    def _features_disagree(self, fpx, fpts, camera: CameraModel, T: np.ndarray) -> float:
+        """How far (metres, at the jump radius) the features' own pose lies from ``T``,
+        the pose solved from them with a cue that is seen but does not pin it down; 0
+        when they give none. The cue's model points and the features' carry a hand
+        alignment's error (and the tissue's motion since the key frame) differently:
+        where they disagree, RANSAC keeps the cue and the features nearest it, drops the
+        features across the organ that disagree, and the joint pose fits neither."""
+        try:
+            alone = solve_pnp(fpts, fpx, camera, previous=T, settings=self.settings,
+                              planar=False)
+        except RegistrationError:
+            return 0.0
+        if len(alone.inliers) < self.settings.min_feature_inliers:
+            return 0.0
+        return pose_distance(T, alone.T_cam_model, radius=JUMP_RADIUS_M)
+
     def _carried(self, res: PnPResult, *, seen: bool) -> PnPResult:
         """``res`` (the cue's pose, or a hidden cue's from features placed in the cue's
         frame) moved by the offset last measured beside the cue, while it holds: for
@@ -213,7 +229,8 @@ class PnPRegistrar:
         cue points and features are solved together, each cue point weighted
         ``cue_weight`` times, and enough agreeing features give a pose for the hidden
         cue, reported DEGRADED unless the cue points seen confirm it
-        (:meth:`_cue_confirms`).
+        (:meth:`_cue_confirms`). A cue seen but solved with the features is DEGRADED
+        where the features alone give another pose (:meth:`_features_disagree`).
         """
         n = len(self.points_3d)
         self.continuity.age += 1
@@ -285,6 +302,13 @@ class PnPRegistrar:
         from_features = cue_short and feature_inliers >= self.settings.min_feature_inliers
         confirmed = from_features and self._cue_confirms(obj, img, camera, res.T_cam_model)
         cue_hidden = from_features and not confirmed
+        # A cue seen but not pinning the pose down, solved with the features: the
+        # features alone must agree with that pose.
+        disagree = 0.0
+        if m >= self.settings.min_feature_inliers and not cue_short and beside is None \
+                and self.settings.confirm_features_mm:
+            disagree = self._features_disagree(fpx, fpts, camera, res.T_cam_model)
+        apart = disagree > self.settings.confirm_features_mm * 1e-3
         few = res.rms_px > self.degraded_rms_px or (cue_short and not from_features)
         ambiguous = res.num_candidates > 1 and res.margin < self.settings.ambiguity_ratio
         share = (inliers + feature_inliers) / (n + m)
@@ -298,13 +322,16 @@ class PnPRegistrar:
         elif confirmed:
             messages.append(f'{k} cue points seen where the pose of {feature_inliers} '
                             'surface features puts them')
+        if apart:
+            messages.append(f'the cue and {m} surface features disagree: their poses lie '
+                            f'{disagree * 1e3:.1f} mm apart')
         if loose:
             messages.append(f'pose poorly constrained: {spread * 1e3:.1f} mm at 1 px')
         messages += [jump_message] if jump_message else []
         if ambiguous:
             messages.append(f'planar solutions {res.margin:.2f}x apart')
         return FrameResult(
-            RegistrationState.DEGRADED if few or cue_hidden or jump_message or loose
+            RegistrationState.DEGRADED if few or cue_hidden or apart or jump_message or loose
             else RegistrationState.REGISTERED,
             res.T_cam_model, confidence=confidence, rms_px=res.rms_px, num_inliers=inliers,
             num_solutions=res.num_candidates, solution_index=res.chosen,

@@ -57,6 +57,10 @@ class PnPSettings:
     # seen, each within confirm_cue_mm of where the pose puts it.
     confirm_cue_points: int = 2
     confirm_cue_mm: float = 1.5
+    # A cue seen but solved with the features (it does not pin the pose down) is
+    # REGISTERED only where the features alone give a pose within confirm_features_mm of
+    # the joint one (at the registration's jump radius; 0: not checked).
+    confirm_features_mm: float = 1.5
     # How well the points pin the pose down (geometry.pose_spread_m, at 1 px): a cue that
     # spreads more than join_spread_mm is solved with the surface features when there are
     # any, and a pose that spreads more than doubt_spread_mm is doubted.
@@ -72,11 +76,11 @@ class PnPSettings:
             raise RegistrationError('PnP thresholds must be positive')
         if self.cue_weight < 1 or self.seen_cue_weight < 0 or self.carry_frames < 0 or \
                 self.min_feature_inliers < 4 or self.confirm_cue_points < 1 or \
-                not self.confirm_cue_mm >= 0 or \
+                not self.confirm_cue_mm >= 0 or not self.confirm_features_mm >= 0 or \
                 not 0 < self.join_spread_mm <= self.doubt_spread_mm:
             raise RegistrationError('cue_weight >= 1, seen_cue_weight and carry_frames >= 0, '
                                     'min_feature_inliers >= 4, confirm_cue_points >= 1, '
-                                    'confirm_cue_mm >= 0 and '
+                                    'confirm_cue_mm and confirm_features_mm >= 0 and '
                                     '0 < join_spread_mm <= doubt_spread_mm are required')
 
 
@@ -131,7 +135,7 @@ def _refine_previous(obj, img, camera, previous, index, settings) -> PnPResult:
 
 def solve_pnp(points_3d: np.ndarray, points_2d: np.ndarray, camera: CameraModel, *,
               previous: np.ndarray | None = None, refine_previous: bool = True,
-              settings: PnPSettings = PnPSettings()) -> PnPResult:
+              settings: PnPSettings = PnPSettings(), planar: bool = True) -> PnPResult:
     """Estimate ``T_cam_model`` from 2D-3D key-point correspondences.
 
     Args:
@@ -143,6 +147,9 @@ def solve_pnp(points_3d: np.ndarray, points_2d: np.ndarray, camera: CameraModel,
         refine_previous: False where ``previous`` is too old to refine from (the camera
             moved on): too few points are then refused.
         settings: options.
+        planar: compare the two solutions of the points flattened onto a plane too (the
+            ambiguity of a small, nearly flat cue; points spread over a curved organ
+            have none, and the comparison costs about as much as the rest of the solve).
 
     Returns:
         The chosen pose with its inliers and the candidates' comparison.
@@ -177,7 +184,8 @@ def solve_pnp(points_3d: np.ndarray, points_2d: np.ndarray, camera: CameraModel,
     inl = inl.ravel()
     o, p = obj[inl], img[inl]
 
-    seeds = [pose_from_rvec_tvec(rvec, tvec)] + _planar_candidates(o, p, camera)
+    seeds = [pose_from_rvec_tvec(rvec, tvec)] + (_planar_candidates(o, p, camera)
+                                                  if planar else [])
     if previous is not None:
         seeds.append(np.asarray(previous, dtype=np.float64))
     candidates: list[tuple[np.ndarray, float]] = []

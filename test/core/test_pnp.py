@@ -224,6 +224,35 @@ def test_a_cue_that_does_not_pin_the_pose_down_is_doubted_or_joined_by_features(
     np.testing.assert_allclose(joined.T_cam_model, T, atol=1e-6)
 
 
+def test_a_cue_solved_with_features_that_disagree_with_it_is_doubted():
+    """A stroke that does not pin the pose down is solved with the features; where the
+    organ away from the cue has moved 2 mm from where the model puts it (a hand alignment
+    that is off, tissue that moved), the cue and the features beside it outvote the rest,
+    and the features alone give another pose: the joint one is doubted and says why."""
+    stroke = np.column_stack([np.linspace(-0.003, 0.003, 5), 0.0008 * np.sin(
+        np.linspace(0, 3, 5)), np.zeros(5)])
+    T = pose_from_rvec_tvec([0.2, -0.1, 0.05], [0.004, -0.002, 0.1])
+    rng = np.random.default_rng(4)
+    near = rng.uniform(-0.006, 0.006, (25, 3)) * [1, 1, 0.3]
+    angle = rng.uniform(0, 2 * np.pi, 30)
+    far = np.column_stack([0.018 * np.cos(angle), 0.018 * np.sin(angle), np.zeros(30)])
+    moved = make_pose(np.eye(3), [0.002, 0.0, 0.0])        # the far tissue, in the model
+    uv = project_points(CAM, T, stroke)[0]
+
+    def register(far_pose):
+        pixels = np.vstack([project_points(CAM, T, near)[0],
+                            project_points(CAM, T @ far_pose, far)[0]])
+        return PnPRegistrar(stroke, T).register(uv, np.ones(5, bool), CAM,
+                                                (pixels, np.vstack([near, far])))
+
+    agreeing, apart = register(np.eye(4)), register(moved)
+    assert agreeing.state == RegistrationState.REGISTERED, agreeing.message
+    assert apart.state == RegistrationState.DEGRADED, apart.message
+    assert 'the cue and 55 surface features disagree' in apart.message
+    assert apart.num_inliers == 5 and apart.num_feature_inliers == 25
+    np.testing.assert_allclose(apart.T_cam_model, T, atol=1e-6)
+
+
 def test_features_beside_a_seen_cue_join_it_and_their_offset_is_carried():
     """A small cue, well seen and tracked a pixel or so off, fits a pose that is off by
     about half a millimetre across the organ; with surface features beside it the two
