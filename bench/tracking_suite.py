@@ -122,7 +122,7 @@ def main(argv=None) -> int:
         for name, params in variants.items():
             run_dir = out / 'runs' / (f'seed_{seed}_{name.replace(" ", "_")}'
                                       + ('' if a.method == 'pnp' else f'_{a.method}')
-            + ('' if a.every == 1 else f'_every{a.every}'))
+                                      + ('' if a.every == 1 else f'_every{a.every}'))
             print(f'[{k + 1}/{len(seeds)}] replaying seed {seed} ({name})', file=sys.stderr,
                   flush=True)
             if a.cores:
