@@ -65,7 +65,8 @@ def run(plan: GraphPlan, *, log_dir: Path, connect_timeout_s: float = 60.0,
         else:
             _run_replay(plan, node, graph, supervisor, started, log_dir, progress)
     finally:
-        graph.stop()
+        for name in graph.stop():
+            progress(f'node {name} did not stop within 5 s of SIGINT: killed')
         node.destroy_node()
         rclpy.try_shutdown()
         if started is not None:

@@ -127,18 +127,23 @@ class Graph:
                 raise LaunchError(f'node {name} exited with code {proc.returncode}: '
                                   f'{last_line(self.log_dir / f"{name}.log")}')
 
-    def stop(self, timeout_s: float = 5.0) -> None:
+    def stop(self, timeout_s: float = 5.0) -> list[str]:
+        """SIGINT to every node, SIGKILL to one still running ``timeout_s`` later; the
+        names of those killed (a killed node leaves its DDS segment in /dev/shm)."""
         self.sample_cpu()
         for proc in self.procs.values():
             if proc.poll() is None:
                 proc.send_signal(signal.SIGINT)
         deadline = time.monotonic() + timeout_s
-        for proc in self.procs.values():
+        killed = []
+        for name, proc in self.procs.items():
             try:
                 proc.wait(max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
+                killed.append(name)
+        return killed
 
 
 def last_line(path: Path) -> str:

@@ -29,6 +29,7 @@ def _shm_segments() -> set[str]:
 
 
 _run_left_in_shm: list[str] = []     # segments the graph_run left behind
+_run_stderr: list[str] = []          # and what its launcher said
 
 
 def _without_overlay(run) -> list[int]:
@@ -72,6 +73,7 @@ def graph_run(small_surgery, tmp_path_factory):
                    '--log-dir', str(out.parent / 'logs'), '--rate', '0.5')
     assert proc.returncode == 0, proc.stderr
     _run_left_in_shm[:] = sorted(_shm_segments() - before)
+    _run_stderr[:] = [proc.stderr]
     return read_run(out), load_case(case), spec
 
 
@@ -80,7 +82,7 @@ def test_a_run_leaves_nothing_in_shared_memory(graph_run):
     left each one's 70 MB segment in /dev/shm until spin_node destroyed the context."""
     if not Path('/dev/shm').is_dir():
         pytest.skip('no /dev/shm here')
-    assert _run_left_in_shm == []
+    assert _run_left_in_shm == [], _run_stderr
 
 
 def test_every_frame_is_drawn_or_counted_as_dropped(graph_run):
