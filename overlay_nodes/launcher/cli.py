@@ -22,7 +22,7 @@ from ..io.bag_segments import has_segments, join_segments
 from ..registration.methods import GRAPH_METHODS
 from .live import CalibrationCheck, camera_topic, recorded_images, with_camera_transport
 from .plan import GraphPlan, plan_graph, plan_live
-from .processes import Graph, join_graph, last_line, wait_ready
+from .processes import STOP_TIMEOUT_S, Graph, join_graph, last_line, wait_ready
 from .restarts import INCOMPLETE_EXIT_CODE, describe_exit
 from .supervisor import Supervisor
 
@@ -66,7 +66,8 @@ def run(plan: GraphPlan, *, log_dir: Path, connect_timeout_s: float = 60.0,
             _run_replay(plan, node, graph, supervisor, started, log_dir, progress)
     finally:
         for name in graph.stop():
-            progress(f'node {name} did not stop within 5 s of SIGINT: killed')
+            progress(f'node {name} did not stop within {STOP_TIMEOUT_S:g} s of SIGINT: '
+                     'killed')
         node.destroy_node()
         rclpy.try_shutdown()
         if started is not None:

@@ -17,9 +17,11 @@ from .plan import GraphPlan, node_arguments
 from .prefork import (PACKAGE_PARENT, NodeProcess, die_with_parent, node_module,
                       start_fork_server)
 
-__all__ = ['Graph', 'graph_environment', 'join_graph', 'wait_ready', 'last_line']
+__all__ = ['Graph', 'graph_environment', 'join_graph', 'wait_ready', 'last_line', 'STOP_TIMEOUT_S']
 
 THREAD_VARS = ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS')
+# A node still running this long after SIGINT at the end of a run is killed.
+STOP_TIMEOUT_S = 5.0
 
 
 def graph_environment(base=None) -> dict:
@@ -127,7 +129,7 @@ class Graph:
                 raise LaunchError(f'node {name} exited with code {proc.returncode}: '
                                   f'{last_line(self.log_dir / f"{name}.log")}')
 
-    def stop(self, timeout_s: float = 5.0) -> list[str]:
+    def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> list[str]:
         """SIGINT to every node, SIGKILL to one still running ``timeout_s`` later; the
         names of those killed (a killed node leaves its DDS segment in /dev/shm)."""
         self.sample_cpu()
