@@ -7,7 +7,9 @@ Every recording is rendered once into OUT/recordings/, replayed with overlay-lau
 user would (the default parameters: the surface features on), and judged against its
 ground truth; with --compare-without-features each is also replayed with the features
 off (tracker surface.features: 0, "cue only"). Prints a table, writes
-OUT/suite_<split>.json and a plot.
+OUT/suite_<split>.json and a plot. Beside each recording's TRE it prints what exact
+tracks would give (of the cue's points, of points over the organ; the recording's floor
+for a rigid pose under its breathing and key-frame error: overlay_nodes/evaluation/bound.py).
 With --cores the recordings are tracked and registered by the cores in this process,
 every frame in turn: the method's figures, whatever the machine's speed (through the
 graph a busy tracker skips frames). --seeds runs other seeds instead (a part of split
@@ -60,6 +62,13 @@ def _replay(bag, case, out: Path, params: Path | None, method: str) -> None:
 
 def _fmt(v, digits=2) -> str:
     return '-' if v is None else f'{v:.{digits}f}'
+
+
+def _over(excess: list[float]) -> str:
+    """The median excess over the key frame's TRE and how many are within 0.3 mm."""
+    if not excess:
+        return '-'
+    return f'{np.median(excess):+.2f} mm, {sum(e <= 0.3 for e in excess)} within 0.3'
 
 
 def main(argv=None) -> int:
@@ -144,24 +153,30 @@ def main(argv=None) -> int:
                             'texture_detail': spec.texture_detail,
                             'breathing_mm': spec.breathing_mm, **figures})
     header = (f"{'seed':>5} {'variant':<9} {'posed':>6} {'of seen':>8} {'TRE p50':>8} "
-              f"{'p90':>6} {'key TRE':>8} {'back in':>8} {'wrong REG':>10} {'far drawn':>10}")
+              f"{'p90':>6} {'key TRE':>8} {'exact cue':>10} {'exact organ':>12} "
+              f"{'back in':>8} {'wrong REG':>10} {'far drawn':>10}")
     print(header)
     for r in results:
         print(f"{r['seed']:>5} {r['variant']:<9} {100 * r['posed']:>5.1f}% "
               f"{100 * r['posed_trackable']:>7.1f}% "
               f"{_fmt(r['tre_p50']):>8} {_fmt(r['tre_p90']):>6} {_fmt(r['keyframe_tre']):>8} "
+              f"{_fmt(r['bound_cue_p50']):>10} {_fmt(r['bound_surface_p50']):>12} "
               f"{r['recovery_frames']:>8} {100 * r['wrong_registered']:>9.1f}% "
               f"{100 * r['drawn_far']:>9.1f}%")
     for name in variants:
         rs = [r for r in results if r['variant'] == name]
         back = np.array([r['recovery_frames'] for r in rs])
         excess = [r['tre_p50'] - r['keyframe_tre'] for r in rs if r['tre_p50'] is not None]
+        exact = {k: [r[f'bound_{k}_p50'] - r['keyframe_tre'] for r in rs
+                     if r[f'bound_{k}_p50'] is not None] for k in ('cue', 'surface')}
         print(f"{name}: posed {100 * np.mean([r['posed'] for r in rs]):.1f}% on average, "
               f"min {100 * min(r['posed'] for r in rs):.1f}%; of the trackable frames "
               f"{100 * np.mean([r['posed_trackable'] for r in rs]):.1f}%, min "
               f"{100 * min(r['posed_trackable'] for r in rs):.1f}%; back within 3 frames "
               f"{int((back <= 3).sum())}/{len(rs)}, p95 {np.percentile(back, 95):.0f}; "
-              f"median TRE over the key frame's {np.median(excess):+.2f} mm; "
+              f"median TRE over the key frame's {np.median(excess):+.2f} mm, within "
+              f"0.3 mm on {sum(e <= 0.3 for e in excess)}/{len(rs)} (exact tracks of the "
+              f"organ {_over(exact['surface'])}, of the cue {_over(exact['cue'])}); "
               f"wrong REGISTERED {100 * max(r['wrong_registered'] for r in rs):.1f}% at most")
     stem = (('suite_seeds' if a.seeds else f'suite_{a.split}') + ('_cores' if a.cores else '')
             + ('' if folder == 'recordings' else f'_{width}x{height}')

@@ -28,6 +28,7 @@ from ..geometry import project_points, transform_points
 from ..synthetic.surgery import SurgerySpec, occluder_disc
 from ..tracking.surface import SurfaceSettings
 from ..tracking.tracker import TrackerSettings
+from .bound import tracking_bound
 from .metrics import target_points, tre_mm
 from .replay import open_replay
 from .runs import read_run
@@ -142,7 +143,8 @@ def judge_run(run_path, case_path, spec: SurgerySpec) -> dict:
         ``recovery_frames`` (after the occluder leaves, frames until a REGISTERED pose
         within 5 mm; 0 if it never went), ``wrong_registered`` (share of frames shown
         REGISTERED with TRE > 5 mm), ``drawn_far`` (share drawn, faded or not, with TRE
-        > 10 mm).
+        > 10 mm), and :func:`.bound.tracking_bound`'s ``bound_cue_p50`` and
+        ``bound_surface_p50`` (the TRE that exact tracks would give).
     """
     case = load_case(case_path)
     run = read_run(run_path)
@@ -158,7 +160,8 @@ def judge_run(run_path, case_path, spec: SurgerySpec) -> dict:
         rows.append((f.stamp_ns, tre, state, seen))
     keyframe_tre = (tre_mm(case.keyframe_T_cam_model, key.T_true, targets)
                     if key.T_true is not None else float('nan'))
-    return _figures(rows, keyframe_tre, spec)
+    truth = {f.stamp_ns: f.T_true for f in run.frames if f.T_true is not None}
+    return {**_figures(rows, keyframe_tre, spec), **tracking_bound(case, spec, truth)}
 
 
 def replay_cores(recording_dir, spec: SurgerySpec, *,
@@ -188,7 +191,7 @@ def replay_cores(recording_dir, spec: SurgerySpec, *,
         rows.append((stamp, tre, int(result.state),
                      trackable(truth[stamp], (stamp - first) / 1e9)))
     keyframe_tre = tre_mm(case.keyframe_T_cam_model, truth[first], targets)
-    return _figures(rows, keyframe_tre, spec, every)
+    return {**_figures(rows, keyframe_tre, spec, every), **tracking_bound(case, spec, truth)}
 
 
 def _figures(rows, keyframe_tre: float, spec: SurgerySpec, every: int = 1) -> dict:

@@ -1,0 +1,93 @@
+"""What perfect tracks would give: the TRE of a rigid pose that no tracker can beat.
+
+The key frame is aligned by hand, off by millimetres, and the tissue breathes. A point's
+3D position comes from the ray through its pixel cast onto the model at that misaligned
+pose, so it lies beside the tissue point it stands for, and the tissue moves under it
+non-rigidly. Even where every point is followed to the exact pixel, the rigid pose that
+fits them best lies off the key frame's error, by an amount the recording decides: on a
+breathing recording it can lie far above the key frame's TRE.
+
+:func:`tracking_bound` computes that pose on every frame of a suite recording from its
+ground truth and its generator's breathing: the exact projections of (a) the cue's
+points and (b) points spread over the organ's face in the key frame, each with its 3D
+point cast at the case's key pose, solved by PnP (the reprojection error's least
+squares, from the last frame's pose). What lies between the product's TRE
+and this bound is the tracker's and the registration's; what lies between the bound and
+the key frame's TRE is the recording's.
+
+Convention: TRE in millimetres over points inside the registration target.
+"""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import trimesh
+
+from ..case import Case, cast_rays
+from ..geometry import make_pose, project_points, transform_points
+from ..synthetic.conditions import Breathing
+from ..synthetic.surgery import SurgerySpec
+from .metrics import target_points, tre_mm
+
+__all__ = ['tracking_bound', 'BOUND_GRID_PX']
+
+BOUND_GRID_PX = 12       # spacing of the organ's points in the key frame (at 640 wide)
+_MIN_POINTS = {'cue': 4, 'surface': 30}
+
+
+def tracking_bound(case: Case, spec: SurgerySpec, truth: dict[int, np.ndarray]) -> dict:
+    """The median TRE of the rigid poses that exact tracks give (see the module).
+
+    Args:
+        case: the recording's case (its key pose is the hand alignment).
+        spec: the recording's generator settings (its camera and breathing).
+        truth: stamp ns -> the true ``T_cam_model``; the first stamp is the key frame.
+
+    Returns:
+        ``bound_cue_p50`` (the cue's points alone) and ``bound_surface_p50`` (points over
+        the organ's face), medians over the frames with enough points in view (4 of the
+        cue, 30 of the organ's), None where no frame has them.
+    """
+    camera = spec.camera()
+    stamps = sorted(truth)
+    T_key_true, T_key = truth[stamps[0]], case.keyframe_T_cam_model
+    mesh = case.target_mesh()
+    targets = target_points(case.targets[0].mesh, 500)
+    breathing = Breathing(spec.breathing_mm * 1e-3, spec.seed + 11)
+    step = BOUND_GRID_PX * camera.width / 640
+    u, v = np.meshgrid(np.arange(step / 2, camera.width, step),
+                       np.arange(step / 2, camera.height, step))
+    pixels = {'cue': np.vstack([c.points_px for c in case.cues]),
+              'surface': np.column_stack([u.ravel(), v.ravel()])}
+    out = {}
+    for name, px in pixels.items():
+        est, true = (cast_rays(case.target_intersector, T, camera, px)
+                     for T in (T_key, T_key_true))
+        hit = np.isfinite(est).all(axis=1) & np.isfinite(true).all(axis=1)
+        est, true = est[hit], true[hit]
+        normals = mesh.face_normals[trimesh.proximity.closest_point(mesh, true)[2]] \
+            if len(true) else np.zeros((0, 3))
+        tre, T = [], T_key
+        for stamp in stamps[1:]:
+            T_true = truth[stamp]
+            seen = breathing(true, (stamp - stamps[0]) / 1e9)
+            uv, depth = project_points(camera, T_true, seen)
+            facing = np.einsum('ij,ij->i', transform_points(T_true, seen),
+                               normals @ T_true[:3, :3].T) < 0
+            ok = facing & (depth > 0) & np.all(
+                (uv >= 0) & (uv <= [camera.width - 1, camera.height - 1]), axis=1)
+            if ok.sum() < _MIN_POINTS[name]:
+                continue
+            T = _pnp(est[ok], uv[ok], camera, T)
+            tre.append(tre_mm(T, T_true, targets))
+        out[f'bound_{name}_p50'] = float(np.median(tre)) if tre else None
+    return out
+
+
+def _pnp(points: np.ndarray, pixels: np.ndarray, camera, T_guess: np.ndarray) -> np.ndarray:
+    """The pose that fits ``points`` to ``pixels`` in least squares, from ``T_guess``."""
+    rvec, _ = cv2.Rodrigues(T_guess[:3, :3])
+    _, rvec, tvec = cv2.solvePnP(points, pixels, camera.K, camera.dist, rvec,
+                                 T_guess[:3, 3].copy(), useExtrinsicGuess=True,
+                                 flags=cv2.SOLVEPNP_ITERATIVE)
+    return make_pose(cv2.Rodrigues(rvec)[0], tvec.ravel())
