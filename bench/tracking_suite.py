@@ -8,8 +8,8 @@ user would (the default parameters: the surface features on), and judged against
 ground truth; with --compare-without-features each is also replayed with the features
 off (tracker surface.features: 0, "cue only"). Prints a table, writes
 OUT/suite_<split>.json and a plot. Beside each recording's TRE it prints what exact
-tracks would give (of the cue's points, of points over the organ; the recording's floor
-for a rigid pose under its breathing and key-frame error: overlay_nodes/evaluation/bound.py).
+tracks would give (of the cue's points, of points over the organ: what the recording's
+breathing and key-frame error leave a rigid pose; overlay_nodes/evaluation/bound.py).
 With --cores the recordings are tracked and registered by the cores in this process,
 every frame in turn: the method's figures, whatever the machine's speed (through the
 graph a busy tracker skips frames). --seeds runs other seeds instead (a part of split

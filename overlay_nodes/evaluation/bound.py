@@ -1,4 +1,4 @@
-"""What perfect tracks would give: the TRE of a rigid pose that no tracker can beat.
+"""What exact tracks would give: the TRE of the rigid pose fitted to them.
 
 The key frame is aligned by hand, off by millimetres, and the tissue breathes. A point's
 3D position comes from the ray through its pixel cast onto the model at that misaligned
@@ -11,9 +11,10 @@ breathing recording it can lie far above the key frame's TRE.
 ground truth and its generator's breathing: the exact projections of (a) the cue's
 points and (b) points spread over the organ's face in the key frame, each with its 3D
 point cast at the case's key pose, solved by PnP (the reprojection error's least
-squares, from the last frame's pose). What lies between the product's TRE
-and this bound is the tracker's and the registration's; what lies between the bound and
-the key frame's TRE is the recording's.
+squares, from the last frame's pose). What lies between the product's TRE and this bound
+is the tracker's and the registration's; what lies between the bound and the key frame's
+TRE is the recording's. It is a reference, not a strict floor: a registration that
+weighs or drops points otherwise than least squares can land nearer the truth.
 
 Convention: TRE in millimetres over points inside the registration target.
 """

@@ -32,7 +32,7 @@ def test_exact_tracks_of_a_rigid_organ_aligned_exactly_give_the_true_pose(tmp_pa
 
 def test_breathing_moves_the_best_rigid_pose_off_the_truth(tmp_path):
     """The tissue moves under the points non-rigidly: exact tracks no longer fit one pose
-    at the truth, the cue's few points less than the organ's many."""
+    at the truth, the cue's few points further off than the organ's many."""
     bound, _ = _bound(tmp_path, keyframe_error=(0.0, 0.0), breathing_mm=3.0)
     assert bound['bound_surface_p50'] > 0.1, bound
     assert bound['bound_cue_p50'] > bound['bound_surface_p50'], bound
