@@ -202,12 +202,26 @@ def _plot(results, path: Path, split: str) -> None:
         x = np.arange(len(seeds)) + i * width
         axes[0].bar(x, [100 * rs[s]['posed'] for s in seeds], width, label=name)
         axes[1].bar(x, [rs[s]['tre_p50'] or 0 for s in seeds], width, label=name)
+    # What the recording leaves a rigid pose: the key frame's own error, and what exact
+    # tracks of the organ and of the cue would give (evaluation/bound.py).
+    first = {r['seed']: r for r in results if r['variant'] == variants[0]}
+    centre = np.arange(len(seeds)) + 0.4 - width / 2
+    for key, marker, label in (('keyframe_tre', '_', 'key frame'),
+                               ('bound_surface_p50', 'o', 'exact tracks, organ'),
+                               ('bound_cue_p50', 'x', 'exact tracks, cue')):
+        values = [first[s].get(key) for s in seeds]
+        axes[1].plot(centre, [np.nan if v is None else v for v in values], marker,
+                     color='k', markerfacecolor='none', markersize=6, linestyle='none',
+                     label=label)
     for ax, title in zip(axes, ('frames posed (%)', 'median TRE where posed (mm)')):
         ax.set_xticks(np.arange(len(seeds)) + 0.4 - width / 2, [str(s) for s in seeds],
                       rotation=90, fontsize=8)
         ax.set_xlabel('recording (seed)')
         ax.set_title(f'split {split}: {title}')
-        ax.legend()
+        ax.set_ylim(0, 1.3 * ax.get_ylim()[1])     # room for the legend above the bars
+        if ax is axes[0]:
+            ax.set_yticks(range(0, 101, 20))
+        ax.legend(fontsize=7, ncol=3, loc='upper left')
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
