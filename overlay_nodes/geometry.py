@@ -25,7 +25,7 @@ __all__ = [
     'CameraModel', 'DISTORTION_MODELS', 'make_pose', 'invert_pose',
     'transform_points', 'is_rigid', 'check_rigid',
     'pose_from_rvec_tvec', 'rvec_tvec_from_pose', 'pose_from_quaternion', 'pose_from_msg',
-    'quaternion_from_pose', 'rotation_angle_deg', 'pose_distance', 'project_points',
+    'quaternion_from_pose', 'rotation_angle_deg', 'pose_distance', 'facing', 'project_points',
     'reprojection_rms_px', 'pose_spread_m', 'stereo_transform',
     'polyline_arc',
 ]
@@ -114,6 +114,12 @@ class CameraModel:
         K[:2, :2] *= factor
         K[:2, 2] = (K[:2, 2] + 0.5) * factor - 0.5
         return CameraModel(K, self.dist, round(self.width * factor), round(self.height * factor))
+
+    def in_view(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """Which projected points (:func:`project_points`' ``uv, depth``) lie in front of
+        the camera and inside the image."""
+        return (depth > 0) & np.all((uv >= 0) & (uv <= [self.width - 1, self.height - 1]),
+                                    axis=1)
 
     def pixel_rays(self, points_px: np.ndarray) -> np.ndarray:
         """Unit ray directions (N, 3) in the camera frame through pixels (N, 2)."""
@@ -219,6 +225,14 @@ def pose_distance(T_a: np.ndarray, T_b: np.ndarray, *, radius: float) -> float:
     dt = np.linalg.norm(T_a[:3, 3] - T_b[:3, 3])
     angle = np.radians(rotation_angle_deg(T_a[:3, :3], T_b[:3, :3]))
     return float(np.hypot(dt, radius * angle))
+
+
+def facing(T_cam_model: np.ndarray, points_model: np.ndarray,
+           normals_model: np.ndarray) -> np.ndarray:
+    """Which surface points (N, 3), with their outward normals (N, 3), both in the
+    model frame, face a camera at ``T_cam_model``."""
+    return np.einsum('ij,ij->i', transform_points(T_cam_model, points_model),
+                     normals_model @ T_cam_model[:3, :3].T) < 0
 
 
 def project_points(camera: CameraModel, T_cam_model: np.ndarray,

@@ -25,7 +25,7 @@ import numpy as np
 import trimesh
 
 from ..case import Case, cast_rays
-from ..geometry import make_pose, project_points, transform_points
+from ..geometry import facing, pose_from_rvec_tvec, project_points, rvec_tvec_from_pose
 from ..synthetic.conditions import Breathing
 from ..synthetic.surgery import SurgerySpec
 from .metrics import target_points, tre_mm
@@ -52,7 +52,7 @@ def tracking_bound(case: Case, spec: SurgerySpec, truth: dict[int, np.ndarray]) 
     camera = spec.camera()
     stamps = sorted(truth)
     T_key_true, T_key = truth[stamps[0]], case.keyframe_T_cam_model
-    mesh = case.target_mesh()
+    mesh = case.target_intersector.mesh
     targets = target_points(case.targets[0].mesh, 500)
     breathing = Breathing(spec.breathing_mm * 1e-3, spec.seed + 11)
     step = BOUND_GRID_PX * camera.width / 640
@@ -73,10 +73,7 @@ def tracking_bound(case: Case, spec: SurgerySpec, truth: dict[int, np.ndarray]) 
             T_true = truth[stamp]
             seen = breathing(true, (stamp - stamps[0]) / 1e9)
             uv, depth = project_points(camera, T_true, seen)
-            facing = np.einsum('ij,ij->i', transform_points(T_true, seen),
-                               normals @ T_true[:3, :3].T) < 0
-            ok = facing & (depth > 0) & np.all(
-                (uv >= 0) & (uv <= [camera.width - 1, camera.height - 1]), axis=1)
+            ok = facing(T_true, seen, normals) & camera.in_view(uv, depth)
             if ok.sum() < _MIN_POINTS[name]:
                 continue
             T = _pnp(est[ok], uv[ok], camera, T)
@@ -87,8 +84,8 @@ def tracking_bound(case: Case, spec: SurgerySpec, truth: dict[int, np.ndarray]) 
 
 def _pnp(points: np.ndarray, pixels: np.ndarray, camera, T_guess: np.ndarray) -> np.ndarray:
     """The pose that fits ``points`` to ``pixels`` in least squares, from ``T_guess``."""
-    rvec, _ = cv2.Rodrigues(T_guess[:3, :3])
-    _, rvec, tvec = cv2.solvePnP(points, pixels, camera.K, camera.dist, rvec,
-                                 T_guess[:3, 3].copy(), useExtrinsicGuess=True,
+    rvec, tvec = rvec_tvec_from_pose(T_guess)
+    _, rvec, tvec = cv2.solvePnP(points, pixels, camera.K, camera.dist, rvec.copy(),
+                                 tvec.copy(), useExtrinsicGuess=True,
                                  flags=cv2.SOLVEPNP_ITERATIVE)
-    return make_pose(cv2.Rodrigues(rvec)[0], tvec.ravel())
+    return pose_from_rvec_tvec(rvec, tvec)

@@ -24,7 +24,7 @@ import numpy as np
 import trimesh
 
 from ..case import Case, cast_rays, load_case
-from ..geometry import project_points, transform_points
+from ..geometry import facing, project_points
 from ..synthetic.surgery import SurgerySpec, occluder_disc
 from ..tracking.surface import SurfaceSettings
 from ..tracking.tracker import TrackerSettings
@@ -59,13 +59,9 @@ class Trackable:
         self.points, faces = trimesh.sample.sample_surface(mesh, SURFACE_SAMPLES, seed=0)
         self.normals = mesh.face_normals[faces]
 
-    def _in_view(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
-        w, h = self.camera.width, self.camera.height
-        return (depth > 0) & np.all((uv >= 0) & (uv <= [w - 1, h - 1]), axis=1)
-
     def __call__(self, T_true: np.ndarray, t: float) -> bool:
         if not self.spec.cue_covered(t):
-            cue_seen = self._in_view(*project_points(self.camera, T_true, self.cue))
+            cue_seen = self.camera.in_view(*project_points(self.camera, T_true, self.cue))
             if cue_seen.sum() >= len(self.cue) / 2:
                 return True
         return self.surface_seen(T_true, t) >= SURFACE_VISIBLE
@@ -73,10 +69,8 @@ class Trackable:
     def surface_seen(self, T_true: np.ndarray, t: float) -> int:
         """How many of the organ's sample points face the camera in view, and are not
         under the occluder, at ``t`` seconds."""
-        facing = np.einsum('ij,ij->i', transform_points(T_true, self.points),
-                           self.normals @ T_true[:3, :3].T) < 0
         uv, depth = project_points(self.camera, T_true, self.points)
-        seen = facing & self._in_view(uv, depth)
+        seen = facing(T_true, self.points, self.normals) & self.camera.in_view(uv, depth)
         if self.spec.cue_covered(t):
             centre, radius = occluder_disc(self.spec, project_points(self.camera, T_true,
                                                                       self.cue)[0])

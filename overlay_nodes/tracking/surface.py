@@ -342,7 +342,7 @@ class SurfaceTracker:
         s = self.settings
         view = min(bank, key=lambda v: v.turned_from(T))
         uv, depth = project_points(self.camera, T, view.corner_points)
-        inside = self._in_view(uv, depth)
+        inside = self.camera.in_view(uv, depth)
         pixels, good = self._match_view(view, view.corners[inside], uv[inside], uv[inside],
                                         gray, raw, PLACED_REACH * s.anchor_px)
         T_bank, agree = self._pose(view.corner_points[inside][good], pixels[good], T)
@@ -549,11 +549,6 @@ class SurfaceTracker:
             if job is not None:
                 job.exception()
 
-    def _in_view(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
-        """Which projected points lie in front of the camera and inside the image."""
-        w, h = self.camera.width, self.camera.height
-        return (depth > 0) & np.all((uv >= 0) & (uv <= [w - 1, h - 1]), axis=1)
-
     def _refill(self, T: np.ndarray, agree: np.ndarray) -> None:
         """Too few features agree (they left the view, or went under an instrument):
         keep those that do and add the corners of the bank's views that are not followed
@@ -574,7 +569,7 @@ class SurfaceTracker:
             fresh = [i for i, p in enumerate(view.corners)
                      if (id(view), tuple(p)) not in followed]
             uv, depth = project_points(self.camera, T, view.corner_points[fresh])
-            inside = self._in_view(uv, depth)
+            inside = self.camera.in_view(uv, depth)
             fresh = np.array(fresh, int)[inside][:max(room[view.beside_model], 0)]
             points.append(view.corner_points[fresh])
             pixels.append(uv[inside][:len(fresh)])
