@@ -9,7 +9,9 @@ ground truth; with --compare-without-features each is also replayed with the fea
 off (tracker surface.features: 0, "cue only"). Prints a table, writes
 OUT/suite_<split>.json and a plot. Beside each recording's TRE it prints what exact
 tracks would give (of the cue's points, of points over the organ: what the recording's
-breathing and key-frame error leave a rigid pose; overlay_nodes/evaluation/bound.py).
+breathing and key-frame error leave a rigid pose; overlay_nodes/evaluation/bound.py),
+and of the frames shown REGISTERED with a TRE above 5 mm the share where exact tracks of
+the cue and of the organ would be above 5 mm too ("beyond exact").
 With --cores the recordings are tracked and registered by the cores in this process,
 every frame in turn: the method's figures, whatever the machine's speed (through the
 graph a busy tracker skips frames). --seeds runs other seeds instead (a part of split
@@ -69,6 +71,11 @@ def _over(excess: list[float]) -> str:
     if not excess:
         return '-'
     return f'{np.median(excess):+.2f} mm, {sum(e <= 0.3 for e in excess)} within 0.3'
+
+
+def _count(results: list[dict], key: str) -> int:
+    """How many recordings have any of the share ``key``."""
+    return sum(r[key] > 0 for r in results)
 
 
 def main(argv=None) -> int:
@@ -154,7 +161,8 @@ def main(argv=None) -> int:
                             'breathing_mm': spec.breathing_mm, **figures})
     header = (f"{'seed':>5} {'variant':<9} {'posed':>6} {'of seen':>8} {'TRE p50':>8} "
               f"{'p90':>6} {'key TRE':>8} {'exact cue':>10} {'exact organ':>12} "
-              f"{'back in':>8} {'wrong REG':>10} {'far drawn':>10}")
+              f"{'back in':>8} {'wrong REG':>10} {'of which beyond exact':>22} "
+              f"{'far drawn':>10}")
     print(header)
     for r in results:
         print(f"{r['seed']:>5} {r['variant']:<9} {100 * r['posed']:>5.1f}% "
@@ -162,7 +170,7 @@ def main(argv=None) -> int:
               f"{_fmt(r['tre_p50']):>8} {_fmt(r['tre_p90']):>6} {_fmt(r['keyframe_tre']):>8} "
               f"{_fmt(r['bound_cue_p50']):>10} {_fmt(r['bound_surface_p50']):>12} "
               f"{r['recovery_frames']:>8} {100 * r['wrong_registered']:>9.1f}% "
-              f"{100 * r['drawn_far']:>9.1f}%")
+              f"{100 * r['wrong_registered_exact']:>21.1f}% {100 * r['drawn_far']:>9.1f}%")
     for name in variants:
         rs = [r for r in results if r['variant'] == name]
         back = np.array([r['recovery_frames'] for r in rs])
@@ -177,7 +185,10 @@ def main(argv=None) -> int:
               f"median TRE over the key frame's {np.median(excess):+.2f} mm, within "
               f"0.3 mm on {sum(e <= 0.3 for e in excess)}/{len(rs)} (exact tracks of the "
               f"organ {_over(exact['surface'])}, of the cue {_over(exact['cue'])}); "
-              f"wrong REGISTERED {100 * max(r['wrong_registered'] for r in rs):.1f}% at most")
+              f"wrong REGISTERED on {_count(rs, 'wrong_registered')}/{len(rs)}, "
+              f"{100 * max(r['wrong_registered'] for r in rs):.1f}% at most (beyond what "
+              f"exact tracks give on {_count(rs, 'wrong_registered_exact')}, "
+              f"{100 * max(r['wrong_registered_exact'] for r in rs):.1f}% at most)")
     stem = (('suite_seeds' if a.seeds else f'suite_{a.split}') + ('_cores' if a.cores else '')
             + ('' if folder == 'recordings' else f'_{width}x{height}')
             + ('' if a.work_height is None else f'_work{a.work_height}')

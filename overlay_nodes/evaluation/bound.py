@@ -15,6 +15,9 @@ squares, from the last frame's pose). What lies between the product's TRE and th
 is the tracker's and the registration's; what lies between the bound and the key frame's
 TRE is the recording's. It is a reference, not a strict floor: a registration that
 weighs or drops points otherwise than least squares can land nearer the truth.
+:func:`exact_tracks_tre` gives the same per frame: the suite counts the frames shown
+REGISTERED far off where neither set of exact tracks would be near (beyond any rigid pose
+from these points) apart from the rest (the method's).
 
 Convention: TRE in millimetres over points inside the registration target.
 """
@@ -30,25 +33,38 @@ from ..synthetic.conditions import Breathing
 from ..synthetic.surgery import SurgerySpec
 from .metrics import target_points, tre_mm
 
-__all__ = ['tracking_bound', 'BOUND_GRID_PX']
+__all__ = ['tracking_bound', 'exact_tracks_tre', 'BOUND_GRID_PX', 'EXACT_SETS']
 
 BOUND_GRID_PX = 12       # spacing of the organ's points in the key frame (at 640 wide)
 _MIN_POINTS = {'cue': 4, 'surface': 30}
+EXACT_SETS = tuple(_MIN_POINTS)   # 'cue': the cue's points; 'surface': the organ's face
 
 
-def tracking_bound(case: Case, spec: SurgerySpec, truth: dict[int, np.ndarray]) -> dict:
+def tracking_bound(case: Case, spec: SurgerySpec, truth: dict[int, np.ndarray], *,
+                   exact: dict[str, dict[int, float]] | None = None) -> dict:
     """The median TRE of the rigid poses that exact tracks give (see the module).
 
     Args:
         case: the recording's case (its key pose is the hand alignment).
         spec: the recording's generator settings (its camera and breathing).
         truth: stamp ns -> the true ``T_cam_model``; the first stamp is the key frame.
+        exact: :func:`exact_tracks_tre` of the same, when computed already.
 
     Returns:
         ``bound_cue_p50`` (the cue's points alone) and ``bound_surface_p50`` (points over
         the organ's face), medians over the frames with enough points in view (4 of the
         cue, 30 of the organ's), None where no frame has them.
     """
+    exact = exact_tracks_tre(case, spec, truth) if exact is None else exact
+    return {f'bound_{name}_p50': float(np.median(list(tre.values()))) if tre else None
+            for name, tre in exact.items()}
+
+
+def exact_tracks_tre(case: Case, spec: SurgerySpec, truth: dict[int, np.ndarray]
+                     ) -> dict[str, dict[int, float]]:
+    """Per frame, the TRE (mm) of the rigid pose that exact tracks give: for each set of
+    :data:`EXACT_SETS`, stamp ns -> TRE, on the frames after the key frame with enough of
+    its points in view (arguments as :func:`tracking_bound`)."""
     camera = spec.camera()
     stamps = sorted(truth)
     T_key_true, T_key = truth[stamps[0]], case.keyframe_T_cam_model
@@ -68,7 +84,7 @@ def tracking_bound(case: Case, spec: SurgerySpec, truth: dict[int, np.ndarray]) 
         est, true = est[hit], true[hit]
         normals = mesh.face_normals[trimesh.proximity.closest_point(mesh, true)[2]] \
             if len(true) else np.zeros((0, 3))
-        tre, T = [], T_key
+        tre, T = {}, T_key
         for stamp in stamps[1:]:
             T_true = truth[stamp]
             seen = breathing(true, (stamp - stamps[0]) / 1e9)
@@ -77,8 +93,8 @@ def tracking_bound(case: Case, spec: SurgerySpec, truth: dict[int, np.ndarray]) 
             if ok.sum() < _MIN_POINTS[name]:
                 continue
             T = _pnp(est[ok], uv[ok], camera, T)
-            tre.append(tre_mm(T, T_true, targets))
-        out[f'bound_{name}_p50'] = float(np.median(tre)) if tre else None
+            tre[stamp] = tre_mm(T, T_true, targets)
+        out[name] = tre
     return out
 
 

@@ -28,7 +28,7 @@ from ..geometry import facing, project_points
 from ..synthetic.surgery import SurgerySpec, occluder_disc
 from ..tracking.surface import SurfaceSettings
 from ..tracking.tracker import TrackerSettings
-from .bound import tracking_bound
+from .bound import exact_tracks_tre, tracking_bound
 from .metrics import target_points, tre_mm
 from .replay import open_replay
 from .runs import read_run
@@ -46,6 +46,8 @@ REGISTERED = 1
 # outside the occluder.
 SURFACE_SAMPLES = 300
 SURFACE_VISIBLE = 30
+WRONG_MM = 5.0      # a REGISTERED pose with a TRE above this is wrong (the issue's target)
+FAR_MM = 10.0       # a pose drawn with a TRE above this is far off
 
 
 class Trackable:
@@ -136,8 +138,11 @@ def judge_run(run_path, case_path, spec: SurgerySpec) -> dict:
         (where posed), ``keyframe_tre`` (the key frame's own error: the floor),
         ``recovery_frames`` (after the occluder leaves, frames until a REGISTERED pose
         within 5 mm; 0 if it never went), ``wrong_registered`` (share of frames shown
-        REGISTERED with TRE > 5 mm), ``drawn_far`` (share drawn, faded or not, with TRE
-        > 10 mm), and :func:`.bound.tracking_bound`'s ``bound_cue_p50`` and
+        REGISTERED with TRE > 5 mm), ``wrong_registered_exact`` (the share of frames
+        shown REGISTERED with TRE > 5 mm where exact tracks of the cue and of the organ
+        would be above 5 mm too, :func:`.bound.exact_tracks_tre`: beyond any rigid pose
+        from points cast at the key pose), ``drawn_far`` (share drawn, faded or not, with
+        TRE > 10 mm), and :func:`.bound.tracking_bound`'s ``bound_cue_p50`` and
         ``bound_surface_p50`` (the TRE that exact tracks would give).
     """
     case = load_case(case_path)
@@ -155,7 +160,7 @@ def judge_run(run_path, case_path, spec: SurgerySpec) -> dict:
     keyframe_tre = (tre_mm(case.keyframe_T_cam_model, key.T_true, targets)
                     if key.T_true is not None else float('nan'))
     truth = {f.stamp_ns: f.T_true for f in run.frames if f.T_true is not None}
-    return {**_figures(rows, keyframe_tre, spec), **tracking_bound(case, spec, truth)}
+    return _with_bound(rows, keyframe_tre, spec, case, truth)
 
 
 def replay_cores(recording_dir, spec: SurgerySpec, *,
@@ -185,19 +190,37 @@ def replay_cores(recording_dir, spec: SurgerySpec, *,
         rows.append((stamp, tre, int(result.state),
                      trackable(truth[stamp], (stamp - first) / 1e9)))
     keyframe_tre = tre_mm(case.keyframe_T_cam_model, truth[first], targets)
-    return {**_figures(rows, keyframe_tre, spec, every), **tracking_bound(case, spec, truth)}
+    return _with_bound(rows, keyframe_tre, spec, case, truth, every)
 
 
-def _figures(rows, keyframe_tre: float, spec: SurgerySpec, every: int = 1) -> dict:
+def _with_bound(rows, keyframe_tre: float, spec: SurgerySpec, case: Case,
+                truth: dict[int, np.ndarray], every: int = 1) -> dict:
+    """:func:`_figures` with what exact tracks would give (computed once)."""
+    exact = exact_tracks_tre(case, spec, truth)
+    return {**_figures(rows, keyframe_tre, spec, every, exact),
+            **tracking_bound(case, spec, truth, exact=exact)}
+
+
+def _figures(rows, keyframe_tre: float, spec: SurgerySpec, every: int = 1,
+             exact: dict[str, dict[int, float]] | None = None) -> dict:
     """:func:`judge_run`'s figures from ``(stamp_ns, TRE or None, state, trackable)`` per
-    frame, of every ``every``-th frame of the stream."""
+    frame, of every ``every``-th frame of the stream, and :func:`.bound.exact_tracks_tre`
+    of the recording (``wrong_registered_exact`` is 0 without it)."""
+    exact = exact or {}
+    # A frame no exact set poses (too few of its points in view) is not counted as beyond
+    # them: nothing shows that a rigid pose could not be found there.
+    beyond = {stamp for stamp, *_ in rows
+              if any(stamp in tre for tre in exact.values())
+              and all(tre.get(stamp, np.inf) > WRONG_MM for tre in exact.values())}
+    wrong = [r[0] for r in rows if r[2] == REGISTERED and r[1] is not None and
+             r[1] > WRONG_MM]
     t0 = rows[0][0]
     seen = [r[3] for r in rows]
     rows = [((stamp - t0) / 1e9, tre, state) for stamp, tre, state, _ in rows]
     posed = [r[1] for r in rows if r[1] is not None]
     after = [r for r in rows if r[0] >= spec.cover_cue_s[1]] if spec.cover_cue_s else []
     recovery = next((k for k, r in enumerate(after) if r[2] == REGISTERED and
-                     r[1] is not None and r[1] <= 5.0), len(after))
+                     r[1] is not None and r[1] <= WRONG_MM), len(after))
     n = max(len(rows), 1)
     return {
         'frames': len(rows),
@@ -209,7 +232,7 @@ def _figures(rows, keyframe_tre: float, spec: SurgerySpec, every: int = 1) -> di
         'tre_p90': float(np.percentile(posed, 90)) if posed else None,
         'keyframe_tre': float(keyframe_tre),
         'recovery_frames': int(recovery) * every,
-        'wrong_registered': sum(r[2] == REGISTERED and r[1] is not None and r[1] > 5.0
-                                for r in rows) / n,
-        'drawn_far': sum(r[1] is not None and r[1] > 10.0 for r in rows) / n,
+        'wrong_registered': len(wrong) / n,
+        'wrong_registered_exact': sum(stamp in beyond for stamp in wrong) / n,
+        'drawn_far': sum(r[1] is not None and r[1] > FAR_MM for r in rows) / n,
     }

@@ -2,10 +2,11 @@
 exact tracks of the cue and of the organ give, against a recording's ground truth."""
 import dataclasses
 
+import numpy as np
 import pytest
 
 from overlay_nodes.case import load_case
-from overlay_nodes.evaluation.bound import tracking_bound
+from overlay_nodes.evaluation.bound import EXACT_SETS, exact_tracks_tre, tracking_bound
 from overlay_nodes.evaluation.metrics import target_points, tre_mm
 from overlay_nodes.evaluation.suite import suite_spec
 from overlay_nodes.synthetic.surgery import START_NS, camera_path, make_surgery
@@ -45,3 +46,18 @@ def test_a_hand_alignment_that_is_off_bounds_the_tre_near_its_own(tmp_path, erro
     bound, key_tre = _bound(tmp_path, keyframe_error=error, breathing_mm=0.0)
     assert key_tre > 0.3
     assert abs(bound['bound_surface_p50'] - key_tre) < 0.5 * key_tre, (bound, key_tre)
+
+
+def test_the_bound_is_the_median_of_the_exact_tracks_tre_per_frame(tmp_path):
+    spec = dataclasses.replace(suite_spec(1, width=480, height=270, seconds=2.0),
+                               breathing_mm=2.0)
+    _, case_path = make_surgery(tmp_path, dataclasses.replace(spec, seconds=1 / spec.fps))
+    case = load_case(case_path)
+    truth = {START_NS + int(round(i / spec.fps * 1e9)): camera_path(spec, i / spec.fps)
+             for i in range(spec.num_frames)}
+    exact = exact_tracks_tre(case, spec, truth)
+    assert set(exact) == set(EXACT_SETS)
+    for name, tre in exact.items():
+        assert set(tre) <= set(truth) - {START_NS} and len(tre) > spec.num_frames / 2
+        assert tracking_bound(case, spec, truth)[f'bound_{name}_p50'] == \
+            pytest.approx(float(np.median(list(tre.values()))))

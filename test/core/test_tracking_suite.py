@@ -12,7 +12,8 @@ import dataclasses
 import pytest
 
 from overlay_nodes.case import load_case
-from overlay_nodes.evaluation.suite import SPLITS, Trackable, replay_cores, suite_spec
+from overlay_nodes.evaluation.suite import (REGISTERED, SPLITS, Trackable, _figures,
+                                            replay_cores, suite_spec)
 from overlay_nodes.synthetic.surgery import camera_path, make_surgery
 
 SEED = 1      # split A: the tuning split
@@ -71,3 +72,17 @@ def test_what_lies_under_the_occluder_is_not_counted_as_seen(recording):
     assert 0 < seen < uncovered.surface_seen(T, t)
     assert Trackable(case, spec, T_key).surface_seen(T, spec.cover_cue_s[1]) == \
         uncovered.surface_seen(T, spec.cover_cue_s[1])
+
+
+def test_a_wrong_registered_frame_counts_as_beyond_exact_tracks_only_where_both_are_off():
+    """Four frames shown REGISTERED with a TRE of 6 mm: beyond what exact tracks give only
+    where every exact set that poses the frame is above 5 mm too, and not where none
+    poses it."""
+    spec = suite_spec(SEED, width=480, height=270, seconds=4.0)
+    stamps = [0, 1, 2, 3, 4]
+    rows = [(0, 1.0, REGISTERED, True)] + [(s, 6.0, REGISTERED, True) for s in stamps[1:]]
+    exact = {'cue': {1: 7.0, 2: 7.0, 3: 3.0}, 'surface': {1: 8.0, 3: 9.0}}
+    figures = _figures(rows, 1.0, spec, exact=exact)
+    assert figures['wrong_registered'] == pytest.approx(4 / 5)
+    assert figures['wrong_registered_exact'] == pytest.approx(2 / 5)     # stamps 1 and 2
+    assert _figures(rows, 1.0, spec)['wrong_registered_exact'] == 0
