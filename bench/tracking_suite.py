@@ -23,6 +23,8 @@ refinement is waited for after every frame: its best case). --every N (with --co
 tracks every N-th frame only, as a tracker behind its stream does, but the same frames on
 every machine: the shares are then of the frames tracked, and the frames until the pose
 is back are counted in the stream's frames.
+--trace (with --cores) plots each recording's TRE frame by frame into OUT/traces/: the
+pose shown, by its state, against what exact tracks of the cue and of the organ give.
 
 Rendering takes about a minute a recording, once; then a recording takes about 15 s
 through the graph and 5-10 s on the cores.
@@ -33,6 +35,7 @@ through the graph and 5-10 s on the cores.
     python bench/tracking_suite.py --seeds 1 2 3 4 5 6 --size 1280x720 --cores
     python bench/tracking_suite.py --split B --out out/suite --method async_hybrid
     python bench/tracking_suite.py --split B --out out/suite --cores --every 2
+    python bench/tracking_suite.py --seeds 23 --out out/suite --cores --trace
 """
 from __future__ import annotations
 
@@ -45,7 +48,8 @@ from pathlib import Path
 
 import numpy as np
 
-from overlay_nodes.evaluation.suite import SPLITS, judge_run, replay_cores, suite_spec
+from overlay_nodes.evaluation.suite import (REGISTERED, SPLITS, Trace, judge_run,
+                                            replay_trace, suite_spec)
 from overlay_nodes.registration.methods import GRAPH_METHODS
 from overlay_nodes.synthetic.surgery import make_surgery
 from overlay_nodes.tracking.tracker import TrackerSettings
@@ -99,6 +103,9 @@ def main(argv=None) -> int:
     p.add_argument('--every', type=int, default=1,
                    help='with --cores: track every N-th frame only (a tracker behind its '
                    'stream; default 1)')
+    p.add_argument('--trace', action='store_true',
+                   help='with --cores: plot each recording\'s TRE frame by frame, with '
+                   'what exact tracks give, into OUT/traces/')
     a = p.parse_args(argv)
     try:
         width, height = (int(v) for v in a.size.lower().split('x'))
@@ -110,6 +117,8 @@ def main(argv=None) -> int:
         p.error(f'--every must be at least 1, got {a.every}')
     if a.every != 1 and not a.cores:
         p.error('--every needs --cores (through the graph the tracker skips what it must)')
+    if a.trace and not a.cores:
+        p.error('--trace needs --cores')
     tracking = TrackerSettings() if a.work_height is None else \
         TrackerSettings(work_height_px=a.work_height)
     folder = 'recordings' if (width, height) == (640, 360) else f'recordings_{width}x{height}'
@@ -142,9 +151,14 @@ def main(argv=None) -> int:
             print(f'[{k + 1}/{len(seeds)}] replaying seed {seed} ({name})', file=sys.stderr,
                   flush=True)
             if a.cores:
-                figures = replay_cores(rec, spec, tracking=tracking, method=a.method,
-                                       every=a.every,
-                                       **({} if params is None else {'features': 0}))
+                trace = replay_trace(rec, spec, tracking=tracking, method=a.method,
+                                     every=a.every,
+                                     **({} if params is None else {'features': 0}))
+                figures = trace.figures(spec)
+                if a.trace:
+                    (out / 'traces').mkdir(exist_ok=True)
+                    _plot_trace(trace, spec, out / 'traces' / f'{run_dir.name}.png',
+                                f'seed {seed} ({name})')
             else:
                 shutil.rmtree(run_dir, ignore_errors=True)
                 _replay(rec / 'bag', rec / 'case' / 'case.yaml', run_dir, params, a.method)
@@ -235,6 +249,43 @@ def _plot(results, path: Path, split: str) -> None:
         ax.legend(fontsize=7, ncol=3, loc='upper left')
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+
+
+
+def _plot_trace(trace: Trace, spec, path: Path, title: str) -> None:
+    """One recording's TRE frame by frame: the pose shown (by its state), what exact tracks
+    of the cue and of the organ give, the key frame's own TRE, the 5 mm that a REGISTERED
+    pose must stay within, and the occluder's time."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    t0 = trace.rows[0][0]
+    fig, ax = plt.subplots(figsize=(9.0, 3.6))
+    if spec.cover_cue_s:
+        ax.axvspan(*spec.cover_cue_s, color='0.85', label='occluder over the cue')
+    for state, colour, label in ((REGISTERED, 'tab:green', 'shown REGISTERED'),
+                                 (None, 'tab:orange', 'shown doubted (DEGRADED)')):
+        pts = [((stamp - t0) / 1e9, tre) for stamp, tre, s, _ in trace.rows if tre is not None
+               and (s == REGISTERED) == (state is not None)]
+        if pts:
+            ax.plot(*zip(*pts), '.', color=colour, markersize=4, label=label)
+    for name, style, label in (('cue', 'k-', 'exact tracks, cue'),
+                               ('surface', 'k--', 'exact tracks, organ')):
+        tre = trace.exact.get(name, {})
+        if tre:
+            ax.plot([(s - t0) / 1e9 for s in sorted(tre)], [tre[s] for s in sorted(tre)],
+                    style, linewidth=1, label=label)
+    ax.axhline(trace.keyframe_tre, color='tab:blue', linestyle=':', label='key frame')
+    ax.axhline(5.0, color='tab:red', linestyle=':', label='5 mm')
+    ax.set_xlabel('time (s)')
+    ax.set_ylabel('TRE (mm)')
+    ax.set_ylim(bottom=0)
+    ax.set_title(title)
+    ax.legend(fontsize=7, ncol=4, loc='upper left')
+    ax.set_ylim(top=1.35 * ax.get_ylim()[1])      # room for the legend
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 if __name__ == '__main__':

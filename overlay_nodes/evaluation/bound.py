@@ -33,29 +33,32 @@ from ..synthetic.conditions import Breathing
 from ..synthetic.surgery import SurgerySpec
 from .metrics import target_points, tre_mm
 
-__all__ = ['tracking_bound', 'exact_tracks_tre', 'BOUND_GRID_PX', 'EXACT_SETS']
+__all__ = ['tracking_bound', 'exact_tracks_tre', 'bound_medians', 'BOUND_GRID_PX',
+           'EXACT_SETS']
 
 BOUND_GRID_PX = 12       # spacing of the organ's points in the key frame (at 640 wide)
 _MIN_POINTS = {'cue': 4, 'surface': 30}
 EXACT_SETS = tuple(_MIN_POINTS)   # 'cue': the cue's points; 'surface': the organ's face
 
 
-def tracking_bound(case: Case, spec: SurgerySpec, truth: dict[int, np.ndarray], *,
-                   exact: dict[str, dict[int, float]] | None = None) -> dict:
+def tracking_bound(case: Case, spec: SurgerySpec, truth: dict[int, np.ndarray]) -> dict:
     """The median TRE of the rigid poses that exact tracks give (see the module).
 
     Args:
         case: the recording's case (its key pose is the hand alignment).
         spec: the recording's generator settings (its camera and breathing).
         truth: stamp ns -> the true ``T_cam_model``; the first stamp is the key frame.
-        exact: :func:`exact_tracks_tre` of the same, when computed already.
 
     Returns:
-        ``bound_cue_p50`` (the cue's points alone) and ``bound_surface_p50`` (points over
-        the organ's face), medians over the frames with enough points in view (4 of the
-        cue, 30 of the organ's), None where no frame has them.
+        :func:`bound_medians` of :func:`exact_tracks_tre`.
     """
-    exact = exact_tracks_tre(case, spec, truth) if exact is None else exact
+    return bound_medians(exact_tracks_tre(case, spec, truth))
+
+
+def bound_medians(exact: dict[str, dict[int, float]]) -> dict:
+    """``bound_cue_p50`` (the cue's points alone) and ``bound_surface_p50`` (points over
+    the organ's face) of :func:`exact_tracks_tre`'s frames (those with enough points in
+    view: 4 of the cue, 30 of the organ's), None where no frame has them."""
     return {f'bound_{name}_p50': float(np.median(list(tre.values()))) if tre else None
             for name, tre in exact.items()}
 

@@ -18,6 +18,7 @@ seconds from the first frame.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,12 +29,13 @@ from ..geometry import facing, project_points
 from ..synthetic.surgery import SurgerySpec, occluder_disc
 from ..tracking.surface import SurfaceSettings
 from ..tracking.tracker import TrackerSettings
-from .bound import exact_tracks_tre, tracking_bound
+from .bound import bound_medians, exact_tracks_tre
 from .metrics import target_points, tre_mm
 from .replay import open_replay
 from .runs import read_run
 
-__all__ = ['SPLITS', 'Trackable', 'suite_spec', 'judge_run', 'replay_cores']
+__all__ = ['SPLITS', 'Trackable', 'Trace', 'suite_spec', 'judge_run', 'replay_cores',
+           'replay_trace']
 
 # Dozens of recordings a split: one recording's figures swing widely under small changes,
 # and two halves of the tuning split differ widely at one build (docs/benchmarks.md), so
@@ -160,19 +162,39 @@ def judge_run(run_path, case_path, spec: SurgerySpec) -> dict:
     keyframe_tre = (tre_mm(case.keyframe_T_cam_model, key.T_true, targets)
                     if key.T_true is not None else float('nan'))
     truth = {f.stamp_ns: f.T_true for f in run.frames if f.T_true is not None}
-    return _with_bound(rows, keyframe_tre, spec, case, truth)
+    return Trace(rows, keyframe_tre, exact_tracks_tre(case, spec, truth)).figures(spec)
 
 
-def replay_cores(recording_dir, spec: SurgerySpec, *,
+@dataclass(frozen=True)
+class Trace:
+    """A replay frame by frame: what :func:`judge_run`'s figures are computed from."""
+
+    rows: list                 # (stamp ns, TRE mm or None, state, trackable) per frame
+    keyframe_tre: float        # mm
+    exact: dict                # .bound.exact_tracks_tre of the recording
+    every: int = 1             # every every-th frame of the stream replayed
+
+    def figures(self, spec: SurgerySpec) -> dict:
+        """:func:`judge_run`'s figures."""
+        return {**_figures(self.rows, self.keyframe_tre, spec, self.every, self.exact),
+                **bound_medians(self.exact)}
+
+
+def replay_cores(recording_dir, spec: SurgerySpec, **kwargs) -> dict:
+    """The figures of :func:`judge_run` for a recording replayed by the cores
+    (:func:`replay_trace`, the same arguments)."""
+    return replay_trace(recording_dir, spec, **kwargs).figures(spec)
+
+
+def replay_trace(recording_dir, spec: SurgerySpec, *,
                  features: int = SurfaceSettings.features,
                  tracking: TrackerSettings = TrackerSettings(), method: str = 'pnp',
-                 every: int = 1) -> dict:
-    """The figures of :func:`judge_run` for a recording (``overlay-make-surgery``'s
-    folder) tracked (with ``tracking`` and ``features``) and registered by ``method``
-    (:meth:`.replay.Replay.register`) by the cores, every frame in turn, or every
-    ``every``-th only (a tracker behind its stream, deterministically): the shares are
-    then of the frames tracked, the frames until the pose is back counted in the
-    stream's frames."""
+                 every: int = 1) -> Trace:
+    """A recording (``overlay-make-surgery``'s folder) tracked (with ``tracking`` and
+    ``features``) and registered by ``method`` (:meth:`.replay.Replay.register`) by the
+    cores, every frame in turn, or every ``every``-th only (a tracker behind its stream,
+    deterministically): the figures' shares are then of the frames tracked, the frames
+    until the pose is back counted in the stream's frames."""
     if every < 1:
         raise ValueError(f'every must be at least 1, got {every}')
     recording = Path(recording_dir)
@@ -190,15 +212,7 @@ def replay_cores(recording_dir, spec: SurgerySpec, *,
         rows.append((stamp, tre, int(result.state),
                      trackable(truth[stamp], (stamp - first) / 1e9)))
     keyframe_tre = tre_mm(case.keyframe_T_cam_model, truth[first], targets)
-    return _with_bound(rows, keyframe_tre, spec, case, truth, every)
-
-
-def _with_bound(rows, keyframe_tre: float, spec: SurgerySpec, case: Case,
-                truth: dict[int, np.ndarray], every: int = 1) -> dict:
-    """:func:`_figures` with what exact tracks would give (computed once)."""
-    exact = exact_tracks_tre(case, spec, truth)
-    return {**_figures(rows, keyframe_tre, spec, every, exact),
-            **tracking_bound(case, spec, truth, exact=exact)}
+    return Trace(rows, keyframe_tre, exact_tracks_tre(case, spec, truth), every)
 
 
 def _figures(rows, keyframe_tre: float, spec: SurgerySpec, every: int = 1,

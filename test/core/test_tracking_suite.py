@@ -13,7 +13,7 @@ import pytest
 
 from overlay_nodes.case import load_case
 from overlay_nodes.evaluation.suite import (REGISTERED, SPLITS, Trackable, _figures,
-                                            replay_cores, suite_spec)
+                                            replay_cores, replay_trace, suite_spec)
 from overlay_nodes.synthetic.surgery import camera_path, make_surgery
 
 SEED = 1      # split A: the tuning split
@@ -34,7 +34,11 @@ def test_the_seed_is_in_the_tuning_split():
 def test_a_suite_recording_keeps_its_pose_through_the_occluder(recording):
     out, spec = recording
     assert spec.cover_cue_s and spec.keyframe_error[0] > 1.0    # the case is a hard one
-    figures = replay_cores(out, spec)
+    trace = replay_trace(out, spec)
+    figures = trace.figures(spec)
+    assert len(trace.rows) == figures['frames'] > 0.9 * spec.num_frames
+    # exact tracks pose most frames after the key frame (the cue's not under the occluder)
+    assert len(trace.exact['surface']) >= 0.9 * (figures['frames'] - 1), trace.exact
     assert figures['posed'] >= 0.98, figures
     assert figures['recovery_frames'] <= 3, figures
     assert figures['tre_p50'] <= figures['keyframe_tre'] + 0.5, figures
