@@ -112,6 +112,26 @@ def load_mesh(path: Path, *, scale: float = 1.0, where: str = 'mesh',
     return mesh
 
 
+def _flag(mapping: dict, key: str, default: bool, where: str) -> bool:
+    """``mapping[key]`` as a YAML boolean (``true``/``false``): a quoted "false" is not
+    taken for true."""
+    value = mapping.get(key, default)
+    if not isinstance(value, bool):
+        raise CaseError(f'{where}.{key} must be true or false, got {value!r}')
+    return value
+
+
+def _color(entry: dict, where: str) -> tuple[float, float, float]:
+    color = entry.get('color', [0.9, 0.6, 0.3])
+    try:
+        rgb = tuple(float(c) for c in color) if isinstance(color, (list, tuple)) else ()
+    except (TypeError, ValueError):
+        rgb = ()
+    if len(rgb) != 3 or not all(0 <= c <= 1 for c in rgb):
+        raise CaseError(f'{where}.color must be three numbers in 0..1, got {color!r}')
+    return rgb
+
+
 def _parse_cue(raw, i: int) -> Cue:
     where = f'cues[{i}]'
     try:
@@ -122,10 +142,12 @@ def _parse_cue(raw, i: int) -> Cue:
         raise CaseError(f'{where}.points_px must be a non-empty list of [u, v] pairs')
     if not np.all(np.isfinite(pts)):
         raise CaseError(f'{where}.points_px holds NaN or inf')
-    width = float(raw.get('width_px', 10))
-    if not np.isfinite(width) or width <= 0:
-        raise CaseError(f'{where}.width_px must be a positive number, got {width}')
-    return Cue(str(raw.get('name', f'cue{i}')), pts, bool(raw.get('closed', False)), width)
+    width = raw.get('width_px', 10)
+    if isinstance(width, bool) or not isinstance(width, (int, float)) or \
+            not np.isfinite(width) or width <= 0:
+        raise CaseError(f'{where}.width_px must be a positive number, got {width!r}')
+    return Cue(str(raw.get('name', f'cue{i}')), pts, _flag(raw, 'closed', False, where),
+               float(width))
 
 
 def load_case(path, *, allow_outside: bool = False) -> Case:
@@ -153,12 +175,14 @@ def load_case(path, *, allow_outside: bool = False) -> Case:
         raw = yaml.safe_load(path.read_text())
     except (yaml.YAMLError, UnicodeDecodeError) as exc:
         raise CaseError(f'case file {path} is not valid YAML ({exc})') from None
+    except RecursionError:
+        raise CaseError(f'case file {path} nests too deeply to be a case') from None
     if not isinstance(raw, dict):
         raise CaseError(f'case file {path} is not a YAML mapping')
     if raw.get('case_format') != 1:
         raise CaseError(f'case file {path}: case_format must be 1, got {raw.get("case_format")!r}')
     units = raw.get('units', 'm')
-    if units not in _UNITS:
+    if not isinstance(units, str) or units not in _UNITS:
         raise CaseError(f'case file {path}: units must be "m" or "mm", got {units!r}')
     scale = _UNITS[units]
 
@@ -169,19 +193,18 @@ def load_case(path, *, allow_outside: bool = False) -> Case:
     for i, entry in enumerate(model):
         where = f'{path.name}: model[{i}]'
         mesh_file = str(_require(entry, 'mesh', where))
+        if '\0' in mesh_file:
+            raise CaseError(f'{where}: mesh {mesh_file!r} is not a file name')
         folder = path.parent.resolve()
         if not allow_outside and not (folder / mesh_file).resolve().is_relative_to(folder):
             raise CaseError(f'{where}: mesh {mesh_file} lies outside the case folder '
                             f'{path.parent}')
-        color = entry.get('color', [0.9, 0.6, 0.3])
-        if len(color) != 3 or not all(0 <= float(c) <= 1 for c in color):
-            raise CaseError(f'{where}.color must be three numbers in 0..1')
+        color = _color(entry, where)
+        target = _flag(entry, 'registration_target', False, where)
         structures.append(Structure(
             name=str(entry.get('name', f'structure{i}')),
             mesh=load_mesh(path.parent / mesh_file, scale=scale, where=where),
-            color=tuple(float(c) for c in color),
-            registration_target=bool(entry.get('registration_target', False)),
-            mesh_file=mesh_file))
+            color=color, registration_target=target, mesh_file=mesh_file))
     if not any(s.registration_target for s in structures):
         raise CaseError(f'case file {path}: no structure has registration_target: true')
 
@@ -198,6 +221,8 @@ def load_case(path, *, allow_outside: bool = False) -> Case:
     image = keyframe.get('image')
     image_path = None
     if image is not None:
+        if '\0' in str(image):
+            raise CaseError(f'keyframe.image {str(image)!r} is not a file name')
         image_path = path.parent / str(image)
         folder = path.parent.resolve()
         if not allow_outside and not image_path.resolve().is_relative_to(folder):

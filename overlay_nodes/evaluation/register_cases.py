@@ -45,7 +45,13 @@ def main(argv=None) -> int:
     if a.limit > 0:
         cases = cases[:a.limit]
     out = Path(a.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.open('a').close()      # writable, before any case is registered
+    except OSError as exc:
+        print(f'overlay-register-cases: cannot write --out {out}: {exc.strerror or exc}',
+              file=sys.stderr)
+        return 2
     failed = 0
     pool = None
     if a.jobs > 1:

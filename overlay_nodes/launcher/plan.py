@@ -10,10 +10,13 @@ from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 
+import cv2
+
 from .. import graph
 from ..case import MIN_PNP_POINTS, cast_cue_points, load_case
 from ..errors import BagError, CaseError, ConfigError, OverlayError
 from ..geometry import CameraModel
+from ..imaging import frame_to_gray
 from ..io import bagio
 from ..registration.methods import GRAPH_METHODS
 from ..resources import config_dir
@@ -96,8 +99,9 @@ def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
         raise ConfigError(f'--rate must be in (0, 100], got {rate}')
     bag, case = Path(bag), Path(case)
     info = bagio.inspect_bag(bag)
+    _check_image_type(bag, info)
     case_obj = _case(case)
-    stamps, camera = [], None
+    stamps, camera, key_size = [], None, None
     for topic, msgtype, _, raw in bagio.iter_messages(bag, [info.image_topic,
                                                             graph.CAMERA_INFO.path]):
         msg = bagio.deserialize(raw, msgtype)
@@ -108,10 +112,16 @@ def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
                 except OverlayError as exc:
                     raise BagError(f'{bag}: {exc}') from None
         else:
+            if len(stamps) == case_obj.keyframe_index:
+                key_size = _key_frame_size(bag, msg, len(stamps))
             stamps.append(bagio.stamp_ns(msg.header.stamp))
     if case_obj.keyframe_index >= len(stamps):
         raise CaseError(f'keyframe.index {case_obj.keyframe_index} but the bag holds '
                         f'{len(stamps)} images')
+    if len(set(stamps)) < len(stamps):
+        raise BagError(f'{bag}: {len(stamps) - len(set(stamps))} of its {len(stamps)} images '
+                       'repeat an earlier stamp (a frame is known by its stamp)')
+    _check_sizes(bag, case_obj, camera, key_size)
     cast_cue_points(case_obj, camera)      # every cue ray must hit the model
     second = _second_eye(stereo, namespace)
     if second:
@@ -147,6 +157,41 @@ def plan_live(case, *, transport='compressed', method='pnp', record=None, params
                               graph.image_topic(transport).path, 0, 0, 0, float(seconds),
                               (), '', rectified=bool(rectified), namespace=namespace,
                               live=True, stereo=_second_eye(stereo, namespace)), params)
+
+
+def _check_image_type(bag: Path, info: bagio.BagInfo) -> None:
+    wanted = next(t.msgtype for t in (graph.IMAGE, graph.COMPRESSED)
+                  if t.path == info.image_topic)
+    found = info.topics[info.image_topic][0]
+    if found != wanted:
+        raise BagError(f'{bag}: {info.image_topic} holds {found} messages, not {wanted}')
+
+
+def _key_frame_size(bag: Path, msg, index: int) -> tuple[int, int]:
+    """``(width, height)`` of the key frame's image, decoded as the tracker will."""
+    try:
+        gray = frame_to_gray(msg)
+    except Exception as exc:      # the decoders raise many kinds on a damaged frame
+        raise BagError(f'{bag}: the key frame (image {index}) cannot be decoded: {exc}') \
+            from None
+    return gray.shape[1], gray.shape[0]
+
+
+def _check_sizes(bag: Path, case, camera: CameraModel, key_size) -> None:
+    """The key frame, in the bag and in the case's ``keyframe.image``, has the size that
+    camera_info gives: the cue's pixels and the model's projection are in its pixels."""
+    size = (camera.width, camera.height)
+    if key_size != size:
+        raise BagError(f'{bag}: the key frame is {key_size[0]}x{key_size[1]} but camera_info '
+                       f'says {size[0]}x{size[1]}')
+    if case.keyframe_image is not None:
+        image = cv2.imread(str(case.keyframe_image), cv2.IMREAD_GRAYSCALE)
+        if image is None:
+            raise CaseError(f'keyframe.image {case.keyframe_image} is not an image')
+        if (image.shape[1], image.shape[0]) != size:
+            raise CaseError(f'keyframe.image {case.keyframe_image} is '
+                            f'{image.shape[1]}x{image.shape[0]} but camera_info says '
+                            f'{size[0]}x{size[1]}')
 
 
 def _namespace(camera_ns: str) -> str:
@@ -188,6 +233,11 @@ def _record(record) -> Path:
     record = Path(record)
     if record.exists():
         raise ConfigError(f'--record {record} exists already; choose a new path')
+    try:      # where the recorder will write, made now rather than fail in the node
+        record.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f'--record {record}: cannot make its folder ({exc.strerror or exc})'
+                          ) from None
     return record
 
 

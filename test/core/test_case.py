@@ -68,6 +68,38 @@ def test_bad_case_files(tmp_path):
         load_case(path)
 
 
+@pytest.mark.parametrize('change, message', [
+    (lambda d: d.update(units=['m']), 'units must be'),
+    (lambda d: d['model'][0].update(color='red'), 'color must be three numbers'),
+    (lambda d: d['model'][0].update(color=0.5), 'color must be three numbers'),
+    (lambda d: d['model'][0].update(registration_target='false'),
+     'registration_target must be true or false'),
+    (lambda d: d['cues'][0].update(closed='no'), 'closed must be true or false'),
+    (lambda d: d['cues'][0].update(width_px='wide'), 'width_px must be a positive number'),
+])
+def test_a_value_of_the_wrong_type_is_named_not_taken(tmp_path, change, message):
+    """A value of the wrong type is one clear error, never a traceback nor a silent
+    reading (a quoted "false" is a string, which Python would take for true)."""
+    path = _write(tmp_path, [[320, 240]])
+    doc = yaml.safe_load(path.read_text())
+    change(doc)
+    path.write_text(yaml.safe_dump(doc))
+    with pytest.raises(CaseError, match=message):
+        load_case(path)
+
+
+def test_a_nul_in_a_path_and_a_deep_nesting_are_named(tmp_path):
+    path = _write(tmp_path, [[320, 240]])
+    doc = yaml.safe_load(path.read_text())
+    doc['model'][0]['mesh'] = 'organ\0.ply'
+    path.write_text(yaml.safe_dump(doc))
+    with pytest.raises(CaseError, match='not a file name'):
+        load_case(path)
+    path.write_text('case_format: 1\nmodel: ' + '[' * 5000 + ']' * 5000 + '\n')
+    with pytest.raises(CaseError, match='nests too deeply|not valid YAML'):
+        load_case(path)
+
+
 def test_empty_non_manifold_and_oversized_inputs_are_named(tmp_path):
     import trimesh
     path = _write(tmp_path, [[320, 240]])

@@ -81,6 +81,15 @@ def test_register_cases_rejects_a_missing_file_in_one_line(tmp_path):
     assert run.stderr.strip().count('\n') == 0 and 'does not exist' in run.stderr
 
 
+def test_register_cases_names_an_output_it_cannot_write_in_one_line(cases, tmp_path):
+    (tmp_path / 'taken').mkdir()
+    run = subprocess.run([sys.executable, '-m', 'overlay_nodes.evaluation.register_cases',
+                          '--cases', str(cases), '--method', 'pnp', '--limit', '1',
+                          '--out', str(tmp_path / 'taken')], capture_output=True, text=True)
+    assert run.returncode == 2, run.stderr
+    assert run.stderr.strip().count('\n') == 0 and 'cannot write --out' in run.stderr
+
+
 @pytest.fixture(scope='module')
 def varied(tmp_path_factory):
     out = tmp_path_factory.mktemp('varied')

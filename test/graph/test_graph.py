@@ -140,6 +140,21 @@ def test_bad_input_is_one_line_and_nonzero(small_surgery, tmp_path):
     assert proc.returncode == 2 and 'unknown --method' in proc.stderr
 
 
+def test_images_of_another_size_than_camera_info_are_refused(small_surgery, tmp_path,
+                                                            with_camera_info):
+    """The cue's pixels and the model's projection are camera_info's: a bag whose images
+    are not of its size is refused before any node starts."""
+    bag, case, _ = small_surgery
+
+    def double(msg):
+        msg.width, msg.height = 2 * msg.width, 2 * msg.height
+    proc = _launch('--bag', str(with_camera_info(bag, double)), '--case', str(case),
+                   '--record', str(tmp_path / 'r'), timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip().count('\n') == 0, proc.stderr
+    assert 'the key frame is 640x360 but camera_info says 1280x720' in proc.stderr
+
+
 def test_simulated_time_and_rate(tmp_path):
     """Under /clock at twice the speed the frames still come out, and the recorder's log
     times stay wall-clock (contract). The surgery is recorded at 10 fps, so that twice its
@@ -318,6 +333,9 @@ def _running(marker: str) -> list[str]:
     ('three points', 'PnP needs at least 4'),
     ('mesh outside the folder', 'outside the case folder'),
     ('key frame beyond the bag', 'keyframe.index'),
+    ('key image of another size', 'but camera_info says 640x360'),
+    ('key image not an image', 'is not an image'),
+    ('colour a word', 'color must be three numbers'),
 ])
 def test_bad_case_is_one_line_and_exit_2(small_surgery, tmp_path, problem, expected):
     """overlay-launch refuses each bad case before starting a node: one line, exit 2."""
@@ -349,6 +367,16 @@ def test_bad_case_is_one_line_and_exit_2(small_surgery, tmp_path, problem, expec
         first['mesh'] = f'../{first["mesh"]}'
     elif problem == 'key frame beyond the bag':
         doc['keyframe']['index'] = 10_000
+    elif problem == 'key image of another size':
+        import cv2
+        import numpy as np
+        cv2.imwrite(str(folder / 'key.png'), np.zeros((10, 10), np.uint8))
+        doc['keyframe']['image'] = 'key.png'
+    elif problem == 'key image not an image':
+        (folder / 'key.png').write_text('not a picture')
+        doc['keyframe']['image'] = 'key.png'
+    elif problem == 'colour a word':
+        first['color'] = 'red'
     path.write_text(yaml.safe_dump(doc))
     proc = _launch('--bag', str(bag), '--case', str(path), '--record', str(tmp_path / 'r'),
                    timeout=60)
