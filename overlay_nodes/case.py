@@ -179,7 +179,7 @@ def load_case(path, *, allow_outside: bool = False) -> Case:
         raise CaseError(f'case file {path} nests too deeply to be a case') from None
     if not isinstance(raw, dict):
         raise CaseError(f'case file {path} is not a YAML mapping')
-    if raw.get('case_format') != 1:
+    if type(raw.get('case_format')) is not int or raw.get('case_format') != 1:
         raise CaseError(f'case file {path}: case_format must be 1, got {raw.get("case_format")!r}')
     units = raw.get('units', 'm')
     if not isinstance(units, str) or units not in _UNITS:
@@ -210,7 +210,7 @@ def load_case(path, *, allow_outside: bool = False) -> Case:
 
     keyframe = _require(raw, 'keyframe', str(path))
     index = _require(keyframe, 'index', 'keyframe')
-    if not isinstance(index, int) or index < 0:
+    if isinstance(index, bool) or not isinstance(index, int) or index < 0:
         raise CaseError(f'keyframe.index must be a non-negative integer, got {index!r}')
     try:
         T = check_rigid(_require(keyframe, 'T_cam_model', 'keyframe'), 'keyframe.T_cam_model')

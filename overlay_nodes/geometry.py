@@ -65,7 +65,10 @@ class CameraModel:
                                    f'{len(P)} values')
             k, d = P.reshape(3, 4)[:, :3], ()
         K = np.asarray(k, dtype=np.float64).reshape(3, 3)
-        if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        # A pinhole K: positive focal lengths and the bottom row [0, 0, 1] (a K scaled as
+        # a whole, or with a zero corner, projects nothing sensible).
+        if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0 or \
+                not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[1, 0] != 0:
             raise OverlayError(f'camera_info has no valid intrinsics: K={K.tolist()}')
         if int(width) <= 0 or int(height) <= 0:
             raise OverlayError(f'camera_info has no image size: {width}x{height}')

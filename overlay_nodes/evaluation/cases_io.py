@@ -114,11 +114,14 @@ def read_results(path) -> dict[str, np.ndarray | None]:
     if not path.is_file():
         raise OverlayError(f'results file {path} does not exist')
     out = {}
-    for line in path.read_text().splitlines():
+    for number, line in enumerate(path.read_text().splitlines(), 1):
         if not line.strip():
             continue
         raw = json.loads(line)
-        T = raw.get('T_est')
+        if not isinstance(raw, dict) or 'id' not in raw or 'T_est' not in raw:
+            raise OverlayError(f'results file {path}: line {number} has no "id" and "T_est" '
+                               '(not a result of overlay-register-cases)')
+        T = raw['T_est']
         try:
             out[raw['id']] = None if T is None else check_rigid(np.asarray(T, float), 'T_est')
         except (OverlayError, ValueError, TypeError):

@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing
+import os
 import sys
 import time
 from pathlib import Path
@@ -28,7 +29,8 @@ def main(argv=None) -> int:
     p.add_argument('--threads', type=int, default=0,
                    help='torch threads per process (0: default; 1 with --jobs)')
     p.add_argument('--jobs', type=int, default=1,
-                   help='spread the cases over this many processes (results stay in order)')
+                   help='spread the cases over this many processes, at most one a core '
+                   'and a case (results stay in order)')
     a = p.parse_args(argv)
     if a.jobs < 1 or a.threads < 0:
         print('overlay-register-cases: --jobs must be >= 1 and --threads >= 0',
@@ -42,9 +44,16 @@ def main(argv=None) -> int:
     except OverlayError as exc:
         print(f'overlay-register-cases: {exc}', file=sys.stderr)
         return 2
+    if a.limit < 0:
+        print(f'overlay-register-cases: --limit must be >= 0, got {a.limit}', file=sys.stderr)
+        return 2
     if a.limit > 0:
         cases = cases[:a.limit]
     out = Path(a.out)
+    if out.exists() and out.resolve() == Path(a.cases).resolve():
+        print(f'overlay-register-cases: --out {out} is the cases file; choose another',
+              file=sys.stderr)
+        return 2
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.open('a').close()      # writable, before any case is registered
@@ -54,8 +63,9 @@ def main(argv=None) -> int:
         return 2
     failed = 0
     pool = None
-    if a.jobs > 1:
-        pool = multiprocessing.get_context('spawn').Pool(a.jobs, _start_worker, (threads,))
+    jobs = min(a.jobs, len(cases), os.cpu_count() or 1)   # more processes only wait
+    if jobs > 1:
+        pool = multiprocessing.get_context('spawn').Pool(jobs, _start_worker, (threads,))
         lines = pool.imap(_register, [(c, a.method) for c in cases], chunksize=4)
     else:
         lines = (_register((c, a.method)) for c in cases)

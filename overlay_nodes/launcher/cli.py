@@ -175,6 +175,8 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGINT, _interrupt)
     signal.signal(signal.SIGTERM, _interrupt)
     try:
+        if log_dir.exists() and not log_dir.is_dir():
+            raise ConfigError(f'--log-dir {log_dir} is a file, not a folder')
         if a.live:
             if a.clock or a.rate != 1.0:
                 raise ConfigError('--clock and --rate are for a replay, not --live')

@@ -2,8 +2,10 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
+from pathlib import Path
 
 from ..errors import OverlayError
 from .surgery import CUE_SHAPES, SurgerySpec, make_surgery
@@ -103,8 +105,22 @@ def main(argv=None) -> int:
             not 0 <= a.motion_blur <= 1 or a.texture_detail < 0 or a.breathing < 0:
         p.error('--cue-points must be >= 4 (6 for two loops), --motion-blur in 0..1, '
                 '--texture-detail and --breathing >= 0')
-    if a.width < 64 or a.height < 64 or a.fps <= 0 or a.seconds <= 0:
+    if a.width < 64 or a.height < 64 or not 0 < a.fps < 1000 or not 0 < a.seconds < 1e5:
         p.error('width/height must be >= 64 and fps/seconds positive')
+    if not 1 <= a.jpeg_quality <= 100:
+        p.error(f'--jpeg-quality must be in 1..100, got {a.jpeg_quality}')
+    if not all(math.isfinite(v) for v in a.keyframe_error + a.cover_cue + a.pan + a.haze):
+        p.error('--keyframe-error, --cover-cue, --pan and --haze take finite numbers')
+    if a.cover_cue and not 0 <= a.cover_cue[0] < a.cover_cue[1] <= a.seconds:
+        p.error(f'--cover-cue START,END must lie in 0..--seconds ({a.seconds:g}) with '
+                'START < END')
+    frames = int(round(a.fps * a.seconds))
+    if a.drop_frames and not 0 < a.drop_frames[0] < a.drop_frames[1] <= frames:
+        p.error(f'--drop-frames FIRST,END must lie inside the {frames} frames after the '
+                'first (the key frame) with FIRST < END')
+    out = Path(a.out)
+    if out.exists() and not out.is_dir():
+        p.error(f'--out {out} is a file, not a folder')
     spec = SurgerySpec(width=a.width, height=a.height, fps=a.fps, seconds=a.seconds,
                        seed=a.seed, compressed=not a.raw, jpeg_quality=a.jpeg_quality,
                        instrument=not a.no_instrument, motion=a.motion,

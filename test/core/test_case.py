@@ -76,6 +76,8 @@ def test_bad_case_files(tmp_path):
      'registration_target must be true or false'),
     (lambda d: d['cues'][0].update(closed='no'), 'closed must be true or false'),
     (lambda d: d['cues'][0].update(width_px='wide'), 'width_px must be a positive number'),
+    (lambda d: d.update(case_format=True), 'case_format must be 1'),
+    (lambda d: d['keyframe'].update(index=True), 'keyframe.index must be'),
 ])
 def test_a_value_of_the_wrong_type_is_named_not_taken(tmp_path, change, message):
     """A value of the wrong type is one clear error, never a traceback nor a silent

@@ -90,6 +90,26 @@ def test_register_cases_names_an_output_it_cannot_write_in_one_line(cases, tmp_p
     assert run.stderr.strip().count('\n') == 0 and 'cannot write --out' in run.stderr
 
 
+def test_register_cases_will_not_write_over_its_cases(cases, tmp_path):
+    import shutil
+    src = tmp_path / 'cases.jsonl'
+    shutil.copy(cases, src)
+    before = src.read_text()
+    run = subprocess.run([sys.executable, '-m', 'overlay_nodes.evaluation.register_cases',
+                          '--cases', str(src), '--method', 'pnp', '--out', str(src)],
+                         capture_output=True, text=True)
+    assert run.returncode == 2 and 'is the cases file' in run.stderr, run.stderr
+    assert src.read_text() == before
+
+
+def test_evaluate_cases_names_a_file_that_is_not_results(cases, tmp_path):
+    run = subprocess.run([sys.executable, '-m', 'overlay_nodes.evaluation.cases_eval',
+                          '--cases', str(cases), '--results', f'pnp={cases}',
+                          '--out', str(tmp_path / 'eval')], capture_output=True, text=True)
+    assert run.returncode == 2, run.stderr
+    assert run.stderr.strip().count('\n') == 0 and 'not a result of' in run.stderr
+
+
 @pytest.fixture(scope='module')
 def varied(tmp_path_factory):
     out = tmp_path_factory.mktemp('varied')

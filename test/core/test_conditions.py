@@ -100,3 +100,22 @@ def test_cues_come_as_open_strokes_or_two_loops(tmp_path, shape, cues, closed):
     case = load_case(case_path)
     assert len(case.cues) == cues and all(c.closed == closed for c in case.cues)
     assert sum(len(c.points_px) for c in case.cues) == 7
+
+
+@pytest.mark.parametrize('args, message', [
+    (['--fps', 'nan'], 'fps/seconds positive'),
+    (['--jpeg-quality', '500'], '--jpeg-quality must be in 1..100'),
+    (['--keyframe-error', 'nan,5'], 'take finite numbers'),
+    (['--cover-cue', '5,1'], '--cover-cue START,END'),
+    (['--drop-frames', '0,1000'], '--drop-frames FIRST,END'),
+])
+def test_make_surgery_refuses_settings_it_cannot_render_and_writes_nothing(tmp_path, args,
+                                                                           message):
+    import subprocess
+    import sys
+    out = tmp_path / 'surgery'
+    run = subprocess.run([sys.executable, '-m', 'overlay_nodes.synthetic.cli', '--out',
+                          str(out), '--width', '96', '--height', '64', '--seconds', '1', *args],
+                         capture_output=True, text=True)
+    assert run.returncode == 2 and message in run.stderr, run.stderr
+    assert 'Traceback' not in run.stderr and not out.exists()

@@ -69,3 +69,16 @@ def test_scaled_camera_keeps_pixel_centres():
     half_uv, _ = project_points(half, np.eye(4), p)
     assert np.allclose((full_uv + 0.5) * 0.5 - 0.5, half_uv)
     assert (half.width, half.height) == (320, 240)
+
+
+@pytest.mark.parametrize('k', [
+    [600, 0, 320, 0, 600, 240, 0, 0, 0],            # no bottom row
+    [600, 0, 320, 0, 600, 240, 0, 0, 2],            # scaled as a whole
+    [600, 0, 320, 5, 600, 240, 0, 0, 1],            # not upper triangular
+    [0, 0, 320, 0, 600, 240, 0, 0, 1],              # no focal length
+])
+def test_camera_info_without_a_pinhole_k_is_refused(k):
+    with pytest.raises(OverlayError, match='no valid intrinsics'):
+        CameraModel.from_fields(k, [], 640, 480)
+    assert CameraModel.from_fields([600, 0, 320, 0, 600, 240, 0, 0, 1], [], 640, 480).width \
+        == 640

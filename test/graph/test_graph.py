@@ -138,6 +138,10 @@ def test_bad_input_is_one_line_and_nonzero(small_surgery, tmp_path):
     assert 'Traceback' not in proc.stderr
     proc = _launch('--bag', str(tmp_path / 'missing'), '--case', str(case), '--method', 'x')
     assert proc.returncode == 2 and 'unknown --method' in proc.stderr
+    (tmp_path / 'afile').write_text('')
+    proc = _launch('--bag', str(tmp_path / 'missing'), '--case', str(case), '--log-dir',
+                   str(tmp_path / 'afile'))
+    assert proc.returncode == 2 and 'is a file, not a folder' in proc.stderr, proc.stderr
 
 
 def test_images_of_another_size_than_camera_info_are_refused(small_surgery, tmp_path,
