@@ -22,7 +22,8 @@ from ..io.bag_segments import has_segments, join_segments
 from ..registration.methods import GRAPH_METHODS
 from .live import CalibrationCheck, camera_topic, recorded_images, with_camera_transport
 from .plan import GraphPlan, plan_graph, plan_live
-from .processes import STOP_TIMEOUT_S, Graph, join_graph, last_line, wait_ready
+from .processes import (STOP_TIMEOUT_S, Graph, join_graph, last_line, last_warning,
+                        wait_ready)
 from .restarts import INCOMPLETE_EXIT_CODE, describe_exit
 from .supervisor import Supervisor
 
@@ -94,15 +95,21 @@ def _run_replay(plan, node, graph, supervisor, started, log_dir, progress) -> No
             break
         if time.monotonic() > deadline + 10.0 * len(supervisor.events):
             raise LaunchError(f'the last frame did not reach the recorder in time '
-                              f'(see {log_dir})')
+                              f'(see {log_dir}){_why(log_dir)}')
         rclpy.spin_once(node, timeout_sec=0.1)
     recorder = graph.procs['recorder']
     if recorder.returncode == INCOMPLETE_EXIT_CODE:
         raise LaunchError(f'the replay ended but the last frame never reached '
-                          f'{plan.stop_topic} (see {log_dir}); {plan.record} holds the rest')
+                          f'{plan.stop_topic} (see {log_dir}); {plan.record} holds the rest'
+                          f'{_why(log_dir)}')
     if recorder.returncode != 0:
         raise LaunchError(f'recorder {describe_exit(recorder.returncode)}: '
                           f'{last_line(log_dir / "recorder.log")}')
+
+
+def _why(log_dir: Path) -> str:
+    warning = last_warning(log_dir)
+    return f'; last warning: {warning}' if warning else ''
 
 
 def _run_live(plan, node, graph, supervisor, log_dir, progress) -> None:

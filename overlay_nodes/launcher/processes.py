@@ -17,7 +17,8 @@ from .plan import GraphPlan, node_arguments
 from .prefork import (PACKAGE_PARENT, NodeProcess, die_with_parent, node_module,
                       start_fork_server)
 
-__all__ = ['Graph', 'graph_environment', 'join_graph', 'wait_ready', 'last_line', 'STOP_TIMEOUT_S']
+__all__ = ['Graph', 'graph_environment', 'join_graph', 'wait_ready', 'last_line',
+           'last_warning', 'STOP_TIMEOUT_S']
 
 THREAD_VARS = ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS')
 # A node still running this long after SIGINT at the end of a run is killed.
@@ -155,6 +156,27 @@ def last_line(path: Path) -> str:
         return '(no log)'
     errors = [ln for ln in lines if 'error' in ln.lower()]
     return (errors or lines or ['(empty log)'])[-1]
+
+
+# The stages that warn about a frame they skip, in the order a frame goes through them.
+_FRAME_STAGES = ('ingest', 'tracker', 'registration', 'compositor')
+
+
+def last_warning(log_dir: Path) -> str:
+    """The newest warning or error of the first stage, in a frame's order, that logged
+    one (``'tracker: image skipped: ...'``), or '' when none did: why frames went missing,
+    in the launcher's one line."""
+    for name in _FRAME_STAGES:
+        try:
+            lines = (log_dir / f'{name}.log').read_text(errors='replace').splitlines()
+        except OSError:
+            continue
+        warned = [ln for ln in lines if ln.startswith(('[WARN]', '[ERROR]'))]
+        if warned:
+            # '[WARN] [stamp] [node]: message' -> 'node: message'
+            head, _, message = warned[-1].partition(']: ')
+            return f'{name}: {message.strip() or head}'
+    return ''
 
 
 def wait_ready(node, graph: Graph, timeout_s: float) -> None:

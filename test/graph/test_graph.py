@@ -159,6 +159,32 @@ def test_images_of_another_size_than_camera_info_are_refused(small_surgery, tmp_
     assert 'the key frame is 640x360 but camera_info says 1280x720' in proc.stderr
 
 
+def test_a_last_frame_that_never_arrives_is_explained_in_the_one_line(small_surgery,
+                                                                      tmp_path):
+    """The last image does not decode: every node skips it (and survives), so its overlay
+    never comes; the launcher's line says why, from the first stage that warned."""
+    from overlay_nodes.io import bagio
+    bag, case, spec = small_surgery
+    broken = tmp_path / 'broken'
+    last = max(t for topic, _, t, _ in bagio.iter_messages(bag, [graph.COMPRESSED.path]))
+    with bagio.BagWriter(broken) as out:
+        for topic, msgtype, t_ns, raw in bagio.iter_messages(bag):
+            if topic == graph.COMPRESSED.path and t_ns == last:
+                msg = bagio.deserialize(raw, msgtype)
+                msg.data = np.frombuffer(b'not a jpeg', np.uint8)
+                out.write(topic, t_ns, msg, msgtype)
+            else:
+                out.add_topic(topic, msgtype)
+                out.write_raw(topic, t_ns, raw)
+    proc = _launch('--bag', str(broken), '--case', str(case), '--record', str(tmp_path / 'r'),
+                   '--log-dir', str(tmp_path / 'logs'))
+    assert proc.returncode == 1, proc.stderr
+    line = proc.stderr.strip().splitlines()[-1]
+    assert ('never reached' in line or 'did not reach' in line) and 'last warning: ' in line, \
+        proc.stderr
+    assert 'cannot be decoded' in line, line
+
+
 def test_simulated_time_and_rate(tmp_path):
     """Under /clock at twice the speed the frames still come out, and the recorder's log
     times stay wall-clock (contract). The surgery is recorded at 10 fps, so that twice its
