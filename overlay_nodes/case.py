@@ -97,13 +97,17 @@ def load_mesh(path: Path, *, scale: float = 1.0, where: str = 'mesh',
     if path.stat().st_size > MAX_MESH_BYTES:
         raise CaseError(f'{where}: mesh {path} is larger than {MAX_MESH_BYTES >> 20} MiB')
     try:
-        mesh = trimesh.load_mesh(path, process=process)
+        # Processed only once checked: processing drops the faces of non-finite vertices
+        # without a word, leaving holes in the model.
+        mesh = trimesh.load_mesh(path, process=False)
     except Exception as exc:  # trimesh raises many kinds on malformed files
         raise CaseError(f'{where}: mesh {path} cannot be read ({exc})') from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise CaseError(f'{where}: mesh {path} has no triangles')
     if not np.all(np.isfinite(mesh.vertices)):
         raise CaseError(f'{where}: mesh {path} has non-finite vertices')
+    if process:
+        mesh.process()
     _, per_edge = np.unique(mesh.edges_sorted, axis=0, return_counts=True)
     if np.any(per_edge > 2):
         raise CaseError(f'{where}: mesh {path} is not manifold ({int(np.sum(per_edge > 2))} '

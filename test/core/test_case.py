@@ -114,6 +114,11 @@ def test_empty_non_manifold_and_oversized_inputs_are_named(tmp_path):
     trimesh.util.concatenate([good, fin]).export(mesh_path)
     with pytest.raises(CaseError, match='not manifold'):
         load_case(path)
+    vertices = good.vertices.copy()
+    vertices[0] = np.nan            # processing would drop its faces and say nothing
+    trimesh.Trimesh(vertices, good.faces, process=False).export(mesh_path)
+    with pytest.raises(CaseError, match='non-finite vertices'):
+        load_case(path)
     mesh_path.write_text('ply\nformat ascii 1.0\nelement vertex 0\nelement face 0\n'
                          'property list uchar int vertex_indices\nend_header\n')
     with pytest.raises(CaseError, match='no triangles|cannot be read'):
