@@ -18,7 +18,8 @@ import simplejpeg
 
 from .errors import ImageError
 
-__all__ = ['ImageFields', 'image_to_rgb', 'image_to_gray', 'rgb_to_image_fields',
+__all__ = ['ImageFields', 'image_to_rgb', 'image_to_gray', 'read_gray_image',
+           'rgb_to_image_fields',
            'mono_to_image_fields', 'decode_compressed', 'frame_to_rgb', 'frame_to_gray',
            'frame_size', 'encode_jpeg', 'SUPPORTED_ENCODINGS']
 
@@ -176,6 +177,18 @@ def frame_size(msg) -> tuple[int, int]:
 def frame_to_gray(msg) -> np.ndarray:
     """(H, W) uint8 grey levels from an Image or a CompressedImage message."""
     return decode_compressed(msg, gray=True) if _is_compressed(msg) else image_to_gray(msg)
+
+
+def read_gray_image(path, what: str = 'image file') -> np.ndarray:
+    """(H, W) uint8 grey levels of an image file (the case's ``keyframe.image``).
+
+    Raises:
+        ImageError: the file cannot be read as an image (named ``what``).
+    """
+    gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if gray is None:
+        raise ImageError(f'{what} {path} cannot be read as an image')
+    return gray
 
 
 def encode_jpeg(rgb: np.ndarray, quality: int = 85, *, pool: Executor | None = None) -> bytes:

@@ -221,13 +221,12 @@ def _figures(rows, keyframe_tre: float, spec: SurgerySpec, every: int = 1,
     frame, of every ``every``-th frame of the stream, and :func:`.bound.exact_tracks_tre`
     of the recording (``wrong_registered_exact`` is 0 without it)."""
     exact = exact or {}
-    # A frame no exact set poses (too few of its points in view) is not counted as beyond
-    # them: nothing shows that a rigid pose could not be found there.
-    beyond = {stamp for stamp, *_ in rows
-              if any(stamp in tre for tre in exact.values())
-              and all(tre.get(stamp, np.inf) > WRONG_MM for tre in exact.values())}
     wrong = [r[0] for r in rows if r[2] == REGISTERED and r[1] is not None and
              r[1] > WRONG_MM]
+    # A frame no exact set poses (too few of its points in view) is not counted as beyond
+    # them: nothing shows that a rigid pose could not be found there.
+    beyond = [stamp for stamp in wrong if any(stamp in tre for tre in exact.values())
+              and all(tre.get(stamp, np.inf) > WRONG_MM for tre in exact.values())]
     t0 = rows[0][0]
     seen = [r[3] for r in rows]
     rows = [((stamp - t0) / 1e9, tre, state) for stamp, tre, state, _ in rows]
@@ -247,6 +246,6 @@ def _figures(rows, keyframe_tre: float, spec: SurgerySpec, every: int = 1,
         'keyframe_tre': float(keyframe_tre),
         'recovery_frames': int(recovery) * every,
         'wrong_registered': len(wrong) / n,
-        'wrong_registered_exact': sum(stamp in beyond for stamp in wrong) / n,
+        'wrong_registered_exact': len(beyond) / n,
         'drawn_far': sum(r[1] is not None and r[1] > FAR_MM for r in rows) / n,
     }

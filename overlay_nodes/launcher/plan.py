@@ -10,13 +10,11 @@ from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 
-import cv2
-
 from .. import graph
 from ..case import MIN_PNP_POINTS, cast_cue_points, load_case
-from ..errors import BagError, CaseError, ConfigError, OverlayError
+from ..errors import BagError, CaseError, ConfigError, ImageError, OverlayError
 from ..geometry import CameraModel
-from ..imaging import frame_to_gray
+from ..imaging import frame_to_gray, read_gray_image
 from ..io import bagio
 from ..registration.methods import GRAPH_METHODS
 from ..resources import config_dir
@@ -160,7 +158,7 @@ def plan_live(case, *, transport='compressed', method='pnp', record=None, params
 
 
 def _check_image_type(bag: Path, info: bagio.BagInfo) -> None:
-    wanted = next(t.msgtype for t in (graph.IMAGE, graph.COMPRESSED)
+    wanted = next(t.msgtype for t in graph.IMAGE_TRANSPORTS.values()
                   if t.path == info.image_topic)
     found = info.topics[info.image_topic][0]
     if found != wanted:
@@ -185,9 +183,11 @@ def _check_sizes(bag: Path, case, camera: CameraModel, key_size) -> None:
         raise BagError(f'{bag}: the key frame is {key_size[0]}x{key_size[1]} but camera_info '
                        f'says {size[0]}x{size[1]}')
     if case.keyframe_image is not None:
-        image = cv2.imread(str(case.keyframe_image), cv2.IMREAD_GRAYSCALE)
-        if image is None:
-            raise CaseError(f'keyframe.image {case.keyframe_image} is not an image')
+        try:
+            image = read_gray_image(case.keyframe_image)     # as the tracker reads it
+        except ImageError:
+            raise CaseError(f'keyframe.image {case.keyframe_image} is not an image') \
+                from None
         if (image.shape[1], image.shape[0]) != size:
             raise CaseError(f'keyframe.image {case.keyframe_image} is '
                             f'{image.shape[1]}x{image.shape[0]} but camera_info says '

@@ -106,7 +106,8 @@ def main(argv=None) -> int:
         p.error('--cue-points must be >= 4 (6 for two loops), --motion-blur in 0..1, '
                 '--texture-detail and --breathing >= 0')
     if a.width < 64 or a.height < 64 or not 0 < a.fps < 1000 or not 0 < a.seconds < 1e5:
-        p.error('width/height must be >= 64 and fps/seconds positive')
+        p.error('width/height must be >= 64 and fps/seconds positive (fps below 1000, '
+                'seconds below 100000)')
     if not 1 <= a.jpeg_quality <= 100:
         p.error(f'--jpeg-quality must be in 1..100, got {a.jpeg_quality}')
     if not all(math.isfinite(v) for v in a.keyframe_error + a.cover_cue + a.pan + a.haze):
@@ -114,10 +115,6 @@ def main(argv=None) -> int:
     if a.cover_cue and not 0 <= a.cover_cue[0] < a.cover_cue[1] <= a.seconds:
         p.error(f'--cover-cue START,END must lie in 0..--seconds ({a.seconds:g}) with '
                 'START < END')
-    frames = int(round(a.fps * a.seconds))
-    if a.drop_frames and not 0 < a.drop_frames[0] < a.drop_frames[1] <= frames:
-        p.error(f'--drop-frames FIRST,END must lie inside the {frames} frames after the '
-                'first (the key frame) with FIRST < END')
     out = Path(a.out)
     if out.exists() and not out.is_dir():
         p.error(f'--out {out} is a file, not a folder')
@@ -131,6 +128,9 @@ def main(argv=None) -> int:
                        pan=a.pan, haze=a.haze, motion_blur=a.motion_blur,
                        exposure=a.exposure, texture_detail=a.texture_detail,
                        breathing_mm=a.breathing, auto_exposure=a.auto_exposure)
+    if a.drop_frames and not 0 < a.drop_frames[0] < a.drop_frames[1] <= spec.num_frames:
+        p.error(f'--drop-frames FIRST,END must lie inside the {spec.num_frames} frames after '
+                'the first (the key frame) with FIRST < END')
     start = time.monotonic()
     try:
         bag, case = make_surgery(a.out, spec, progress=lambda d, t: _progress(d, t, start))

@@ -26,6 +26,7 @@ import trimesh
 from ..case import Case, cast_cue_points
 from ..errors import OverlayError
 from ..geometry import CameraModel, invert_pose, pose_distance, project_points, transform_points
+from ..imaging import read_gray_image
 from ..registration.frames import JUMP_RADIUS_M, spread_m
 from ..registration.pnp import WELL_TRACKED_RMS_PX, PnPSettings, well_seen
 from ..render.lens import lens_map
@@ -77,14 +78,6 @@ class FrameOutcome:
     log: str = ''
     error: str = ''
     surface: SurfaceResult | None = None    # the surface features, when followed
-
-
-def _gray_image(path) -> np.ndarray:
-    """The case's key-frame image, grey; OverlayError when it cannot be read."""
-    gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if gray is None:
-        raise OverlayError(f'keyframe.image {path} cannot be read as an image')
-    return gray
 
 
 class TrackingSession:
@@ -144,7 +137,7 @@ class TrackingSession:
             # A key frame frozen from a live stream: tracking starts from that image, as a
             # restart resumes from its kept one, at the view the features find (or, until
             # they do, at the key frame's own: the camera has not moved far since).
-            self.cached_key = _gray_image(case.keyframe_image)
+            self.cached_key = read_gray_image(case.keyframe_image, 'keyframe.image')
         if self.cached_key is not None:
             self.surface_key = (self.cached_key, 0)
 
