@@ -156,6 +156,10 @@ def main(argv=None) -> int:
         run = read_run(a.run)
         if not run.frames:
             raise OverlayError(f'{a.run} holds no input images')
+        if not any(run.topics.get(t.path) for t in (graph.POSE, graph.STATUS)):
+            raise OverlayError(f'{a.run} holds no {graph.POSE.path} or '
+                               f'{graph.STATUS.path}: an input bag, not a run recorded '
+                               'by overlay-launch --record')
         case = load_case(a.case)
         targets = target_points(case.targets[0].mesh, 1000)
         summary = summarise(run, targets)

@@ -273,6 +273,28 @@ def test_every_node_reports_on_diagnostics(graph_run):
     assert graph.DIAG.stage_p50_ms in last['registration']
 
 
+def test_the_report_summarises_the_run_and_refuses_an_input_bag(graph_run, small_surgery,
+                                                                tmp_path, capsys):
+    """overlay-report on the recorded run writes its figures (what the run recorded);
+    given the input bag instead, it says so and exits 2 rather than report no poses."""
+    import json
+
+    from overlay_nodes.evaluation import report
+    run, _, spec = graph_run
+    bag, case, _ = small_surgery
+    assert report.main(['--run', str(run.path), '--case', str(case),
+                        '--out', str(tmp_path / 'report')]) == 0
+    summary = json.loads((tmp_path / 'report' / 'summary.json').read_text())
+    assert summary['frames'] == spec.num_frames
+    assert summary['poses'] == sum(f.T_est is not None for f in run.frames) > 0
+    assert (tmp_path / 'report' / 'summary.png').stat().st_size > 0
+    capsys.readouterr()
+    assert report.main(['--run', str(bag), '--case', str(case),
+                        '--out', str(tmp_path / 'input')]) == 2
+    err = capsys.readouterr().err
+    assert 'an input bag, not a run recorded by overlay-launch --record' in err, err
+    assert not (tmp_path / 'input').exists()
+
 def _slow_replay(small_surgery, tmp_path, *, copy=False):
     """The launcher replaying the small surgery at 0.3x into ``tmp_path/rec`` (the bag
     and the case copied into ``tmp_path`` first with ``copy``): (process, out, spec)."""
