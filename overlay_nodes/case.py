@@ -136,7 +136,20 @@ def _color(entry: dict, where: str) -> tuple[float, float, float]:
     return rgb
 
 
-def _parse_cue(raw, i: int) -> Cue:
+def _name(entry: dict, default: str, where: str, seen: set) -> str:
+    """``entry['name']`` (``default`` when absent): a non-empty text, not one of ``seen``
+    (the names before it, which it joins): the overlay's legend and every message tell
+    structures and cues apart by it."""
+    name = entry.get('name', default)
+    if not isinstance(name, str) or not name.strip():
+        raise CaseError(f'{where}.name must be a non-empty text, got {name!r}')
+    if name in seen:
+        raise CaseError(f'{where}.name {name!r} is given twice')
+    seen.add(name)
+    return name
+
+
+def _parse_cue(raw, i: int, seen: set) -> Cue:
     where = f'cues[{i}]'
     try:
         pts = np.asarray(_require(raw, 'points_px', where), dtype=np.float64)
@@ -150,7 +163,7 @@ def _parse_cue(raw, i: int) -> Cue:
     if isinstance(width, bool) or not isinstance(width, (int, float)) or \
             not np.isfinite(width) or width <= 0:
         raise CaseError(f'{where}.width_px must be a positive number, got {width!r}')
-    return Cue(str(raw.get('name', f'cue{i}')), pts, _flag(raw, 'closed', False, where),
+    return Cue(_name(raw, f'cue{i}', where, seen), pts, _flag(raw, 'closed', False, where),
                float(width))
 
 
@@ -193,9 +206,12 @@ def load_case(path, *, allow_outside: bool = False) -> Case:
     model = _require(raw, 'model', str(path))
     if not isinstance(model, list) or not model:
         raise CaseError(f'case file {path}: model must be a non-empty list of structures')
-    structures = []
+    structures, names = [], set()
     for i, entry in enumerate(model):
         where = f'{path.name}: model[{i}]'
+        if not isinstance(entry, dict):
+            raise CaseError(f'{where} must be a mapping (name, mesh, color, ...)')
+        name = _name(entry, f'structure{i}', where, names)
         mesh_file = str(_require(entry, 'mesh', where))
         if '\0' in mesh_file:
             raise CaseError(f'{where}: mesh {mesh_file!r} is not a file name')
@@ -206,7 +222,7 @@ def load_case(path, *, allow_outside: bool = False) -> Case:
         color = _color(entry, where)
         target = _flag(entry, 'registration_target', False, where)
         structures.append(Structure(
-            name=str(entry.get('name', f'structure{i}')),
+            name=name,
             mesh=load_mesh(path.parent / mesh_file, scale=scale, where=where),
             color=color, registration_target=target, mesh_file=mesh_file))
     if not any(s.registration_target for s in structures):
@@ -237,7 +253,8 @@ def load_case(path, *, allow_outside: bool = False) -> Case:
     cues_raw = _require(raw, 'cues', str(path))
     if not isinstance(cues_raw, list) or not cues_raw:
         raise CaseError(f'case file {path}: cues must be a non-empty list')
-    cues = tuple(_parse_cue(c, i) for i, c in enumerate(cues_raw))
+    cue_names: set = set()
+    cues = tuple(_parse_cue(c, i, cue_names) for i, c in enumerate(cues_raw))
     known = {'case_format', 'units', 'model', 'keyframe', 'cues'}
     return Case(path, tuple(structures), index, T, cues,
                 {k: v for k, v in raw.items() if k not in known}, image_path)

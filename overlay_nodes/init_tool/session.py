@@ -9,6 +9,7 @@ depth moves it along its viewing ray (it shrinks or grows on the screen).
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import os
 import shutil
 from pathlib import Path
@@ -154,7 +155,9 @@ class InitSession:
     # --- the cues -------------------------------------------------------------------
     def new_cue(self, *, closed: bool = False, width_px: float = 10.0) -> None:
         """Start another cue; points are added to the last one."""
-        self.cues.append(Cue(f'cue{len(self.cues)}', np.zeros((0, 2)), closed, width_px))
+        taken = {c.name for c in self.cues}
+        name = next(f'cue{k}' for k in itertools.count(len(self.cues)) if f'cue{k}' not in taken)
+        self.cues.append(Cue(name, np.zeros((0, 2)), closed, width_px))
         self._changed()
 
     def clear_cues(self) -> None:

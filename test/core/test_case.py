@@ -78,6 +78,12 @@ def test_bad_case_files(tmp_path):
     (lambda d: d['cues'][0].update(width_px='wide'), 'width_px must be a positive number'),
     (lambda d: d.update(case_format=True), 'case_format must be 1'),
     (lambda d: d['keyframe'].update(index=True), 'keyframe.index must be'),
+    (lambda d: d['model'][0].update(name=None), r'model\[0\]\.name must be a non-empty'),
+    (lambda d: d['model'][0].update(name=' '), r'model\[0\]\.name must be a non-empty'),
+    (lambda d: d['model'].append(dict(d['model'][0], registration_target=False)),
+     r"model\[1\]\.name 'prostate' is given twice"),
+    (lambda d: d['cues'].append(dict(d['cues'][0])), r"cues\[1\]\.name 'c' is given twice"),
+    (lambda d: d['model'].append('organ.ply'), r'model\[1\] must be a mapping'),
 ])
 def test_a_value_of_the_wrong_type_is_named_not_taken(tmp_path, change, message):
     """A value of the wrong type is one clear error, never a traceback nor a silent
