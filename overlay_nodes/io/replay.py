@@ -21,11 +21,22 @@ from .calibration import load_camera_info_url
 from ..errors import BagError, ConfigError, OverlayError
 from ..imaging import decode_compressed
 
-__all__ = ['ReplaySettings', 'Outgoing', 'Batch', 'BagReplay', 'VideoReplay']
+__all__ = ['ReplaySettings', 'Outgoing', 'Batch', 'BagReplay', 'VideoReplay', 'RATES',
+           'check_rate']
 
 CAMERA_INFO = 'sensor_msgs/msg/CameraInfo'
 IMAGE = 'sensor_msgs/msg/Image'
 COMPRESSED = 'sensor_msgs/msg/CompressedImage'
+
+# Replay speeds: from a thousand times slower than recorded (slower would not end in
+# any sensible time) to a hundred times faster.
+RATES = (1e-3, 100.0)
+
+
+def check_rate(rate: float, what: str = 'rate') -> None:
+    """ConfigError naming ``what`` unless ``rate`` lies in :data:`RATES`."""
+    if not RATES[0] <= rate <= RATES[1]:
+        raise ConfigError(f'{what} must be in [{RATES[0]:g}, {RATES[1]:g}], got {rate}')
 
 
 @dataclass(frozen=True)
@@ -42,8 +53,7 @@ class ReplaySettings:
     resume_after_stamp_ns: int = 0
 
     def __post_init__(self):
-        if not 0 < self.rate <= 100:
-            raise ConfigError(f'rate must be in (0, 100], got {self.rate}')
+        check_rate(self.rate)
         if self.start_offset_s < 0:
             raise ConfigError(f'start_offset_s must be >= 0, got {self.start_offset_s}')
 

@@ -16,6 +16,7 @@ from ..errors import BagError, CaseError, ConfigError, ImageError, OverlayError
 from ..geometry import CameraModel
 from ..imaging import frame_to_gray, read_gray_image
 from ..io import bagio
+from ..io.replay import check_rate
 from ..registration.methods import GRAPH_METHODS
 from ..resources import config_dir
 from ..settings import (NODE_PARAMETERS, LauncherSettings, RecorderSettings, build,
@@ -93,8 +94,7 @@ def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
     (the interface's); under ``camera_ns`` the nodes see them by :func:`graph.resolve`."""
     namespace = _namespace(camera_ns)
     _check_method(method)
-    if not 0 < rate <= 100:
-        raise ConfigError(f'--rate must be in (0, 100], got {rate}')
+    check_rate(rate, '--rate')
     bag, case = Path(bag), Path(case)
     info = bagio.inspect_bag(bag)
     _check_image_type(bag, info)

@@ -80,3 +80,17 @@ def test_the_launcher_refuses_a_mistyped_or_out_of_range_file(small_surgery, tmp
     wrong_type = _write(tmp_path, {'tracker': {'ros__parameters': {'win_size': 'big'}}})
     with pytest.raises(ConfigError, match='win_size must be int'):
         plan_graph(bag, case, record=tmp_path / 'rec', params=wrong_type)
+
+
+@pytest.mark.parametrize('rate', [0.0, -1.0, 1e-300, 100.5, float('nan'), float('inf')])
+def test_a_replay_rate_that_would_never_end_or_means_nothing_is_refused(small_surgery,
+                                                                       tmp_path, rate):
+    """A rate far below a thousandth (1e-300 took the replay forever), or outside what
+    ingest replays, is refused before any node starts; the ingest's own setting too."""
+    from overlay_nodes.io.replay import ReplaySettings
+    bag, case, _ = small_surgery
+    with pytest.raises(ConfigError, match=r'--rate must be in \[0.001, 100\]'):
+        plan_graph(bag, case, record=tmp_path / 'rec', rate=rate)
+    with pytest.raises(ConfigError, match=r'rate must be in \[0.001, 100\]'):
+        ReplaySettings(rate=rate)
+    assert plan_graph(bag, case, record=tmp_path / 'rec', rate=1e-3).rate == 1e-3
