@@ -13,6 +13,7 @@ Convention:
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -37,6 +38,35 @@ _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-1
 
 # sensor_msgs/CameraInfo distortion models OpenCV projects with, and their lengths.
 DISTORTION_MODELS = {'plumb_bob': (0, 4, 5), 'rational_polynomial': (8,)}
+
+
+# A raw pixel on the image's border, undistorted and distorted again, must come back
+# this close: else the lens model folds over the image and no pixel's ray can be trusted.
+_ROUND_TRIP_PX = 0.5
+
+
+@functools.lru_cache(maxsize=16)     # camera_info comes with every frame
+def _check_invertible(k: tuple, d: tuple, width: int, height: int) -> None:
+    """OverlayError unless the distortion ``d`` maps the image's border one to one
+    (checked by the round trip of 16 points along each edge); ``k`` is K row-major."""
+    K, dist = np.reshape(k, (3, 3)), np.asarray(d)
+    u, v = np.linspace(0, width - 1, 16), np.linspace(0, height - 1, 16)
+    border = np.vstack([np.column_stack([u, np.zeros(16)]),
+                        np.column_stack([u, np.full(16, height - 1.0)]),
+                        np.column_stack([np.zeros(16), v]),
+                        np.column_stack([np.full(16, width - 1.0), v])])
+    with np.errstate(all='ignore'):
+        rays = cv2.undistortPointsIter(border.reshape(-1, 1, 2), K, dist, None, None,
+                                       _UNDISTORT_CRITERIA).reshape(-1, 2)
+        back = cv2.projectPoints(np.column_stack([rays, np.ones(len(rays))]), np.zeros(3),
+                                 np.zeros(3), K, dist)[0].reshape(-1, 2)
+        error = np.linalg.norm(back - border, axis=1)
+    worst = int(np.argmax(np.where(np.isfinite(error), error, np.inf)))
+    if not error[worst] <= _ROUND_TRIP_PX:
+        raise OverlayError(f'camera_info d={dist.tolist()} does not describe a lens over '
+                           f'the {width}x{height} image: the pixel '
+                           f'({border[worst][0]:.0f}, {border[worst][1]:.0f}), undistorted '
+                           f'and distorted again, lands {error[worst]:.3g} px away')
 
 
 @dataclass(frozen=True)
@@ -85,6 +115,7 @@ class CameraModel:
                                    f'coefficients, d has {len(dist)}')
             if not np.all(np.isfinite(dist)):
                 raise OverlayError(f'camera_info d is not finite: {dist.tolist()}')
+            _check_invertible(tuple(K.ravel()), tuple(dist), int(width), int(height))
         return CameraModel(K, dist if np.any(dist) else np.zeros(5), int(width), int(height))
 
     @staticmethod

@@ -50,6 +50,17 @@ def test_camera_info_models_are_read_or_refused_by_name():
         CameraModel.from_info(Info(BARREL, 'rational_polynomial'))
 
 
+
+@pytest.mark.parametrize('d', [[-0.35, 0, 0, 0, 0], [1e30, 0, 0, 0, 0], [-2.0, 0, 0, 0, 0]])
+def test_coefficients_that_fold_the_image_are_refused_by_the_pixel(d):
+    """A barrel without the k2 that keeps it monotonic, or an absurd k1, cannot have made
+    the image's border (no ray gives those pixels, or one gives several): named, with the
+    pixel whose round trip fails, not drawn through."""
+    with pytest.raises(OverlayError, match=r'does not describe a lens over the 1280x720 '
+                                           r'image: the pixel \(\d+, \d+\)'):
+        CameraModel.from_info(Info(d))
+    assert CameraModel.from_info(Info([5.0, 3.0, 0, 0, 0])).distorted   # steep, one to one
+
 def test_a_rectified_image_uses_p_and_no_distortion():
     P = np.column_stack([K * [[0.9], [0.9], [1]], np.zeros(3)])
     rect = CameraModel.from_info(Info(BARREL, p=P.ravel()), rectified=True)
