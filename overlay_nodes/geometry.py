@@ -40,33 +40,61 @@ _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-1
 DISTORTION_MODELS = {'plumb_bob': (0, 4, 5), 'rational_polynomial': (8,)}
 
 
-# A raw pixel on the image's border, undistorted and distorted again, must come back
-# this close: else the lens model folds over the image and no pixel's ray can be trusted.
-_ROUND_TRIP_PX = 0.5
+# The tangents of the rays (angle from the optical axis) along which each border pixel's
+# ray is looked for, out to about 87 degrees; and how far the lens may move the border's
+# rays from where K alone puts them (a real lens bends them by a fraction of that).
+_RAY_TANGENTS = np.concatenate([[0.0], np.geomspace(1e-4, 20.0, 500)])
+_MAX_BEND = 10.0
 
 
 @functools.lru_cache(maxsize=16)     # camera_info comes with every frame
-def _check_invertible(k: tuple, d: tuple, width: int, height: int) -> None:
-    """OverlayError unless the distortion ``d`` maps the image's border one to one
-    (checked by the round trip of 16 points along each edge); ``k`` is K row-major."""
+def _check_lens(k: tuple, d: tuple, width: int, height: int) -> None:
+    """OverlayError unless the distortion ``d`` (with ``k``, K row-major) gives every pixel
+    on the image's border (16 a side) exactly one ray: moving outward from the axis
+    toward it, the projection moves outward until it reaches it (a model that turns back
+    first folds the image over), at an angle within :data:`_MAX_BEND` times K's own."""
     K, dist = np.reshape(k, (3, 3)), np.asarray(d)
     u, v = np.linspace(0, width - 1, 16), np.linspace(0, height - 1, 16)
     border = np.vstack([np.column_stack([u, np.zeros(16)]),
                         np.column_stack([u, np.full(16, height - 1.0)]),
                         np.column_stack([np.zeros(16), v]),
                         np.column_stack([np.full(16, width - 1.0), v])])
+    centre = K[:2, 2]
+    reach = np.linalg.norm(border - centre, axis=1)          # pixels from the centre
+    pinhole = np.linalg.solve(K, np.column_stack([border, np.ones(len(border))]).T).T[:, :2]
+    keep = reach >= 1.0
+    border, reach, pinhole = border[keep], reach[keep], pinhole[keep]
+    tangent = np.linalg.norm(pinhole, axis=1)
+    heading = pinhole / tangent[:, None]
+    xy = heading[:, None, :] * _RAY_TANGENTS[None, :, None]    # (border, ray, 2)
+    rays = np.concatenate([xy, np.ones(xy.shape[:2] + (1,))], axis=2).reshape(-1, 3)
     with np.errstate(all='ignore'):
-        rays = cv2.undistortPointsIter(border.reshape(-1, 1, 2), K, dist, None, None,
-                                       _UNDISTORT_CRITERIA).reshape(-1, 2)
-        back = cv2.projectPoints(np.column_stack([rays, np.ones(len(rays))]), np.zeros(3),
-                                 np.zeros(3), K, dist)[0].reshape(-1, 2)
-        error = np.linalg.norm(back - border, axis=1)
-    worst = int(np.argmax(np.where(np.isfinite(error), error, np.inf)))
-    if not error[worst] <= _ROUND_TRIP_PX:
-        raise OverlayError(f'camera_info d={dist.tolist()} does not describe a lens over '
-                           f'the {width}x{height} image: the pixel '
-                           f'({border[worst][0]:.0f}, {border[worst][1]:.0f}), undistorted '
-                           f'and distorted again, lands {error[worst]:.3g} px away')
+        uv = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, dist)[0]
+        out = np.linalg.norm(uv.reshape(len(border), -1, 2) - centre, axis=2)
+    where = f'camera_info d={dist.tolist()} is not a lens over the {width}x{height} image'
+    for j in range(len(border)):
+        pixel = f'({border[j][0]:.0f}, {border[j][1]:.0f})'
+        reached = np.flatnonzero(out[j] >= reach[j])
+        last = reached[0] if len(reached) else len(_RAY_TANGENTS) - 1
+        if not np.all(np.isfinite(out[j][:last + 1])):
+            raise OverlayError(f'{where}: toward the border pixel {pixel} it projects rays '
+                               'to no finite pixel')
+        back = np.flatnonzero(np.diff(out[j][:last + 1]) <= 0)
+        if len(back):
+            at = np.degrees(np.arctan(_RAY_TANGENTS[back[0]]))
+            raise OverlayError(f'{where}: toward the border pixel {pixel} its projection '
+                               f'turns back at {at:.1f} deg from the axis before reaching '
+                               'it (the model folds the image over)')
+        if not len(reached):
+            raise OverlayError(f'{where}: no ray within '
+                               f'{np.degrees(np.arctan(_RAY_TANGENTS[-1])):.0f} deg of the '
+                               f'axis reaches the border pixel {pixel}')
+        ratio = _RAY_TANGENTS[last] / tangent[j]
+        if not 1 / _MAX_BEND <= ratio <= _MAX_BEND:
+            raise OverlayError(f'{where}: it sees the border pixel {pixel} at '
+                               f'{np.degrees(np.arctan(_RAY_TANGENTS[last])):.3g} deg from '
+                               f'the axis, K alone at '
+                               f'{np.degrees(np.arctan(tangent[j])):.1f} deg')
 
 
 @dataclass(frozen=True)
@@ -115,7 +143,7 @@ class CameraModel:
                                    f'coefficients, d has {len(dist)}')
             if not np.all(np.isfinite(dist)):
                 raise OverlayError(f'camera_info d is not finite: {dist.tolist()}')
-            _check_invertible(tuple(K.ravel()), tuple(dist), int(width), int(height))
+            _check_lens(tuple(K.ravel()), tuple(dist), int(width), int(height))
         return CameraModel(K, dist if np.any(dist) else np.zeros(5), int(width), int(height))
 
     @staticmethod

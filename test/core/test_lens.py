@@ -51,15 +51,33 @@ def test_camera_info_models_are_read_or_refused_by_name():
 
 
 
-@pytest.mark.parametrize('d', [[-0.35, 0, 0, 0, 0], [1e30, 0, 0, 0, 0], [-2.0, 0, 0, 0, 0]])
-def test_coefficients_that_fold_the_image_are_refused_by_the_pixel(d):
-    """A barrel without the k2 that keeps it monotonic, or an absurd k1, cannot have made
-    the image's border (no ray gives those pixels, or one gives several): named, with the
-    pixel whose round trip fails, not drawn through."""
-    with pytest.raises(OverlayError, match=r'does not describe a lens over the 1280x720 '
-                                           r'image: the pixel \(\d+, \d+\)'):
-        CameraModel.from_info(Info(d))
-    assert CameraModel.from_info(Info([5.0, 3.0, 0, 0, 0])).distorted   # steep, one to one
+@pytest.mark.parametrize('d, why', [
+    ([-0.35, 0, 0, 0, 0], r'turns back at 4\d\.\d deg'),   # a barrel without its k2
+    ([-2.0, 0, 0, 0, 0], r'turns back at 2\d\.\d deg'),
+    ([1e30, 0, 0, 0, 0], r'at 0\.00\d+ deg from the axis, K alone at 42\.5 deg'),
+    ([1e300, 1e300, 0, 0, 0], 'to no finite pixel')])
+def test_coefficients_that_fold_the_image_are_refused_by_the_pixel(d, why):
+    """A lens model that turns back before the image's border (no ray gives the pixels
+    beyond the fold, or several do), or that puts the border's rays at a small fraction
+    of K's angle, is named with the border pixel, not drawn through."""
+    f = 800.0
+    info = Info(d)
+    info.k = np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1]]).ravel()
+    with pytest.raises(OverlayError, match=r'is not a lens over the 1280x720 image: .*'
+                                           r'border pixel \(0, 0\) .*' + why):
+        CameraModel.from_info(info)
+
+
+def test_a_steep_lens_that_maps_the_image_one_to_one_is_taken():
+    """A wide barrel whose radius flattens out before the corner but still reaches it
+    (OpenCV's iterative undistortion converges slowly there) and a strong pincushion are
+    lenses: taken."""
+    K_wide = np.array([[769.0, 0, (W - 1) / 2], [0, 769.0, (H - 1) / 2], [0, 0, 1]])
+    for k, d in [(K_wide, [-0.594, 0.2229, 0, 0, -0.006]), (K, [5.0, 3.0, 0, 0, 0])]:
+        info = Info(d)
+        info.k = k.ravel()
+        assert CameraModel.from_info(info).distorted
+
 
 def test_a_rectified_image_uses_p_and_no_distortion():
     P = np.column_stack([K * [[0.9], [0.9], [1]], np.zeros(3)])
