@@ -50,7 +50,6 @@ def test_camera_info_models_are_read_or_refused_by_name():
         CameraModel.from_info(Info(BARREL, 'rational_polynomial'))
 
 
-
 @pytest.mark.parametrize('d, why', [
     ([-0.35, 0, 0, 0, 0], r'turns back at 4\d\.\d deg'),   # a barrel without its k2
     ([-2.0, 0, 0, 0, 0], r'turns back at 2\d\.\d deg'),

@@ -295,6 +295,7 @@ def test_the_report_summarises_the_run_and_refuses_an_input_bag(graph_run, small
     assert 'an input bag, not a run recorded by overlay-launch --record' in err, err
     assert not (tmp_path / 'input').exists()
 
+
 def _slow_replay(small_surgery, tmp_path, *, copy=False):
     """The launcher replaying the small surgery at 0.3x into ``tmp_path/rec`` (the bag
     and the case copied into ``tmp_path`` first with ``copy``): (process, out, spec)."""
