@@ -158,6 +158,21 @@ class CameraModel:
         """Whether the raw image has lens distortion."""
         return bool(np.any(self.dist))
 
+    def change_from(self, first: 'CameraModel') -> str:
+        """What differs from ``first`` (size, ``K``, distortion), in words; '' when
+        nothing does."""
+        changes = []
+        if (self.width, self.height) != (first.width, first.height):
+            changes.append(f'size {first.width}x{first.height} -> {self.width}x{self.height}')
+        if not np.allclose(self.K, first.K, rtol=1e-9, atol=1e-9):
+            changes.append(f'K {np.round(first.K[:2], 3).tolist()} -> '
+                           f'{np.round(self.K[:2], 3).tolist()}')
+        a, b = np.zeros(8), np.zeros(8)
+        a[:len(first.dist)], b[:len(self.dist)] = first.dist, self.dist
+        if not np.allclose(a, b, rtol=1e-9, atol=1e-12):
+            changes.append(f'd {first.dist.tolist()} -> {self.dist.tolist()}')
+        return ', '.join(changes)
+
     def pinhole(self) -> 'CameraModel':
         """The same ``K`` and size without distortion: the camera of ideal pixels."""
         return CameraModel(self.K, np.zeros(5), self.width, self.height)

@@ -59,6 +59,7 @@ class CompositorNode(Node):
         self.model = OverlayModel.from_structures(load_case(s.case).structures)
         self.matcher = StampMatcher(max_pending=s.max_pending_frames)   # timeout: per expiry
         self.camera: CameraModel | None = None
+        self._camera_changed = False       # a later camera_info differed (warned once)
         self.fps = FpsMeter()
         self.ready = DisplayQueue(  # (image, status) pairs
             s.max_frame_age_s, s.result_timeout_s,
@@ -93,9 +94,18 @@ class CompositorNode(Node):
 
     def _on_info(self, msg: CameraInfo) -> None:
         try:
-            self.camera = CameraModel.from_info(msg, rectified=self.camera_settings.rectified)
-            if self.camera.distorted:   # computed once, here rather than on a frame
-                lens_map(self.camera)
+            camera = CameraModel.from_info(msg, rectified=self.camera_settings.rectified)
+            if self.camera is None:
+                self.camera = camera
+                if camera.distorted:   # computed once, here rather than on a frame
+                    lens_map(camera)
+            elif not self._camera_changed and camera.change_from(self.camera):
+                # The poses come from the first camera (the registration keeps it): drawn
+                # through it, they stay where they were found.
+                self._camera_changed = True
+                self.get_logger().warning(f'camera_info changed '
+                                          f'({camera.change_from(self.camera)}): drawing '
+                                          'through the first camera, as the poses were found')
             if self.settings.stereo_of:
                 self._on_stereo_info('this', msg)
         except OverlayError as exc:

@@ -75,17 +75,19 @@ class RegistrationNode(Node):
         self.get_logger().info(f'ready: method {self.settings.method}')
 
     def _on_info(self, msg: CameraInfo) -> None:
-        if self.session.ready:
-            return
+        ready = self.session.ready
         try:
             warnings = self.session.set_camera(
                 CameraModel.from_info(msg, rectified=self.camera_settings.rectified))
         except OverlayError as exc:
-            self.get_logger().error(f'cannot initialise the cue: {exc}',
+            self.get_logger().error(f'camera_info ignored: {exc}' if ready else
+                                    f'cannot initialise the cue: {exc}',
                                     throttle_duration_sec=5.0)
             return
         for warning in warnings:
             self.get_logger().warning(warning)
+        if ready:
+            return
         if self.settings.method not in INLINE_METHODS:
             self.worker.start()
         self.get_logger().info(f'cue initialised: {self.session.num_points} 3D key points')

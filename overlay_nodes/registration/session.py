@@ -18,7 +18,7 @@ from ..case import Case, cast_cue_points, cue_ribbon
 from ..cue_quality import cue_warnings
 from ..geometry import CameraModel
 from .async_hybrid import AsyncHybridRegistrar
-from .frames import FrameResult, PnPRegistrar, SilhouetteRegistrar
+from .frames import FrameResult, PnPRegistrar, RegistrationState, SilhouetteRegistrar
 from .methods import INLINE_METHODS
 from .pnp import PnPSettings
 
@@ -70,6 +70,7 @@ class RegistrationSession:
         self.camera: CameraModel | None = None
         self.registrar: PnPRegistrar | SilhouetteRegistrar | None = None
         self.pending: collections.deque = collections.deque(maxlen=pending)
+        self.camera_change = ''            # how a later camera_info differed from the first
         case.target_intersector            # build the ray-casting tree before frames come
 
     @property
@@ -83,13 +84,19 @@ class RegistrationSession:
 
     def set_camera(self, camera: CameraModel) -> list[str]:
         """Make the cue 3D for this camera (the first one only) and build the registrar;
-        returns the cue warnings to report.
+        returns the cue warnings to report. A later camera that differs from the first is
+        noted (a warning the first time): the poses it would have changed are doubted.
 
         Raises:
             OverlayError: a ray that misses the model, or a cue without a ribbon.
         """
         if self.registrar is not None:
-            return []
+            change = camera.change_from(self.camera)
+            if not change or self.camera_change:
+                return []
+            self.camera_change = change
+            return [f'camera_info changed ({change}): the graph keeps the first camera, and '
+                    'its poses are doubted until it is restarted']
         per_cue = cast_cue_points(self.case, camera)
         points_3d = np.concatenate(per_cue)
         warnings = [f'cue "{cue.name}": {w}' for cue, p3 in zip(self.case.cues, per_cue)
@@ -129,8 +136,15 @@ class RegistrationSession:
         frame's stamp (seconds; ``async_hybrid`` refines at most every
         ``refine_period_s`` of it)."""
         if isinstance(self.registrar, AsyncHybridRegistrar):
-            return self.registrar.register(points_px, visible, self.camera, features,
-                                           stamp_s)
-        if isinstance(self.registrar, PnPRegistrar):
-            return self.registrar.register(points_px, visible, self.camera, features)
-        return self.registrar.register(points_px, visible, self.camera)
+            result = self.registrar.register(points_px, visible, self.camera, features,
+                                             stamp_s)
+        elif isinstance(self.registrar, PnPRegistrar):
+            result = self.registrar.register(points_px, visible, self.camera, features)
+        else:
+            result = self.registrar.register(points_px, visible, self.camera)
+        if self.camera_change and result.state == RegistrationState.REGISTERED:
+            # Tracked through another lens or zoom than the one the cue was cast with,
+            # the pose can fit well and be far off: shown, doubted.
+            result = dataclasses.replace(result, state=RegistrationState.DEGRADED,
+                                         message=f'camera_info changed: {self.camera_change}')
+        return result

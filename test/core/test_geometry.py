@@ -82,3 +82,16 @@ def test_camera_info_without_a_pinhole_k_is_refused(k):
         CameraModel.from_fields(k, [], 640, 480)
     assert CameraModel.from_fields([600, 0, 320, 0, 600, 240, 0, 0, 1], [], 640, 480).width \
         == 640
+
+
+def test_a_camera_says_what_changed_from_another():
+    import dataclasses
+    cam = CameraModel(np.array([[800.0, 0, 639.5], [0, 800.0, 359.5], [0, 0, 1]]),
+                      np.zeros(5), 1280, 720)
+    assert cam.change_from(dataclasses.replace(cam, dist=np.zeros(8))) == ''
+    zoomed = dataclasses.replace(cam, K=cam.K * [[1.25], [1.25], [1]])
+    assert zoomed.change_from(cam).startswith('K [[800.0, 0.0, 639.5], ') and \
+        '-> [[1000.0, 0.0, 799.375]' in zoomed.change_from(cam)
+    lens = dataclasses.replace(cam, dist=np.array([-0.35, 0.12, 0, 0, 0]), width=640)
+    assert lens.change_from(cam) == 'size 1280x720 -> 640x720, d [0.0, 0.0, 0.0, 0.0, 0.0] ' \
+                                    '-> [-0.35, 0.12, 0.0, 0.0, 0.0]'

@@ -139,6 +139,22 @@ def test_bad_frames_are_skipped_or_marked_and_the_node_goes_on(compositor):
     assert node.diag.totals[graph.DIAG.overlays_out] == 1
 
 
+def test_a_later_camera_info_that_differs_is_not_drawn_through(compositor, camera_info):
+    """The poses come from the first camera (the registration keeps it): a camera_info
+    with another K later (a zoom) leaves the drawing as it was, the node warned once."""
+    import dataclasses
+    send, out, spin_until, node, cam, case = compositor
+    plain = np.full((cam.height, cam.width, 3), 90, np.uint8)
+    send(1, plain)
+    spin_until(lambda: 1 in out)
+    node._on_info(camera_info(dataclasses.replace(cam, K=cam.K * [[1.25], [1.25], [1]])))
+    send(2, plain)
+    spin_until(lambda: 2 in out)
+    assert node._camera_changed and np.allclose(node.camera.K, cam.K)
+    first, later = (np.frombuffer(bytes(out[sec].data), np.uint8)
+                    .reshape(cam.height, cam.width, 3)[40:] for sec in (1, 2))
+    assert _drawn(out, 1, plain) > 1 and np.array_equal(first, later)   # below the status
+
 @pytest.mark.parametrize('compositor', ['layer'], indirect=True)
 def test_a_layer_alone_is_drawn_without_the_frame_and_lays_over_it_as_composited(compositor):
     """Subscribed only for its layer, the compositor never composites a frame; the layer

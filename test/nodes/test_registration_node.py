@@ -74,6 +74,46 @@ def test_status_and_pose_for_good_and_bad_frames(ros, small_surgery, spinner, ca
     probe.destroy_node()
 
 
+def test_a_camera_info_that_changes_mid_stream_doubts_the_poses(ros, small_surgery, spinner,
+                                                                camera_info):
+    """A later camera_info with another K (a zoom, a new calibration): the cue was cast
+    with the first, so the poses keep it and are shown doubted, saying why; the same
+    camera_info again changes nothing more."""
+    import dataclasses
+    _, case_path, spec = small_surgery
+    node = RegistrationNode(parameter_overrides=[Parameter('case', value=str(case_path))])
+    probe = rclpy.create_node('probe')
+    statuses = []
+    probe.create_subscription(RegistrationStatus, graph.STATUS.path, statuses.append, 10)
+    info_pub = probe.create_publisher(CameraInfo, graph.CAMERA_INFO.path, 10)
+    kp_pub = probe.create_publisher(TrackedKeypoints, graph.KEYPOINTS.path, 10)
+    executor = rclpy.executors.SingleThreadedExecutor()
+    executor.add_node(node)
+    executor.add_node(probe)
+    spin_until = spinner(executor, 10.0)
+    cam = spec.camera()
+    points_3d = np.concatenate(cast_cue_points(load_case(case_path), cam))
+    spin_until(lambda: node.count_subscribers(graph.CAMERA_INFO.path) > 0 and
+               info_pub.get_subscription_count() > 0 and kp_pub.get_subscription_count() > 0)
+    info_pub.publish(camera_info(cam))
+    spin_until(lambda: node.session.ready)
+    uv, _ = project_points(cam, camera_path(spec, 0.5), points_3d)
+    kp_pub.publish(_keypoints(uv, 7))
+    spin_until(lambda: len(statuses) == 1)
+    zoomed = dataclasses.replace(cam, K=cam.K * [[1.25], [1.25], [1]])
+    info_pub.publish(camera_info(zoomed))
+    spin_until(lambda: bool(node.session.camera_change))
+    info_pub.publish(camera_info(zoomed))
+    kp_pub.publish(_keypoints(uv, 8))
+    spin_until(lambda: len(statuses) == 2)
+    before, after = statuses
+    assert before.state == RegistrationStatus.STATE_REGISTERED
+    assert after.state == RegistrationStatus.STATE_DEGRADED and after.pose_valid
+    assert after.message.startswith('camera_info changed: K '), after.message
+    assert np.allclose(node.session.camera.K, cam.K)        # the first camera is kept
+    node.destroy_node()
+    probe.destroy_node()
+
 def test_the_node_declares_exactly_its_settings(ros, small_surgery):
     """What overlay_nodes.settings says a node declares is what the node declares, so the
     parameter-file check refuses only keys that no node would read."""
