@@ -99,7 +99,10 @@ def inspect_bag(path, *, require_camera: bool = True) -> BagInfo:
         topics = {}
         for conn in reader.connections:
             msgtype, count = topics.get(conn.topic, (conn.msgtype, 0))
-            topics[conn.topic] = (msgtype, count + conn.msgcount)
+            if msgtype != conn.msgtype and conn.msgcount and count:
+                raise BagError(f'bag {path}: topic {conn.topic} holds two message types, '
+                               f'{msgtype} and {conn.msgtype}')
+            topics[conn.topic] = (msgtype if count else conn.msgtype, count + conn.msgcount)
         duration = (reader.end_time - reader.start_time) / 1e9 if topics else 0.0
     finally:
         reader.close()

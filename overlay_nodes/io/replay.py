@@ -28,6 +28,17 @@ CAMERA_INFO = 'sensor_msgs/msg/CameraInfo'
 IMAGE = 'sensor_msgs/msg/Image'
 COMPRESSED = 'sensor_msgs/msg/CompressedImage'
 
+# What the graph's nodes publish: a bag recorded by a run holds these, and they are not
+# replayed into a new one (under a camera namespace too).
+_OUTPUTS = (graph.KEYPOINTS, graph.CUE_MASK, graph.POSE, graph.STATUS, graph.CONFIDENT_POSE,
+            graph.REPLAY_STATUS, graph.OVERLAY, graph.OVERLAY_COMPRESSED, graph.OVERLAY_LAYER,
+            graph.DIAGNOSTICS, graph.CLOCK)
+
+
+def _graph_output(topic: str) -> bool:
+    return any(topic == t.path or topic.endswith('/' + t.name.lstrip('/')) for t in _OUTPUTS)
+
+
 # Replay speeds: from a thousand times slower than recorded (slower would not end in
 # any sensible time) to a hundred times faster.
 RATES = (1e-3, 100.0)
@@ -110,9 +121,17 @@ class BagReplay:
             return bagio.deserialize(raw, msgtype)
         raise BagError(f'bag {self.path} has no {graph.CAMERA_INFO.path} message')
 
+    def skipped(self) -> dict[str, str]:
+        """The bag's topics this replay leaves out, each with why: the graph's own
+        outputs (a bag recorded by a run holds them; replayed, they would mix with the new
+        run's)."""
+        return {t: 'the graph publishes it itself' for t, (_, c) in self.info.topics.items()
+                if c and _graph_output(t)}
+
     def topics(self) -> dict[str, str]:
         """Every topic this replay publishes, with its type."""
-        out = {t: m for t, (m, c) in self.info.topics.items() if c}
+        skipped = self.skipped()
+        out = {t: m for t, (m, c) in self.info.topics.items() if c and t not in skipped}
         out[graph.CAMERA_INFO.path] = CAMERA_INFO
         if self.info.image_topic == graph.COMPRESSED.path and self.settings.decode_compressed:
             out[graph.IMAGE.path] = IMAGE
@@ -123,9 +142,10 @@ class BagReplay:
         s = self.settings
         first, lap_start = None, 0.0
         resume = s.resume_after_stamp_ns
+        wanted = list(self.topics())
         while True:
             last_due = None
-            for topic, msgtype, t_ns, raw in bagio.iter_messages(self.path):
+            for topic, msgtype, t_ns, raw in bagio.iter_messages(self.path, wanted):
                 if resume and first is None:
                     stamp = _stamp_or_none(raw, msgtype)
                     if stamp is not None and stamp <= resume:

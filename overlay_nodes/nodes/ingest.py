@@ -19,7 +19,7 @@ from rosgraph_msgs.msg import Clock
 from std_srvs.srv import Trigger
 
 from .. import graph
-from ..errors import OverlayError
+from ..errors import BagError, OverlayError
 from ..io.replay import BagReplay, VideoReplay
 from . import qos
 from .common import declare_node_settings, msg_class, spin_node
@@ -46,10 +46,19 @@ class IngestNode(Node):
                                       settings=self.settings, frame_id=src.frame_id)
         # Keyed by the bag's names. The interface's topics are published relative, so that
         # a camera namespace applies; others (a second eye's /right/...) as recorded.
-        self.pubs = {topic: self.create_publisher(
-            msg_class(msgtype), topic.lstrip('/') if topic in _INTERFACE else topic,
-            qos.IMAGE_PUB if msgtype in _IMAGE_TYPES else qos.STATE)
-            for topic, msgtype in self.source.topics().items()}
+        self.pubs = {}
+        skipped = self.source.skipped() if isinstance(self.source, BagReplay) else {}
+        for topic, msgtype in self.source.topics().items():
+            try:
+                kind = msg_class(msgtype)
+            except (ImportError, AttributeError, ValueError):
+                skipped[topic] = f'its type {msgtype} is not installed here'
+                continue
+            self.pubs[topic] = self.create_publisher(
+                kind, topic.lstrip('/') if topic in _INTERFACE else topic,
+                qos.IMAGE_PUB if msgtype in _IMAGE_TYPES else qos.STATE)
+        for topic, why in skipped.items():
+            self.get_logger().warning(f'bag topic {topic} is not replayed: {why}')
         self.clock_pub = (self.create_publisher(Clock, graph.CLOCK.name, qos.CLOCK)
                           if self.settings.publish_clock else None)
         self.status_pub = self.create_publisher(ReplayStatus, graph.REPLAY_STATUS.name,
@@ -91,6 +100,8 @@ class IngestNode(Node):
                 out.put(batch)
         except OverlayError as exc:
             out.put(exc)
+        except Exception as exc:    # a message the bag's own type does not read: named
+            out.put(BagError(f'a message cannot be read ({type(exc).__name__}: {exc})'))
         out.put(None)
 
     def _wait_for_subscribers(self) -> None:
@@ -142,7 +153,8 @@ class IngestNode(Node):
                 clock.clock.sec, clock.clock.nanosec = divmod(batch.time_ns, 1_000_000_000)
                 self.clock_pub.publish(clock)
             for out in batch.messages:
-                self.pubs[out.topic].publish(out.raw)
+                if out.topic in self.pubs:
+                    self.pubs[out.topic].publish(out.raw)
             if batch.image_stamp_ns is not None and published == 0:
                 # The first frame is often the key frame: make sure every subscriber has it
                 # (a newly matched reader can take a few hundred milliseconds to receive),

@@ -1,7 +1,9 @@
 """Bag replay: what ingest publishes, with which stamps and when."""
 import numpy as np
+import pytest
 
 from overlay_nodes import graph
+from overlay_nodes.errors import BagError
 from overlay_nodes.io import bagio
 from overlay_nodes.imaging import image_to_rgb
 from overlay_nodes.io.replay import BagReplay, ReplaySettings
@@ -67,3 +69,44 @@ def test_loop_replays_the_bag_again_one_frame_later(small_surgery):
     assert lap2.image_stamp_ns == images[0].image_stamp_ns      # recorded stamps again
     gap = lap2.due_s - images[spec.num_frames - 1].due_s
     assert 0 < gap < 2 / spec.fps / 10.0
+
+
+def test_a_recorded_runs_own_outputs_are_not_replayed_into_a_new_run(small_surgery, tmp_path):
+    """A bag that a run recorded holds the graph's outputs beside its input: replayed, the
+    old poses and overlays would mix with the new run's. They are left out, each named;
+    the input and the ground truth go as before."""
+    bag, _, spec = small_surgery
+    copy = tmp_path / 'run'
+    pose_type = 'geometry_msgs/msg/PoseStamped'
+    with bagio.BagWriter(copy) as out:
+        for topic, msgtype, t_ns, raw in bagio.iter_messages(bag):
+            out.add_topic(topic, msgtype)
+            out.write_raw(topic, t_ns, raw)
+            if topic == graph.GROUND_TRUTH.path:       # as a run's poses, recorded
+                for name in (graph.POSE.path, '/left/registration/pose'):
+                    out.add_topic(name, pose_type)
+                    out.write_raw(name, t_ns, raw)
+    replay = BagReplay(copy)
+    assert set(replay.skipped()) == {graph.POSE.path, '/left/registration/pose'}
+    assert not set(replay.skipped()) & set(replay.topics())
+    sent = {m.topic for b in replay.batches() for m in b.messages}
+    assert graph.POSE.path not in sent and '/left/registration/pose' not in sent
+    assert {graph.COMPRESSED.path, graph.CAMERA_INFO.path, graph.GROUND_TRUTH.path} <= sent
+    images = [b for b in replay.batches() if b.image_stamp_ns is not None]
+    assert len(images) == spec.num_frames
+
+
+def test_a_topic_of_two_message_types_is_refused_by_name(small_surgery, tmp_path):
+    bag, _, _ = small_surgery
+    copy = tmp_path / 'two'
+    with bagio.BagWriter(copy) as out:
+        for topic, msgtype, t_ns, raw in bagio.iter_messages(bag):
+            out.add_topic(topic, msgtype)
+            out.write_raw(topic, t_ns, raw)
+        out._connections['odd'] = out._writer.add_connection(
+            graph.GROUND_TRUTH.path, 'std_msgs/msg/String', typestore=bagio.typestore())
+        out.write_raw('odd', t_ns + 1, bagio.serialize(
+            bagio.typestore().types['std_msgs/msg/String'](data='x'), 'std_msgs/msg/String'))
+    with pytest.raises(BagError, match=r'topic /ground_truth/pose holds two message types, '
+                                       r'geometry_msgs/msg/PoseStamped and std_msgs/msg/String'):
+        bagio.inspect_bag(copy)
