@@ -77,6 +77,7 @@ def summarise(run: RecordedRun, targets: np.ndarray) -> dict:
                                     if not s.message.startswith('skipped')]),
         },
         'reprojection_error_px': _stats([s.reprojection_error_px for s in status]),
+        'skipped_poses': run.skipped,
     }
 
 
@@ -95,6 +96,9 @@ def format_summary(s: dict) -> str:
                      f"p95 {lat['p95']:.1f} ms, p99 {lat['p99']:.1f} ms")
     for stage, st in s['stage_time_ms'].items():
         lines.append(f"  {stage} compute: p50 {st['p50']:.2f} ms, p95 {st['p95']:.2f} ms")
+    if s['skipped_poses']:
+        lines.append(f"  {len(s['skipped_poses'])} poses skipped, not poses (first: "
+                     f"{s['skipped_poses'][0]})")
     return '\n'.join(lines)
 
 

@@ -8,6 +8,7 @@ import numpy as np
 
 from .. import graph
 from ..io import bagio
+from ..errors import OverlayError
 from ..geometry import pose_from_msg
 from .metrics import tre_mm
 
@@ -35,6 +36,7 @@ class RecordedRun:
     path: Path
     frames: list[FrameRecord]                    # in stamp order, one per input image
     topics: dict                                 # topic -> message count
+    skipped: list = field(default_factory=list)  # poses that are not poses, each named
 
     def log_times(self, topic: str) -> np.ndarray:
         """(N,) log time of ``topic`` per frame, NaN where it is missing."""
@@ -69,6 +71,7 @@ def read_run(path) -> RecordedRun:
     image_topic = next((t for t in INPUT_TOPICS if counts.get(t)), '')
     by_stamp: dict[int, FrameRecord] = {}
     images: list[int] = []
+    skipped: list[str] = []
     for topic, msgtype, log_ns, raw in bagio.iter_messages(path):
         topic = graph.interface_path(topic, ns)
         if topic == graph.CAMERA_INFO.path:
@@ -81,16 +84,22 @@ def read_run(path) -> RecordedRun:
         rec.log_ns.setdefault(topic, log_ns)
         if topic == image_topic:
             images.append(stamp)
-        elif topic == graph.POSE.path:
-            rec.T_est = pose_from_msg(msg.pose)
-        elif topic == graph.GROUND_TRUTH.path:
-            rec.T_true = pose_from_msg(msg.pose)
+        elif topic in (graph.POSE.path, graph.GROUND_TRUTH.path):
+            try:
+                T = pose_from_msg(msg.pose)
+            except OverlayError as exc:     # counted and named, the rest still read
+                skipped.append(f'{topic} at {stamp} ns: {exc}')
+                continue
+            if topic == graph.POSE.path:
+                rec.T_est = T
+            else:
+                rec.T_true = T
         elif topic == graph.STATUS.path:
             rec.status = msg
         elif topic == graph.KEYPOINTS.path:
             rec.keypoints = msg
     frames = [by_stamp[s] for s in sorted(set(images))]
-    return RecordedRun(path, frames, counts)
+    return RecordedRun(path, frames, counts, skipped)
 
 
 def read_diagnostics(path) -> list[tuple[int, str, dict]]:

@@ -97,7 +97,7 @@ def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
     check_rate(rate, '--rate')
     bag, case = Path(bag), Path(case)
     info = bagio.inspect_bag(bag)
-    _check_image_type(bag, info)
+    _check_topic_types(bag, info)
     case_obj = _case(case)
     stamps, camera, key_size = [], None, None
     for topic, msgtype, _, raw in bagio.iter_messages(bag, [info.image_topic,
@@ -157,12 +157,14 @@ def plan_live(case, *, transport='compressed', method='pnp', record=None, params
                               live=True, stereo=_second_eye(stereo, namespace)), params)
 
 
-def _check_image_type(bag: Path, info: bagio.BagInfo) -> None:
-    wanted = next(t.msgtype for t in graph.IMAGE_TRANSPORTS.values()
-                  if t.path == info.image_topic)
-    found = info.topics[info.image_topic][0]
-    if found != wanted:
-        raise BagError(f'{bag}: {info.image_topic} holds {found} messages, not {wanted}')
+def _check_topic_types(bag: Path, info: bagio.BagInfo) -> None:
+    """The images, camera_info and ground truth are of the interface's types."""
+    image = next(t for t in graph.IMAGE_TRANSPORTS.values() if t.path == info.image_topic)
+    for topic in (image, graph.CAMERA_INFO, graph.GROUND_TRUTH):
+        found = info.topics.get(topic.path, (topic.msgtype, 0))[0]
+        if found != topic.msgtype:
+            raise BagError(f'{bag}: {topic.path} holds {found} messages, not '
+                           f'{topic.msgtype}')
 
 
 def _key_frame_size(bag: Path, msg, index: int) -> tuple[int, int]:

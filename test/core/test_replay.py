@@ -110,3 +110,55 @@ def test_a_topic_of_two_message_types_is_refused_by_name(small_surgery, tmp_path
     with pytest.raises(BagError, match=r'topic /ground_truth/pose holds two message types, '
                                        r'geometry_msgs/msg/PoseStamped and std_msgs/msg/String'):
         bagio.inspect_bag(copy)
+
+
+def _copy_with(bag, path, extra):
+    """The bag copied to ``path``, each ground-truth message also written as
+    ``extra(raw) -> [(topic, msgtype, raw)]`` gives."""
+    with bagio.BagWriter(path) as out:
+        for topic, msgtype, t_ns, raw in bagio.iter_messages(bag):
+            out.add_topic(topic, msgtype)
+            out.write_raw(topic, t_ns, raw)
+            if topic == graph.GROUND_TRUTH.path:
+                for name, kind, data in extra(raw):
+                    out.add_topic(name, kind)
+                    out.write_raw(name, t_ns, data)
+    return path
+
+
+def test_a_pose_that_is_not_one_is_skipped_and_named_by_the_report(small_surgery, tmp_path):
+    """A recorded pose with a NaN quaternion is one named, counted skip; the other
+    frames' poses are read (it took the whole report down)."""
+    from overlay_nodes.evaluation.runs import read_run
+    bag, _, spec = small_surgery
+    kind = 'geometry_msgs/msg/PoseStamped'
+    first = []
+
+    def poses(raw):
+        msg = bagio.deserialize(raw, kind)
+        if not first:
+            first.append(bagio.stamp_ns(msg.header.stamp))
+            msg.pose.orientation.x = float('nan')
+        return [(graph.POSE.path, kind, bagio.serialize(msg, kind))]
+    run = read_run(_copy_with(bag, tmp_path / 'run', poses))
+    assert len(run.skipped) == 1 and run.skipped[0].startswith(
+        f'{graph.POSE.path} at {first[0]} ns: pose has a non-unit or non-finite quaternion '
+        '[nan, '), run.skipped
+    assert sum(f.T_est is not None for f in run.frames) == spec.num_frames - 1
+
+
+def test_a_ground_truth_of_another_type_is_refused_before_the_run(small_surgery, tmp_path):
+    from overlay_nodes.launcher.plan import plan_graph
+    bag, case, _ = small_surgery
+    string = 'std_msgs/msg/String'
+    odd = tmp_path / 'odd'
+    with bagio.BagWriter(odd) as out:
+        for topic, msgtype, t_ns, raw in bagio.iter_messages(bag):
+            if topic == graph.GROUND_TRUTH.path:
+                msgtype, raw = string, bagio.serialize(
+                    bagio.typestore().types[string](data='x'), string)
+            out.add_topic(topic, msgtype)
+            out.write_raw(topic, t_ns, raw)
+    with pytest.raises(BagError, match=r'/ground_truth/pose holds std_msgs/msg/String '
+                                      r'messages, not geometry_msgs/msg/PoseStamped'):
+        plan_graph(odd, case, record=tmp_path / 'rec')
