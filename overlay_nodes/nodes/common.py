@@ -1,9 +1,12 @@
 """Helpers shared by the node shells: settings from parameters, messages, spinning."""
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib
 import os
+import signal
+import threading
 import typing
 
 import cv2
@@ -27,7 +30,7 @@ from . import qos
 __all__ = ['declare_settings', 'declare_node_settings', 'spin_node', 'pose_to_msg',
            'stamp_ns', 'raw_image', 'warm_up', 'warm_up_serializers',
            'msg_class', 'steady_clock', 'when_spinning', 'ImageOutputs', 'image_msg',
-           'ros_header']
+           'ros_header', 'signals_held']
 
 
 def declare_settings(node, cls, prefix: str = ''):
@@ -105,6 +108,22 @@ def spin_node(node_cls, args=None, *, executor: str = 'events') -> int:
         # process forked from the fork server (it ends with os._exit) would leave behind.
         rclpy.utilities.get_default_context().destroy()
     return code
+
+
+@contextlib.contextmanager
+def signals_held():
+    """SIGINT and SIGTERM ignored inside (from the main thread; elsewhere a no-op): for
+    work that a second signal must not cut short, such as the recorder closing its bag
+    (a process group signalled while the launcher forwards the signal too sends two)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in held.items():
+            signal.signal(sig, handler)
 
 
 def stamp_ns(stamp) -> int:

@@ -25,7 +25,8 @@ from ..io import bagio
 from ..io.bag_segments import segment_path
 from ..launcher.restarts import INCOMPLETE_EXIT_CODE
 from . import qos
-from .common import declare_node_settings, msg_class, spin_node, steady_clock, warm_up
+from .common import (declare_node_settings, msg_class, signals_held, spin_node, steady_clock,
+                     warm_up)
 from .diagnostics import OK, NodeDiagnostics
 
 
@@ -108,7 +109,8 @@ class RecorderNode(Node):
         rclpy.try_shutdown()
 
     def close(self) -> None:
-        self.writer.close()
+        with signals_held():      # a bag cut short here has no footer nor metadata.yaml
+            self.writer.close()
 
     def destroy_node(self):
         self.close()
