@@ -119,6 +119,11 @@ def plan_graph(bag, case, *, method='pnp', record=None, rate=1.0, params=None,
     if len(set(stamps)) < len(stamps):
         raise BagError(f'{bag}: {len(stamps) - len(set(stamps))} of its {len(stamps)} images '
                        'repeat an earlier stamp (a frame is known by its stamp)')
+    back = next((i for i in range(1, len(stamps)) if stamps[i] < stamps[i - 1]), None)
+    if back is not None:   # the stages take the newest stamp for the newest frame
+        raise BagError(f'{bag}: image {back} is stamped '
+                       f'{(stamps[back - 1] - stamps[back]) / 1e9:.3f} s before image '
+                       f'{back - 1} (frames are ordered by their stamps, which must increase)')
     _check_sizes(bag, case_obj, camera, key_size)
     cast_cue_points(case_obj, camera)      # every cue ray must hit the model
     second = _second_eye(stereo, namespace)

@@ -162,3 +162,31 @@ def test_a_ground_truth_of_another_type_is_refused_before_the_run(small_surgery,
     with pytest.raises(BagError, match=r'/ground_truth/pose holds std_msgs/msg/String '
                                       r'messages, not geometry_msgs/msg/PoseStamped'):
         plan_graph(odd, case, record=tmp_path / 'rec')
+
+
+@pytest.mark.parametrize('shift_s, message', [
+    (None, r'1 of its \d+ images repeat an earlier stamp'),
+    (-5.0, r'image 5 is stamped 4\.967 s before image 4 \(frames are ordered by their '
+           r'stamps, which must increase\)')])
+def test_image_stamps_that_repeat_or_go_back_are_refused(small_surgery, tmp_path, shift_s,
+                                                         message):
+    """Image 5 stamped as image 4, or 5 s before it: the stages pair frames by stamp and
+    take the newest stamp for the newest frame (frames stamped 5 s ahead for a stretch
+    ended a run early; 5 s behind, a second of frames went without a result)."""
+    from overlay_nodes.launcher.plan import plan_graph
+    bag, case, _ = small_surgery
+    odd = tmp_path / 'odd'
+    stamps = []
+    with bagio.BagWriter(odd) as out:
+        for topic, msgtype, t_ns, raw in bagio.iter_messages(bag):
+            if topic == graph.COMPRESSED.path:
+                msg = bagio.deserialize(raw, msgtype)
+                stamps.append(bagio.stamp_ns(msg.header.stamp))
+                if len(stamps) == 6:
+                    moved = stamps[4] if shift_s is None else stamps[5] + round(shift_s * 1e9)
+                    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(moved, 10 ** 9)
+                    raw = bagio.serialize(msg, msgtype)
+            out.add_topic(topic, msgtype)
+            out.write_raw(topic, t_ns, raw)
+    with pytest.raises(BagError, match=message):
+        plan_graph(odd, case, record=tmp_path / 'rec')
