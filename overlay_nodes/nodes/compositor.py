@@ -99,13 +99,15 @@ class CompositorNode(Node):
                 self.camera = camera
                 if camera.distorted:   # computed once, here rather than on a frame
                     lens_map(camera)
-            elif not self._camera_changed and camera.change_from(self.camera):
-                # The poses come from the first camera (the registration keeps it): drawn
-                # through it, they stay where they were found.
-                self._camera_changed = True
-                self.get_logger().warning(f'camera_info changed '
-                                          f'({camera.change_from(self.camera)}): drawing '
-                                          'through the first camera, as the poses were found')
+            elif not self._camera_changed:
+                change = camera.change_from(self.camera)
+                if change:
+                    # The poses come from the first camera (the registration keeps it):
+                    # drawn through it, they stay where they were found.
+                    self._camera_changed = True
+                    self.get_logger().warning(f'camera_info changed ({change}): drawing '
+                                              'through the first camera, as the poses '
+                                              'were found')
             if self.settings.stereo_of:
                 self._on_stereo_info('this', msg)
         except OverlayError as exc:
