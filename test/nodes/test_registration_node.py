@@ -28,7 +28,9 @@ def _keypoints(uv, stamp_sec):
     return msg
 
 
-def test_status_and_pose_for_good_and_bad_frames(ros, small_surgery, spinner, camera_info):
+def _node_with_probe(small_surgery, spinner, camera_info):
+    """The node given the small surgery's case and camera, and a probe: ``(node, probe,
+    statuses, poses, info_pub, kp_pub, executor, spin_until, points_3d)``."""
     _, case_path, spec = small_surgery
     node = RegistrationNode(parameter_overrides=[Parameter('case', value=str(case_path))])
     probe = rclpy.create_node('probe')
@@ -40,17 +42,21 @@ def test_status_and_pose_for_good_and_bad_frames(ros, small_surgery, spinner, ca
     executor = rclpy.executors.SingleThreadedExecutor()
     executor.add_node(node)
     executor.add_node(probe)
-
     spin_until = spinner(executor, 10.0)
-
     cam = spec.camera()
-    case = load_case(case_path)
-    points_3d = np.concatenate(cast_cue_points(case, cam))
+    points_3d = np.concatenate(cast_cue_points(load_case(case_path), cam))
     spin_until(lambda: node.count_subscribers(graph.CAMERA_INFO.path) > 0 and
                info_pub.get_subscription_count() > 0 and kp_pub.get_subscription_count() > 0)
     info_pub.publish(camera_info(cam))
     spin_until(lambda: node.session.ready)
+    return node, probe, statuses, poses, info_pub, kp_pub, executor, spin_until, points_3d
 
+
+def test_status_and_pose_for_good_and_bad_frames(ros, small_surgery, spinner, camera_info):
+    _, _, spec = small_surgery
+    cam = spec.camera()
+    node, probe, statuses, poses, _, kp_pub, executor, spin_until, points_3d = \
+        _node_with_probe(small_surgery, spinner, camera_info)
     T = camera_path(spec, 0.5)
     uv, _ = project_points(cam, T, points_3d)
     kp_pub.publish(_keypoints(uv, 7))
@@ -80,23 +86,10 @@ def test_a_camera_info_that_changes_mid_stream_doubts_the_poses(ros, small_surge
     with the first, so the poses keep it and are shown doubted, saying why; the same
     camera_info again changes nothing more."""
     import dataclasses
-    _, case_path, spec = small_surgery
-    node = RegistrationNode(parameter_overrides=[Parameter('case', value=str(case_path))])
-    probe = rclpy.create_node('probe')
-    statuses = []
-    probe.create_subscription(RegistrationStatus, graph.STATUS.path, statuses.append, 10)
-    info_pub = probe.create_publisher(CameraInfo, graph.CAMERA_INFO.path, 10)
-    kp_pub = probe.create_publisher(TrackedKeypoints, graph.KEYPOINTS.path, 10)
-    executor = rclpy.executors.SingleThreadedExecutor()
-    executor.add_node(node)
-    executor.add_node(probe)
-    spin_until = spinner(executor, 10.0)
+    _, _, spec = small_surgery
     cam = spec.camera()
-    points_3d = np.concatenate(cast_cue_points(load_case(case_path), cam))
-    spin_until(lambda: node.count_subscribers(graph.CAMERA_INFO.path) > 0 and
-               info_pub.get_subscription_count() > 0 and kp_pub.get_subscription_count() > 0)
-    info_pub.publish(camera_info(cam))
-    spin_until(lambda: node.session.ready)
+    node, probe, statuses, _, info_pub, kp_pub, _, spin_until, points_3d = \
+        _node_with_probe(small_surgery, spinner, camera_info)
     uv, _ = project_points(cam, camera_path(spec, 0.5), points_3d)
     kp_pub.publish(_keypoints(uv, 7))
     spin_until(lambda: len(statuses) == 1)
